@@ -1,0 +1,122 @@
+"""The ``bayes-cf`` command line.
+
+Exit status: 0 done; 2 bad input or usage (one line on stderr, no traceback); 1 an internal error (the
+traceback is shown with ``--debug``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import traceback
+
+from bayes_cf import __version__
+from bayes_cf.errors import BayesCFError
+
+__all__ = ["main"]
+
+
+def _columns(text: str) -> dict:
+    out = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        if "=" not in item:
+            raise argparse.ArgumentTypeError(f"column map entry {item!r} is not CANONICAL=NAME")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def _add_source_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source", metavar="SOURCE",
+                   help="a bundled set (fhwa-hv, fhwa-acc), a HighD folder, or a CSV/parquet file")
+    p.add_argument("--format", choices=("highd", "csv", "parquet"), help="source format (inferred when omitted)")
+    p.add_argument("--units", choices=("si", "ft"), default="si", help="units of a CSV/parquet file (default si)")
+    p.add_argument("--columns", type=_columns, metavar="MAP",
+                   help="column map for a CSV/parquet file, e.g. 's=Space_Headway,v=v_Vel'")
+    p.add_argument("--dt", type=float, default=0.2, help="resample to this step in seconds (default 0.2)")
+    p.add_argument("--native", action="store_true", help="keep the source's own step (no resampling)")
+    p.add_argument("--resample", choices=("take", "mean"), default="take",
+                   help="downsample by taking every k-th frame (default) or by averaging")
+    p.add_argument("--min-duration", type=float, metavar="SECONDS",
+                   help="drop pairs shorter than this (HighD: default 30 s)")
+
+
+def _load_source(args):
+    from bayes_cf.data import load
+
+    return load(args.source, format=args.format, units=args.units, columns=args.columns,
+                dt=None if args.native else args.dt, resample=args.resample, min_duration=args.min_duration)
+
+
+def _cmd_data_info(args) -> int:
+    table = _load_source(args)
+    print(table.to_json())
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from bayes_cf.data import load, split_pairs
+
+    out = {}
+    for name in ("fhwa-hv", "fhwa-acc"):
+        table = load(name)
+        summary = table.summary()
+        split = split_pairs(table, n_test=10, min_test_duration=50.0, seed=args.seed)
+        summary["split"] = {k: len(v) for k, v in split.ids().items()}
+        out[name] = summary
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bayes-cf",
+        description="Stochastic car-following models: a mean model of the driving context plus a "
+                    "Gaussian-process residual. Fit, simulate, score and report.")
+    parser.add_argument("--version", action="version", version=f"bayes-cf {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    data = sub.add_parser("data", help="inspect car-following data", description="Inspect car-following data.")
+    data_sub = data.add_subparsers(dest="data_command", metavar="ACTION")
+    data_sub.required = True
+    info = data_sub.add_parser("info", help="print a JSON summary of a data source",
+                               description="Load SOURCE, validate it, and print a JSON summary: pairs, steps, "
+                                           "duration, dt, sources and the pairs dropped by filters.")
+    _add_source_options(info)
+    info.set_defaults(func=_cmd_data_info)
+
+    demo = sub.add_parser("demo", help="run the demo study on the bundled data",
+                          description="The demo study on the bundled FHWA data.")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the train/validation split (default 0)")
+    demo.add_argument("--quick", action="store_true", help="a small, fast version (for tests and CI)")
+    demo.add_argument("--out", default="reports/demo", help="output folder (default reports/demo)")
+    demo.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except BayesCFError as exc:
+        print(f"bayes-cf: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("bayes-cf: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # an internal error: say so, traceback only with --debug
+        if args.debug:
+            traceback.print_exc()
+        else:
+            print(f"bayes-cf: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the "
+                  "traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""Splitting pairs into train, validation and test sets (a pair never straddles two sets)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bayes_cf.data.table import PairTable
+from bayes_cf.errors import DataError
+
+__all__ = ["Split", "split_pairs"]
+
+
+@dataclass
+class Split:
+    """Three disjoint tables of whole pairs."""
+
+    train: PairTable
+    val: PairTable
+    test: PairTable
+
+    def ids(self) -> dict[str, list[str]]:
+        """The pair ids of each set, for provenance."""
+        return {"train": self.train.pair_ids, "val": self.val.pair_ids, "test": self.test.pair_ids}
+
+
+def split_pairs(table: PairTable, n_test: int = 30, min_test_duration: float = 50.0,
+                val_fraction: float = 0.3, seed: int = 0) -> Split:
+    """Split by pair, following the paper's protocol.
+
+    The test set is the ``n_test`` longest pairs that last longer than ``min_test_duration`` seconds (all
+    that qualify, if fewer; ties broken by pair id). The remaining pairs are shuffled with ``seed`` and
+    split into ``1 - val_fraction`` for training and ``val_fraction`` for validation.
+
+    Parameters
+    ----------
+    table : PairTable
+    n_test : int
+        Number of test pairs (default 30, as in the paper).
+    min_test_duration : float
+        Minimum duration of a test pair in seconds (default 50 s).
+    val_fraction : float
+        Share of the non-test pairs used for validation (default 0.3).
+    seed : int
+        Seed of the train/validation shuffle.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise DataError(table.name, f"val_fraction must be in [0, 1), got {val_fraction}")
+    dur = table.durations()
+    order = sorted(dur.index, key=lambda p: (-dur[p], str(p)))
+    test = [p for p in order if dur[p] > min_test_duration][: max(int(n_test), 0)]
+    rest = sorted(set(dur.index) - set(test), key=str)
+    if not rest:
+        raise DataError(table.name, "no pairs left for training after taking the test set")
+    rng = np.random.default_rng(seed)
+    perm = [rest[i] for i in rng.permutation(len(rest))]
+    n_val = int(round(val_fraction * len(perm)))
+    if len(perm) > 1:
+        n_val = min(max(n_val, 1 if val_fraction > 0 else 0), len(perm) - 1)
+    else:
+        n_val = 0
+    val, train = perm[:n_val], perm[n_val:]
+    return Split(table.subset(train, f"{table.name}[train]"), table.subset(val, f"{table.name}[val]"),
+                 table.subset(test, f"{table.name}[test]"))

@@ -1,0 +1,259 @@
+"""Synthetic truth: followers simulated with a known IDM and a known residual process.
+
+Each follower drives ``a_t = a_IDM(s_t, dv_t, v_t) + delta_t`` behind a recorded or generated leader,
+where ``delta`` is a zero-mean Gaussian process over time with a squared-exponential, Matérn-5/2,
+white-noise or Gibbs covariance (lengthscale and scale given functions of the context for Gibbs). The
+recorded acceleration adds i.i.d. nugget noise ``eps_t ~ N(0, nugget^2)``, as in the paper's model
+``a_t = f(x_t) + delta(t) + eps_t``. Speeds follow :func:`~bayes_cf.dynamics.integrate_step`.
+
+Because a Gibbs lengthscale depends on the context, which depends on past residuals, residuals are
+drawn step by step: ``delta_t`` given the last ``history`` residuals of that follower, exactly (the
+textbook Gaussian conditional), with every follower advancing together. With ``history`` covering many
+lengthscales (the default 50 steps is 10 s at 5 Hz) the truncation changes nothing measurable.
+
+The covariance functions here are written out in NumPy on purpose: they are the truth against which the
+GPyTorch kernels of :mod:`bayes_cf.kernels` are tested, not a second copy of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from bayes_cf.data.table import PairTable, validate_frame
+from bayes_cf.dynamics.idm import IDMParams, equilibrium_gap, idm_acceleration
+from bayes_cf.dynamics.state import integrate_step
+from bayes_cf.errors import DataError
+
+__all__ = ["Residual", "simulate_truth", "truth_covariance"]
+
+KINDS = ("se", "matern52", "white", "gibbs")
+
+
+@dataclass
+class Residual:
+    """A residual process for synthetic truth.
+
+    Parameters
+    ----------
+    kind : {"se", "matern52", "white", "gibbs"}
+    lengthscale : float
+        Lengthscale in seconds (stationary kinds).
+    sigma : float
+        Marginal standard deviation in m/s^2 (stationary kinds and white noise).
+    lengthscale_fn, sigma_fn : callable, optional
+        For ``"gibbs"``: functions of arrays ``(s, dv, v)`` returning the lengthscale (s) and standard
+        deviation (m/s^2) at each step.
+    """
+
+    kind: str = "se"
+    lengthscale: float = 1.5
+    sigma: float = 0.3
+    lengthscale_fn: Callable | None = field(default=None, repr=False)
+    sigma_fn: Callable | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown residual kind {self.kind!r} (one of {', '.join(KINDS)})")
+        if self.kind == "gibbs" and (self.lengthscale_fn is None or self.sigma_fn is None):
+            raise ValueError("a Gibbs residual needs lengthscale_fn and sigma_fn")
+
+    def params(self, s, dv, v):
+        """Lengthscale and standard deviation at contexts ``(s, dv, v)`` (arrays of one shape)."""
+        if self.kind == "gibbs":
+            return (np.asarray(self.lengthscale_fn(s, dv, v), float),
+                    np.asarray(self.sigma_fn(s, dv, v), float))
+        shape = np.shape(s)
+        return np.full(shape, float(self.lengthscale)), np.full(shape, float(self.sigma))
+
+    def describe(self) -> dict:
+        out = {"kind": self.kind}
+        if self.kind == "gibbs":
+            out.update(lengthscale_fn=getattr(self.lengthscale_fn, "__name__", repr(self.lengthscale_fn)),
+                       sigma_fn=getattr(self.sigma_fn, "__name__", repr(self.sigma_fn)))
+        else:
+            out.update(lengthscale=float(self.lengthscale), sigma=float(self.sigma))
+        return out
+
+
+def truth_covariance(kind: str, t1, t2, l1, l2, s1, s2):
+    """Covariance between times ``t1`` and ``t2`` (broadcast) with per-point lengthscales and scales.
+
+    For the stationary kinds ``l1 == l2`` and ``s1 == s2`` are expected; the Gibbs form reduces to the
+    squared exponential when they are.
+    """
+    d = np.abs(np.asarray(t1, float) - np.asarray(t2, float))
+    if kind == "white":
+        return np.where(d < 1e-12, s1 * s2, 0.0)
+    if kind == "se":
+        return s1 * s2 * np.exp(-0.5 * d ** 2 / (l1 * l2))
+    if kind == "matern52":
+        r = np.sqrt(5.0) * d / np.sqrt(l1 * l2)
+        return s1 * s2 * (1.0 + r + r ** 2 / 3.0) * np.exp(-r)
+    if kind == "gibbs":
+        q = l1 ** 2 + l2 ** 2
+        return s1 * s2 * np.sqrt(2.0 * l1 * l2 / q) * np.exp(-d ** 2 / q)
+    raise ValueError(kind)
+
+
+def _generated_leaders(n, steps, dt, rng):
+    """Smooth random leader speed profiles with slow-downs, starting between 8 and 25 m/s."""
+    width = max(int(round(3.0 / dt)), 1)
+    kern = np.exp(-0.5 * (np.arange(-3 * width, 3 * width + 1) / width) ** 2)
+    kern /= np.sqrt((kern ** 2).sum())
+    noise = rng.standard_normal((n, steps + kern.size - 1))
+    acc = np.stack([np.convolve(row, kern, mode="valid") for row in noise]) * 0.45
+    # occasional braking episodes of 3 s at up to -2 m/s^2
+    for i in range(n):
+        for _ in range(rng.poisson(steps * dt / 60.0)):
+            k0 = rng.integers(0, max(steps - int(3 / dt), 1))
+            acc[i, k0:k0 + int(3 / dt)] -= rng.uniform(0.5, 2.0)
+    v = np.empty((n, steps))
+    v[:, 0] = rng.uniform(8.0, 25.0, n)
+    for k in range(1, steps):  # mean-reverting towards the initial speed over about 30 s
+        pull = -(v[:, k - 1] - v[:, 0]) / 30.0
+        v[:, k] = np.clip(v[:, k - 1] + (acc[:, k - 1] + pull) * dt, 0.0, 33.0)
+    a = np.diff(v, axis=1, append=v[:, -1:]) / dt
+    p = np.zeros((n, steps))
+    p[:, 1:] = np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt, axis=1)
+    p += 200.0
+    return p, v, a, np.full(n, 4.5)
+
+
+def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
+                   idm: IDMParams | None = None, residual: Residual | None = None, nugget: float = 0.05,
+                   leaders: PairTable | None = None, history: int = 50, seed: int = 0) -> PairTable:
+    """Simulate followers with a known IDM and residual; return them as a pair table with the truth.
+
+    Parameters
+    ----------
+    n_pairs : int
+        Number of followers (ignored when ``leaders`` is given: one follower per leader).
+    duration : float
+        Seconds per pair for generated leaders.
+    dt : float
+        Step in seconds (taken from ``leaders`` when given).
+    idm : IDMParams
+        The true IDM (delta 4).
+    residual : Residual
+        The true residual process.
+    nugget : float
+        Standard deviation of the i.i.d. noise added to the recorded acceleration (m/s^2).
+    leaders : PairTable, optional
+        Recorded leaders to follow (their positions, speeds, accelerations and lengths are used).
+    history : int
+        Steps of residual history each draw is conditioned on.
+    seed : int
+
+    Returns
+    -------
+    PairTable
+        With extra columns ``a_mean`` (the true IDM acceleration), ``residual`` (delta), ``true_l`` and
+        ``true_sigma``, and ``info["truth"]`` recording everything used.
+    """
+    idm = idm or IDMParams()
+    residual = residual or Residual()
+    rng = np.random.default_rng(seed)
+    if leaders is not None:
+        dt = leaders.dt
+        groups = [g for _, g in leaders.groups()]
+        steps = max(len(g) for g in groups)
+        n = len(groups)
+        pl = np.full((n, steps), np.nan)
+        vl, al = pl.copy(), pl.copy()
+        L = np.zeros(n)
+        lengths = np.array([len(g) for g in groups])
+        for i, g in enumerate(groups):
+            pl[i, :len(g)], vl[i, :len(g)], al[i, :len(g)] = g["p_leader"], g["v_leader"], g["a_leader"]
+            L[i] = g["leader_length"].iloc[0]
+        leader_ids = [str(g["pair_id"].iloc[0]) for g in groups]
+    else:
+        steps = int(round(duration / dt)) + 1
+        n = int(n_pairs)
+        pl, vl, al, L = _generated_leaders(n, steps, dt, rng)
+        lengths = np.full(n, steps)
+        leader_ids = [f"gen-{i}" for i in range(n)]
+
+    prm = idm.as_dict()
+    v = np.empty((n, steps)); p = np.empty((n, steps)); a = np.empty((n, steps))
+    a_mean = np.empty((n, steps)); delta = np.zeros((n, steps))
+    ell = np.empty((n, steps)); sig = np.empty((n, steps))
+    v[:, 0] = np.clip(np.nan_to_num(vl[:, 0]) + rng.normal(0, 0.5, n), 0.5, idm.v0 * 0.95)
+    gap0 = np.minimum(equilibrium_gap(v[:, 0], idm.v0, idm.T, idm.s0), 120.0)
+    p[:, 0] = pl[:, 0] - L - gap0
+    t = np.arange(steps) * dt
+    alive = np.ones(n, bool)
+    collisions = 0
+    clipped = 0
+    H = int(history)
+    for k in range(steps):
+        s_k = pl[:, k] - L - p[:, k]
+        dv_k = v[:, k] - vl[:, k]
+        crashed = alive & (k < lengths) & ~(s_k > 0)
+        if crashed.any():
+            collisions += int(crashed.sum())
+            lengths[crashed] = k
+            alive &= ~crashed
+        safe_s = np.where(alive & (k < lengths), s_k, 1.0)
+        a_mean[:, k] = idm_acceleration(safe_s, np.nan_to_num(dv_k), v[:, k], **prm)
+        ell[:, k], sig[:, k] = residual.params(safe_s, np.nan_to_num(dv_k), v[:, k])
+        delta[:, k] = _draw_residual(residual.kind, k, t, delta, ell, sig, H, rng)
+        a_k = a_mean[:, k] + delta[:, k]
+        if k + 1 < steps:
+            p_new, v_new = integrate_step(p[:, k], v[:, k], a_k, dt)
+            neg = v_new < 0
+            if neg.any():  # a stopped vehicle does not reverse: clip the speed, record what was applied
+                clipped += int((neg & (k + 1 < lengths)).sum())
+                v_new = np.where(neg, 0.0, v_new)
+                a_k = np.where(neg, -v[:, k] / dt, a_k)
+                p_new = p[:, k] + 0.5 * (v[:, k] + v_new) * dt
+            p[:, k + 1], v[:, k + 1] = p_new, v_new
+        a[:, k] = a_k
+    a_obs = a + rng.normal(0.0, nugget, a.shape)
+
+    rows = []
+    for i in range(n):
+        m = int(lengths[i])
+        if m < 2:
+            continue
+        rows.append(pd.DataFrame({
+            "pair_id": f"syn-{i}", "t": t[:m], "s": (pl[i] - L[i] - p[i])[:m], "dv": (v[i] - vl[i])[:m],
+            "v": v[i, :m], "a": a_obs[i, :m], "p": p[i, :m], "p_leader": pl[i, :m], "v_leader": vl[i, :m],
+            "a_leader": al[i, :m], "leader_length": L[i], "a_mean": a_mean[i, :m], "residual": delta[i, :m],
+            "true_l": ell[i, :m], "true_sigma": sig[i, :m],
+        }))
+    if not rows:
+        raise DataError("synthetic truth", "every simulated follower collided at once")
+    frame = pd.concat(rows, ignore_index=True)
+    validate_frame(frame, "synthetic truth")
+    ids = list(pd.unique(frame["pair_id"]))
+    meta = pd.DataFrame({"source": "synthetic", "recording": f"seed-{seed}",
+                         "follower_id": ids, "leader_id": [leader_ids[int(i.split('-')[1])] for i in ids],
+                         "vehicle_class": "car", "leader_class": "recorded" if leaders is not None else "generated"},
+                        index=pd.Index(ids, name="pair_id"))
+    truth = {"idm": idm.as_dict(), "delta": 4.0, "residual": residual.describe(), "nugget": float(nugget),
+             "seed": int(seed), "history": H, "dt": float(dt), "collisions": collisions,
+             "speed_clipped_steps": clipped}
+    return PairTable(frame, meta, dt, name=f"synthetic(seed={seed})", info={"truth": truth})
+
+
+def _draw_residual(kind, k, t, delta, ell, sig, H, rng):
+    """Draw delta_k for every follower given its last ``H`` residuals."""
+    n = delta.shape[0]
+    z = rng.standard_normal(n)
+    if kind == "white" or k == 0 or H == 0:
+        return sig[:, k] * z
+    j0 = max(0, k - H)
+    th, lh, sh = t[j0:k], ell[:, j0:k], sig[:, j0:k]
+    Khh = truth_covariance(kind, th[None, :, None], th[None, None, :], lh[:, :, None], lh[:, None, :],
+                           sh[:, :, None], sh[:, None, :])
+    kst = truth_covariance(kind, t[k], th[None, :], ell[:, k:k + 1], lh, sig[:, k:k + 1], sh)
+    jitter = 1e-6 * np.maximum(sig[:, k] ** 2, 1e-12)
+    Khh = Khh + jitter[:, None, None] * np.eye(k - j0)
+    sol = np.linalg.solve(Khh, kst[..., None])[..., 0]                    # K^-1 k*
+    mu = (sol * delta[:, j0:k]).sum(-1)
+    var = np.maximum(sig[:, k] ** 2 - (sol * kst).sum(-1), 1e-12 * sig[:, k] ** 2)
+    return mu + np.sqrt(var) * z

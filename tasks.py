@@ -1,0 +1,70 @@
+#!/usr/bin/env python3
+"""Bootstrap and run bayes_cf's two entry points with nothing but Python 3.11 and git.
+
+    python3 tasks.py demo [ARGS...]   # the demo study on the bundled data (``bayes-cf demo ARGS``)
+    python3 tasks.py test [ARGS...]   # the whole test suite (``pytest ARGS``)
+
+Both create (or reuse) a virtual environment in ``.venv`` beside this file, install ``torch==2.13.0``
+first when torch is absent (any other torch request would pull a multi-GB CUDA build), then install
+this project with its test extras. The install is skipped when ``pyproject.toml`` has not changed since
+the last one. Only the standard library is used here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+TORCH = "torch==2.13.0"
+
+
+def _venv_python() -> Path:
+    sub = "Scripts" if os.name == "nt" else "bin"
+    return VENV / sub / ("python.exe" if os.name == "nt" else "python")
+
+
+def _run(cmd: list[str], **kw) -> int:
+    return subprocess.call([str(c) for c in cmd], **kw)
+
+
+def _ensure_env() -> Path:
+    py = _venv_python()
+    if not py.exists():
+        print(f"[tasks] creating virtual environment in {VENV.name}/", flush=True)
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    stamp = VENV / ".bayes_cf-install"
+    want = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    if stamp.exists() and stamp.read_text().strip() == want:
+        return py
+    pip = [py, "-m", "pip", "install", "--disable-pip-version-check", "-q"]
+    has_torch = _run([py, "-c", "import torch"], stderr=subprocess.DEVNULL) == 0
+    if not has_torch:
+        print(f"[tasks] installing {TORCH} (CPU build)", flush=True)
+        if _run(pip + [TORCH]) != 0:
+            sys.exit(f"[tasks] could not install {TORCH}")
+    print("[tasks] installing bayes_cf and its test extras", flush=True)
+    if _run(pip + ["-e", f"{ROOT}[test]"]) != 0:
+        sys.exit("[tasks] could not install bayes_cf")
+    stamp.write_text(want)
+    return py
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in {"demo", "test"}:
+        print(__doc__.strip())
+        return 2
+    task, rest = argv[0], argv[1:]
+    py = _ensure_env()
+    if task == "demo":
+        return _run([py, "-m", "bayes_cf", "demo", *rest], cwd=ROOT)
+    return _run([py, "-m", "pytest", *rest], cwd=ROOT)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
