@@ -157,8 +157,8 @@ def _extract(files: dict[str, Path], rid: str, min_duration: float, acceleration
 
     prev = np.r_[False, (vid[1:] == vid[:-1]) & (frame_no[1:] == frame_no[:-1] + 1)]
     both = prev & valid & np.r_[False, valid[:-1]]
-    switch = both & (lead != np.r_[0, lead[:-1]])
     lane_change = both & (lane != np.r_[0, lane[:-1]])
+    switch = both & ~lane_change & (lead != np.r_[0, lead[:-1]])  # a new leader in the same lane
     cont = both & ~switch & ~lane_change
     new = valid & ~cont
     episode = np.cumsum(new) - 1

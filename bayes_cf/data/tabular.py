@@ -123,7 +123,7 @@ def _check_finite(frame: pd.DataFrame, c: str, origin: str) -> None:
         elif np.isnan(vals[pos]):
             what = f"not a number: {raw_val!r}"
         else:
-            what = f"not finite: {raw_val!r}"
+            what = f"not finite: {raw_val}"
         raise DataError(origin, f"{what}", column=c, row=int(frame["_line"].iloc[pos]))
     frame[c] = vals
 

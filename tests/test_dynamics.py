@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+import torch
+
+from bayes_cf.data import load
+from bayes_cf.dynamics import IDMParams, Residual, equilibrium_gap, idm_acceleration, integrate_step, simulate_truth
+from bayes_cf.dynamics.synthetic import truth_covariance
+
+P = IDMParams(v0=30.0, T=1.2, s0=2.0, a=1.0, b=1.5).as_dict()
+
+
+def test_idm_limits_and_equilibrium():
+    assert idm_acceleration(1e9, 0.0, 0.0, **P) == pytest.approx(P["a"])
+    v = np.linspace(1, 25, 7)
+    assert np.allclose(idm_acceleration(equilibrium_gap(v, P["v0"], P["T"], P["s0"]), 0.0, v, **P), 0.0, atol=1e-12)
+    # closing in brakes harder; torch and numpy agree
+    s, dv, vv = np.array([20.0, 20.0]), np.array([0.0, 3.0]), np.array([15.0, 15.0])
+    a_np = idm_acceleration(s, dv, vv, **P)
+    assert a_np[1] < a_np[0]
+    a_t = idm_acceleration(torch.tensor(s), torch.tensor(dv), torch.tensor(vv), **P)
+    assert np.allclose(a_t.numpy(), a_np)
+
+
+def test_integrate_step_is_trapezoidal():
+    p, v = integrate_step(10.0, 5.0, 2.0, 0.2)
+    assert v == pytest.approx(5.4) and p == pytest.approx(10.0 + 0.5 * (5.0 + 5.4) * 0.2)
+
+
+def test_truth_is_seeded_and_recorded():
+    a = simulate_truth(n_pairs=3, duration=30, seed=4)
+    b = simulate_truth(n_pairs=3, duration=30, seed=4)
+    c = simulate_truth(n_pairs=3, duration=30, seed=5)
+    assert a.frame.equals(b.frame) and not a.frame["a"].equals(c.frame["a"])
+    truth = a.info["truth"]
+    assert truth["idm"] == IDMParams().as_dict() and truth["residual"]["kind"] == "se" and truth["seed"] == 4
+    f = a.frame
+    # the recorded acceleration is IDM + residual + nugget, and the state integrates what was applied
+    noise = f["a"] - f["a_mean"] - f["residual"]
+    assert abs(noise.std() - truth["nugget"]) < 0.01
+
+
+@pytest.mark.parametrize("kind", ["se", "matern52"])
+def test_truth_residual_has_the_kernel_covariance(kind):
+    t = simulate_truth(n_pairs=40, duration=100, residual=Residual(kind, 1.5, 0.3), seed=2)
+    r = np.stack([g["residual"].to_numpy()[:500] for _, g in t.groups()])
+    for lag in (0, 2, 5, 10):
+        emp = np.mean(r[:, : r.shape[1] - lag] * r[:, lag:])
+        th = truth_covariance(kind, 0.0, lag * 0.2, 1.5, 1.5, 0.3, 0.3)
+        assert abs(emp - th) < 0.012, (lag, emp, th)
+
+
+def test_gibbs_truth_follows_its_context_functions():
+    def ell(s, dv, v):
+        return 0.5 + 2.0 / (1.0 + np.exp(-(s - 25.0) / 5.0))
+
+    def sig(s, dv, v):
+        return 0.1 + 0.02 * np.abs(dv)
+
+    t = simulate_truth(n_pairs=5, duration=60, residual=Residual("gibbs", lengthscale_fn=ell, sigma_fn=sig), seed=0)
+    f = t.frame
+    assert np.allclose(f["true_l"], ell(f["s"], f["dv"], f["v"]))
+    assert t.info["truth"]["residual"] == {"kind": "gibbs", "lengthscale_fn": "ell", "sigma_fn": "sig"}
+
+
+def test_truth_behind_recorded_leaders():
+    leaders = load("fhwa-hv", min_duration=40.0)
+    t = simulate_truth(leaders=leaders, seed=0)
+    assert t.dt == leaders.dt and len(t) == len(leaders)
+    g, lg = t.pair("syn-0"), leaders.pair(leaders.pair_ids[0])
+    assert np.allclose(g["v_leader"], lg["v_leader"][: len(g)])
+    assert (t.frame["s"] > 0).all()
