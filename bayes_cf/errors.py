@@ -7,7 +7,7 @@ and what it is; the command line prints exactly that line and exits with status 
 
 from __future__ import annotations
 
-__all__ = ["BayesCFError", "DataError", "SpecError"]
+__all__ = ["BayesCFError", "DataError", "NumericalError", "SpecError"]
 
 
 class BayesCFError(Exception):
@@ -46,3 +46,11 @@ class SpecError(BayesCFError, ValueError):
         self.origin, self.problem, self.key = str(origin), problem, key
         where = self.origin if key is None else f"{self.origin}, key '{key}'"
         super().__init__(f"{where}: {problem}")
+
+
+class NumericalError(RuntimeError):
+    """A covariance matrix stayed non-positive-definite after the bounded jitter escalation.
+
+    Not a user-input error (the command line exits 1 for it): the message names the batch element
+    (segment or rollout) and the smallest eigenvalue found.
+    """

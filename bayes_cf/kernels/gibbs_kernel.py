@@ -1,0 +1,106 @@
+"""The nonstationary Gibbs residual kernel, with lengthscale and scale given per time step."""
+
+from __future__ import annotations
+
+import torch
+from gpytorch.kernels import Kernel
+
+__all__ = ["GibbsKernel", "gibbs_matrix"]
+
+
+class _GibbsMatrix(torch.autograd.Function):
+    """``K_ij = s_i s'_j sqrt(2 l_i l'_j / q_ij) exp(-d_ij^2 / q_ij)``, ``q_ij = l_i^2 + l'_j^2``.
+
+    Both passes are written out and work in place: the forward pass allocates two ``(..., n, m)``
+    buffers, and the backward pass recomputes ``q`` and ``d^2`` rather than keeping them, so training
+    keeps one ``(..., n, m)`` tensor per matrix instead of the half-dozen that autograd would keep.
+    """
+
+    @staticmethod
+    def forward(ctx, t1, l1, s1, t2, l2, s2):
+        # in place where possible: two (..., n, m) buffers in all, since allocating is what costs here
+        K = torch.sub(t1.unsqueeze(-1), t2.unsqueeze(-2)).square_()                   # d^2
+        inv_q = torch.add(l1.square().unsqueeze(-1), l2.square().unsqueeze(-2)).reciprocal_()
+        K.mul_(inv_q).neg_().exp_()                                                      # exp(-d^2 / q)
+        K.mul_(inv_q.mul_(2.0).sqrt_())                                                  # * sqrt(2 / q)
+        K.mul_((s1 * l1.sqrt()).unsqueeze(-1)).mul_((s2 * l2.sqrt()).unsqueeze(-2))     # * s s' sqrt(l l')
+        ctx.save_for_backward(t1, l1, s1, t2, l2, s2, K)
+        return K
+
+    @staticmethod
+    def backward(ctx, G):
+        t1, l1, s1, t2, l2, s2, K = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        H = G * K                                                                        # G K
+        h1, h2 = H.sum(-1), H.sum(-2)
+        inv_q = torch.add(l1.square().unsqueeze(-1), l2.square().unsqueeze(-2)).reciprocal_()
+        A = H.mul_(inv_q)                                                                # G K / q (reuses H)
+        a1, a2 = A.sum(-1), A.sum(-2)
+        diff = torch.sub(t1.unsqueeze(-1), t2.unsqueeze(-2))
+        gt1 = gt2 = None
+        if need[0] or need[3]:
+            C = A * diff
+            gt1 = -2.0 * C.sum(-1) if need[0] else None
+            gt2 = 2.0 * C.sum(-2) if need[3] else None
+        B = A.mul_(diff.square_().mul_(inv_q))                                           # G K d^2 / q^2
+        b1, b2 = B.sum(-1), B.sum(-2)
+        gl1 = h1 / (2.0 * l1) - l1 * a1 + 2.0 * l1 * b1 if need[1] else None
+        gl2 = h2 / (2.0 * l2) - l2 * a2 + 2.0 * l2 * b2 if need[4] else None
+        gs1 = h1 / s1 if need[2] else None
+        gs2 = h2 / s2 if need[5] else None
+        return (_unbroadcast(gt1, t1), _unbroadcast(gl1, l1), _unbroadcast(gs1, s1),
+                _unbroadcast(gt2, t2), _unbroadcast(gl2, l2), _unbroadcast(gs2, s2))
+
+
+def _unbroadcast(g, like):
+    if g is None or g.shape == like.shape:
+        return g
+    while g.dim() > like.dim():
+        g = g.sum(0)
+    for i, (a, b) in enumerate(zip(g.shape, like.shape)):
+        if b == 1 and a != 1:
+            g = g.sum(i, keepdim=True)
+    return g
+
+
+def gibbs_matrix(t1, l1, s1, t2, l2, s2) -> torch.Tensor:
+    """The Gibbs covariance between points ``(t1, l1, s1)`` ``(..., n)`` and ``(t2, l2, s2)`` ``(..., m)``."""
+    shape = torch.broadcast_shapes(t1.shape[:-1], l1.shape[:-1], s1.shape[:-1], t2.shape[:-1], l2.shape[:-1],
+                                   s2.shape[:-1])
+    args = [x.expand(*shape, x.shape[-1]) for x in (t1, l1, s1, t2, l2, s2)]
+    return _GibbsMatrix.apply(*args)
+
+
+class GibbsKernel(Kernel):
+    r"""Gibbs (1997) nonstationary squared exponential with per-point lengthscale and scale.
+
+    .. math::
+
+        k(t, t') = \sigma(t)\,\sigma(t') \sqrt{\frac{2\,\ell(t)\,\ell(t')}{\ell(t)^2 + \ell(t')^2}}
+            \exp\left(-\frac{(t - t')^2}{\ell(t)^2 + \ell(t')^2}\right)
+
+    Each input row is ``[t, l(t), sigma(t)]``: time in seconds, lengthscale in seconds and scale in
+    m/s^2, predicted by a network outside the kernel (the kernel only computes covariance). It has no
+    parameters of its own. With constant ``l`` and ``sigma`` it equals :class:`SEKernel`.
+
+    Examples
+    --------
+    >>> import torch
+    >>> t = torch.arange(4, dtype=torch.float64) * 0.2
+    >>> x = torch.stack([t, torch.full_like(t, 1.0), torch.full_like(t, 0.3)], -1)
+    >>> K = GibbsKernel()(x).to_dense()                        # (4, 4)
+    """
+
+    has_lengthscale = False
+
+    def forward(self, x1, x2, diag: bool = False, last_dim_is_batch: bool = False, **params):
+        if last_dim_is_batch:
+            raise NotImplementedError("residual kernels act on time; last_dim_is_batch is not supported")
+        if x1.shape[-1] != 3 or x2.shape[-1] != 3:
+            raise ValueError(f"Gibbs inputs are rows [t, l, sigma]; got {x1.shape[-1]} columns")
+        t1, l1, s1 = x1.unbind(-1)
+        t2, l2, s2 = x2.unbind(-1)
+        if diag:
+            q = l1 ** 2 + l2 ** 2
+            return s1 * s2 * torch.sqrt(2.0 * l1 * l2 / q) * torch.exp(-((t1 - t2) ** 2) / q)
+        return gibbs_matrix(t1, l1, s1, t2, l2, s2)

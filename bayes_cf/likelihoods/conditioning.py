@@ -1,0 +1,174 @@
+"""The predictive distribution of the next residual given a rollout's recent history.
+
+For rollouts with residual history ``r`` over inputs ``X`` (the last ``H`` steps) and the next step's
+inputs ``x*``, the paper's rolling simulation needs
+
+.. math::
+
+    \\mu = k_*^\\top (K + \\sigma_0^2 I)^{-1} r, \\qquad
+    \\sigma^2 = k_{**} - k_*^\\top (K + \\sigma_0^2 I)^{-1} k_*
+
+(the latent residual's conditional; add ``sigma_0^2`` for a noisy observation). :func:`predict_next`
+computes it from scratch with one Cholesky per rollout. :class:`SlidingConditioner` keeps
+``P = (K + sigma_0^2 I)^{-1}`` of each rollout's window and, when a step is appended and the oldest
+dropped, updates it exactly with a rank-two correction built from the prediction it has just made, so
+a step costs two passes over ``P`` (``O(H^2)`` per rollout) instead of a factorisation (``O(H^3)``).
+It is exact for kernels whose entries depend only on the two points (Gibbs, and stationary kernels with
+their own or given parameters), not for stationary kernels fed by batch means of network outputs,
+whose every entry changes with the window: use :func:`predict_next` for those.
+
+Leading dimensions are batch (rollouts); inputs may broadcast, e.g. stationary kernels on a shared time
+grid keep one ``(1, H, H)`` matrix for all rollouts.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from bayes_cf.kernels.base import StationaryResidualKernel
+from bayes_cf.linalg import check_finite, psd_cholesky
+
+__all__ = ["predict_next", "SlidingConditioner"]
+
+
+def _kernel_dense(kernel, x1, x2, **kw) -> torch.Tensor:
+    return kernel.forward(x1, x2, **kw)
+
+
+def predict_next(kernel, x_hist: torch.Tensor, r_hist: torch.Tensor, x_next: torch.Tensor, sigma_0,
+                 **kernel_params):
+    """Predictive mean and variance of the next residual, from scratch.
+
+    Parameters
+    ----------
+    kernel : a residual kernel
+    x_hist : torch.Tensor
+        ``(..., H, d)`` inputs of the history.
+    r_hist : torch.Tensor
+        ``(..., H)`` residuals of the history.
+    x_next : torch.Tensor
+        ``(..., 1, d)`` inputs of the next step.
+    sigma_0 : float or torch.Tensor
+        Nugget standard deviation of the history's residuals.
+    **kernel_params
+        Passed to the kernel (``lengthscale=``, ``sigma=`` for stationary kernels).
+
+    Returns
+    -------
+    mean, var : torch.Tensor
+        ``(...,)`` each.
+    """
+    check_finite("predict_next", x_hist, r_hist, x_next)
+    H = x_hist.shape[-2]
+    batch = torch.broadcast_shapes(x_hist.shape[:-2], x_next.shape[:-2])
+    X = torch.cat([x_hist.expand(*batch, *x_hist.shape[-2:]), x_next.expand(*batch, *x_next.shape[-2:])], -2)
+    K = _kernel_dense(kernel, X, X, **kernel_params)             # joint, so batch-mean scales agree
+    s0 = torch.as_tensor(sigma_0, dtype=K.dtype, device=K.device)
+    Khh = K[..., :H, :H] + (s0 ** 2)[..., None, None] * torch.eye(H, dtype=K.dtype, device=K.device)
+    kst = K[..., :H, H]
+    L = psd_cholesky(Khh, "history covariance")
+    v = torch.linalg.solve_triangular(L, kst.unsqueeze(-1), upper=False).squeeze(-1)
+    alpha = torch.linalg.solve_triangular(L, r_hist.unsqueeze(-1), upper=False).squeeze(-1)  # broadcasts
+    mean = (v * alpha).sum(-1)
+    var = (K[..., H, H] - v.square().sum(-1)).clamp_min(0.0)
+    return mean, var
+
+
+class SlidingConditioner:
+    """Incremental predictive distributions over a sliding window of ``H`` steps.
+
+    The window is a ring of ``H`` slots: a push writes the new step into the oldest step's slot, and
+    ``P = (K + sigma_0^2 I)^{-1}`` over the slots is updated in place by the exact rank-two correction
+    of "append the new point, then take the Schur complement that drops the oldest", whose vectors are
+    the prediction's own ``w = P k*`` and ``gamma = sigma^2 + sigma_0^2``. The order of the slots does
+    not matter to the predictions.
+
+    Parameters
+    ----------
+    kernel : a residual kernel (Gibbs, or stationary with its own or given parameters)
+    x_hist : torch.Tensor
+        ``(N, H, d)`` (or broadcastable, e.g. ``(1, H, 1)``) inputs of the initial window, oldest first.
+    r_hist : torch.Tensor
+        ``(N, H)`` residuals of the initial window, oldest first.
+    sigma_0 : float or torch.Tensor
+        Nugget standard deviation.
+    refresh : int, optional
+        Recompute ``P`` from scratch every ``refresh`` pushes (bounds round-off drift; off by default).
+
+    Examples
+    --------
+    >>> cond = SlidingConditioner(kernel, x_hist, r_hist, sigma_0)      # doctest: +SKIP
+    >>> mean, var = cond.predict(x_next)                                # doctest: +SKIP
+    >>> cond.push(x_next, mean + var.sqrt() * torch.randn_like(mean))   # doctest: +SKIP
+    """
+
+    def __init__(self, kernel, x_hist, r_hist, sigma_0, refresh: int | None = None, **kernel_params):
+        if isinstance(kernel, StationaryResidualKernel) and x_hist.shape[-1] == 3 and not kernel_params:
+            raise ValueError("a stationary kernel fed by network batch means changes every entry when the "
+                             "window moves; use predict_next for it")
+        check_finite("SlidingConditioner", x_hist, r_hist)
+        self.kernel, self.kernel_params, self.refresh = kernel, kernel_params, refresh
+        self.H = x_hist.shape[-2]
+        self.X = x_hist.clone()
+        self.R = r_hist.clone()
+        self.s0sq = torch.as_tensor(sigma_0, dtype=x_hist.dtype, device=x_hist.device) ** 2
+        self._pushes = 0
+        self._pending = None
+        self._refactor()
+
+    @property
+    def oldest(self) -> int:
+        """The slot holding the oldest step (the next push overwrites it)."""
+        return self._pushes % self.H
+
+    def _refactor(self):
+        K = _kernel_dense(self.kernel, self.X, self.X, **self.kernel_params)
+        eye = torch.eye(self.H, dtype=K.dtype, device=K.device)
+        L = psd_cholesky(K + self.s0sq[..., None, None] * eye, "window covariance")
+        self.P = torch.cholesky_inverse(L).contiguous()  # row-major, so in-place updates are fast
+
+    def predict(self, x_next: torch.Tensor):
+        """Mean and variance ``(N,)`` of the next residual at inputs ``x_next`` ``(N, 1, d)``."""
+        kst = _kernel_dense(self.kernel, x_next, self.X, **self.kernel_params).squeeze(-2)   # (N, H)
+        kss = _kernel_dense(self.kernel, x_next, x_next, diag=True, **self.kernel_params).squeeze(-1)
+        w = torch.matmul(self.P, kst.unsqueeze(-1)).squeeze(-1)                                # P k*
+        mean = (w * self.R).sum(-1)
+        var = (kss - (kst * w).sum(-1)).clamp_min(0.0)
+        self._pending = (x_next, w, var)
+        return mean, var
+
+    def push(self, x_next: torch.Tensor, r_next: torch.Tensor) -> None:
+        """Replace the oldest step by the one just predicted (inputs ``x_next``, residual ``r_next``)."""
+        if self._pending is None or self._pending[0] is not x_next:
+            self.predict(x_next)
+        _, w, var = self._pending
+        self._pending = None
+        j = self.oldest
+        g = (var + self.s0sq).unsqueeze(-1)                       # gamma = k** + s0^2 - k*^T P k*
+        P = self.P
+        batch = torch.broadcast_shapes(P.shape[:-2], w.shape[:-1])
+        if P.shape[:-2] != batch:
+            P = P.expand(*batch, self.H, self.H).clone()
+        wj = w[..., j:j + 1]
+        bvec = P[..., :, j] + w * wj / g                          # column j after appending; bvec_j = beta
+        beta = bvec[..., j:j + 1]
+        new_col = -w / g + bvec * wj / (g * beta)                 # the new point against the kept slots
+        new_diag = 1.0 / g - wj.square() / (g.square() * beta)
+        U = torch.stack([w / g, -bvec / beta], -1)                # (N, H, 2)
+        V = torch.stack([w, bvec], -1)
+        flat = P.reshape(-1, self.H, self.H)
+        flat.baddbmm_(U.reshape(-1, self.H, 2), V.reshape(-1, self.H, 2).mT)  # in place: one pass over P
+        P[..., :, j] = new_col
+        P[..., j, :] = new_col
+        P[..., j, j] = new_diag.squeeze(-1)
+        self.P = P
+        if self.X.shape[:-2] != x_next.shape[:-2]:
+            self.X = self.X.expand(*torch.broadcast_shapes(self.X.shape[:-2], x_next.shape[:-2]),
+                                   *self.X.shape[-2:]).clone()
+        self.X[..., j, :] = x_next[..., 0, :]
+        self.R[..., j] = r_next
+        self._pushes += 1
+        if self.refresh and self._pushes % self.refresh == 0:
+            self._refactor()
+
+

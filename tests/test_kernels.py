@@ -1,0 +1,214 @@
+"""Every residual kernel gets the same checks (a shared mixin, as GPyTorch's BaseKernelTestCase)."""
+
+import math
+import pickle
+
+import gpytorch
+import numpy as np
+import pytest
+import torch
+
+from bayes_cf.dynamics.synthetic import truth_covariance
+from bayes_cf.kernels import GibbsKernel, Matern52Kernel, SEKernel, WhiteNoiseKernel, gibbs_matrix, make_kernel
+
+
+def _times(batch=(), n=7, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.cumsum(0.05 + torch.rand(*batch, n, generator=g, dtype=dtype) * 0.3, -1)
+    return t
+
+
+def _inputs(kind, batch=(), n=7, dtype=torch.float64, seed=0):
+    t = _times(batch, n, dtype, seed)
+    if kind == "gibbs":
+        g = torch.Generator().manual_seed(seed + 1)
+        l = 0.3 + 2.0 * torch.rand(*batch, n, generator=g, dtype=dtype)
+        s = 0.1 + 0.5 * torch.rand(*batch, n, generator=g, dtype=dtype)
+        return torch.stack([t, l, s], -1)
+    return t.unsqueeze(-1)
+
+
+class KernelChecks:
+    kind = None
+
+    def make(self, dtype=torch.float64):
+        k = make_kernel(self.kind) if self.kind == "gibbs" else make_kernel(self.kind, lengthscale=1.3, sigma=0.4)
+        return k.to(dtype)
+
+    def dense(self, k, x1, x2=None, **kw):
+        return k(x1, x1 if x2 is None else x2, **kw).to_dense()
+
+    def test_symmetric_and_positive_definite(self):
+        k = self.make()
+        x = _inputs(self.kind, (3,), n=12)
+        K = self.dense(k, x).detach()
+        assert torch.allclose(K, K.mT, atol=1e-14)
+        eig = torch.linalg.eigvalsh(K)
+        assert (eig > -1e-10 * eig.max()).all()
+
+    def test_diag_equals_the_diagonal(self):
+        k = self.make()
+        x = _inputs(self.kind, (2, 3), n=9)
+        K = self.dense(k, x).detach()
+        d = k(x, x, diag=True).detach()
+        assert d.shape == K.shape[:-1]
+        assert torch.allclose(d, K.diagonal(dim1=-2, dim2=-1), atol=1e-14)
+
+    def test_batch_consistency(self):
+        k = self.make()
+        x = _inputs(self.kind, (4,), n=8)
+        K = self.dense(k, x).detach()
+        for i in range(4):
+            assert torch.allclose(K[i], self.dense(k, x[i]).detach(), atol=1e-14)
+
+    def test_cross_covariance_is_the_block_of_the_joint(self):
+        k = self.make()
+        x = _inputs(self.kind, (2,), n=10)
+        K = self.dense(k, x).detach()
+        assert torch.allclose(self.dense(k, x[:, 7:], x[:, :7]).detach(), K[:, 7:, :7], atol=1e-14)
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_dtypes(self, dtype):
+        k = self.make(dtype)
+        x = _inputs(self.kind, (2,), n=6, dtype=dtype)
+        K = self.dense(k, x)
+        assert K.dtype == dtype
+        K64 = self.dense(self.make(), x.double()).detach()
+        assert torch.allclose(K.detach().double(), K64, atol=1e-5)
+
+    def test_pickles(self):
+        k = self.make()
+        x = _inputs(self.kind, n=5)
+        k2 = pickle.loads(pickle.dumps(k))
+        assert torch.allclose(self.dense(k, x), self.dense(k2, x))
+
+    def test_matches_the_numpy_truth(self):
+        k = self.make()
+        x = _inputs(self.kind, n=8)
+        K = self.dense(k, x).detach().numpy()
+        t = x[..., 0].numpy()
+        if self.kind == "gibbs":
+            l, s = x[..., 1].numpy(), x[..., 2].numpy()
+        else:
+            l, s = np.full(8, 1.3), np.full(8, 0.4)
+        ref = truth_covariance(self.kind, t[:, None], t[None, :], l[:, None], l[None, :], s[:, None], s[None, :])
+        assert np.allclose(K, ref, rtol=1e-12, atol=1e-15)
+
+
+class StationaryChecks(KernelChecks):
+    def test_gradcheck_parameters(self):
+        x = _inputs(self.kind, (2,), n=6)
+
+        def f(l, s):
+            return self.make().forward(x, x, lengthscale=l, sigma=s)
+
+        l = torch.tensor([1.1, 0.7], dtype=torch.float64, requires_grad=True)
+        s = torch.tensor([0.3, 0.5], dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(f, (l, s))
+
+    def test_own_parameters_get_gradients(self):
+        k = self.make()
+        x = _inputs(self.kind, n=6)
+        self.dense(k, x).sum().backward()
+        assert k.raw_sigma.grad is not None and torch.isfinite(k.raw_sigma.grad).all()
+
+    def test_network_inputs_use_batch_means(self):
+        """The paper's rule: l and sigma from a network, as the means over the batch's points."""
+        g = torch.Generator().manual_seed(3)
+        t = _times((2,), 9)
+        l = 0.5 + torch.rand(2, 9, generator=g, dtype=torch.float64)
+        s = 0.2 + torch.rand(2, 9, generator=g, dtype=torch.float64)
+        x3 = torch.stack([t, l, s], -1)
+        k = self.make()
+        K = self.dense(k, x3)
+        ref = k.forward(t[..., None], t[..., None], lengthscale=l.mean(-1), sigma=s.mean(-1))
+        assert torch.allclose(K, ref, atol=1e-14)
+        # gradients flow to the network's outputs
+        l.requires_grad_(True)
+        self.dense(k, torch.stack([t, l, s], -1)).sum().backward()
+        assert l.grad is not None
+
+    def test_priors_register(self):
+        k = make_kernel(self.kind, lengthscale=1.0, sigma=0.3,
+                        lengthscale_prior=gpytorch.priors.LogNormalPrior(0.0, 0.5),
+                        sigma_prior=gpytorch.priors.LogNormalPrior(-1.0, 0.5))
+        names = [n for n, *_ in k.named_priors()]
+        assert set(names) == {"lengthscale_prior", "sigma_prior"}
+
+
+class TestSE(StationaryChecks):
+    kind = "se"
+
+
+class TestMatern52(StationaryChecks):
+    kind = "matern52"
+
+    def test_against_gpytorch_matern(self):
+        t = _times((2,), 10)[..., None]
+        ours = SEKernel  # noqa: F841 - keep the import used
+        k = Matern52Kernel(lengthscale=0.8, sigma=0.6).double()
+        ref = gpytorch.kernels.ScaleKernel(gpytorch.kernels.MaternKernel(nu=2.5)).double()
+        ref.base_kernel.lengthscale = 0.8
+        ref.outputscale = 0.36
+        assert torch.allclose(k(t).to_dense(), ref(t).to_dense(), atol=1e-12)
+
+    def test_closed_form(self):
+        k = Matern52Kernel(lengthscale=0.8, sigma=0.6).double()
+        d = 0.37
+        K = k(torch.tensor([[0.0], [d]], dtype=torch.float64)).to_dense()
+        r = math.sqrt(5) * d / 0.8
+        assert K[0, 1].item() == pytest.approx(0.36 * (1 + r + r * r / 3) * math.exp(-r), rel=1e-14)
+
+
+class TestWhite(StationaryChecks):
+    kind = "white"
+
+    def test_is_scaled_identity(self):
+        k = WhiteNoiseKernel(sigma=0.4).double()
+        K = k(_times(n=6)[..., None]).to_dense()
+        assert torch.allclose(K, 0.16 * torch.eye(6, dtype=torch.float64))
+
+
+class TestGibbs(KernelChecks):
+    kind = "gibbs"
+
+    def test_constant_lengthscale_equals_se(self):
+        t = _times((3,), 11)
+        x = torch.stack([t, torch.full_like(t, 1.7), torch.full_like(t, 0.35)], -1)
+        K = GibbsKernel()(x).to_dense()
+        ref = SEKernel(lengthscale=1.7, sigma=0.35).double()(t[..., None]).to_dense()
+        assert torch.allclose(K, ref, rtol=0, atol=1e-12)
+
+    def test_gradcheck_through_l_and_sigma(self):
+        x = _inputs("gibbs", (2,), n=6)
+        t = x[..., 0].clone().requires_grad_()
+        l = x[..., 1].clone().requires_grad_()
+        s = x[..., 2].clone().requires_grad_()
+        assert torch.autograd.gradcheck(lambda t, l, s: GibbsKernel().forward(torch.stack([t, l, s], -1),
+                                                                           torch.stack([t, l, s], -1)), (t, l, s))
+        x2 = _inputs("gibbs", (2,), n=4, seed=5)
+        assert torch.autograd.gradcheck(lambda l, s: GibbsKernel().forward(torch.stack([x[..., 0], l, s], -1), x2),
+                                        (l, s))
+
+    def test_fast_matrix_matches_naive_autograd(self):
+        x = _inputs("gibbs", (3,), n=20)
+        t, l, s = (x[..., i].clone().requires_grad_() for i in range(3))
+        K = gibbs_matrix(t, l, s, t, l, s)
+        q = l[..., :, None] ** 2 + l[..., None, :] ** 2
+        ref = s[..., :, None] * s[..., None, :] * torch.sqrt(2 * l[..., :, None] * l[..., None, :] / q) * \
+            torch.exp(-(t[..., :, None] - t[..., None, :]) ** 2 / q)
+        assert torch.allclose(K, ref, atol=1e-15)
+        G = torch.randn_like(K)
+        g1 = torch.autograd.grad((K * G).sum(), (t, l, s))
+        g2 = torch.autograd.grad((ref * G).sum(), (t, l, s))
+        for a, b in zip(g1, g2):
+            assert torch.allclose(a, b, atol=1e-12)
+
+    def test_needs_three_columns(self):
+        with pytest.raises(ValueError, match="rows"):
+            GibbsKernel()(_times(n=4)[..., None]).to_dense()
+
+
+def test_make_kernel_rejects_unknown_names():
+    with pytest.raises(ValueError, match="unknown kernel 'rbf'"):
+        make_kernel("rbf")

@@ -1,0 +1,202 @@
+"""The likelihoods against dense Gaussians, and the conditioning against the textbook formula."""
+
+import warnings
+
+import pyro
+import pytest
+import torch
+from torch.distributions import MultivariateNormal
+
+from bayes_cf import settings
+from bayes_cf.errors import NumericalError
+from bayes_cf.kernels import GibbsKernel, Matern52Kernel, SEKernel, WhiteNoiseKernel
+from bayes_cf.likelihoods import BatchGaussian, MultiStateGaussian, SlidingConditioner, predict_next
+from bayes_cf.likelihoods.multi_state_gaussian import state_coefficients
+from bayes_cf.linalg import JitterWarning, psd_cholesky
+
+D = torch.float64
+
+
+def _gibbs_K(batch, T, seed=0, dt=0.2):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(T, dtype=D) * dt
+    l = 0.4 + 1.5 * torch.rand(*batch, T, generator=g, dtype=D)
+    s = 0.1 + 0.4 * torch.rand(*batch, T, generator=g, dtype=D)
+    return torch.stack([t.expand(*batch, T), l, s], -1)
+
+
+def test_batch_gaussian_matches_dense_mvn():
+    x = _gibbs_K((4,), 30)
+    K = GibbsKernel()(x).to_dense()
+    loc = torch.randn(4, 30, dtype=D)
+    a = torch.randn(4, 30, dtype=D)
+    s0 = torch.tensor(0.07, dtype=D)
+    ours = BatchGaussian(loc, K, s0).log_prob(a)
+    ref = MultivariateNormal(loc, K + s0 ** 2 * torch.eye(30, dtype=D)).log_prob(a)
+    assert ours.shape == (4,)
+    assert torch.allclose(ours, ref, rtol=1e-12)
+
+
+def test_batch_gaussian_rsample_moments_and_pyro_site():
+    K = SEKernel(lengthscale=1.0, sigma=0.3)(torch.arange(6, dtype=D)[:, None] * 0.2).to_dense()
+    d = BatchGaussian(torch.zeros(6, dtype=D), K, 0.05)
+    torch.manual_seed(0)
+    x = d.rsample((20000,))
+    emp = x.T @ x / 20000
+    assert torch.allclose(emp, K + 0.0025 * torch.eye(6, dtype=D), atol=4e-3)
+
+    def model(obs):
+        return pyro.sample("a", BatchGaussian(torch.zeros(2, 6, dtype=D), K, 0.05).to_event(1), obs=obs)
+
+    tr = pyro.poutine.trace(model).get_trace(x[:2])
+    tr.compute_log_prob()
+    assert tr.nodes["a"]["log_prob"].shape == ()
+
+
+@pytest.mark.parametrize("T,dt,noise", [(5, 0.2, (0.05, 0.02, 0.01)), (40, 0.1, (0.3, 0.1, 0.5)),
+                                         (64, 0.2, (0.01, 0.001, 0.002)), (17, 0.04, (1.0, 1.0, 1.0))])
+@pytest.mark.parametrize("kernel", ["gibbs", "se", "white"])
+def test_multi_state_matches_dense_3t_gaussian(T, dt, noise, kernel):
+    torch.manual_seed(T)
+    if kernel == "gibbs":
+        x = _gibbs_K((3,), T, seed=T, dt=dt)
+        l, s = x[..., 1].clone().requires_grad_(), x[..., 2].clone().requires_grad_()
+        K = GibbsKernel()(torch.stack([x[..., 0], l, s], -1)).to_dense()
+        params = (l, s)
+    else:
+        cls = SEKernel if kernel == "se" else WhiteNoiseKernel
+        l = torch.tensor([0.9, 1.2, 0.5], dtype=D, requires_grad=True)
+        s = torch.tensor([0.3, 0.2, 0.4], dtype=D, requires_grad=True)
+        t = (torch.arange(T, dtype=D) * dt)[:, None]
+        K = cls().forward(t, t, lengthscale=l, sigma=s)
+        params = (l, s)
+    sd = torch.tensor(noise, dtype=D, requires_grad=True)
+    loc = torch.randn(3, 3, T, dtype=D, requires_grad=True)
+    y = torch.randn(3, 3, T, dtype=D)
+    ours = MultiStateGaussian(loc, K, sd, dt).log_prob(y)
+    c = state_coefficients(dt)
+    S = torch.kron((c[:, None] * c[None, :]), torch.ones(1, 1, dtype=D)).reshape(3, 3)
+    dense = torch.stack([torch.kron(S, K[i]) + torch.kron(torch.diag(sd ** 2), torch.eye(T, dtype=D))
+                         for i in range(3)])
+    ref = MultivariateNormal(loc.reshape(3, 3 * T), dense).log_prob(y.reshape(3, 3 * T))
+    assert ours.shape == (3,)
+    assert ((ours - ref).abs() / ref.abs()).max() < 1e-10
+    g1 = torch.autograd.grad(ours.sum(), (loc, sd) + params, retain_graph=True, allow_unused=True)
+    g2 = torch.autograd.grad(ref.sum(), (loc, sd) + params, allow_unused=True)
+    for a, b in zip(g1, g2):
+        if b is None:  # the white kernel does not use its lengthscale
+            assert a is None or not a.any()
+            continue
+        assert ((a - b).abs().max() / b.abs().max().clamp_min(1e-300)) < 1e-10
+
+
+def test_multi_state_rsample_covariance():
+    T, dt = 5, 0.2
+    K = SEKernel(lengthscale=1.0, sigma=0.4)(torch.arange(T, dtype=D)[:, None] * dt).to_dense()
+    sd = torch.tensor([0.05, 0.03, 0.02], dtype=D)
+    d = MultiStateGaussian(torch.zeros(3, T, dtype=D), K, sd, dt)
+    torch.manual_seed(1)
+    x = d.rsample((40000,)).reshape(40000, 3 * T)
+    c = state_coefficients(dt)
+    dense = torch.kron(c[:, None] * c[None, :], K) + torch.kron(torch.diag(sd ** 2), torch.eye(T, dtype=D))
+    assert torch.allclose(x.T @ x / 40000, dense, atol=5e-3)
+
+
+def test_jitter_escalates_with_a_warning_and_then_fails_clearly():
+    t = torch.arange(60, dtype=D)[:, None] * 0.2
+    K = SEKernel(lengthscale=3.0, sigma=1.0)(t).to_dense()       # numerically singular
+    with pytest.warns(JitterWarning, match="added jitter"):
+        psd_cholesky(K.expand(3, 60, 60).clone(), "test")
+    bad = torch.eye(4, dtype=D).expand(3, 4, 4).clone()
+    bad[1, 0, 0] = -1.0
+    with settings.cholesky_max_tries(2), pytest.raises(NumericalError, match=r"segment 1 .*smallest eigenvalue -1"):
+        psd_cholesky(bad, "test")
+    with pytest.raises(NumericalError, match="nan"):
+        BatchGaussian(torch.zeros(4, dtype=D), torch.eye(4, dtype=D), 0.1).log_prob(torch.tensor([0, float("nan"), 0, 0], dtype=D))
+
+
+def test_settings_are_scoped():
+    assert settings.cholesky_jitter.value() == 1e-10
+    with settings.cholesky_jitter(1e-6):
+        assert settings.cholesky_jitter.value() == 1e-6
+    assert settings.cholesky_jitter.value() == 1e-10
+    with pytest.raises(ValueError):
+        settings.cholesky_jitter(-1.0).__enter__()
+
+
+def _textbook(K_joint, r, s0):
+    H = K_joint.shape[-1] - 1
+    Khh = K_joint[..., :H, :H] + s0 ** 2 * torch.eye(H, dtype=D)
+    ks = K_joint[..., H, :H]
+    sol = torch.linalg.solve(Khh, torch.stack([r, ks], -1))
+    return (ks * sol[..., 0]).sum(-1), K_joint[..., H, H] - (ks * sol[..., 1]).sum(-1)
+
+
+@pytest.mark.parametrize("name", ["gibbs", "se", "matern52", "white", "se-network"])
+def test_predict_next_matches_textbook(name):
+    N, H = 6, 12
+    x = _gibbs_K((N,), H + 1, seed=3)
+    if name == "gibbs":
+        k, xx = GibbsKernel(), x
+    elif name == "se-network":
+        k, xx = SEKernel(), x                 # batch means of the l, sigma columns
+    else:
+        k = {"se": SEKernel, "matern52": Matern52Kernel, "white": WhiteNoiseKernel}[name](lengthscale=0.9, sigma=0.3)
+        xx = x[..., :1]
+    r = torch.randn(N, H, dtype=D) * 0.2
+    mean, var = predict_next(k, xx[:, :H], r, xx[:, H:], 0.05)
+    m2, v2 = _textbook(k(xx).to_dense().detach(), r, 0.05)
+    assert torch.allclose(mean, m2, atol=1e-12) and torch.allclose(var, v2, atol=1e-12)
+    if name == "white":
+        assert torch.allclose(mean, torch.zeros_like(mean)) and torch.allclose(var, torch.full_like(var, 0.09))
+
+
+@pytest.mark.parametrize("name", ["gibbs", "se", "matern52", "white"])
+def test_sliding_conditioner_agrees_with_scratch(name):
+    N, H, steps = 5, 15, 40
+    x = _gibbs_K((N,), H + steps, seed=4)
+    if name == "gibbs":
+        k, xx = GibbsKernel(), x
+    else:
+        k = {"se": SEKernel, "matern52": Matern52Kernel, "white": WhiteNoiseKernel}[name](lengthscale=0.9, sigma=0.3)
+        xx = x[:1, :, :1]                      # one shared time grid for all rollouts
+    r = torch.randn(N, H + steps, dtype=D) * 0.2
+    cond = SlidingConditioner(k, xx[:, :H], r[:, :H], 0.05)
+    for i in range(steps):
+        xn = xx[:, H + i:H + i + 1]
+        m1, v1 = cond.predict(xn)
+        m2, v2 = predict_next(k, xx[:, i:H + i], r[:, i:H + i], xn, 0.05)
+        assert torch.allclose(m1, m2, atol=1e-10) and torch.allclose(v1, v2, atol=1e-10), i
+        cond.push(xn, r[:, H + i])
+    if name != "gibbs":
+        assert cond.P.shape[0] == 1            # stayed shared
+
+
+def test_sliding_conditioner_refuses_batch_mean_kernels():
+    x = _gibbs_K((2,), 5)
+    with pytest.raises(ValueError, match="predict_next"):
+        SlidingConditioner(SEKernel(), x, torch.zeros(2, 5, dtype=D), 0.05)
+
+
+def test_gaussian_core_gradients():
+    from bayes_cf.linalg import gaussian_core
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(2, 5, 5, generator=g, dtype=D)
+    C = (A @ A.mT + 5 * torch.eye(5, dtype=D)).requires_grad_()
+    r = torch.randn(2, 5, generator=g, dtype=D, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda C, r: gaussian_core(0.5 * (C + C.mT), r), (C, r))
+
+
+def test_batch_gaussian_gradients_match_dense():
+    x = _gibbs_K((3,), 25, seed=2)
+    l = x[..., 1].clone().requires_grad_()
+    s0 = torch.tensor(0.06, dtype=D, requires_grad=True)
+    loc = torch.randn(3, 25, dtype=D, requires_grad=True)
+    a = torch.randn(3, 25, dtype=D)
+    K = GibbsKernel()(torch.stack([x[..., 0], l, x[..., 2]], -1)).to_dense()
+    ours = BatchGaussian(loc, K, s0).log_prob(a).sum()
+    ref = MultivariateNormal(loc, K + s0 ** 2 * torch.eye(25, dtype=D)).log_prob(a).sum()
+    g1 = torch.autograd.grad(ours, (l, s0, loc), retain_graph=True)
+    g2 = torch.autograd.grad(ref, (l, s0, loc))
+    for u, v in zip(g1, g2):
+        assert torch.allclose(u, v, rtol=1e-10, atol=1e-12)
