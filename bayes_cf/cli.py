@@ -27,9 +27,12 @@ def _columns(text: str) -> dict:
     return out
 
 
-def _add_source_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("source", metavar="SOURCE",
-                   help="a bundled set (fhwa-hv, fhwa-acc), a HighD folder, or a CSV/parquet file")
+def _add_source_options(p: argparse.ArgumentParser, positional: bool = True) -> None:
+    help_ = "a bundled set (fhwa-hv, fhwa-acc), a HighD folder, or a CSV/parquet file"
+    if positional:
+        p.add_argument("source", metavar="SOURCE", help=help_)
+    else:
+        p.add_argument("--data", dest="source", metavar="SOURCE", required=True, help=help_)
     p.add_argument("--format", choices=("highd", "csv", "parquet"), help="source format (inferred when omitted)")
     p.add_argument("--units", choices=("si", "ft"), default="si", help="units of a CSV/parquet file (default si)")
     p.add_argument("--columns", type=_columns, metavar="MAP",
@@ -52,6 +55,22 @@ def _load_source(args):
 def _cmd_data_info(args) -> int:
     table = _load_source(args)
     print(table.to_json())
+    return 0
+
+
+def _cmd_fit(args) -> int:
+    from bayes_cf.fitting import fit_map
+    from bayes_cf.specs import InferenceSpec, load_inference_spec, load_model_spec
+
+    model_spec = load_model_spec(args.model_spec)
+    inference_spec = load_inference_spec(args.inference) if args.inference else InferenceSpec()
+    table = _load_source(args)
+    result = fit_map(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed,
+                     max_epochs=args.max_epochs, quiet=args.quiet)
+    last = result.history[-1] if result.history else {}
+    print(json.dumps({"model": model_spec.name, "out": str(args.out), "epochs": len(result.history),
+                      "best_epoch": result.best_epoch, "stopped": result.stopped,
+                      "train_nll": last.get("train_nll"), "val_nll": last.get("val_nll")}))
     return 0
 
 
@@ -88,6 +107,19 @@ def build_parser() -> argparse.ArgumentParser:
                                            "duration, dt, sources and the pairs dropped by filters.")
     _add_source_options(info)
     info.set_defaults(func=_cmd_data_info)
+
+    fit = sub.add_parser("fit", help="fit a model spec to data",
+                         description="Fit MODEL_SPEC (a TOML file in models/) to SOURCE by the method of the "
+                                     "inference spec (default: MAP with the paper's settings). Writes the fitted "
+                                     "model (model.pt), fit.json, fit.log and a checkpoint per epoch to --out; a "
+                                     "rerun with the same specs, seed and data resumes from the checkpoint.")
+    fit.add_argument("model_spec", metavar="MODEL_SPEC", help="a model spec, e.g. models/deepar-gibbs.toml")
+    fit.add_argument("--inference", metavar="SPEC", help="an inference spec, e.g. inference/map.toml")
+    _add_source_options(fit, positional=False)
+    fit.add_argument("--out", required=True, metavar="DIR", help="run folder")
+    fit.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    fit.add_argument("--max-epochs", type=int, metavar="N", help="override the spec's max_epochs")
+    fit.set_defaults(func=_cmd_fit)
 
     demo = sub.add_parser("demo", help="run the demo study on the bundled data",
                           description="The demo study on the bundled FHWA data.")

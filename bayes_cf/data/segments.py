@@ -75,7 +75,23 @@ class Segments:
         return sum(len(b) * b.length for b in self.batches)
 
 
-def segment(table: PairTable, length: int = 256, warmup: int = 0, min_span: int = 2) -> Segments:
+def _span_lengths(remaining: int, length: int, min_span: int, lengths: str):
+    """Successive span lengths for ``remaining`` steps: ``length`` while it fits, then the tail."""
+    out = []
+    while remaining >= min_span:
+        if remaining >= length:
+            span = length
+        elif lengths == "pow2":  # the largest power of two (or min_span) that fits: few distinct lengths
+            span = max(1 << (remaining.bit_length() - 1), min_span)
+        else:
+            span = remaining
+        out.append(span)
+        remaining -= span
+    return out, remaining
+
+
+def segment(table: PairTable, length: int = 256, warmup: int = 0, min_span: int = 2,
+            lengths: str = "exact") -> Segments:
     """Cut every pair into segments of consecutive steps.
 
     Parameters
@@ -88,7 +104,13 @@ def segment(table: PairTable, length: int = 256, warmup: int = 0, min_span: int 
         embedding).
     min_span : int
         The shortest span kept; a shorter tail of a pair is dropped with it counted in ``dropped``.
+    lengths : {"exact", "pow2"}
+        ``"exact"``: a pair's last span takes all its remaining steps. ``"pow2"``: the remainder is cut
+        into spans of powers of two (at least ``min_span``), so that the many short pairs of real data
+        fall into a few groups and batch well; each span is still exact consecutive steps.
     """
+    if lengths not in ("exact", "pow2"):
+        raise DataError(table.name, f"unknown lengths option {lengths!r} (exact or pow2)")
     if length < 1 or warmup < 0 or min_span < 1 or min_span > length:
         raise DataError(table.name, f"bad segmenting arguments length={length}, warmup={warmup}, "
                         f"min_span={min_span}")
@@ -101,14 +123,13 @@ def segment(table: PairTable, length: int = 256, warmup: int = 0, min_span: int 
         if n < warmup + min_span:
             dropped_pairs += 1
             continue
+        spans, tail = _span_lengths(n - warmup, length, min_span, lengths)
         start = warmup
-        while start < n:
-            span = min(length, n - start)
-            if span < min_span:
-                dropped_tails += 1
-                break
+        for span in spans:
             by_len.setdefault(span, []).append((pid, int(off), start))
             start += span
+        if tail:
+            dropped_tails += 1
     values = {c: frame[c].to_numpy(np.float64) for c in NUMERIC}
     batches = []
     for span in sorted(by_len, reverse=True):

@@ -1,0 +1,308 @@
+"""MAP (maximum-likelihood with weight decay) training of a car-following model, resumable.
+
+The paper's settings by default (``inference/map.toml``): Adam, learning rate 1e-3, weight decay 1e-3 on
+the networks' weights (not on the IDM's physical parameters, the kernel's or the noise, which have their
+own learning rate ``physical_lr``, 1e-2 by default, since the paper gives none), gradient-norm
+clipping at 1, up to 500 epochs, early stopping on the validation NLL with the best parameters kept.
+Each optimiser step scores up to ``batch_size`` segments of one span length.
+
+A checkpoint is written atomically after every epoch (parameters, optimiser state, RNG states, the best
+parameters so far, the history, the specs, seed and data hash); a run that finds one for the same specs,
+seed and data resumes from it and ends with exactly the parameters of a run that was never interrupted.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pyro
+import torch
+
+from bayes_cf.data.segments import Segments, segment
+from bayes_cf.data.split import split_pairs
+from bayes_cf.data.table import PairTable
+from bayes_cf.errors import DataError, NumericalError, SpecError
+from bayes_cf.model import CarFollowingModel, to_batch
+from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
+from bayes_cf.specs import InferenceSpec, ModelSpec
+
+__all__ = ["FitResult", "fit_map", "load_fitted", "save_fitted", "segment_for", "CHECKPOINT", "MODEL_FILE"]
+
+CHECKPOINT = "checkpoint.pt"
+MODEL_FILE = "model.pt"
+FORMAT = 1
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit_map` returns."""
+
+    model: CarFollowingModel
+    history: list
+    best_epoch: int
+    stopped: str
+    split: dict
+    data_hash: str
+    seed: int
+    out_dir: Path | None = None
+    segments: dict = field(default_factory=dict)
+
+
+def segment_for(spec: ModelSpec, table: PairTable) -> Segments:
+    """The training segments a model spec asks for (power-of-two tails, so short pairs batch well)."""
+    s = spec.segments
+    return segment(table, length=s.length, warmup=s.warmup, min_span=s.min_span, lengths="pow2")
+
+
+def _batches_of(segs: Segments, dt: float):
+    return [to_batch(b, dt) for b in segs.batches]
+
+
+def _plan(groups, batch_size: int, gen: torch.Generator):
+    """A shuffled list of (group, index) batches covering every segment once."""
+    plan = []
+    for gi, g in enumerate(groups):
+        perm = torch.randperm(g.n_segments, generator=gen)
+        plan += [(gi, perm[i:i + batch_size]) for i in range(0, g.n_segments, batch_size)]
+    order = torch.randperm(len(plan), generator=gen)
+    return [plan[i] for i in order]
+
+
+def _score(model: CarFollowingModel, batch) -> tuple[torch.Tensor, int]:
+    """``(-log p, steps)`` of a batch through the Pyro model."""
+    tr = pyro.poutine.trace(model.model).get_trace(batch, obs=True)
+    return -tr.log_prob_sum(), model.n_observed_steps(batch)
+
+
+def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> float:
+    """NLL per observed step over all segments (eval mode, no gradients)."""
+    was = model.training
+    model.eval()
+    total, steps = 0.0, 0
+    with torch.no_grad():
+        for g in groups:
+            for i in range(0, g.n_segments, batch_size):
+                nll, n = _score(model, g[i:i + batch_size])
+                total += float(nll)
+                steps += n
+    model.train(was)
+    return total / max(steps, 1)
+
+
+def _normalisation_rows(groups) -> torch.Tensor:
+    return torch.cat([g.context.reshape(-1, 3) for g in groups])
+
+
+def _check_resume(ck: dict, model_spec, inference_spec, seed, data_hash, path):
+    for key, want in (("model_spec", model_spec.to_dict()), ("inference_spec", inference_spec.to_dict()),
+                      ("seed", seed), ("data_hash", data_hash)):
+        if ck.get(key) != want:
+            raise SpecError(path, f"this checkpoint was made with a different {key.replace('_', ' ')}; "
+                            "use another output folder or remove it", key=key)
+
+
+def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0,
+            max_epochs: int | None = None, quiet: bool = False, resume: bool = True, callback=None) -> FitResult:
+    """Fit a model by MAP.
+
+    Parameters
+    ----------
+    model_spec, inference_spec : specs
+    data : PairTable
+        The whole table; it is split by pair with ``inference_spec.split`` and ``seed``.
+    out_dir : path, optional
+        Where checkpoints, the fitted model, ``fit.json`` and ``fit.log`` go (nothing is written without).
+    seed : int
+        Seeds the split, the initial weights, dropout and the batch order.
+    max_epochs : int, optional
+        Overrides the spec's ``max_epochs``.
+    quiet : bool
+        No progress output.
+    resume : bool
+        Resume from ``out_dir``'s checkpoint when it matches.
+    callback : callable, optional
+        Called as ``callback(epoch, record)`` after each epoch's checkpoint is written.
+    """
+    if inference_spec.method != "map":
+        raise SpecError("inference spec", f"fit_map needs method = 'map', got {inference_spec.method!r}",
+                        key="method")
+    ms = inference_spec.map
+    max_epochs = ms.max_epochs if max_epochs is None else int(max_epochs)
+    out_dir = Path(out_dir) if out_dir is not None else None
+    data_hash = data.content_hash()
+    sp = inference_spec.split
+    split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
+                        val_fraction=sp.val_fraction, seed=seed)
+    train_segs = segment_for(model_spec, split.train)
+    train = _batches_of(train_segs, data.dt)
+    val = _batches_of(segment_for(model_spec, split.val), data.dt) if len(split.val) else []
+    if not val:
+        val = train  # too few pairs for a validation set: early stopping watches the training NLL
+    torch.manual_seed(seed)
+    model = CarFollowingModel(model_spec, data.dt)
+    model.mean.scaler.fit(_normalisation_rows(train))
+    groups = [{"params": model.network_parameters(), "weight_decay": ms.weight_decay},
+              {"params": model.physical_parameters(), "weight_decay": 0.0, "lr": ms.physical_lr}]
+    opt = torch.optim.Adam(groups, lr=ms.lr)
+    gen = torch.Generator().manual_seed(seed)
+
+    history, best_val, best_epoch, bad, epoch = [], float("inf"), 0, 0, 0
+    best_state = copy.deepcopy(model.state_dict())
+    ck_path = out_dir / CHECKPOINT if out_dir else None
+    log = None
+    if out_dir:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        log = open(out_dir / "fit.log", "a")
+    if ck_path is not None and ck_path.exists() and resume:
+        ck = torch.load(ck_path, weights_only=True)
+        _check_resume(ck, model_spec, inference_spec, seed, data_hash, ck_path)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        torch.set_rng_state(ck["torch_rng"])
+        gen.set_state(ck["shuffle_rng"])
+        best_state, best_val, best_epoch = ck["best_state"], ck["best_val"], ck["best_epoch"]
+        bad, epoch, history = ck["bad_epochs"], ck["epoch"], list(ck["history"])
+        _log(log, f"resumed from {ck_path} after epoch {epoch}")
+
+    stopped = "max epochs"
+    if bad >= ms.patience:
+        stopped = "early stopping"
+    progress = _progress(max_epochs, epoch, quiet, model_spec.name)
+    try:
+        while epoch < max_epochs and stopped != "early stopping":
+            t0 = time.perf_counter()
+            model.train()
+            total, steps = 0.0, 0
+            for gi, idx in _plan(train, ms.batch_size, gen):
+                batch = train[gi][idx]
+                opt.zero_grad(set_to_none=True)
+                nll, n = _score(model, batch)
+                loss = nll / n
+                if not torch.isfinite(loss):
+                    raise NumericalError(f"{model_spec.name}: the loss became {loss.item()} in epoch {epoch + 1}")
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), ms.clip_norm)
+                opt.step()
+                total += nll.item()
+                steps += n
+            epoch += 1
+            train_nll = total / steps
+            val_nll = evaluate_nll(model, val)
+            if val_nll < best_val:
+                best_val, best_epoch, bad = val_nll, epoch, 0
+                best_state = copy.deepcopy(model.state_dict())
+            else:
+                bad += 1
+            record = {"epoch": epoch, "train_nll": train_nll, "val_nll": val_nll,
+                      "seconds": time.perf_counter() - t0, "steps": steps}
+            history.append(record)
+            if bad >= ms.patience:
+                stopped = "early stopping"
+            if ck_path is not None:
+                atomic_torch_save(ck_path, {
+                    "format": FORMAT, "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "best_state": best_state, "best_val": best_val, "best_epoch": best_epoch, "bad_epochs": bad,
+                    "history": history, "torch_rng": torch.get_rng_state(), "shuffle_rng": gen.get_state(),
+                    "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),
+                    "seed": seed, "data_hash": data_hash, "dt": data.dt})
+            _log(log, json.dumps(record))
+            progress(epoch, record)
+            if callback is not None:
+                callback(epoch, record)
+    finally:
+        progress(None, None)
+        if log:
+            log.close()
+    model.load_state_dict(best_state)
+    model.eval()
+    result = FitResult(model=model, history=history, best_epoch=best_epoch, stopped=stopped, split=split.ids(),
+                       data_hash=data_hash, seed=seed, out_dir=out_dir,
+                       segments={"train_segments": train_segs.n_segments, "train_steps": train_segs.n_steps,
+                                 "dropped": train_segs.dropped})
+    if out_dir:
+        save_fitted(result, out_dir, inference_spec, data)
+    return result
+
+
+def _log(fh, line: str) -> None:
+    if fh:
+        fh.write(line + "\n")
+        fh.flush()
+
+
+def _progress(total: int, start: int, quiet: bool, name: str):
+    """An epoch progress bar on a terminal; nothing when quiet or not a terminal."""
+    if quiet or not sys.stderr.isatty():
+        return lambda epoch, record: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=start, desc=f"fit {name}", unit="epoch", leave=False, file=sys.stderr)
+
+    def update(epoch, record):
+        if epoch is None:
+            bar.close()
+            return
+        bar.update(1)
+        bar.set_postfix(train=f"{record['train_nll']:.3f}", val=f"{record['val_nll']:.3f}",
+                        s=f"{record['seconds']:.1f}")
+
+    return update
+
+
+def save_fitted(result: FitResult, out_dir, inference_spec: InferenceSpec, data: PairTable) -> None:
+    """Write ``model.pt`` (loadable with ``weights_only=True``) and ``fit.json`` atomically."""
+    out_dir = Path(out_dir)
+    m = result.model
+    atomic_torch_save(out_dir / MODEL_FILE, {
+        "format": FORMAT, "model_spec": m.spec.to_dict(), "dt": m.dt, "state": m.state_dict(),
+        "data_hash": result.data_hash, "seed": result.seed, "best_epoch": result.best_epoch})
+    atomic_write_json(out_dir / "fit.json", {
+        "model_spec": m.spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": result.seed,
+        "data": {"name": data.name, "hash": result.data_hash, "dt": data.dt, "pairs": len(data)},
+        "split": result.split, "segments": result.segments, "best_epoch": result.best_epoch,
+        "stopped": result.stopped, "history": result.history, "parameters": fitted_parameters(m),
+        "provenance": provenance()})
+
+
+def fitted_parameters(model: CarFollowingModel) -> dict:
+    """The interpretable parameters of a fitted model (IDM, kernel, noise), as floats."""
+    with torch.no_grad():
+        return _fitted_parameters(model)
+
+
+def _fitted_parameters(model: CarFollowingModel) -> dict:
+    out = {"sigma_0": float(model.sigma_0)}
+    if model.spec.likelihood == "multistate":
+        out["sigma_v"], out["sigma_p"] = (float(x) for x in model.noise_std[1:])
+    if model.spec.mean == "idm":
+        out.update({k: float(v) for k, v in model.mean.params().items()})
+    if hasattr(model.kernel, "raw_lengthscale") and not model.mean.uses_scales:
+        out["lengthscale"] = float(model.kernel.lengthscale.reshape(-1)[0])
+        out["sigma"] = float(model.kernel.sigma.reshape(-1)[0])
+    return out
+
+
+def load_fitted(path, spec: ModelSpec | None = None) -> CarFollowingModel:
+    """Load a fitted model from a run folder or a ``model.pt`` (with ``weights_only=True``).
+
+    Raises :class:`~bayes_cf.errors.SpecError` when ``spec`` is given and differs from the saved one.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / MODEL_FILE
+    if not path.exists():
+        raise DataError(path, "no fitted model here (model.pt)")
+    blob = torch.load(path, weights_only=True)
+    saved = ModelSpec.from_dict(blob["model_spec"], str(path))
+    if spec is not None and spec.to_dict() != saved.to_dict():
+        diff = [k for k in spec.to_dict() if spec.to_dict()[k] != saved.to_dict().get(k)]
+        raise SpecError(path, f"the model was fitted with a different spec ({', '.join(diff)} differ)", key=diff[0])
+    model = CarFollowingModel(saved, blob["dt"])
+    model.load_state_dict(blob["state"])
+    model.eval()
+    return model

@@ -1,0 +1,24 @@
+"""Mean models of the follower's acceleration (one per file): DeepAR, MLP with delay embedding, IDM.
+
+Each maps a context ``(n, warmup + L, 3)`` of raw ``(s, dv, v)`` to :class:`MeanOutput` over the last
+``L`` steps, and has a ``step`` method for simulation. :func:`make_mean` builds one from a model spec.
+"""
+
+from bayes_cf.means.base import L_MIN, SIGMA_MIN, ContextScaler, MeanOutput, PositiveHeads
+from bayes_cf.means.deepar_mean import DeepARMean
+from bayes_cf.means.idm_mean import IDM_PARAMS, IDMMean
+from bayes_cf.means.mlp_mean import MLPMean
+
+__all__ = ["ContextScaler", "DeepARMean", "IDMMean", "IDM_PARAMS", "L_MIN", "MLPMean", "MeanOutput",
+           "PositiveHeads", "SIGMA_MIN", "make_mean"]
+
+
+def make_mean(spec):
+    """The mean module a :class:`~bayes_cf.specs.ModelSpec` describes."""
+    o = dict(spec.mean_options)
+    init = {"init_lengthscale": spec.residual_init.lengthscale, "init_sigma": spec.residual_init.sigma}
+    if spec.mean == "deepar":
+        return DeepARMean(**o, **init)
+    if spec.mean == "mlp":
+        return MLPMean(**o, **init)
+    return IDMMean(**o, context_net=spec.residual == "gibbs", **init)

@@ -1,0 +1,53 @@
+"""DeepAR-style recurrent mean: one LSTM over the context, three heads per step."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from bayes_cf.means.base import ContextScaler, MeanOutput, PositiveHeads
+
+__all__ = ["DeepARMean"]
+
+
+class DeepARMean(nn.Module):
+    """``h_t = LSTM(h_{t-1}, x_t)``; ``a_t, l_t, sigma_t`` from three SiLU heads on ``h_t``.
+
+    The LSTM is unrolled once over a segment (warm-up context, then the likelihood span), and carried
+    step by step in simulation with :meth:`step`, so training and simulation share one semantics.
+
+    Parameters
+    ----------
+    hidden : int
+        LSTM units (the paper: 64).
+    layers : int
+        LSTM layers (the paper: 1).
+    dropout : float
+        Dropout on the LSTM output (the paper: 0.1).
+    head_hidden : int
+        Hidden units of each head.
+    init_lengthscale, init_sigma : float
+        Starting values of the lengthscale (s) and scale (m/s^2) heads.
+    """
+
+    uses_scales = True
+
+    def __init__(self, hidden: int = 64, layers: int = 1, dropout: float = 0.1, head_hidden: int = 32,
+                 init_lengthscale: float = 1.0, init_sigma: float = 0.3):
+        super().__init__()
+        self.scaler = ContextScaler()
+        self.lstm = nn.LSTM(3, hidden, layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
+        self.drop = nn.Dropout(dropout)
+        self.heads = PositiveHeads(hidden, head_hidden, init_lengthscale, init_sigma)
+
+    def forward(self, context: torch.Tensor, warmup: int = 0) -> MeanOutput:
+        """Outputs over the span: ``context`` is ``(n, warmup + L, 3)`` raw ``(s, dv, v)`` in SI units."""
+        h, _ = self.lstm(self.scaler(context))
+        a, l, s = self.heads(self.drop(h[:, warmup:]))
+        return MeanOutput(a, l, s)
+
+    def step(self, x: torch.Tensor, state=None):
+        """One step: ``x`` ``(n, 3)``; returns ``(a, l, sigma)`` each ``(n,)`` and the new state."""
+        h, state = self.lstm(self.scaler(x).unsqueeze(1), state)
+        a, l, s = self.heads(self.drop(h[:, 0]))
+        return MeanOutput(a, l, s), state

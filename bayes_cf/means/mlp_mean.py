@@ -1,0 +1,56 @@
+"""MLP mean with a delay embedding of the context."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from bayes_cf.means.base import ContextScaler, MeanOutput, PositiveHeads
+
+__all__ = ["MLPMean"]
+
+
+class MLPMean(nn.Module):
+    """An MLP on the last ``delay`` steps of ``(s, dv, v)``, with the same three heads as DeepAR.
+
+    Parameters
+    ----------
+    delay : int
+        Steps in the delay embedding (default 10 = 2 s at 5 Hz); needs a warm-up of ``delay - 1``.
+    hidden, depth : int
+        Width and number of SiLU hidden layers.
+    dropout : float
+    head_hidden : int
+    init_lengthscale, init_sigma : float
+    """
+
+    uses_scales = True
+
+    def __init__(self, delay: int = 10, hidden: int = 64, depth: int = 2, dropout: float = 0.1,
+                 head_hidden: int = 32, init_lengthscale: float = 1.0, init_sigma: float = 0.3):
+        super().__init__()
+        self.delay = int(delay)
+        self.scaler = ContextScaler()
+        layers, width = [], 3 * self.delay
+        for _ in range(depth):
+            layers += [nn.Linear(width, hidden), nn.SiLU(), nn.Dropout(dropout)]
+            width = hidden
+        self.body = nn.Sequential(*layers)
+        self.heads = PositiveHeads(width, head_hidden, init_lengthscale, init_sigma)
+
+    def embed(self, context: torch.Tensor, warmup: int) -> torch.Tensor:
+        """``(n, L, 3 * delay)``: for each span step, the flattened last ``delay`` context rows."""
+        if warmup < self.delay - 1:
+            raise ValueError(f"the delay embedding needs a warm-up of at least {self.delay - 1} steps")
+        x = self.scaler(context)
+        win = x.unfold(1, self.delay, 1)                 # (n, W + L - d + 1, 3, d)
+        return win[:, warmup - self.delay + 1:].flatten(-2)
+
+    def forward(self, context: torch.Tensor, warmup: int = 0) -> MeanOutput:
+        a, l, s = self.heads(self.body(self.embed(context, warmup)))
+        return MeanOutput(a, l, s)
+
+    def step(self, window: torch.Tensor, state=None):
+        """One step from the last ``delay`` rows ``(n, delay, 3)``; stateless (``state`` passes through)."""
+        out = self.forward(window, self.delay - 1)
+        return MeanOutput(out.a[:, -1], out.l[:, -1], out.sigma[:, -1]), state

@@ -1,0 +1,241 @@
+"""Model and inference specs: TOML files parsed into typed, frozen objects (never evaluated).
+
+An experiment is a model spec x an inference spec x a dataset x a seed. Specs are data: every key is
+declared here with its type and default, an unknown key, a wrong type or a missing required field is
+a :class:`~bayes_cf.errors.SpecError` naming the file and the key, and a spec round-trips to a plain
+dict (stored in checkpoints and reports).
+
+Model spec (``models/<mean>-<residual>.toml``)::
+
+    name = "deepar-gibbs"        # required
+    mean = "deepar"              # deepar | mlp | idm
+    residual = "gibbs"           # gibbs | matern52 | se | white
+    likelihood = "accel"         # accel | multistate
+
+    [mean_options]               # keys depend on the mean (see MEAN_KEYS)
+    [residual_init]              # lengthscale (s), sigma (m/s^2): starting values
+    [noise]                      # sigma_0 (m/s^2); for multistate also sigma_v (m/s), sigma_p (m)
+    [segments]                   # length, warmup, min_span (steps)
+
+Inference spec (``inference/map.toml``)::
+
+    method = "map"
+    [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size
+    [split]                      # n_test, min_test_duration, val_fraction
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from bayes_cf.errors import SpecError
+
+__all__ = ["InferenceSpec", "ModelSpec", "load_inference_spec", "load_model_spec", "MEANS", "RESIDUALS"]
+
+MEANS = ("deepar", "mlp", "idm")
+RESIDUALS = ("gibbs", "matern52", "se", "white")
+LIKELIHOODS = ("accel", "multistate")
+
+#: Hyperparameters each mean accepts, with defaults (the paper's where it gives them).
+MEAN_KEYS = {
+    "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "head_hidden": 32},
+    "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.1, "head_hidden": 32},
+    "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "context_hidden": 16},
+}
+
+
+@dataclass(frozen=True)
+class SegmentSpec:
+    length: int = 256
+    warmup: int = 10
+    min_span: int = 10
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    sigma_0: float = 0.1
+    sigma_v: float = 0.05
+    sigma_p: float = 0.05
+
+
+@dataclass(frozen=True)
+class ResidualInit:
+    lengthscale: float = 1.0
+    sigma: float = 0.3
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A mean model x a residual kernel x a likelihood, with hyperparameters."""
+
+    name: str
+    mean: str
+    residual: str
+    likelihood: str = "accel"
+    mean_options: dict = field(default_factory=dict)
+    residual_init: ResidualInit = field(default_factory=ResidualInit)
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    segments: SegmentSpec = field(default_factory=SegmentSpec)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["mean_options"] = dict(self.mean_options)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, origin: str = "spec") -> "ModelSpec":
+        return _model_from_table(dict(d), origin)
+
+
+@dataclass(frozen=True)
+class MapSpec:
+    lr: float = 1e-3
+    physical_lr: float = 1e-2
+    weight_decay: float = 1e-3
+    clip_norm: float = 1.0
+    max_epochs: int = 500
+    patience: int = 20
+    batch_size: int = 64
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    n_test: int = 30
+    min_test_duration: float = 50.0
+    val_fraction: float = 0.3
+
+
+@dataclass(frozen=True)
+class InferenceSpec:
+    """How to fit: the method and its settings, and how to split the data."""
+
+    method: str = "map"
+    map: MapSpec = field(default_factory=MapSpec)
+    split: SplitSpec = field(default_factory=SplitSpec)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, origin: str = "spec") -> "InferenceSpec":
+        return _inference_from_table(dict(d), origin)
+
+
+# ---------------------------------------------------------------------- parsing
+def _read(path) -> tuple[dict, str]:
+    path = Path(path)
+    if not path.exists():
+        raise SpecError(path, "no such spec file")
+    try:
+        return tomllib.loads(path.read_text()), str(path)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(path, f"not valid TOML: {exc}") from None
+
+
+def _typed(value, default, origin, key):
+    want = type(default)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if want is bool or isinstance(value, bool):
+        ok = isinstance(value, bool) and want is bool
+    else:
+        ok = isinstance(value, want)
+    if not ok:
+        raise SpecError(origin, f"must be {want.__name__}, got {type(value).__name__} {value!r}", key=key)
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
+        raise SpecError(origin, f"must not be negative, got {value!r}", key=key)
+    return value
+
+
+def _section(cls, table, origin, prefix):
+    if table is None:
+        return cls()
+    if not isinstance(table, dict):
+        raise SpecError(origin, "must be a table", key=prefix)
+    known = {f.name: f for f in fields(cls)}
+    out = {}
+    for k, v in table.items():
+        if k not in known:
+            raise SpecError(origin, f"unknown key (known: {', '.join(known)})", key=f"{prefix}.{k}")
+        out[k] = _typed(v, known[k].default, origin, f"{prefix}.{k}")
+    return cls(**out)
+
+
+def _choice(table, key, choices, origin, required=True, default=None):
+    if key not in table:
+        if required:
+            raise SpecError(origin, "required field is missing", key=key)
+        return default
+    v = table[key]
+    if not isinstance(v, str) or v not in choices:
+        raise SpecError(origin, f"must be one of {', '.join(choices)}, got {v!r}", key=key)
+    return v
+
+
+def _model_from_table(t: dict, origin: str) -> ModelSpec:
+    allowed = {"name", "mean", "residual", "likelihood", "mean_options", "residual_init", "noise", "segments"}
+    for k in t:
+        if k not in allowed:
+            raise SpecError(origin, f"unknown key (known: name, mean, residual, likelihood, mean_options, "
+                            f"residual_init, noise, segments)", key=k)
+    if "name" not in t:
+        raise SpecError(origin, "required field is missing", key="name")
+    if not isinstance(t["name"], str) or not t["name"]:
+        raise SpecError(origin, "must be a non-empty string", key="name")
+    mean = _choice(t, "mean", MEANS, origin)
+    residual = _choice(t, "residual", RESIDUALS, origin)
+    likelihood = _choice(t, "likelihood", LIKELIHOODS, origin, required=False, default="accel")
+    opts_in = t.get("mean_options", {}) or {}
+    if not isinstance(opts_in, dict):
+        raise SpecError(origin, "must be a table", key="mean_options")
+    defaults = MEAN_KEYS[mean]
+    opts = dict(defaults)
+    for k, v in opts_in.items():
+        if k not in defaults:
+            raise SpecError(origin, f"unknown key for the {mean} mean (known: {', '.join(defaults)})",
+                            key=f"mean_options.{k}")
+        opts[k] = _typed(v, defaults[k], origin, f"mean_options.{k}")
+    if mean == "deepar" and not 0 <= opts["dropout"] < 1:
+        raise SpecError(origin, "must be in [0, 1)", key="mean_options.dropout")
+    seg = _section(SegmentSpec, t.get("segments"), origin, "segments")
+    if seg.length < 2 or seg.min_span < 2 or seg.min_span > seg.length:
+        raise SpecError(origin, "need 2 <= min_span <= length", key="segments")
+    if mean == "mlp" and seg.warmup < opts["delay"] - 1:
+        raise SpecError(origin, f"the MLP's delay embedding of {opts['delay']} steps needs a warm-up of at least "
+                        f"{opts['delay'] - 1}", key="segments.warmup")
+    noise = _section(NoiseSpec, t.get("noise"), origin, "noise")
+    init = _section(ResidualInit, t.get("residual_init"), origin, "residual_init")
+    for key, v in (("noise.sigma_0", noise.sigma_0), ("residual_init.lengthscale", init.lengthscale),
+                   ("residual_init.sigma", init.sigma)):
+        if not v > 0:
+            raise SpecError(origin, f"must be positive, got {v}", key=key)
+    return ModelSpec(name=t["name"], mean=mean, residual=residual, likelihood=likelihood, mean_options=opts,
+                     residual_init=init, noise=noise, segments=seg)
+
+
+def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
+    for k in t:
+        if k not in ("method", "map", "split"):
+            raise SpecError(origin, "unknown key (known: method, map, split)", key=k)
+    method = _choice(t, "method", ("map",), origin)
+    spec = InferenceSpec(method=method, map=_section(MapSpec, t.get("map"), origin, "map"),
+                         split=_section(SplitSpec, t.get("split"), origin, "split"))
+    if not 0 <= spec.split.val_fraction < 1:
+        raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
+    if spec.map.batch_size < 1 or spec.map.max_epochs < 1:
+        raise SpecError(origin, "batch_size and max_epochs must be at least 1", key="map")
+    return spec
+
+
+def load_model_spec(path) -> ModelSpec:
+    """Parse a model spec file."""
+    table, origin = _read(path)
+    return _model_from_table(table, origin)
+
+
+def load_inference_spec(path) -> InferenceSpec:
+    """Parse an inference spec file."""
+    table, origin = _read(path)
+    return _inference_from_table(table, origin)

@@ -1,0 +1,149 @@
+"""MAP training: every spec trains, resuming is exact, fitted models save and load; recovery (slow)."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bayes_cf.data import load
+from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
+from bayes_cf.errors import SpecError
+from bayes_cf.fitting import evaluate_nll, fit_map, fitted_parameters, load_fitted, segment_for
+from bayes_cf.fitting.map import _batches_of
+from bayes_cf.model import to_batch
+from bayes_cf.specs import InferenceSpec, ModelSpec, load_model_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = InferenceSpec.from_dict({"method": "map", "map": {"lr": 3e-3, "max_epochs": 3, "patience": 10},
+                                 "split": {"n_test": 10}})
+
+
+@pytest.fixture(scope="module")
+def fhwa():
+    return load("fhwa-hv")
+
+
+@pytest.mark.parametrize("spec_file", sorted(p.name for p in (ROOT / "models").glob("*.toml")))
+def test_every_spec_trains_with_a_finite_falling_loss(spec_file, fhwa):
+    spec = load_model_spec(ROOT / "models" / spec_file)
+    r = fit_map(spec, QUICK, fhwa, seed=0, quiet=True)
+    nll = [h["train_nll"] for h in r.history]
+    assert len(nll) == 3 and np.isfinite(nll).all()
+    assert nll[-1] < nll[0], nll
+
+
+def test_multistate_likelihood_trains(fhwa):
+    spec = replace(load_model_spec(ROOT / "models" / "deepar-gibbs.toml"), likelihood="multistate")
+    r = fit_map(spec, QUICK, fhwa, seed=0, quiet=True)
+    assert r.history[-1]["train_nll"] < r.history[0]["train_nll"]
+    assert set(fitted_parameters(r.model)) == {"sigma_0", "sigma_v", "sigma_p"}
+
+
+def _states_equal(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_resume_ends_with_the_same_parameters(fhwa, tmp_path):
+    spec = load_model_spec(ROOT / "models" / "deepar-gibbs.toml")
+    inf = replace(QUICK, map=replace(QUICK.map, max_epochs=4))
+    straight = fit_map(spec, inf, fhwa, out_dir=tmp_path / "a", seed=3, quiet=True)
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(epoch, record):
+        if epoch == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        fit_map(spec, inf, fhwa, out_dir=tmp_path / "b", seed=3, quiet=True, callback=interrupt)
+    assert not (tmp_path / "b" / "model.pt").exists()
+    resumed = fit_map(spec, inf, fhwa, out_dir=tmp_path / "b", seed=3, quiet=True)
+    assert [h["train_nll"] for h in resumed.history] == [h["train_nll"] for h in straight.history]
+    _states_equal(straight.model.state_dict(), resumed.model.state_dict())
+    # a different seed in the same folder is refused, not silently mixed
+    with pytest.raises(SpecError, match="different seed"):
+        fit_map(spec, inf, fhwa, out_dir=tmp_path / "b", seed=4, quiet=True)
+
+
+def test_fitted_model_saves_and_loads(fhwa, tmp_path):
+    spec = load_model_spec(ROOT / "models" / "mlp-se.toml")
+    r = fit_map(spec, QUICK, fhwa, out_dir=tmp_path, seed=0, quiet=True)
+    blob = torch.load(tmp_path / "model.pt", weights_only=True)
+    assert blob["model_spec"]["name"] == "mlp-se"
+    m = load_fitted(tmp_path, spec)
+    groups = _batches_of(segment_for(spec, fhwa), fhwa.dt)
+    assert evaluate_nll(m, groups) == evaluate_nll(r.model, groups)
+    with pytest.raises(SpecError, match="different spec"):
+        load_fitted(tmp_path, load_model_spec(ROOT / "models" / "mlp-gibbs.toml"))
+    fit = (tmp_path / "fit.json").read_text()
+    assert '"git_commit"' in fit and '"data"' in fit
+
+
+TRUE_IDM = IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8)
+
+
+@pytest.mark.slow
+def test_map_recovers_idm_and_se_parameters():
+    data = simulate_truth(n_pairs=40, duration=200, idm=TRUE_IDM, residual=Residual("se", 1.2, 0.3), nugget=0.05,
+                          seed=0)
+    spec = ModelSpec.from_dict(dict(name="idm-se", mean="idm", residual="se",
+                                    mean_options=dict(v0=30.0, T=1.0, s0=2.0, a=1.0, b=1.5),
+                                    segments=dict(length=128, warmup=0, min_span=10)))
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"physical_lr": 0.05, "max_epochs": 70, "patience": 70,
+                                                            "batch_size": 32}, "split": {"n_test": 0}})
+    r = fit_map(spec, inf, data, seed=0, quiet=True)
+    p = fitted_parameters(r.model)
+    # stated tolerances (relative): the well-identified parameters tightly; a and b trade off against a
+    # smooth residual, and the MLE itself sits below the true a on this data (checked below)
+    tol = {"v0": 0.05, "T": 0.05, "s0": 0.08, "lengthscale": 0.08, "sigma": 0.12, "sigma_0": 0.05,
+           "b": 0.15, "a": 0.45}
+    truth = {**TRUE_IDM.as_dict(), "lengthscale": 1.2, "sigma": 0.3, "sigma_0": 0.05}
+    for k, rel in tol.items():
+        assert abs(p[k] - truth[k]) <= rel * truth[k], (k, p[k], truth[k])
+    # the optimiser reached the likelihood's optimum: no worse than the truth itself
+    groups = _batches_of(segment_for(spec, data), data.dt)
+    fitted_nll = evaluate_nll(r.model, groups)
+    m = r.model
+    for k, v in TRUE_IDM.as_dict().items():
+        m.mean.set_param(k, v)
+    m.kernel.lengthscale, m.kernel.sigma = 1.2, 0.3
+    with torch.no_grad():
+        m.raw_sigma_0.copy_(m.positive.inverse_transform(torch.tensor(0.05, dtype=torch.float64)))
+    assert fitted_nll <= evaluate_nll(m, groups) + 1e-3
+
+
+def true_lengthscale(s, dv, v):
+    return 0.4 + 1.6 / (1.0 + np.exp(-(s - 30.0) / 6.0))
+
+
+def true_sigma(s, dv, v):
+    return 0.2 + 0.0 * s
+
+
+@pytest.mark.slow
+def test_gibbs_model_recovers_a_context_dependent_lengthscale():
+    data = simulate_truth(n_pairs=40, duration=150, idm=TRUE_IDM,
+                          residual=Residual("gibbs", lengthscale_fn=true_lengthscale, sigma_fn=true_sigma),
+                          nugget=0.05, seed=1)
+    spec = ModelSpec.from_dict(dict(name="idm-gibbs", mean="idm", residual="gibbs",
+                                    mean_options=dict(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
+                                    segments=dict(length=128, warmup=0, min_span=10)))
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"lr": 1e-2, "physical_lr": 0.02, "max_epochs": 60,
+                                                            "patience": 60, "batch_size": 32},
+                                   "split": {"n_test": 0}})
+    r = fit_map(spec, inf, data, seed=0, quiet=True)
+    segs = segment_for(spec, data)
+    with torch.no_grad():
+        ls, truth = [], []
+        for b in segs.batches:
+            out = r.model.mean_outputs(to_batch(b, data.dt))
+            ls.append(out.l.numpy().ravel())
+            truth.append(true_lengthscale(b.span("s"), None, None).ravel())
+    ls, truth = np.concatenate(ls), np.concatenate(truth)
+    corr = np.corrcoef(ls, truth)[0, 1]
+    assert corr > 0.6, corr
