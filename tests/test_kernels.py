@@ -181,26 +181,39 @@ class TestGibbs(KernelChecks):
 
     def test_gradcheck_through_l_and_sigma(self):
         x = _inputs("gibbs", (2,), n=6)
-        t = x[..., 0].clone().requires_grad_()
+        t = x[..., 0]
         l = x[..., 1].clone().requires_grad_()
         s = x[..., 2].clone().requires_grad_()
-        assert torch.autograd.gradcheck(lambda t, l, s: GibbsKernel().forward(torch.stack([t, l, s], -1),
-                                                                           torch.stack([t, l, s], -1)), (t, l, s))
+
+        def sym(l, s):  # the same tensor twice: the symmetric path
+            z = torch.stack([t, l, s], -1)
+            return GibbsKernel().forward(z, z)
+
+        assert torch.autograd.gradcheck(sym, (l, s))
+        assert torch.autograd.gradcheck(lambda l, s: GibbsKernel().forward(torch.stack([t, l, s], -1),
+                                                                           torch.stack([t, l, s], -1)), (l, s))
         x2 = _inputs("gibbs", (2,), n=4, seed=5)
         assert torch.autograd.gradcheck(lambda l, s: GibbsKernel().forward(torch.stack([x[..., 0], l, s], -1), x2),
                                         (l, s))
 
-    def test_fast_matrix_matches_naive_autograd(self):
+    @pytest.mark.parametrize("path", ["general", "symmetric"])
+    def test_fast_matrix_matches_naive_autograd(self, path):
         x = _inputs("gibbs", (3,), n=20)
-        t, l, s = (x[..., i].clone().requires_grad_() for i in range(3))
-        K = gibbs_matrix(t, l, s, t, l, s)
+        t = x[..., 0]
+        l, s = (x[..., i].clone().requires_grad_() for i in (1, 2))
+        if path == "general":
+            K = gibbs_matrix(t, l, s, t, l, s)
+        else:
+            z = torch.stack([t, l, s], -1)
+            K = GibbsKernel().forward(z, z)
         q = l[..., :, None] ** 2 + l[..., None, :] ** 2
         ref = s[..., :, None] * s[..., None, :] * torch.sqrt(2 * l[..., :, None] * l[..., None, :] / q) * \
             torch.exp(-(t[..., :, None] - t[..., None, :]) ** 2 / q)
         assert torch.allclose(K, ref, atol=1e-15)
         G = torch.randn_like(K)
-        g1 = torch.autograd.grad((K * G).sum(), (t, l, s))
-        g2 = torch.autograd.grad((ref * G).sum(), (t, l, s))
+        G = G + G.mT  # the upstream gradient of a symmetric matrix's function is symmetric
+        g1 = torch.autograd.grad((K * G).sum(), (l, s))
+        g2 = torch.autograd.grad((ref * G).sum(), (l, s))
         for a, b in zip(g1, g2):
             assert torch.allclose(a, b, atol=1e-12)
 

@@ -36,13 +36,8 @@ class _GibbsMatrix(torch.autograd.Function):
         inv_q = torch.add(l1.square().unsqueeze(-1), l2.square().unsqueeze(-2)).reciprocal_()
         A = H.mul_(inv_q)                                                                # G K / q (reuses H)
         a1, a2 = A.sum(-1), A.sum(-2)
-        diff = torch.sub(t1.unsqueeze(-1), t2.unsqueeze(-2))
-        gt1 = gt2 = None
-        if need[0] or need[3]:
-            C = A * diff
-            gt1 = -2.0 * C.sum(-1) if need[0] else None
-            gt2 = 2.0 * C.sum(-2) if need[3] else None
-        B = A.mul_(diff.square_().mul_(inv_q))                                           # G K d^2 / q^2
+        gt1 = gt2 = None  # times are data: no gradient flows to them
+        B = A.mul_(torch.sub(t1.unsqueeze(-1), t2.unsqueeze(-2)).square_().mul_(inv_q))  # G K d^2 / q^2
         b1, b2 = B.sum(-1), B.sum(-2)
         gl1 = h1 / (2.0 * l1) - l1 * a1 + 2.0 * l1 * b1 if need[1] else None
         gl2 = h2 / (2.0 * l2) - l2 * a2 + 2.0 * l2 * b2 if need[4] else None
@@ -50,6 +45,46 @@ class _GibbsMatrix(torch.autograd.Function):
         gs2 = h2 / s2 if need[5] else None
         return (_unbroadcast(gt1, t1), _unbroadcast(gl1, l1), _unbroadcast(gs1, s1),
                 _unbroadcast(gt2, t2), _unbroadcast(gl2, l2), _unbroadcast(gs2, s2))
+
+
+class _GibbsMatrixSym(torch.autograd.Function):
+    """The symmetric case ``K(x, x)`` (training): row sums only, half the reductions of :class:`_GibbsMatrix`.
+
+    A point enters its row and its column, so with ``S = G + G^T`` and row sums ``h, a, b`` of ``S K``,
+    ``S K / q`` and ``S K d^2 / q^2``: ``dl_i = h_i / (2 l_i) - l_i a_i + 2 l_i b_i`` and
+    ``ds_i = h_i / s_i``. ``d^2`` is built once when every row of ``t`` is the same
+    grid (segments aligned at 0), which is the common case.
+    """
+
+    @staticmethod
+    def forward(ctx, t, l, s):
+        d2 = _sq_dist(t)
+        inv_q = torch.add(l.square().unsqueeze(-1), l.square().unsqueeze(-2)).reciprocal_()
+        K = torch.mul(d2, inv_q).neg_().exp_()
+        K.mul_(inv_q.mul_(2.0).sqrt_())
+        u = s * l.sqrt()
+        K.mul_(u.unsqueeze(-1)).mul_(u.unsqueeze(-2))
+        ctx.save_for_backward(t, l, s, K)
+        return K
+
+    @staticmethod
+    def backward(ctx, G):
+        t, l, s, K = ctx.saved_tensors
+        H = (G + G.mT).mul_(K)  # a point's row and column slots both depend on it
+        h = H.sum(-1)
+        inv_q = torch.add(l.square().unsqueeze(-1), l.square().unsqueeze(-2)).reciprocal_()
+        a = H.mul_(inv_q).sum(-1)
+        b = H.mul_(_sq_dist(t)).mul_(inv_q).sum(-1)
+        gl = h / (2.0 * l) - l * a + 2.0 * l * b if ctx.needs_input_grad[1] else None
+        gs = h / s if ctx.needs_input_grad[2] else None
+        return None, gl, gs
+
+
+def _sq_dist(t: torch.Tensor) -> torch.Tensor:
+    """``(t_i - t_j)^2``, ``(..., n, n)``, or ``(1, n, n)`` when all rows of ``t`` are one grid."""
+    if t.dim() >= 2 and t.shape[0] > 1 and torch.equal(t, t[:1].expand_as(t)):
+        t = t[:1]
+    return torch.sub(t.unsqueeze(-1), t.unsqueeze(-2)).square_()
 
 
 def _unbroadcast(g, like):
@@ -103,4 +138,6 @@ class GibbsKernel(Kernel):
         if diag:
             q = l1 ** 2 + l2 ** 2
             return s1 * s2 * torch.sqrt(2.0 * l1 * l2 / q) * torch.exp(-((t1 - t2) ** 2) / q)
+        if x1 is x2:
+            return _GibbsMatrixSym.apply(t1, l1, s1)
         return gibbs_matrix(t1, l1, s1, t2, l2, s2)

@@ -69,8 +69,10 @@ class BatchGaussian(TorchDistribution):
 
     @property
     def covariance_matrix(self) -> torch.Tensor:
-        T = self.loc.shape[-1]
-        return self.K + (self.sigma_0 ** 2)[..., None, None] * torch.eye(T, dtype=self.K.dtype, device=self.K.device)
+        """``K + sigma_0^2 I`` (the nugget added on the diagonal, so its gradient is a diagonal sum)."""
+        C = self.K.clone()
+        C.diagonal(dim1=-2, dim2=-1).add_((self.sigma_0 ** 2)[..., None])
+        return C
 
     def log_prob(self, value):
         check_finite("BatchGaussian", value, self.loc, self.K, self.sigma_0)

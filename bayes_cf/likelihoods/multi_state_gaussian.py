@@ -77,7 +77,8 @@ class MultiStateGaussian(TorchDistribution):
         T = self.loc.shape[-1]
         r = value - self.loc                                           # (..., 3, T)
         w = ((c * prec)[..., :, None] * r).sum(-2)                     # (..., T)
-        M = self.K + g.reciprocal()[..., None, None] * torch.eye(T, dtype=self.K.dtype, device=self.K.device)
+        M = self.K.clone()
+        M.diagonal(dim1=-2, dim2=-1).add_(g.reciprocal()[..., None])
         # core = -(w/g)^T M^-1 (w/g) / 2 - log|M| / 2
         core = gaussian_core(M, w / g[..., None], "K + I/g")
         rest = (prec[..., :, None] * r.square()).sum((-2, -1)) - w.square().sum(-1) / g
