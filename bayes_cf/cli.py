@@ -74,6 +74,35 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _cmd_evaluate(args) -> int:
+    from pathlib import Path
+
+    from bayes_cf.errors import DataError
+    from bayes_cf.evaluate import evaluate_model, summary_table, write_scores
+    from bayes_cf.fitting import load_fitted
+
+    run = Path(args.run_dir)
+    fit_json = run / "fit.json"
+    if not fit_json.exists():
+        raise DataError(run, "not a run folder (no fit.json): fit a model there first")
+    fit = json.loads(fit_json.read_text())
+    model = load_fitted(run)
+    table = _load_source(args)
+    if table.content_hash() == fit["data"]["hash"]:
+        test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
+        which = "the fit's test pairs"
+    else:
+        test, which = table, "every pair of SOURCE (not the data the model was fitted on)"
+    if len(test) == 0:
+        raise DataError(args.source, "no test pairs to evaluate on")
+    scores, ro = evaluate_model(model, test, samples=args.samples, horizon=args.horizon, seed=args.seed)
+    summary = write_scores(scores, args.out, {"model": model.spec.name, "run": str(run), "pairs": which,
+                                              "rollouts": ro.summary()})
+    print(summary_table(scores).to_string())
+    print(json.dumps({"out": str(args.out), "pairs": which, **ro.summary()}))
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from bayes_cf.data import load, split_pairs
 
@@ -96,7 +125,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"bayes-cf {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
+    # the same two flags after the subcommand, too (without overriding a value given before it)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add = sub.add_parser
+    sub.add_parser = lambda *a, **k: _add(*a, parents=[common], **k)  # noqa: E731
     sub.required = True
 
     data = sub.add_parser("data", help="inspect car-following data", description="Inspect car-following data.")
@@ -120,6 +155,19 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     fit.add_argument("--max-epochs", type=int, metavar="N", help="override the spec's max_epochs")
     fit.set_defaults(func=_cmd_fit)
+
+    ev = sub.add_parser("evaluate", help="simulate and score a fitted model",
+                        description="Roll the model fitted in RUN_DIR forward from starts every 5 s along the test "
+                                    "pairs (RUN_DIR's split when SOURCE is the data it was fitted on, else every "
+                                    "pair of SOURCE) and score RMSE, CRPS and energy score of a, v and s. Writes "
+                                    "scores.csv, scores.parquet, summary.md and summary.json to --out.")
+    ev.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by bayes-cf fit")
+    _add_source_options(ev, positional=False)
+    ev.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    ev.add_argument("--samples", type=int, default=200, help="rollouts per start (default 200)")
+    ev.add_argument("--horizon", type=float, default=10.0, help="seconds simulated per start (default 10)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the residual draws (default 0)")
+    ev.set_defaults(func=_cmd_evaluate)
 
     demo = sub.add_parser("demo", help="run the demo study on the bundled data",
                           description="The demo study on the bundled FHWA data.")

@@ -131,7 +131,7 @@ class SlidingConditioner:
         """Mean and variance ``(N,)`` of the next residual at inputs ``x_next`` ``(N, 1, d)``."""
         kst = _kernel_dense(self.kernel, x_next, self.X, **self.kernel_params).squeeze(-2)   # (N, H)
         kss = _kernel_dense(self.kernel, x_next, x_next, diag=True, **self.kernel_params).squeeze(-1)
-        w = torch.matmul(self.P, kst.unsqueeze(-1)).squeeze(-1)                                # P k*
+        w = torch.einsum("...ij,...j->...i", self.P, kst)                                      # P k*
         mean = (w * self.R).sum(-1)
         var = (kss - (kst * w).sum(-1)).clamp_min(0.0)
         self._pending = (x_next, w, var)
@@ -150,14 +150,16 @@ class SlidingConditioner:
         if P.shape[:-2] != batch:
             P = P.expand(*batch, self.H, self.H).clone()
         wj = w[..., j:j + 1]
-        bvec = P[..., :, j] + w * wj / g                          # column j after appending; bvec_j = beta
-        beta = bvec[..., j:j + 1]
-        new_col = -w / g + bvec * wj / (g * beta)                 # the new point against the kept slots
-        new_diag = 1.0 / g - wj.square() / (g.square() * beta)
-        U = torch.stack([w / g, -bvec / beta], -1)                # (N, H, 2)
-        V = torch.stack([w, bvec], -1)
+        inv_g = g.reciprocal()
+        bvec = P[..., :, j] + w * (wj * inv_g)                    # column j after appending; bvec_j = beta
+        inv_beta = bvec[..., j:j + 1].reciprocal()
+        wg = w * inv_g
+        new_col = bvec * (wj * inv_g * inv_beta) - wg             # the new point against the kept slots
+        new_diag = inv_g - wj.square() * inv_g.square() * inv_beta
+        U = torch.stack([wg, bvec * -inv_beta], -2)               # (N, 2, H): P += U^T V, a rank-two update
+        V = torch.stack([w, bvec], -2)
         flat = P.reshape(-1, self.H, self.H)
-        flat.baddbmm_(U.reshape(-1, self.H, 2), V.reshape(-1, self.H, 2).mT)  # in place: one pass over P
+        flat.baddbmm_(U.reshape(-1, 2, self.H).mT, V.reshape(-1, 2, self.H))  # in place: one pass over P
         P[..., :, j] = new_col
         P[..., j, :] = new_col
         P[..., j, j] = new_diag.squeeze(-1)

@@ -46,8 +46,36 @@ class DeepARMean(nn.Module):
         a, l, s = self.heads(self.drop(h[:, warmup:]))
         return MeanOutput(a, l, s)
 
-    def step(self, x: torch.Tensor, state=None):
-        """One step: ``x`` ``(n, 3)``; returns ``(a, l, sigma)`` each ``(n,)`` and the new state."""
-        h, state = self.lstm(self.scaler(x).unsqueeze(1), state)
-        a, l, s = self.heads(self.drop(h[:, 0]))
+    def prime(self, context: torch.Tensor):
+        """Teacher-forced outputs at every step of ``context`` ``(n, W, 3)`` and the state after it."""
+        h, state = self.lstm(self.scaler(context))
+        a, l, s = self.heads(self.drop(h))
         return MeanOutput(a, l, s), state
+
+    def step(self, x: torch.Tensor, state=None):
+        """One step: ``x`` ``(n, 3)``; returns ``(a, l, sigma)`` each ``(n,)`` and the new state.
+
+        The LSTM cell is written out (one fused matrix product per layer), the same function as
+        ``nn.LSTM`` on a sequence of one step without its per-call overhead, which dominates when
+        thousands of rollouts advance one step at a time.
+        """
+        inp = self.scaler(x)
+        n = inp.shape[0]
+        lstm = self.lstm
+        if state is None:
+            zeros = inp.new_zeros(lstm.num_layers, n, lstm.hidden_size)
+            state = (zeros, zeros)
+        h0, c0 = state
+        hs, cs = [], []
+        for k in range(lstm.num_layers):
+            w_ih, w_hh = getattr(lstm, f"weight_ih_l{k}"), getattr(lstm, f"weight_hh_l{k}")
+            bias = getattr(lstm, f"bias_ih_l{k}") + getattr(lstm, f"bias_hh_l{k}")
+            gates = torch.addmm(bias, torch.cat([inp, h0[k]], 1), torch.cat([w_ih, w_hh], 1).T)
+            i, f, g, o = gates.chunk(4, 1)
+            c = torch.sigmoid(f) * c0[k] + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+            hs.append(h)
+            cs.append(c)
+            inp = h if k == lstm.num_layers - 1 else nn.functional.dropout(h, lstm.dropout, self.training)
+        a, l, s = self.heads(self.drop(inp))
+        return MeanOutput(a, l, s), (torch.stack(hs), torch.stack(cs))

@@ -72,6 +72,10 @@ class IDMMean(nn.Module):
         _, l, s = self.heads(self.context(self.scaler(context[:, warmup:])))
         return MeanOutput(a, l, s)
 
+    def prime(self, context: torch.Tensor, params: dict | None = None):
+        """Outputs at every step of ``context`` ``(n, W, 3)``; the IDM has no state."""
+        return self.forward(context, 0, params), None
+
     def step(self, x: torch.Tensor, state=None, params: dict | None = None):
         """One step from the current context ``(n, 3)``; stateless."""
         out = self.forward(x.unsqueeze(1), 0, params)

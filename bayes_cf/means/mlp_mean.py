@@ -50,7 +50,14 @@ class MLPMean(nn.Module):
         a, l, s = self.heads(self.body(self.embed(context, warmup)))
         return MeanOutput(a, l, s)
 
-    def step(self, window: torch.Tensor, state=None):
-        """One step from the last ``delay`` rows ``(n, delay, 3)``; stateless (``state`` passes through)."""
+    def prime(self, context: torch.Tensor):
+        """Outputs at the steps of ``context`` ``(n, W, 3)`` that have a full delay window (the last
+        ``W - delay + 1``), and the state for :meth:`step`: the last ``delay - 1`` raw context rows."""
+        out = self.forward(context, self.delay - 1)
+        return out, context[:, context.shape[1] - self.delay + 1:]
+
+    def step(self, x: torch.Tensor, state):
+        """One step from the current context ``x`` ``(n, 3)`` and the previous ``delay - 1`` rows."""
+        window = torch.cat([state, x.unsqueeze(1)], 1)
         out = self.forward(window, self.delay - 1)
-        return MeanOutput(out.a[:, -1], out.l[:, -1], out.sigma[:, -1]), state
+        return MeanOutput(out.a[:, -1], out.l[:, -1], out.sigma[:, -1]), window[:, 1:]

@@ -1,0 +1,101 @@
+"""The paper's evaluation protocol, and its summary table.
+
+Test pairs, forecast starts every 5 s along each pair (from :data:`~bayes_cf.simulate.rollout.FIRST_START`
+seconds in, the same starts for every model), a 10 s horizon, 200 rollouts per start, at 5 Hz: RMSE, CRPS
+and energy score of acceleration, speed and gap per start, in a tidy table with the columns
+``model, mean, residual, pair, start, t0, state, metric, value``; :func:`summary_table` lays several
+models out as the paper's Table 3 (rows metric x state, columns mean model, cells
+Gibbs / Matérn / SE / white).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bayes_cf.data.table import PairTable
+from bayes_cf.evaluate.metrics import crps, energy_score, rmse
+from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
+from bayes_cf.simulate.rollout import STATES, Rollouts, simulate_rollouts
+
+__all__ = ["METRICS", "evaluate_model", "markdown_table", "score_rollouts", "summary_table", "write_scores"]
+
+METRICS = {"RMSE": rmse, "CRPS": crps, "ES": energy_score}
+RESIDUAL_ORDER = ("gibbs", "matern52", "se", "white")
+MEAN_ORDER = ("deepar", "mlp", "idm")
+MEAN_LABEL = {"deepar": "DeepAR", "mlp": "MLP (delay embedding)", "idm": "IDM"}
+
+
+def score_rollouts(ro: Rollouts, model_name: str, mean: str, residual: str) -> pd.DataFrame:
+    """The tidy score table of one model's rollouts."""
+    frames = []
+    for state in STATES:
+        X, y = ro.sim[state], ro.truth[state]
+        for metric, fn in METRICS.items():
+            frames.append(pd.DataFrame({
+                "model": model_name, "mean": mean, "residual": residual, "pair": ro.starts["pair_id"].to_numpy(),
+                "start": ro.starts["k0"].to_numpy(), "t0": ro.starts["t0"].to_numpy(), "state": state,
+                "metric": metric, "value": fn(X, y)}))
+    return pd.concat(frames, ignore_index=True)
+
+
+def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 10.0, every: float = 5.0,
+                   history: int | None = None, seed: int = 0, draws: dict | None = None):
+    """Simulate and score one fitted model on the test pairs; returns ``(scores, rollouts)``."""
+    ro = simulate_rollouts(model, test, samples=samples, horizon=horizon, every=every, history=history, seed=seed,
+                           draws=draws)
+    spec = model.spec
+    return score_rollouts(ro, spec.name, spec.mean, spec.residual), ro
+
+
+def summary_table(scores: pd.DataFrame, digits: int = 3) -> pd.DataFrame:
+    """The paper's layout: rows ``metric(state)``, columns mean models, cells ``Gibbs / Matérn / SE / white``.
+
+    Each number is the mean over starts (and over seeds, if the table holds several); a residual a model
+    was not run with shows as ``-``.
+    """
+    means = scores.groupby(["metric", "state", "mean", "residual"])["value"].mean()
+    cols = [m for m in MEAN_ORDER if m in set(scores["mean"])]
+    rows = []
+    for metric in METRICS:
+        for state in STATES:
+            row = {"": f"{metric}({state})"}
+            for m in cols:
+                cells = []
+                for r in RESIDUAL_ORDER:
+                    key = (metric, state, m, r)
+                    cells.append(f"{means[key]:.{digits}f}" if key in means.index else "-")
+                row[MEAN_LABEL[m]] = " / ".join(cells)
+            rows.append(row)
+    return pd.DataFrame(rows).set_index("")
+
+
+def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None) -> dict:
+    """Write ``scores.csv``, ``scores.parquet``, ``summary.md`` and ``summary.json`` atomically."""
+    import io
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "scores.csv", scores.to_csv(index=False))
+    buf = io.BytesIO()
+    scores.to_parquet(buf, index=False)
+    atomic_write_bytes(out_dir / "scores.parquet", buf.getvalue())
+    table = summary_table(scores)
+    note = ("Cells: Gibbs / Matérn-5/2 / SE / white noise; each the mean over forecast starts. "
+            "Lower is better.")
+    atomic_write_text(out_dir / "summary.md", markdown_table(table) + "\n\n" + note + "\n")
+    agg = scores.groupby(["model", "state", "metric"])["value"].agg(["mean", "std", "count"]).reset_index()
+    summary = {"by_model": agg.to_dict(orient="records"), **(extra or {})}
+    atomic_write_json(out_dir / "summary.json", summary)
+    return summary
+
+
+def markdown_table(df: pd.DataFrame) -> str:
+    """A pipe table of a frame with its index as the first column."""
+    head = [str(df.index.name or "")] + [str(c) for c in df.columns]
+    rows = [[str(i)] + [str(v) for v in r] for i, r in zip(df.index, df.to_numpy())]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)

@@ -1,0 +1,193 @@
+"""A platoon of simulated followers behind a leader with a trapezoidal speed manoeuvre (the paper's Fig. 3).
+
+Vehicle 0 follows the speed profile of :class:`TrapezoidLeader`; vehicle ``i >= 1`` follows vehicle
+``i - 1``, driven by a fitted model with its own residual draw: at every step each follower's mean model
+sees its own gap, closing speed and speed, its residual is drawn from the GP conditioned on its last
+``H`` residuals (:class:`~bayes_cf.likelihoods.SlidingConditioner`), and all vehicles are integrated
+together with :func:`~bayes_cf.dynamics.integrate_step`. Followers start at the leader's speed at the
+model's own equilibrium gap (the gap at which its mean acceleration is closest to zero at that speed,
+found on a grid; the IDM's closed form for the IDM), with a residual history of zeros.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+import torch
+
+from bayes_cf import settings
+from bayes_cf.likelihoods import SlidingConditioner
+from bayes_cf.simulate.rollout import GAP_FLOOR, default_history
+
+__all__ = ["Platoon", "TrapezoidLeader", "simulate_platoon"]
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+@dataclass(frozen=True)
+class TrapezoidLeader:
+    """Cruise at ``v_high``, slow down to ``v_low`` over ``ramp_down`` s from ``t_start``, hold ``hold`` s,
+    speed up again over ``ramp_up`` s (smooth ramps), then cruise."""
+
+    v_high: float = 15.0
+    v_low: float = 5.0
+    t_start: float = 200.0
+    ramp_down: float = 20.0
+    hold: float = 60.0
+    ramp_up: float = 40.0
+
+    def speed(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, float)
+        down = _smoothstep((t - self.t_start) / self.ramp_down)
+        up = _smoothstep((t - self.t_start - self.ramp_down - self.hold) / self.ramp_up)
+        return self.v_high - (self.v_high - self.v_low) * (down - up)
+
+
+@dataclass
+class Platoon:
+    """Trajectories of the platoon; row ``i`` is vehicle ``i`` (0 the leader), column ``k`` time ``t[k]``."""
+
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    vehicle_length: float
+    leader: TrapezoidLeader
+    collided: np.ndarray
+    speed_clipped: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    @property
+    def gap(self) -> np.ndarray:
+        """``(N, K)`` gaps of the followers (row ``i`` is vehicle ``i + 1``)."""
+        return self.p[:-1] - self.vehicle_length - self.p[1:]
+
+    @property
+    def closing_speed(self) -> np.ndarray:
+        return self.v[1:] - self.v[:-1]
+
+    def string_stability(self) -> pd.DataFrame:
+        """Speed-oscillation amplitude (max - min after the manoeuvre starts) against platoon position, and
+        its ratio to the leader's; a ratio growing along the platoon means string instability."""
+        after = self.t >= self.leader.t_start
+        amp = self.v[:, after].max(1) - self.v[:, after].min(1)
+        return pd.DataFrame({"vehicle": np.arange(len(amp)), "speed_amplitude": amp,
+                             "amplification": amp / amp[0], "speed_std": self.v[:, after].std(1)})
+
+    def time_space(self, every: int = 5) -> pd.DataFrame:
+        """Long table ``vehicle, t, p, v`` (every ``every``-th step) for a time-space diagram."""
+        k = np.arange(0, len(self.t), every)
+        n = self.p.shape[0]
+        return pd.DataFrame({"vehicle": np.repeat(np.arange(n), len(k)), "t": np.tile(self.t[k], n),
+                             "p": self.p[:, k].ravel(), "v": self.v[:, k].ravel()})
+
+
+def _equilibrium_gap(model, v: float, warm: int) -> float:
+    """The gap at which the model's mean acceleration at speed ``v`` and ``dv = 0`` is closest to 0."""
+    spec = model.spec
+    if spec.mean == "idm":
+        from bayes_cf.dynamics.idm import equilibrium_gap
+
+        prm = {k: float(x) for k, x in model.mean.params().items()}
+        if v < prm["v0"]:
+            return float(equilibrium_gap(v, prm["v0"], prm["T"], prm["s0"]))
+    gaps = torch.linspace(2.0, 120.0, 240)
+    ctx = torch.stack([gaps, torch.zeros_like(gaps), torch.full_like(gaps, v)], -1)[:, None].expand(-1, warm, 3)
+    out, _ = model.mean.prime(ctx.float().contiguous())
+    return float(gaps[out.a[:, -1].abs().argmin()])
+
+
+def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, leader: TrapezoidLeader | None = None,
+                     vehicle_length: float = 5.0, history: int | None = None, seed: int = 0) -> Platoon:
+    """Simulate ``n_vehicles`` followers behind a trapezoidal leader for ``duration`` seconds.
+
+    Parameters
+    ----------
+    model : CarFollowingModel
+        A fitted model; every follower uses it with its own residual draws.
+    n_vehicles : int
+        Followers (the paper: 100).
+    duration : float
+        Seconds (the paper: 1,000), at the model's step.
+    leader : TrapezoidLeader
+    vehicle_length : float
+        Length of every vehicle (m).
+    history : int, optional
+        Residual history in steps (default from the kernel's lengthscale).
+    seed : int
+    """
+    leader = leader or TrapezoidLeader()
+    model.eval()
+    gp = settings.gp_dtype.value()
+    dt, N = model.dt, int(n_vehicles)
+    K = int(round(duration / dt))
+    t = np.arange(K + 1) * dt
+    mean, kernel, spec = model.mean, model.kernel, model.spec
+    warm = max(spec.segments.warmup, getattr(mean, "delay", 1) - 1, 1)
+    with torch.no_grad():
+        v_start = float(leader.speed(0.0))
+        s_eq = _equilibrium_gap(model, v_start, warm)
+        ctx = torch.tensor([s_eq, 0.0, v_start], dtype=torch.float32).expand(N, warm, 3).contiguous()
+        out_h, state = mean.prime(ctx)
+        if history is None:
+            ell = float(out_h.l.mean()) if out_h.l is not None else (
+                float(kernel.lengthscale.mean()) if spec.residual != "white" else 0.0)
+            history = default_history(ell, dt) if spec.residual != "white" else 5
+        H = int(history)
+        t_hist = torch.arange(-H, 0, dtype=gp) * dt
+        kp = {}
+        if spec.residual == "gibbs":
+            X = torch.stack([t_hist.expand(N, H), out_h.l[:, -1:].to(gp).expand(N, H),
+                             out_h.sigma[:, -1:].to(gp).expand(N, H)], -1)
+        else:
+            X = t_hist.reshape(1, H, 1)
+            if mean.uses_scales:
+                kp = {"lengthscale": out_h.l[:, -1].to(gp), "sigma": out_h.sigma[:, -1].to(gp)}
+        cond = SlidingConditioner(kernel, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp), **kp)
+        gen = torch.Generator().manual_seed(int(seed))
+        z = torch.randn(K, N, generator=gen, dtype=gp)
+
+        P = np.empty((N + 1, K + 1))
+        V, A = np.empty_like(P), np.zeros_like(P)
+        V[0] = leader.speed(t)
+        P[0] = np.concatenate([[0.0], np.cumsum(0.5 * (V[0, 1:] + V[0, :-1]) * dt)])
+        A[0, :-1] = np.diff(V[0]) / dt
+        p = torch.tensor(P[0, 0] - np.arange(1, N + 1) * (s_eq + vehicle_length), dtype=gp)
+        v = torch.full((N,), v_start, dtype=gp)
+        P[1:, 0], V[1:, 0] = p.numpy(), v.numpy()
+        collided = torch.zeros(N, dtype=torch.bool)
+        clipped = torch.zeros(N, dtype=torch.int32)
+        for k in range(K):
+            p_lead = torch.cat([torch.tensor([P[0, k]], dtype=gp), p[:-1]])
+            v_lead = torch.cat([torch.tensor([V[0, k]], dtype=gp), v[:-1]])
+            s = p_lead - vehicle_length - p
+            collided |= s <= 0
+            x = torch.stack([s.clamp_min(GAP_FLOOR), v - v_lead, v], -1).to(torch.float32)
+            out, state = mean.step(x, state)
+            tk = torch.full((1, 1), k * dt, dtype=gp)
+            if spec.residual == "gibbs":
+                xn = torch.stack([tk.expand(N, 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
+            else:
+                xn = tk.reshape(1, 1, 1)
+            mu, var = cond.predict(xn)
+            delta = mu + var.sqrt() * z[k]
+            cond.push(xn, delta)
+            a = out.a.to(gp) + delta
+            v_new = v + a * dt
+            neg = v_new < 0
+            if bool(neg.any()):
+                clipped += neg.to(torch.int32)
+                a = torch.where(neg, -v / dt, a)
+                v_new = torch.where(neg, torch.zeros_like(v_new), v_new)
+            p = p + 0.5 * (v + v_new) * dt
+            v = v_new
+            P[1:, k + 1], V[1:, k + 1], A[1:, k] = p.numpy(), v.numpy(), a.numpy()
+    return Platoon(t=t, p=P, v=V, a=A, vehicle_length=vehicle_length, leader=leader, collided=collided.numpy(),
+                   speed_clipped=clipped.numpy(),
+                   info={"model": spec.name, "history": H, "initial_gap": s_eq, "seed": int(seed),
+                         "collisions": int(collided.sum()), "speed_clipped_steps": int(clipped.sum())})

@@ -1,0 +1,312 @@
+"""Stochastic rolling simulation (the paper's Algorithm 1), all rollouts as one batched program.
+
+From a start step ``k0`` of a recorded pair, with the recorded history before it, every rollout at every
+step of the horizon
+
+1. runs the mean model on the simulated follower state against the recorded leader (the gap recomputed
+   from the leader's recorded position, ``s = p_leader - leader_length - p``; DeepAR carries its hidden
+   state, the MLP its delay window);
+2. conditions the residual GP on that rollout's last ``H`` residuals (observed ``a - a_mean`` before the
+   start, simulated after) and draws the next residual from ``N(mu, sigma^2)`` with
+   ``mu = k*^T (K + s0^2 I)^-1 r`` and ``sigma^2 = k** - k*^T (K + s0^2 I)^-1 k*`` (the paper's
+   eq. for ``a_{T+1}``; the nugget is not added to the draw);
+3. integrates ``v += a dt``, ``p += (v_old + v_new) dt / 2``.
+
+All rollouts of all starts of all pairs advance together; the conditioning is the sliding-window update
+of :class:`~bayes_cf.likelihoods.SlidingConditioner` (per rollout for Gibbs, one shared matrix for a
+stationary kernel with its own parameters). A stationary kernel fed by a network uses, for each rollout,
+the means of the network's ``l`` and ``sigma`` over the conditioning window at the start, held for the
+horizon (the batch-mean rule of training, applied to the window the rollout conditions on).
+
+Physical outcomes are reported, not hidden: a rollout whose gap reaches 0 is flagged as a collision and
+counted (its mean model sees the gap clamped at 0.1 m so that the simulation stays finite); a speed that
+would turn negative is clipped at 0 (the applied acceleration is then ``-v / dt``) and counted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+import torch
+
+from bayes_cf import settings
+from bayes_cf.data.table import PairTable
+from bayes_cf.errors import DataError
+from bayes_cf.likelihoods import SlidingConditioner
+
+__all__ = ["FIRST_START", "Rollouts", "default_history", "forecast_starts", "simulate_rollouts", "STATES"]
+
+STATES = ("a", "v", "s")
+GAP_FLOOR = 0.1
+
+
+def default_history(lengthscale: float, dt: float) -> int:
+    """Steps of residual history: three lengthscales (where correlation has fallen below 1 %), 5..50."""
+    if not math.isfinite(lengthscale):
+        return 5
+    return int(min(max(math.ceil(3.0 * lengthscale / dt), 5), 50))
+
+
+@dataclass
+class Rollouts:
+    """Simulated trajectories and the truth, per forecast start.
+
+    Attributes
+    ----------
+    starts : pandas.DataFrame
+        One row per start: ``pair_id``, ``k0`` (step within the pair), ``t0`` (s).
+    sim : dict of numpy.ndarray
+        ``"a"``, ``"v"``, ``"s"``: ``(n_starts, samples, steps)``. ``a`` is the applied acceleration at
+        steps ``k0 .. k0 + steps - 1``; ``v`` and ``s`` are the states one step later.
+    truth : dict of numpy.ndarray
+        The recorded ``a``, ``v``, ``s`` at the same steps, ``(n_starts, steps)``.
+    scales : dict of numpy.ndarray
+        The mean model's ``l`` and ``sigma`` along each rollout (when it predicts them).
+    collided : numpy.ndarray
+        ``(n_starts, samples)``: the rollout's gap reached 0.
+    speed_clipped : numpy.ndarray
+        ``(n_starts, samples)``: steps at which the speed was clipped at 0.
+    history, dt, seed : int, float, int
+    """
+
+    starts: pd.DataFrame
+    sim: dict
+    truth: dict
+    scales: dict
+    collided: np.ndarray
+    speed_clipped: np.ndarray
+    history: int
+    dt: float
+    seed: int
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_rollouts(self) -> int:
+        return int(self.collided.size)
+
+    def summary(self) -> dict:
+        return {"starts": len(self.starts), "rollouts": self.n_rollouts, "steps": int(self.sim["a"].shape[-1]),
+                "history": self.history, "collisions": int(self.collided.sum()),
+                "speed_clipped_steps": int(self.speed_clipped.sum()), "seed": self.seed}
+
+
+def forecast_starts(table: PairTable, first: int, every: float = 5.0, horizon: float = 10.0) -> pd.DataFrame:
+    """Start steps every ``every`` seconds along each pair, from step ``first``, leaving a full horizon."""
+    S = int(round(horizon / table.dt))
+    E = max(int(round(every / table.dt)), 1)
+    rows = []
+    for pid, g in table.groups():
+        n = len(g)
+        for k0 in range(first, n - S, E):
+            rows.append((pid, k0, float(g["t"].iloc[k0])))
+    return pd.DataFrame(rows, columns=["pair_id", "k0", "t0"])
+
+
+def _gather(table: PairTable, starts: pd.DataFrame, W: int, S: int):
+    """Arrays of history, leader and truth for every start."""
+    cols = {c: [] for c in ("ctx", "a_hist", "v0", "p0", "pl", "vl", "L", "ta", "tv", "ts")}
+    groups = {pid: g for pid, g in table.groups()}
+    for pid, k0 in zip(starts["pair_id"], starts["k0"]):
+        g = groups[pid]
+        ctx = g[["s", "dv", "v"]].to_numpy(np.float64)
+        a, v, s, p = (g[c].to_numpy(np.float64) for c in ("a", "v", "s", "p"))
+        pl, vl = g["p_leader"].to_numpy(np.float64), g["v_leader"].to_numpy(np.float64)
+        cols["ctx"].append(ctx[k0 - W:k0])
+        cols["a_hist"].append(a[k0 - W:k0])
+        cols["v0"].append(v[k0])
+        cols["p0"].append(p[k0])
+        cols["pl"].append(pl[k0:k0 + S + 1])
+        cols["vl"].append(vl[k0:k0 + S + 1])
+        cols["L"].append(float(g["leader_length"].iloc[0]))
+        cols["ta"].append(a[k0:k0 + S])
+        cols["tv"].append(v[k0 + 1:k0 + S + 1])
+        cols["ts"].append(s[k0 + 1:k0 + S + 1])
+    return {k: np.asarray(v) for k, v in cols.items()}
+
+
+def _expand_state(state, M: int):
+    if state is None:
+        return None
+    if isinstance(state, tuple):  # LSTM (h, c): (layers, n, hidden)
+        return tuple(x.repeat_interleave(M, dim=1) for x in state)
+    return state.repeat_interleave(M, dim=0)
+
+
+def _per_rollout(values, n0: int, M: int, dtype):
+    """Draws ``(M,)`` -> one per rollout (rollout ``i * M + m`` uses draw ``m``)."""
+    return torch.as_tensor(values, dtype=dtype).reshape(M).repeat(n0)
+
+
+#: Seconds into each pair before the first start: room for up to 50 steps of history and a 10-step
+#: warm-up at 5 Hz, so that every model is scored on the same starts.
+FIRST_START = 12.0
+
+
+def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: float = 10.0, every: float = 5.0,
+                      history: int | None = None, seed: int = 0, starts: pd.DataFrame | None = None,
+                      draws: dict | None = None, keep_scales: bool = True, first_start: float = FIRST_START,
+                      chunk: int = 16384) -> Rollouts:
+    """Roll a fitted model forward from many starts, ``samples`` rollouts each.
+
+    Parameters
+    ----------
+    model : CarFollowingModel
+        A fitted model (put in eval mode here).
+    table : PairTable
+        The pairs to simulate (recorded leaders and the truth), at the model's step.
+    samples : int
+        Rollouts per start (the protocol: 200).
+    horizon, every : float
+        Seconds simulated from each start, and seconds between starts.
+    history : int, optional
+        Residual history ``H`` in steps (default :func:`default_history` of the kernel's lengthscale,
+        or of the network's mean lengthscale over the conditioning windows).
+    seed : int
+        Seeds the residual draws; the same seed gives the same rollouts.
+    starts : pandas.DataFrame, optional
+        Explicit starts (``pair_id``, ``k0``) instead of every ``every`` seconds from ``first_start``
+        seconds into each pair (the same starts for every model).
+    draws : dict, optional
+        ``samples`` posterior draws per name (IDM parameters ``v0, T, s0, a, b``; ``lengthscale``,
+        ``sigma``, ``sigma_0``): rollout ``m`` of every start uses draw ``m``.
+    keep_scales : bool
+        Record the mean model's ``l`` and ``sigma`` along the rollouts.
+    chunk : int
+        Rollouts advanced together at most; they are independent, so the result does not depend on it
+        (all random numbers are drawn up front), but chunks that fit the allocator's and the caches' sizes
+        run faster than one huge batch.
+    """
+    if abs(table.dt - model.dt) > 1e-9:
+        raise DataError(table.name, f"the table's step {table.dt} s is not the model's {model.dt} s", column="t")
+    model.eval()
+    gp = settings.gp_dtype.value()
+    dt, M = model.dt, int(samples)
+    S = int(round(horizon / dt))
+    mean, kernel, spec = model.mean, model.kernel, model.spec
+    draws = {k: np.asarray(v, dtype=float).reshape(M) for k, v in (draws or {}).items()}
+    with torch.no_grad():
+        if history is None:
+            if spec.residual == "white":
+                history = 5
+            elif not mean.uses_scales:
+                ell = draws["lengthscale"].mean() if "lengthscale" in draws else float(kernel.lengthscale.mean())
+                history = default_history(ell, dt)
+            # else: from the network's lengthscale over the conditioning windows, below
+        warm = max(spec.segments.warmup, getattr(mean, "delay", 1) - 1)
+        W = warm + (history or 50)
+        if starts is None:
+            starts = forecast_starts(table, max(int(round(first_start / dt)), W), every, horizon)
+        if len(starts) == 0:
+            raise DataError(table.name, f"no pair is long enough for {W} steps of history and a {horizon:g} s "
+                            "horizon")
+        if int(starts["k0"].min()) < W:
+            raise DataError(table.name, f"a start at step {int(starts['k0'].min())} leaves less than the {W} steps "
+                            "of history this model needs")
+        arr = _gather(table, starts, W, S)
+        n0 = len(starts)
+        ctx = torch.as_tensor(arr["ctx"], dtype=torch.float32)  # the networks' dtype, as in training
+        if history is None:
+            out_h, _ = mean.prime(ctx)
+            history = default_history(float(out_h.l[:, -50:].mean()), dt)
+        H = int(history)
+        z = torch.randn(n0 * M, S, generator=torch.Generator().manual_seed(int(seed)), dtype=gp)
+        sim = {k: np.empty((n0, M, S)) for k in STATES}
+        keep = keep_scales and mean.uses_scales
+        scales = {k: np.empty((n0, M, S), dtype=np.float32) for k in ("l", "sigma")} if keep else {}
+        collided = np.zeros((n0, M), bool)
+        clipped = np.zeros((n0, M), np.int32)
+        per = max(int(chunk) // M, 1)
+        for i0 in range(0, n0, per):
+            i1 = min(i0 + per, n0)
+            part = {k: v[i0:i1] for k, v in arr.items()}
+            res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep)
+            for k in STATES:
+                sim[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
+            for k in scales:
+                scales[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
+            collided[i0:i1] = res["collided"].reshape(i1 - i0, M)
+            clipped[i0:i1] = res["clipped"].reshape(i1 - i0, M)
+    truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
+    return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
+                    speed_clipped=clipped, history=H, dt=dt, seed=int(seed), info={"model": spec.name, "samples": M})
+
+
+def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep):
+    """Advance the rollouts of some starts (``M`` each) over ``S`` steps; arrays of ``(n * M, S)``."""
+    gp = settings.gp_dtype.value()
+    dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
+    n0 = ctx.shape[0]
+    R = n0 * M
+    mean_kw = {}
+    if any(k in draws for k in ("v0", "T", "s0", "a", "b")):
+        own = mean.params()
+        mean_kw["params"] = {k: (_per_rollout(draws[k], n0, M, gp) if k in draws else own[k]) for k in own}
+    out_h, state = mean.prime(ctx)
+    n_out = out_h.a.shape[1]
+    a_hist = torch.as_tensor(arr["a_hist"][:, W - H:], dtype=gp).repeat_interleave(M, 0)
+    if mean_kw:  # the IDM mean of the history differs per draw
+        r_hist = a_hist - mean.forward(ctx[:, W - H:].repeat_interleave(M, 0), 0, params=mean_kw["params"]).a
+    else:
+        r_hist = a_hist - out_h.a[:, n_out - H:].to(gp).repeat_interleave(M, 0)
+    state = _expand_state(state, M)
+    t_hist = torch.arange(-H, 0, dtype=gp) * dt
+    kp = {}
+    if spec.residual == "gibbs":
+        l_h = out_h.l[:, n_out - H:].to(gp).repeat_interleave(M, 0)
+        s_h = out_h.sigma[:, n_out - H:].to(gp).repeat_interleave(M, 0)
+        X = torch.stack([t_hist.expand(R, H), l_h, s_h], -1)
+    else:
+        X = t_hist.reshape(1, H, 1)
+        if mean.uses_scales:
+            kp = {"lengthscale": out_h.l[:, n_out - H:].to(gp).mean(-1).repeat_interleave(M, 0),
+                  "sigma": out_h.sigma[:, n_out - H:].to(gp).mean(-1).repeat_interleave(M, 0)}
+        elif "lengthscale" in draws or "sigma" in draws:
+            kp = {"lengthscale": _per_rollout(draws.get("lengthscale", np.full(M, float(kernel.lengthscale.mean()))),
+                                              n0, M, gp),
+                  "sigma": _per_rollout(draws.get("sigma", np.full(M, float(kernel.sigma.mean()))), n0, M, gp)}
+    s0 = _per_rollout(draws["sigma_0"], n0, M, gp) if "sigma_0" in draws else model.sigma_0.to(gp)
+    cond = SlidingConditioner(kernel, X, r_hist, s0, **kp)
+
+    rep = lambda x: torch.as_tensor(x, dtype=gp).repeat_interleave(M, 0)  # noqa: E731
+    p, v = rep(arr["p0"]), rep(arr["v0"])
+    pl, vl, L = rep(arr["pl"]), rep(arr["vl"]), rep(arr["L"])
+    out_a, out_v, out_s = (torch.empty(S, R, dtype=gp) for _ in range(3))  # rows: contiguous writes
+    out_l = torch.empty(S, R, dtype=torch.float32) if keep else None
+    out_sig = torch.empty(S, R, dtype=torch.float32) if keep else None
+    z = z.T.contiguous()
+    collided = torch.zeros(R, dtype=torch.bool)
+    clipped = torch.zeros(R, dtype=torch.int32)
+    for j in range(S):
+        s_now = pl[:, j] - L - p
+        x = torch.stack([s_now.clamp_min(GAP_FLOOR), v - vl[:, j], v], -1)
+        out, state = mean.step(x.to(torch.float32), state, **mean_kw)
+        tj = torch.full((1, 1), j * dt, dtype=gp)
+        if spec.residual == "gibbs":
+            xn = torch.stack([tj.expand(R, 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
+        else:
+            xn = tj.reshape(1, 1, 1)
+        mu, var = cond.predict(xn)
+        delta = mu + var.sqrt() * z[j]
+        cond.push(xn, delta)
+        a = out.a.to(gp) + delta
+        v_new = v + a * dt
+        neg = v_new < 0
+        if bool(neg.any()):
+            clipped += neg.to(torch.int32)
+            v_new = torch.where(neg, torch.zeros_like(v_new), v_new)
+            a = torch.where(neg, -v / dt, a)
+        p = p + 0.5 * (v + v_new) * dt
+        v = v_new
+        s_next = pl[:, j + 1] - L - p
+        collided |= s_next <= 0
+        out_a[j], out_v[j], out_s[j] = a, v, s_next
+        if keep:
+            out_l[j], out_sig[j] = out.l, out.sigma
+    res = {"a": out_a.T.numpy(), "v": out_v.T.numpy(), "s": out_s.T.numpy(), "collided": collided.numpy(),
+           "clipped": clipped.numpy()}
+    if keep:
+        res.update(l=out_l.T.numpy(), sigma=out_sig.T.numpy())
+    return res

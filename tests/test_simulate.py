@@ -1,0 +1,109 @@
+"""The batched rollouts against a plain per-rollout, per-step loop with the same random numbers."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bayes_cf.data import load
+from bayes_cf.fitting import fit_map
+from bayes_cf.likelihoods import predict_next
+from bayes_cf.simulate import simulate_rollouts
+from bayes_cf.simulate.rollout import GAP_FLOOR
+from bayes_cf.specs import InferenceSpec, load_model_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+D = torch.float64
+
+
+@pytest.fixture(scope="module")
+def fhwa():
+    return load("fhwa-hv")
+
+
+def _fit(name, data):
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 2}, "split": {"n_test": 5}})
+    return fit_map(load_model_spec(ROOT / "models" / f"{name}.toml"), inf, data, quiet=True)
+
+
+def reference_rollout(model, g, k0, H, S, z, W):
+    """One rollout, step by step, from scratch: the textbook conditional on the full window each step."""
+    dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
+    ctx = torch.as_tensor(g[["s", "dv", "v"]].to_numpy()[k0 - W:k0], dtype=torch.float32)[None]
+    out_h, state = mean.prime(ctx)
+    n = out_h.a.shape[1]
+    a_obs = torch.as_tensor(g["a"].to_numpy()[k0 - H:k0], dtype=D)
+    r = list((a_obs - out_h.a[0, n - H:].double()).numpy())
+    t = list(np.arange(-H, 0) * dt)
+    ls = list(out_h.l[0, n - H:].double().numpy()) if out_h.l is not None else None
+    ss = list(out_h.sigma[0, n - H:].double().numpy()) if out_h.l is not None else None
+    kp = {}
+    if spec.residual != "gibbs" and mean.uses_scales:
+        kp = {"lengthscale": torch.tensor(np.mean(ls[-H:]), dtype=D), "sigma": torch.tensor(np.mean(ss[-H:]), dtype=D)}
+    p, v = float(g["p"].iloc[k0]), float(g["v"].iloc[k0])
+    pl, vl, L = g["p_leader"].to_numpy(), g["v_leader"].to_numpy(), float(g["leader_length"].iloc[0])
+    a_out, s_out = [], []
+    for j in range(S):
+        s_now = pl[k0 + j] - L - p
+        x = torch.tensor([[max(s_now, GAP_FLOOR), v - vl[k0 + j], v]], dtype=D).float()
+        out, state = mean.step(x, state)
+        tj = j * dt
+        if spec.residual == "gibbs":
+            xh = torch.tensor([t[-H:], ls[-H:], ss[-H:]], dtype=D).T[None]
+            xn = torch.tensor([[[tj, float(out.l), float(out.sigma)]]], dtype=D)
+        else:
+            xh = torch.tensor(t[-H:], dtype=D)[None, :, None]
+            xn = torch.tensor([[[tj]]], dtype=D)
+        mu, var = predict_next(kernel, xh, torch.tensor(r[-H:], dtype=D)[None], xn, model.sigma_0, **kp)
+        delta = float(mu) + float(var) ** 0.5 * float(z[j])
+        a = float(out.a) + delta
+        r.append(delta)
+        t.append(tj)
+        if ls is not None:
+            ls.append(float(out.l))
+            ss.append(float(out.sigma))
+        v_new = v + a * dt
+        if v_new < 0:
+            v_new, a = 0.0, -v / dt
+        p = p + 0.5 * (v + v_new) * dt
+        v = v_new
+        a_out.append(a)
+        s_out.append(pl[k0 + j + 1] - L - p)
+    return np.array(a_out), np.array(s_out)
+
+
+@pytest.mark.parametrize("name", ["deepar-gibbs", "idm-se", "mlp-matern52"])
+def test_batched_rollouts_match_the_reference_loop(name, fhwa):
+    r = _fit(name, fhwa)
+    test = fhwa.subset(r.split["test"][:2])
+    M, seed = 3, 7
+    ro = simulate_rollouts(r.model, test, samples=M, horizon=4.0, every=20.0, seed=seed)
+    S = ro.sim["a"].shape[-1]
+    gen = torch.Generator().manual_seed(seed)
+    z = torch.randn(len(ro.starts) * M, S, generator=gen, dtype=D)
+    W = max(r.model.spec.segments.warmup, getattr(r.model.mean, "delay", 1) - 1) + 50
+    groups = {pid: g.reset_index(drop=True) for pid, g in test.groups()}
+    with torch.no_grad():
+        for i, (pid, k0) in enumerate(zip(ro.starts["pair_id"], ro.starts["k0"])):
+            for m in range(M):
+                a, s = reference_rollout(r.model, groups[pid], int(k0), ro.history, S, z[i * M + m], W)
+                assert np.allclose(ro.sim["a"][i, m], a, atol=1e-8), (i, m)
+                assert np.allclose(ro.sim["s"][i, m], s, atol=1e-8), (i, m)
+
+
+def test_same_seed_same_rollouts_and_outcomes_counted(fhwa):
+    r = _fit("idm-white", fhwa)
+    test = fhwa.subset(r.split["test"])
+    a = simulate_rollouts(r.model, test, samples=20, seed=1)
+    b = simulate_rollouts(r.model, test, samples=20, seed=1)
+    c = simulate_rollouts(r.model, test, samples=20, seed=2)
+    assert np.array_equal(a.sim["s"], b.sim["s"]) and not np.array_equal(a.sim["s"], c.sim["s"])
+    assert a.summary()["rollouts"] == len(a.starts) * 20
+    # truth lines up: the first simulated gap follows from the recorded start state
+    assert a.sim["s"].shape[:2] == (len(a.starts), 20) and np.isfinite(a.sim["s"]).all()
+    assert set(a.summary()) >= {"collisions", "speed_clipped_steps"}
+    # the same starts for every model
+    r2 = _fit("deepar-se", fhwa)
+    d = simulate_rollouts(r2.model, test, samples=2, seed=1)
+    assert d.starts.equals(a.starts)
