@@ -9,8 +9,9 @@ For DeepAR + Gibbs and IDM + SE (weights as initialised: throughput does not dep
 - ``rebuild`` (DeepAR + Gibbs): the straightforward batched version that rebuilds every rollout's H x H
   Gibbs matrix densely and factorises it at every step, timed over two steps.
 
-Prints sample-steps per second and ratios. Targets: at least 300,000 sample-steps per second (the
-90,000 x 50 run in under 15 s) and at least 100x the reference loop.
+Prints sample-steps per second and ratios, and the wall time of a 100-vehicle, 1,000 s platoon. Targets:
+at least 300,000 sample-steps per second (the 90,000 x 50 run in under 15 s), at least 100x the
+reference loop, and the platoon in under 60 s.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth  # noqa: E402
 from bayes_cf.model import CarFollowingModel  # noqa: E402
-from bayes_cf.simulate import simulate_rollouts  # noqa: E402
+from bayes_cf.simulate import simulate_platoon, simulate_rollouts  # noqa: E402
 from bayes_cf.specs import ModelSpec  # noqa: E402
 from common import emit  # noqa: E402
 from test_simulate import reference_rollout  # noqa: E402
@@ -91,8 +92,12 @@ def main() -> None:
         if residual == "gibbs":
             step = rebuild_step_seconds(R)
             line.update(rebuild_step_s=round(step, 3), rebuild_sample_steps_per_s_conditioning_only=round(R / step),
-                        speedup_vs_rebuild=round((R / step) / rate, 2) if False else round(rate / (R / step), 2))
+                        speedup_vs_rebuild=round(rate / (R / step), 2))
         emit(**line)
+        t0 = time.perf_counter()
+        pl = simulate_platoon(model, n_vehicles=100, duration=1000.0, seed=0)
+        emit(bench=f"platoon_{name}", vehicles=100, seconds_simulated=1000.0, steps=len(pl.t) - 1,
+             wall_s=round(time.perf_counter() - t0, 2), target_wall_s=60.0)
 
 
 if __name__ == "__main__":

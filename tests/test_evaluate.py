@@ -1,0 +1,79 @@
+"""The evaluation protocol's tables, the CLI, and the platoon."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bayes_cf.cli import main
+from bayes_cf.data import load
+from bayes_cf.evaluate import evaluate_model, summary_table
+from bayes_cf.fitting import fit_map, load_fitted
+from bayes_cf.simulate import TrapezoidLeader, simulate_platoon
+from bayes_cf.specs import InferenceSpec, load_model_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+INF = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 2}, "split": {"n_test": 4}})
+
+
+@pytest.fixture(scope="module")
+def fhwa():
+    return load("fhwa-hv")
+
+
+@pytest.fixture(scope="module")
+def fitted(fhwa):
+    return {n: fit_map(load_model_spec(ROOT / "models" / f"{n}.toml"), INF, fhwa, quiet=True)
+            for n in ("idm-se", "idm-white", "deepar-gibbs")}
+
+
+def test_tidy_scores_and_the_papers_layout(fitted, fhwa):
+    frames = []
+    for name, r in fitted.items():
+        scores, ro = evaluate_model(r.model, fhwa.subset(r.split["test"]), samples=10, seed=0)
+        frames.append(scores)
+        assert list(scores.columns) == ["model", "mean", "residual", "pair", "start", "t0", "state", "metric", "value"]
+        assert len(scores) == len(ro.starts) * 9 and np.isfinite(scores["value"]).all()
+    table = summary_table(pd.concat(frames))
+    assert list(table.index) == [f"{m}({s})" for m in ("RMSE", "CRPS", "ES") for s in ("a", "v", "s")]
+    assert list(table.columns) == ["DeepAR", "IDM"]
+    cell = table.loc["RMSE(a)", "IDM"].split(" / ")
+    assert len(cell) == 4 and cell[0] == "-" and cell[1] == "-" and cell[2] != "-" and cell[3] != "-"
+
+
+def test_cli_evaluate_writes_tables(fhwa, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["fit", str(ROOT / "models" / "idm-se.toml"), "--data", "fhwa-hv", "--out", str(run),
+                 "--max-epochs", "2", "--quiet"]) == 0
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(run), "--data", "fhwa-hv", "--out", str(out), "--samples", "8"]) == 0
+    stdout = capsys.readouterr().out
+    info = json.loads(stdout.strip().splitlines()[-1])
+    assert info["pairs"] == "the fit's test pairs" and info["rollouts"] == info["starts"] * 8
+    for f in ("scores.csv", "scores.parquet", "summary.md", "summary.json"):
+        assert (out / f).exists()
+    assert pd.read_parquet(out / "scores.parquet").equals(pd.read_csv(out / "scores.csv"))
+    assert "RMSE(a)" in (out / "summary.md").read_text()
+    # not a run folder: one line, exit 2
+    assert main(["evaluate", str(tmp_path), "--data", "fhwa-hv", "--out", str(out)]) == 2
+    assert "no fit.json" in capsys.readouterr().err
+
+
+def test_platoon_runs_and_reports_string_stability(fitted):
+    m = fitted["idm-se"].model
+    leader = TrapezoidLeader(v_high=12.0, v_low=6.0, t_start=20.0, ramp_down=10.0, hold=10.0, ramp_up=10.0)
+    pl = simulate_platoon(m, n_vehicles=8, duration=90.0, leader=leader, seed=0)
+    K = int(round(90.0 / m.dt))
+    assert pl.p.shape == (9, K + 1) and pl.gap.shape == (8, K + 1)
+    assert np.allclose(pl.v[0], leader.speed(pl.t))
+    ss = pl.string_stability()
+    assert list(ss["vehicle"]) == list(range(9)) and ss["amplification"].iloc[0] == 1.0
+    ts = pl.time_space(every=10)
+    assert set(ts.columns) == {"vehicle", "t", "p", "v"} and len(ts) == 9 * len(range(0, K + 1, 10))
+    assert pl.info["collisions"] == int(pl.collided.sum())
+    again = simulate_platoon(m, n_vehicles=8, duration=90.0, leader=leader, seed=0)
+    assert np.array_equal(again.p, pl.p)
+    # followers start at the model's equilibrium gap behind each other
+    assert np.allclose(pl.gap[:, 0], pl.info["initial_gap"])
