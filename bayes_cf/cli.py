@@ -59,12 +59,19 @@ def _cmd_data_info(args) -> int:
 
 
 def _cmd_fit(args) -> int:
-    from bayes_cf.fitting import fit_map
+    from bayes_cf.fitting import fit_bayes, fit_map
     from bayes_cf.specs import InferenceSpec, load_inference_spec, load_model_spec
 
     model_spec = load_model_spec(args.model_spec)
     inference_spec = load_inference_spec(args.inference) if args.inference else InferenceSpec()
     table = _load_source(args)
+    if inference_spec.method != "map":
+        res = fit_bayes(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed, quiet=args.quiet)
+        d = res.diagnostics
+        print(json.dumps({"model": model_spec.name, "method": inference_spec.method, "out": str(args.out),
+                          **{k: d[k] for k in ("divergences", "max_r_hat", "min_ess_bulk", "bfmi") if k in d},
+                          "chain_errors": len(res.chain_errors)}))
+        return 0
     result = fit_map(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed,
                      max_epochs=args.max_epochs, quiet=args.quiet)
     last = result.history[-1] if result.history else {}
@@ -87,6 +94,13 @@ def _cmd_evaluate(args) -> int:
         raise DataError(run, "not a run folder (no fit.json): fit a model there first")
     fit = json.loads(fit_json.read_text())
     model = load_fitted(run)
+    draws = None
+    if (run / "posterior.nc").exists():  # a Bayesian fit: each rollout uses its own posterior draw
+        import arviz as az
+
+        from bayes_cf.fitting.bayes import posterior_draws
+
+        draws = posterior_draws(az.from_netcdf(run / "posterior.nc"), args.samples, args.seed)
     table = _load_source(args)
     if table.content_hash() == fit["data"]["hash"]:
         test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
@@ -95,7 +109,8 @@ def _cmd_evaluate(args) -> int:
         test, which = table, "every pair of SOURCE (not the data the model was fitted on)"
     if len(test) == 0:
         raise DataError(args.source, "no test pairs to evaluate on")
-    scores, ro = evaluate_model(model, test, samples=args.samples, horizon=args.horizon, seed=args.seed)
+    scores, ro = evaluate_model(model, test, samples=args.samples, horizon=args.horizon, seed=args.seed,
+                                draws=draws)
     summary = write_scores(scores, args.out, {"model": model.spec.name, "run": str(run), "pairs": which,
                                               "rollouts": ro.summary()})
     print(summary_table(scores).to_string())

@@ -17,11 +17,15 @@ Model spec (``models/<mean>-<residual>.toml``)::
     [noise]                      # sigma_0 (m/s^2); for multistate also sigma_v (m/s), sigma_p (m)
     [segments]                   # length, warmup, min_span (steps)
 
-Inference spec (``inference/map.toml``)::
+Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
 
-    method = "map"
+    method = "map"               # map | nuts | svi
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size
     [split]                      # n_test, min_test_duration, val_fraction
+    [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit
+    [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
+    [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
+    [priors]                     # name = [median, log_sd] for v0, T, s0, a, b, lengthscale, sigma, sigma_0
 """
 
 from __future__ import annotations
@@ -108,15 +112,55 @@ class SplitSpec:
 
 
 @dataclass(frozen=True)
+class NutsSpec:
+    chains: int = 4
+    warmup: int = 500
+    draws: int = 500
+    target_accept: float = 0.8
+    max_tree_depth: int = 10
+    jit: bool = False
+
+
+@dataclass(frozen=True)
+class SviSpec:
+    guide: str = "multivariate_normal"   # normal | multivariate_normal | delta
+    steps: int = 3000
+    lr: float = 0.01
+    draws: int = 1000
+
+
+@dataclass(frozen=True)
+class BayesSpec:
+    n_segments: int = 20
+    segment_length: int = 50
+    hierarchical: bool = False
+    prior_predictive: bool = True
+    posterior_predictive_draws: int = 100
+
+
+#: Prior medians and log-scale standard deviations: log-normal priors around literature values
+#: (Treiber and Kesting's IDM values for v0, T, s0, a, b; the nugget and residual scales around what
+#: acceleration data from drones show).
+DEFAULT_PRIORS = {"v0": (25.0, 0.4), "T": (1.2, 0.4), "s0": (2.0, 0.4), "a": (1.0, 0.5), "b": (1.5, 0.5),
+                  "lengthscale": (1.0, 0.5), "sigma": (0.3, 0.5), "sigma_0": (0.1, 0.5)}
+
+
+@dataclass(frozen=True)
 class InferenceSpec:
-    """How to fit: the method and its settings, and how to split the data."""
+    """How to fit: the method and its settings, the priors, and how to split the data."""
 
     method: str = "map"
     map: MapSpec = field(default_factory=MapSpec)
     split: SplitSpec = field(default_factory=SplitSpec)
+    nuts: NutsSpec = field(default_factory=NutsSpec)
+    svi: SviSpec = field(default_factory=SviSpec)
+    bayes: BayesSpec = field(default_factory=BayesSpec)
+    priors: dict = field(default_factory=lambda: dict(DEFAULT_PRIORS))
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["priors"] = {k: list(v) for k, v in self.priors.items()}
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, origin: str = "spec") -> "InferenceSpec":
@@ -215,13 +259,39 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
                      residual_init=init, noise=noise, segments=seg)
 
 
+def _priors(table, origin) -> dict:
+    out = dict(DEFAULT_PRIORS)
+    if table is None:
+        return out
+    if not isinstance(table, dict):
+        raise SpecError(origin, "must be a table", key="priors")
+    for k, v in table.items():
+        if k not in DEFAULT_PRIORS:
+            raise SpecError(origin, f"unknown key (known: {', '.join(DEFAULT_PRIORS)})", key=f"priors.{k}")
+        ok = isinstance(v, (list, tuple)) and len(v) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        if not ok or not (v[0] > 0 and v[1] > 0):
+            raise SpecError(origin, "must be [median, log_sd] with both positive", key=f"priors.{k}")
+        out[k] = (float(v[0]), float(v[1]))
+    return out
+
+
 def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
+    known = ("method", "map", "split", "nuts", "svi", "bayes", "priors")
     for k in t:
-        if k not in ("method", "map", "split"):
-            raise SpecError(origin, "unknown key (known: method, map, split)", key=k)
-    method = _choice(t, "method", ("map",), origin)
+        if k not in known:
+            raise SpecError(origin, f"unknown key (known: {', '.join(known)})", key=k)
+    method = _choice(t, "method", ("map", "nuts", "svi"), origin)
     spec = InferenceSpec(method=method, map=_section(MapSpec, t.get("map"), origin, "map"),
-                         split=_section(SplitSpec, t.get("split"), origin, "split"))
+                         split=_section(SplitSpec, t.get("split"), origin, "split"),
+                         nuts=_section(NutsSpec, t.get("nuts"), origin, "nuts"),
+                         svi=_section(SviSpec, t.get("svi"), origin, "svi"),
+                         bayes=_section(BayesSpec, t.get("bayes"), origin, "bayes"),
+                         priors=_priors(t.get("priors"), origin))
+    if spec.svi.guide not in ("normal", "multivariate_normal", "delta"):
+        raise SpecError(origin, "must be one of normal, multivariate_normal, delta", key="svi.guide")
+    if spec.nuts.chains < 1 or spec.nuts.draws < 1 or not 0 < spec.nuts.target_accept < 1:
+        raise SpecError(origin, "chains and draws must be at least 1 and target_accept in (0, 1)", key="nuts")
     if not 0 <= spec.split.val_fraction < 1:
         raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
     if spec.map.batch_size < 1 or spec.map.max_epochs < 1:

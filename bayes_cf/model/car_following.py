@@ -17,6 +17,7 @@ samples (the predictive); with observations it scores them.
 from __future__ import annotations
 
 import pyro
+import pyro.distributions as dist
 import torch
 from gpytorch.constraints import Positive
 from torch import nn
@@ -106,6 +107,10 @@ class CarFollowingModel(nn.Module):
         a_mean = out.a.to(batch.t.dtype)
         s0 = self.sigma_0 if sigma_0 is None else sigma_0
         if self.spec.likelihood == "accel":
+            if self.spec.residual == "white":  # K = sigma^2 I: the same Gaussian, without a T x T matrix
+                sig = self.white_sigma(out, kernel_params, a_mean)
+                scale = (sig ** 2 + s0 ** 2).sqrt()
+                return dist.Normal(a_mean, scale.unsqueeze(-1).expand_as(a_mean)).to_event(1)
             K = self.covariance(batch.t, out, **(kernel_params or {}))
             return BatchGaussian(a_mean, K, s0)
         # multi-state: one-step predictions of v and p from the observed state
@@ -119,6 +124,16 @@ class CarFollowingModel(nn.Module):
                            batch.p[:, :-1] + batch.v[:, :-1] * dt + 0.5 * a0 * dt * dt], -2)
         noise = self.noise_std if sigma_0 is None else torch.cat([s0.reshape(1), self.noise_std[1:]])
         return MultiStateGaussian(loc, K, noise, dt)
+
+    def white_sigma(self, out: MeanOutput, kernel_params, like: torch.Tensor) -> torch.Tensor:
+        """The white-noise scale per segment ``(n,)``: given, the batch mean of the network's, or own."""
+        if kernel_params and "sigma" in kernel_params:
+            sig = torch.as_tensor(kernel_params["sigma"], dtype=like.dtype)
+        elif out.sigma is not None:
+            sig = out.sigma.to(like.dtype).mean(-1)
+        else:
+            sig = self.kernel.sigma.to(like.dtype).reshape(())
+        return sig.expand(like.shape[:-1])
 
     @staticmethod
     def observations(batch: ModelBatch, likelihood: str) -> torch.Tensor:

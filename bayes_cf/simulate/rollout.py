@@ -243,7 +243,8 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep):
     mean_kw = {}
     if any(k in draws for k in ("v0", "T", "s0", "a", "b")):
         own = mean.params()
-        mean_kw["params"] = {k: (_per_rollout(draws[k], n0, M, gp) if k in draws else own[k]) for k in own}
+        mean_kw["params"] = {k: (_per_rollout(draws[k], n0, M, gp)[:, None] if k in draws else own[k])
+                             for k in own}  # (R, 1): broadcasts against (R, steps) contexts
     out_h, state = mean.prime(ctx)
     n_out = out_h.a.shape[1]
     a_hist = torch.as_tensor(arr["a_hist"][:, W - H:], dtype=gp).repeat_interleave(M, 0)

@@ -1,0 +1,464 @@
+"""The Bayesian IDM: pooled (and hierarchical) IDM on any GP residual, by NUTS or SVI, as ArviZ data.
+
+Priors (``[priors]`` of the inference spec; defaults in :data:`bayes_cf.specs.DEFAULT_PRIORS`): every
+positive parameter ``theta`` is log-normal around a median, ``theta = median * exp(log_sd * z)`` with
+``z ~ N(0, 1)``. The sampler sees only the standard-normal ``z`` (sites ``z_v0``, ``z_T`` ...): a
+non-centred, round posterior for NUTS; ``theta`` itself is recorded in the posterior.
+
+- IDM: ``v0, T, s0, a, b`` (delta 4).
+- Residual: for a stationary kernel its ``lengthscale`` and ``sigma``; with the white-noise kernel only
+  ``sigma`` (``K + sigma_0^2 I = (sigma^2 + sigma_0^2) I`` cannot tell the two apart, so the nugget is
+  fixed at 1e-3 m/s^2 there); with the Gibbs kernel the network that predicts ``l(t)``, ``sigma(t)`` is a
+  point estimate: fitted by MAP first and held fixed under NUTS, or learned jointly under SVI (its
+  weights are ``pyro.module`` parameters, i.e. a point-mass guide) while the IDM and the nugget stay
+  Bayesian.
+- Nugget ``sigma_0``.
+
+Hierarchical (``bayes.hierarchical = true``): per-driver ``z`` around a population mean, non-centred,
+``z_d = mu + diag(tau) L_corr e_d`` with ``e_d ~ N(0, I)``, ``tau ~ HalfNormal(0.3)`` and an
+``LKJCholesky(5, 2)`` correlation prior between the five IDM parameters.
+
+The likelihood is the model spec's (acceleration-only or multi-state) over ``bayes.n_segments``
+segments of ``bayes.segment_length`` consecutive steps from the training pairs.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.infer import MCMC, NUTS
+
+from bayes_cf import settings
+from bayes_cf.data.segments import segment
+from bayes_cf.data.split import split_pairs
+from bayes_cf.data.table import PairTable
+from bayes_cf.errors import DataError, SpecError
+from bayes_cf.linalg import JitterWarning
+from bayes_cf.means import IDM_PARAMS
+from bayes_cf.model import CarFollowingModel, ModelBatch, to_batch
+from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
+from bayes_cf.specs import InferenceSpec, ModelSpec
+
+__all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "diagnostics", "fit_bayes", "posterior_draws",
+           "select_segments"]
+
+POSTERIOR_FILE = "posterior.nc"
+WHITE_NUGGET = 1e-3
+
+
+def select_segments(table: PairTable, n_segments: int, length: int, seed: int = 0) -> tuple[ModelBatch, np.ndarray]:
+    """``n_segments`` segments of ``length`` consecutive steps, spread over the pairs (seeded).
+
+    Returns the batch and each segment's driver index (pairs of one follower share a driver).
+    """
+    segs = segment(table, length=length, warmup=0, min_span=length, lengths="exact")
+    full = [b for b in segs.batches if b.length == length]
+    if not full:
+        raise DataError(table.name, f"no pair has {length} consecutive steps for the Bayesian fit")
+    b = full[0]
+    rng = np.random.default_rng(seed)
+    # round-robin over pairs so that many drivers are represented
+    order = []
+    by_pair = {}
+    for i, p in enumerate(b.pair_id):
+        by_pair.setdefault(p, []).append(i)
+    lists = [rng.permutation(v).tolist() for _, v in sorted(by_pair.items())]
+    rng.shuffle(lists)
+    while len(order) < min(n_segments, len(b)):
+        for lst in lists:
+            if lst and len(order) < n_segments:
+                order.append(lst.pop())
+    idx = np.sort(np.array(order))
+    sub = type(b)(pair_id=b.pair_id[idx], start=b.start[idx], warmup=0, length=length,
+                  columns={k: v[idx] for k, v in b.columns.items()})
+    drivers = table.meta.loc[list(sub.pair_id), "follower_id"].astype(str).to_numpy()
+    _, driver_idx = np.unique(drivers, return_inverse=True)
+    return to_batch(sub, table.dt), driver_idx
+
+
+def _nc(name: str, prior, shape=()):
+    """A log-normal parameter sampled through its standard-normal ``z_<name>``."""
+    median, log_sd = prior
+    z = pyro.sample(f"z_{name}", dist.Normal(torch.zeros(shape, dtype=torch.float64), 1.0).to_event(len(shape)))
+    return median * torch.exp(log_sd * z)
+
+
+class BayesianIDM:
+    """The Bayesian IDM as a Pyro model over a batch of segments: ``model(batch, obs=True)``.
+
+    Parameters
+    ----------
+    model : CarFollowingModel
+        With the IDM mean (its Gibbs context network, if any, is used as it is).
+    priors : dict
+        ``name -> (median, log_sd)``.
+    hierarchical : bool
+    driver : numpy.ndarray, optional
+        Driver index of each segment (hierarchical only).
+    learn_network : bool
+        Register the Gibbs context network with Pyro (SVI learns it jointly).
+    """
+
+    def __init__(self, model: CarFollowingModel, priors: dict, hierarchical: bool = False, driver=None,
+                 learn_network: bool = False):
+        if model.spec.mean != "idm":
+            raise SpecError(model.spec.name, "the Bayesian methods take the IDM mean", key="mean")
+        self.model, self.priors, self.hierarchical = model, priors, hierarchical
+        self.driver = None if driver is None else torch.as_tensor(driver, dtype=torch.long)
+        self.n_drivers = 0 if driver is None else int(self.driver.max()) + 1
+        self.learn_network = learn_network
+        self.residual = model.spec.residual
+
+    def idm_params(self):
+        if not self.hierarchical:
+            return {k: _nc(k, self.priors[k]) for k in IDM_PARAMS}
+        D = self.n_drivers
+        mu = pyro.sample("z_pop", dist.Normal(torch.zeros(5, dtype=torch.float64), 1.0).to_event(1))
+        tau = pyro.sample("tau", dist.HalfNormal(torch.full((5,), 0.3, dtype=torch.float64)).to_event(1))
+        L = pyro.sample("L_corr", dist.LKJCholesky(5, torch.tensor(2.0, dtype=torch.float64)))
+        with pyro.plate("drivers", D):
+            e = pyro.sample("z_driver", dist.Normal(torch.zeros(5, dtype=torch.float64), 1.0).to_event(1))
+        zd = mu + (tau.unsqueeze(-1) * L @ e.unsqueeze(-1)).squeeze(-1)       # (D, 5)
+        per_seg = zd[..., self.driver, :]                                      # (n, 5)
+        return {k: self.priors[k][0] * torch.exp(self.priors[k][1] * per_seg[..., i:i + 1])
+                for i, k in enumerate(IDM_PARAMS)}
+
+    def __call__(self, batch: ModelBatch, obs=True):
+        if self.learn_network and self.model.mean.uses_scales:
+            pyro.module("context", self.model.mean.context)
+            pyro.module("heads", self.model.mean.heads)
+        theta = self.idm_params()
+        a_mean = self.model.mean(batch.context, batch.warmup, params=theta).a
+        if not bool(torch.isfinite(a_mean).all()):
+            # outside the IDM's support (a warm-up proposal with, say, v0 near 0): zero density, a
+            # divergent transition for NUTS, rather than an error that would end the chain
+            pyro.factor("idm_outside_support", torch.tensor(-math.inf, dtype=torch.float64))
+            theta = {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in IDM_PARAMS}
+        kp = None
+        if self.residual in ("se", "matern52"):
+            kp = {"lengthscale": _nc("lengthscale", self.priors["lengthscale"]),
+                  "sigma": _nc("sigma", self.priors["sigma"])}
+        elif self.residual == "white":
+            kp = {"sigma": _nc("sigma", self.priors["sigma"])}
+        s0 = (torch.tensor(WHITE_NUGGET, dtype=torch.float64) if self.residual == "white"
+              else _nc("sigma_0", self.priors["sigma_0"]))
+        d = self.model.distribution(batch, mean_kwargs={"params": theta}, kernel_params=kp, sigma_0=s0)
+        if obs is True:
+            obs = self.model.observations(batch, self.model.spec.likelihood)
+        with pyro.plate("segments", batch.n_segments):
+            return pyro.sample("obs", d, obs=obs)
+
+    def constrain(self, z: dict) -> dict:
+        """The named parameters (``v0`` ... ``sigma_0``) from samples of the ``z_`` sites (numpy)."""
+        out = {}
+        for k, (median, log_sd) in self.priors.items():
+            if f"z_{k}" in z:
+                out[k] = median * np.exp(log_sd * np.asarray(z[f"z_{k}"]))
+        if self.hierarchical and "z_pop" in z:
+            for i, k in enumerate(IDM_PARAMS):
+                out[f"{k}_pop"] = self.priors[k][0] * np.exp(self.priors[k][1] * np.asarray(z["z_pop"])[..., i])
+        if self.residual == "white":
+            out["sigma_0"] = np.full(np.shape(next(iter(z.values())))[:2] if z else (), WHITE_NUGGET)
+        return out
+
+
+class RecordingNUTS(NUTS):
+    """Pyro's NUTS, recording per-iteration statistics: leapfrog steps, tree depth, mean acceptance,
+    divergence, step size and the Hamiltonian after the momentum refresh (for BFMI)."""
+
+    def setup(self, warmup_steps, *args, **kwargs):
+        self.stats = []
+        super().setup(warmup_steps, *args, **kwargs)
+
+    def _sample_r(self, name):
+        r, r_unscaled = super()._sample_r(name)
+        self._kinetic_now = float(self._kinetic_energy(r_unscaled))
+        return r, r_unscaled
+
+    def _build_basetree(self, *args, **kwargs):
+        tree = super()._build_basetree(*args, **kwargs)
+        self._steps_now += 1
+        self._acc_now += float(tree.sum_accept_probs)
+        return tree
+
+    def sample(self, params):
+        self._steps_now, self._acc_now, self._kinetic_now = 0, 0.0, float("nan")
+        _, pe, _ = self._fetch_from_cache()
+        n_div = len(self._divergences)
+        out = super().sample(params)
+        _, pe_new, _ = self._fetch_from_cache()
+        n = max(self._steps_now, 1)
+        self.stats.append({
+            "n_steps": self._steps_now, "tree_depth": int(math.ceil(math.log2(n + 1))) if self._steps_now else 0,
+            "acceptance_rate": self._acc_now / n, "diverging": len(self._divergences) > n_div,
+            "step_size": float(self.step_size),
+            "energy": (float(pe) if pe is not None else float("nan")) + self._kinetic_now,
+            "lp": -float(pe_new) if pe_new is not None else float("nan")})
+        return out
+
+
+class BayesResult:
+    """What :func:`fit_bayes` returns: the ArviZ data, the diagnostics and a model at the posterior mean."""
+
+    def __init__(self, idata, diagnostics: dict, model: CarFollowingModel, chain_errors: list, out_dir=None):
+        self.idata, self.diagnostics, self.model = idata, diagnostics, model
+        self.chain_errors, self.out_dir = chain_errors, out_dir
+
+    def draws(self, n: int, seed: int = 0) -> dict:
+        """``n`` posterior draws (pooled over chains) of the named parameters, for simulation."""
+        return posterior_draws(self.idata, n, seed)
+
+
+def posterior_draws(idata, n: int, seed: int = 0) -> dict:
+    """``n`` draws (pooled over chains, seeded) of the pooled IDM, kernel and nugget parameters."""
+    post = idata.posterior
+    names = [k for k in (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0") if k in post]
+    flat = {k: post[k].values.reshape(-1) for k in names}
+    total = len(next(iter(flat.values())))
+    idx = np.random.default_rng(seed).choice(total, size=n, replace=total < n)
+    return {k: v[idx] for k, v in flat.items()}
+
+
+def _run_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
+    chains, stats, errors = [], [], []
+    for c in range(ns.chains):
+        pyro.set_rng_seed(seed * 1009 + c)
+        kernel = RecordingNUTS(bm, target_accept_prob=ns.target_accept, max_tree_depth=ns.max_tree_depth,
+                               jit_compile=ns.jit, ignore_jit_warnings=True)
+        mcmc = MCMC(kernel, num_samples=ns.draws, warmup_steps=ns.warmup, num_chains=1,
+                    disable_progbar=quiet or not _tty())
+        try:
+            with warnings.catch_warnings():  # jitter on extreme warm-up proposals is expected
+                warnings.simplefilter("ignore", JitterWarning)
+                mcmc.run(batch)
+        except Exception as exc:  # one failing chain does not lose the others' draws
+            errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        chains.append({k: v.detach().numpy() for k, v in mcmc.get_samples().items()})
+        stats.append(kernel.stats[-ns.draws:])
+    if not chains:
+        raise RuntimeError(f"every NUTS chain failed: {errors}")
+    post = {k: np.stack([ch[k] for ch in chains]) for k in chains[0]}
+    sstats = {k: np.array([[s[k] for s in st] for st in stats]) for k in stats[0][0]}
+    return post, sstats, errors
+
+
+def _run_svi(bm: BayesianIDM, batch, ss, seed: int, quiet: bool):
+    from pyro.infer import SVI, Trace_ELBO
+    from pyro.infer.autoguide import AutoDelta, AutoMultivariateNormal, AutoNormal
+
+    pyro.clear_param_store()
+    pyro.set_rng_seed(seed)
+    guide = {"normal": AutoNormal, "multivariate_normal": AutoMultivariateNormal, "delta": AutoDelta}[ss.guide](
+        pyro.poutine.block(bm, hide=["obs"]))
+    svi = SVI(bm, guide, pyro.optim.ClippedAdam({"lr": ss.lr}), Trace_ELBO())
+    losses = []
+    bar = None
+    if not quiet and _tty():
+        from tqdm import tqdm
+        bar = tqdm(total=ss.steps, desc=f"svi ({ss.guide})", unit="step", leave=False)
+    for i in range(ss.steps):
+        losses.append(float(svi.step(batch)))
+        if bar is not None:
+            bar.update(1)
+            if i % 50 == 0:
+                bar.set_postfix(elbo=f"{-losses[-1]:.1f}")
+    if bar is not None:
+        bar.close()
+    n = 1 if ss.guide == "delta" else ss.draws
+    with torch.no_grad():
+        samples = pyro.infer.Predictive(bm, guide=guide, num_samples=n, return_sites=None)(batch, obs=None)
+    latent = [k for k in samples if k.startswith("z_") or k in ("tau", "L_corr")]
+    post = {k: samples[k].detach().numpy()[None] for k in latent}
+    return post, {"elbo": np.array(losses)}, []
+
+
+def _tty() -> bool:
+    import sys
+
+    return sys.stderr.isatty()
+
+
+def _pointwise(bm: BayesianIDM, batch, post: dict, n_pred: int, seed: int):
+    """Per-draw, per-segment log-likelihood, and posterior-predictive draws of the observations."""
+    chains, draws = next(iter(post.values())).shape[:2]
+    ll = np.empty((chains, draws, batch.n_segments))
+    obs = bm.model.observations(batch, bm.model.spec.likelihood)
+    pred_idx = np.linspace(0, draws - 1, min(n_pred, draws)).astype(int)
+    pred = np.empty((chains, len(pred_idx)) + tuple(obs.shape))
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        for c in range(chains):
+            for d in range(draws):
+                cond = {k: torch.as_tensor(v[c, d]) for k, v in post.items()}
+                tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=cond)).get_trace(batch, obs=True)
+                node = tr.nodes["obs"]
+                ll[c, d] = node["fn"].log_prob(obs).numpy()
+                j = np.searchsorted(pred_idx, d)
+                if j < len(pred_idx) and pred_idx[j] == d:
+                    pred[c, j] = node["fn"].sample().numpy()
+    return ll, pred, obs.numpy()
+
+
+def _prior_draws(bm: BayesianIDM, batch, n: int, seed: int):
+    pyro.set_rng_seed(seed)
+    with torch.no_grad():
+        s = pyro.infer.Predictive(bm, num_samples=n)(batch, obs=None)
+    z = {k: v.numpy()[None] for k, v in s.items() if k.startswith("z_") or k in ("tau", "L_corr")}
+    return z, s["obs"].numpy()[None]
+
+
+def _site_shapes(bm: BayesianIDM, batch) -> dict:
+    """The shape of one draw of each latent site (from one trace of the model)."""
+    tr = pyro.poutine.trace(bm).get_trace(batch, obs=True)
+    return {k: tuple(n["value"].shape) for k, n in tr.nodes.items() if n["type"] == "sample" and not n["is_observed"]}
+
+
+def _match_shapes(draws: dict, shapes: dict) -> dict:
+    """Predictive adds singleton plate dimensions to global sites: give each draw its site's own shape."""
+    return {k: v.reshape(v.shape[:2] + shapes[k]) if k in shapes else v for k, v in draws.items()}
+
+
+def _to_idata(bm, post, sstats, ll, pred, obs, prior, method, batch):
+    import arviz as az
+
+    named = bm.constrain(post)
+    posterior = {**post, **named}
+    dims = {"obs": ["segment", "step"] if obs.ndim == 2 else ["segment", "state", "step"],
+            "log_likelihood_obs": ["segment"], "z_driver": ["driver", "idm_param"], "z_pop": ["idm_param"],
+            "tau": ["idm_param"], "L_corr": ["idm_param", "idm_param_bis"]}
+    coords = {"segment": np.arange(batch.n_segments), "step": np.arange(obs.shape[-1]),
+              "idm_param": list(IDM_PARAMS), "idm_param_bis": list(IDM_PARAMS)}
+    if obs.ndim == 3:
+        coords["state"] = ["a", "v", "p"]
+    kw = dict(posterior=posterior, log_likelihood={"obs": ll}, posterior_predictive={"obs": pred},
+              observed_data={"obs": obs}, coords=coords,
+              dims={k: v for k, v in dims.items() if k != "log_likelihood_obs"})
+    if method == "nuts":
+        kw["sample_stats"] = sstats
+    if prior is not None:
+        z, pp = prior
+        kw["prior"] = {**z, **bm.constrain(z)}
+        kw["prior_predictive"] = {"obs": pp}
+    idata = az.from_dict(**kw)
+    if method != "nuts":
+        elbo = -sstats["elbo"]
+        idata.add_groups({"sample_stats": {"elbo": elbo[None, None]}},
+                         coords={"chain": [0], "draw": [0], "svi_step": np.arange(len(elbo))},
+                         dims={"elbo": ["svi_step"]})
+    return idata
+
+
+def diagnostics(idata, method: str) -> dict:
+    """R-hat, bulk and tail ESS, MCSE per parameter; divergences and BFMI per chain (NUTS)."""
+    import arviz as az
+
+    names = [k for k in (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0") if k in idata.posterior]
+    out = {"method": method, "parameters": names}
+    summ = az.summary(idata, var_names=names, kind="all", round_to="none")
+    out["summary"] = summ.reset_index().rename(columns={"index": "parameter"}).to_dict(orient="records")
+    if method == "nuts":
+        ss = idata.sample_stats
+        out["divergences"] = int(ss["diverging"].values.sum())
+        out["divergences_per_chain"] = ss["diverging"].values.sum(1).astype(int).tolist()
+        out["bfmi"] = [float(x) for x in az.bfmi(idata)]
+        out["max_r_hat"] = float(summ["r_hat"].max())
+        out["min_ess_bulk"] = float(summ["ess_bulk"].min())
+        out["mean_tree_depth"] = float(ss["tree_depth"].values.mean())
+    return out
+
+
+def _atomic_netcdf(idata, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".nc", dir=path.parent)
+    os.close(fd)
+    try:
+        idata.to_netcdf(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0,
+              quiet: bool = False) -> BayesResult:
+    """Fit the Bayesian IDM by NUTS or SVI; write ``posterior.nc``, ``diagnostics.json``, ``model.pt``.
+
+    For the Gibbs residual the context network is first fitted by MAP (``inference_spec.map``) and, under
+    NUTS, held fixed.
+    """
+    from bayes_cf.fitting.map import fit_map, fitted_parameters
+
+    method = inference_spec.method
+    if method not in ("nuts", "svi"):
+        raise SpecError("inference spec", f"fit_bayes needs method nuts or svi, got {method!r}", key="method")
+    if model_spec.mean != "idm":
+        raise SpecError(model_spec.name, "the Bayesian methods take the IDM mean (models/idm-*.toml)", key="mean")
+    t0 = time.perf_counter()
+    bs = inference_spec.bayes
+    sp = inference_spec.split
+    split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
+                        val_fraction=sp.val_fraction, seed=seed)
+    if model_spec.residual == "gibbs":
+        pre = fit_map(model_spec, replace(inference_spec, method="map"), data, seed=seed, quiet=quiet)
+        model = pre.model
+    else:
+        torch.manual_seed(seed)
+        model = CarFollowingModel(model_spec, data.dt)
+    model.eval()
+    batch, driver = select_segments(split.train, bs.n_segments, bs.segment_length, seed)
+    bm = BayesianIDM(model, inference_spec.priors, hierarchical=bs.hierarchical,
+                     driver=driver if bs.hierarchical else None, learn_network=method == "svi")
+    if method == "nuts":
+        post, sstats, errors = _run_nuts(bm, batch, inference_spec.nuts, seed, quiet)
+    else:
+        post, sstats, errors = _run_svi(bm, batch, inference_spec.svi, seed, quiet)
+    shapes = _site_shapes(bm, batch)
+    post = _match_shapes(post, shapes)
+    ll, pred, obs = _pointwise(bm, batch, post, bs.posterior_predictive_draws, seed)
+    prior = None
+    if bs.prior_predictive:
+        z, pp = _prior_draws(bm, batch, 200, seed)
+        prior = (_match_shapes(z, shapes), pp)
+    idata = _to_idata(bm, post, sstats, ll, pred, obs, prior, method, batch)
+    diag = diagnostics(idata, method)
+    diag["chain_errors"] = errors
+    diag["seconds"] = time.perf_counter() - t0
+    # a model at the posterior mean (for single-model uses); simulation takes the draws
+    named = bm.constrain(post)
+    with torch.no_grad():
+        for k in IDM_PARAMS:
+            if k in named:
+                model.mean.set_param(k, float(np.mean(named[k])))
+        if "lengthscale" in named:
+            model.kernel.lengthscale = float(np.mean(named["lengthscale"]))
+        if "sigma" in named:
+            model.kernel.sigma = float(np.mean(named["sigma"]))
+        if "sigma_0" in named and model_spec.residual != "white":
+            model.raw_sigma_0.copy_(model.positive.inverse_transform(
+                torch.tensor(float(np.mean(named["sigma_0"])), dtype=settings.gp_dtype.value())))
+    result = BayesResult(idata, diag, model, errors, out_dir)
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        _atomic_netcdf(idata, out_dir / POSTERIOR_FILE)
+        atomic_write_json(out_dir / "diagnostics.json", diag)
+        atomic_torch_save(out_dir / "model.pt", {
+            "format": 1, "model_spec": model_spec.to_dict(), "dt": model.dt, "state": model.state_dict(),
+            "data_hash": data.content_hash(), "seed": seed, "best_epoch": 0})
+        atomic_write_json(out_dir / "fit.json", {
+            "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed,
+            "data": {"name": data.name, "hash": data.content_hash(), "dt": data.dt, "pairs": len(data)},
+            "split": split.ids(), "segments": {"n_segments": batch.n_segments, "segment_length": batch.length},
+            "parameters": fitted_parameters(model), "diagnostics": {k: v for k, v in diag.items() if k != "summary"},
+            "provenance": provenance()})
+    return result

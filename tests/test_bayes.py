@@ -1,0 +1,139 @@
+"""The Bayesian IDM: NUTS and SVI runs, the ArviZ groups and dims, diagnostics, failing chains; recovery (slow)."""
+
+from dataclasses import replace
+
+import arviz as az
+import numpy as np
+import pytest
+import torch
+
+from bayes_cf.cli import main
+from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
+from bayes_cf.errors import SpecError
+from bayes_cf.fitting import fit_bayes
+from bayes_cf.fitting import bayes as bayes_mod
+from bayes_cf.specs import InferenceSpec, ModelSpec
+
+TRUTH = IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8)
+NAMES = ["v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0"]
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return simulate_truth(n_pairs=12, duration=40, idm=TRUTH, residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=0)
+
+
+def _inf(method, **bayes):
+    b = {"n_segments": 4, "segment_length": 20, "posterior_predictive_draws": 5, **bayes}
+    return InferenceSpec.from_dict({"method": method, "nuts": {"chains": 2, "warmup": 20, "draws": 20,
+                                                               "max_tree_depth": 4},
+                                    "svi": {"steps": 60, "draws": 20}, "split": {"n_test": 0}, "bayes": b})
+
+
+def _spec(residual="se"):
+    return ModelSpec.from_dict(dict(name=f"idm-{residual}", mean="idm", residual=residual))
+
+
+def test_nuts_inference_data_has_every_group_with_dims(synthetic, tmp_path):
+    r = fit_bayes(_spec(), _inf("nuts"), synthetic, out_dir=tmp_path, seed=0, quiet=True)
+    idata = az.from_netcdf(tmp_path / "posterior.nc")
+    for g in ("posterior", "sample_stats", "log_likelihood", "posterior_predictive", "observed_data", "prior",
+              "prior_predictive"):
+        assert g in idata.groups(), g
+    post = idata.posterior
+    assert dict(post.sizes)["chain"] == 2 and dict(post.sizes)["draw"] == 20
+    assert set(NAMES) <= set(post.data_vars) and "z_v0" in post
+    assert idata.log_likelihood["obs"].dims == ("chain", "draw", "segment")
+    assert idata.observed_data["obs"].dims == ("segment", "step")
+    assert idata.posterior_predictive["obs"].shape[-2:] == (4, 20)
+    for k in ("diverging", "energy", "step_size", "tree_depth", "acceptance_rate", "lp", "n_steps"):
+        assert idata.sample_stats[k].shape == (2, 20), k
+    # LOO and WAIC work on the pointwise log-likelihood
+    assert np.isfinite(az.loo(idata).elpd_loo)
+    d = r.diagnostics
+    assert {"divergences", "bfmi", "max_r_hat", "min_ess_bulk", "summary"} <= set(d)
+    assert (tmp_path / "diagnostics.json").exists() and (tmp_path / "model.pt").exists()
+    draws = r.draws(7)
+    assert set(draws) == set(NAMES) and all(len(v) == 7 for v in draws.values())
+    # named parameters are the log-normal transforms of the sampled z
+    v0, z = post["v0"].values, post["z_v0"].values
+    assert np.allclose(v0, 25.0 * np.exp(0.4 * z))
+
+
+@pytest.mark.parametrize("guide", ["normal", "multivariate_normal", "delta"])
+def test_svi_guides(synthetic, guide):
+    inf = _inf("svi")
+    inf = replace(inf, svi=replace(inf.svi, guide=guide))
+    r = fit_bayes(_spec(), inf, synthetic, seed=0, quiet=True)
+    elbo = r.idata.sample_stats["elbo"].values.ravel()
+    assert len(elbo) == 60 and np.isfinite(elbo).all()
+    assert r.idata.posterior.sizes["draw"] == (1 if guide == "delta" else 20)
+
+
+def test_white_and_gibbs_residuals_and_hierarchical(synthetic):
+    white = fit_bayes(_spec("white"), _inf("nuts"), synthetic, seed=0, quiet=True)
+    assert "lengthscale" not in white.idata.posterior and "sigma" in white.idata.posterior
+    inf = _inf("nuts")
+    inf = replace(inf, map=replace(inf.map, max_epochs=2))
+    gibbs = fit_bayes(_spec("gibbs"), inf, synthetic, seed=0, quiet=True)
+    assert "lengthscale" not in gibbs.idata.posterior and "sigma_0" in gibbs.idata.posterior
+    hier = fit_bayes(_spec(), _inf("nuts", hierarchical=True), synthetic, seed=0, quiet=True)
+    post = hier.idata.posterior
+    assert "z_driver" in post and post["L_corr"].shape[-2:] == (5, 5) and "v0_pop" in post
+
+
+def test_a_failing_chain_keeps_the_others(synthetic, monkeypatch):
+    real = bayes_mod.MCMC.run
+    calls = {"n": 0}
+
+    def flaky(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("boom")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(bayes_mod.MCMC, "run", flaky)
+    r = fit_bayes(_spec(), _inf("nuts"), synthetic, seed=0, quiet=True)
+    assert r.idata.posterior.sizes["chain"] == 1
+    assert r.chain_errors == [{"chain": 0, "error": "RuntimeError: boom"}]
+
+
+def test_bayes_needs_the_idm_and_the_cli_runs(synthetic, tmp_path, capsys):
+    with pytest.raises(SpecError, match="IDM mean"):
+        fit_bayes(ModelSpec.from_dict(dict(name="x", mean="deepar", residual="se")), _inf("nuts"), synthetic)
+    path = tmp_path / "syn.csv"
+    synthetic.frame.to_csv(path, index=False)
+    spec = tmp_path / "nuts.toml"
+    spec.write_text('method = "nuts"\n[nuts]\nchains = 1\nwarmup = 10\ndraws = 10\n[split]\nn_test = 2\nmin_test_duration = 10.0\n'
+                    '[bayes]\nn_segments = 4\nsegment_length = 20\nposterior_predictive_draws = 2\n')
+    model = tmp_path / "idm-se.toml"
+    model.write_text('name = "idm-se"\nmean = "idm"\nresidual = "se"\n')
+    out = tmp_path / "run"
+    assert main(["fit", str(model), "--inference", str(spec), "--data", str(path), "--out", str(out), "--quiet",
+                 "--native"]) == 0
+    assert (out / "posterior.nc").exists()
+    assert main(["evaluate", str(out), "--data", str(path), "--native", "--out", str(tmp_path / "ev"),
+                 "--samples", "4"]) == 0
+
+
+@pytest.mark.slow
+def test_nuts_recovers_the_truth_and_svi_agrees():
+    # a short lengthscale: with feedback from the residual into the state, the batch likelihood's
+    # estimate of the IDM's a is pulled low when the residual is smooth (see the README's notes)
+    data = simulate_truth(n_pairs=40, duration=80, idm=TRUTH, residual=Residual("se", 0.4, 0.1), nugget=0.05, seed=0)
+    bayes = {"n_segments": 20, "segment_length": 50, "prior_predictive": False, "posterior_predictive_draws": 10}
+    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 4, "warmup": 300, "draws": 300},
+                                   "split": {"n_test": 0}, "bayes": bayes})
+    r = fit_bayes(_spec(), inf, data, seed=0, quiet=True)
+    s = az.summary(r.idata, var_names=NAMES, hdi_prob=0.9, round_to="none")
+    truth = {**TRUTH.as_dict(), "lengthscale": 0.4, "sigma": 0.1, "sigma_0": 0.05}
+    for k in NAMES:
+        assert s.loc[k, "hdi_5%"] <= truth[k] <= s.loc[k, "hdi_95%"], (k, s.loc[k].to_dict())
+    assert s["r_hat"].max() < 1.01, s["r_hat"].to_dict()
+    assert r.diagnostics["divergences"] == 0
+    svi = fit_bayes(_spec(), replace(inf, method="svi", svi=replace(inf.svi, steps=1500, lr=0.02)), data, seed=0,
+                    quiet=True)
+    m = az.summary(svi.idata, var_names=NAMES, kind="stats")["mean"]
+    # stated tolerance: SVI's (AutoMultivariateNormal) means within 5 % of NUTS's for every parameter
+    for k in NAMES:
+        assert abs(m[k] - s.loc[k, "mean"]) <= 0.05 * abs(s.loc[k, "mean"]), (k, m[k], s.loc[k, "mean"])
