@@ -111,24 +111,19 @@ def _cmd_evaluate(args) -> int:
         raise DataError(args.source, "no test pairs to evaluate on")
     scores, ro = evaluate_model(model, test, samples=args.samples, horizon=args.horizon, seed=args.seed,
                                 draws=draws)
-    summary = write_scores(scores, args.out, {"model": model.spec.name, "run": str(run), "pairs": which,
-                                              "rollouts": ro.summary()})
+    write_scores(scores, args.out, {"model": model.spec.name, "run": str(run), "pairs": which,
+                                    "rollouts": ro.summary()})
     print(summary_table(scores).to_string())
     print(json.dumps({"out": str(args.out), "pairs": which, **ro.summary()}))
     return 0
 
 
 def _cmd_demo(args) -> int:
-    from bayes_cf.data import load, split_pairs
+    from bayes_cf.experiment import run_demo
 
-    out = {}
-    for name in ("fhwa-hv", "fhwa-acc"):
-        table = load(name)
-        summary = table.summary()
-        split = split_pairs(table, n_test=10, min_test_duration=50.0, seed=args.seed)
-        summary["split"] = {k: len(v) for k, v in split.ids().items()}
-        out[name] = summary
-    print(json.dumps(out, indent=2))
+    summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, quiet=args.quiet)
+    print((__import__("pathlib").Path(args.out) / "report.md").read_text().split("## Pooled")[0])
+    print(json.dumps({"out": args.out, "wall_seconds": summary["wall_seconds"]["total"]}))
     return 0
 
 
@@ -185,8 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=_cmd_evaluate)
 
     demo = sub.add_parser("demo", help="run the demo study on the bundled data",
-                          description="The demo study on the bundled FHWA data.")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the train/validation split (default 0)")
+                          description="The demo study on the bundled fhwa-hv pairs: the twelve MAP fits, the pooled "
+                                      "Bayesian IDM by NUTS with the SE and Gibbs residuals, the evaluation protocol, "
+                                      "a platoon, and report.md with the summary table. Reruns resume.")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the split, the fits and the rollouts (default 0)")
     demo.add_argument("--quick", action="store_true", help="a small, fast version (for tests and CI)")
     demo.add_argument("--out", default="reports/demo", help="output folder (default reports/demo)")
     demo.set_defaults(func=_cmd_demo)

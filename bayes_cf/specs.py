@@ -222,8 +222,8 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
     allowed = {"name", "mean", "residual", "likelihood", "mean_options", "residual_init", "noise", "segments"}
     for k in t:
         if k not in allowed:
-            raise SpecError(origin, f"unknown key (known: name, mean, residual, likelihood, mean_options, "
-                            f"residual_init, noise, segments)", key=k)
+            raise SpecError(origin, "unknown key (known: name, mean, residual, likelihood, mean_options, "
+                            "residual_init, noise, segments)", key=k)
     if "name" not in t:
         raise SpecError(origin, "required field is missing", key="name")
     if not isinstance(t["name"], str) or not t["name"]:

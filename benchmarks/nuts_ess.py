@@ -19,7 +19,6 @@ import time
 import warnings
 
 import arviz as az
-import numpy as np
 import pyro
 import pyro.distributions as dist
 import torch

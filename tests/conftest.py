@@ -12,10 +12,11 @@ SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "fhwa-tg
 
 
 def canonical_frame(n_pairs: int = 2, steps: int = 60, dt: float = 0.1, seed: int = 0) -> pd.DataFrame:
-    """A consistent canonical frame: leader and follower kinematics integrated exactly."""
-    rng = np.random.default_rng(seed)
+    """A consistent canonical frame: leader and follower kinematics integrated exactly (``seed`` shifts
+    the phase of the accelerations)."""
     rows = []
     for i in range(n_pairs):
+        i = i + seed
         t = np.arange(steps) * dt + 3.0
         al = 0.3 * np.sin(t / 2.0 + i)
         vl = 15.0 + np.cumsum(al) * dt
@@ -25,7 +26,7 @@ def canonical_frame(n_pairs: int = 2, steps: int = 60, dt: float = 0.1, seed: in
         p = pl[0] - 4.5 - 20.0 + np.cumsum(v) * dt - v[0] * dt
         p = p - (p[0] - (pl[0] - 4.5 - 20.0))
         s = pl - 4.5 - p
-        rows.append(pd.DataFrame({"pair_id": f"P{i}", "t": t, "s": s, "dv": v - vl, "v": v, "a": a, "p": p,
+        rows.append(pd.DataFrame({"pair_id": f"P{i - seed}", "t": t, "s": s, "dv": v - vl, "v": v, "a": a, "p": p,
                                   "p_leader": pl, "v_leader": vl, "a_leader": al, "leader_length": 4.5}))
     return pd.concat(rows, ignore_index=True)
 

@@ -5,7 +5,6 @@ from dataclasses import replace
 import arviz as az
 import numpy as np
 import pytest
-import torch
 
 from bayes_cf.cli import main
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
@@ -80,6 +79,17 @@ def test_white_and_gibbs_residuals_and_hierarchical(synthetic):
     hier = fit_bayes(_spec(), _inf("nuts", hierarchical=True), synthetic, seed=0, quiet=True)
     post = hier.idata.posterior
     assert "z_driver" in post and post["L_corr"].shape[-2:] == (5, 5) and "v0_pop" in post
+
+
+def test_loo_comparison_and_prior_predictive_check(synthetic):
+    from bayes_cf.fitting import compare_fits
+    se = fit_bayes(_spec("se"), _inf("nuts"), synthetic, seed=0, quiet=True)
+    white = fit_bayes(_spec("white"), _inf("nuts"), synthetic, seed=0, quiet=True)
+    table = compare_fits({"idm-se": se, "idm-white": white})
+    assert set(table.index) == {"idm-se", "idm-white"} and "elpd_loo" in table.columns
+    ppc = se.diagnostics["prior_predictive_check"]
+    assert ppc["rollouts"] > 0 and 0.0 <= ppc["share_implausible"] <= 1.0
+    assert ppc["share_implausible"] >= max(ppc["share_abs_a_over_9"], ppc["share_collisions"])
 
 
 def test_a_failing_chain_keeps_the_others(synthetic, monkeypatch):

@@ -10,7 +10,7 @@ import pytest
 from bayes_cf.cli import main
 from bayes_cf.data import load
 from bayes_cf.evaluate import evaluate_model, summary_table
-from bayes_cf.fitting import fit_map, load_fitted
+from bayes_cf.fitting import fit_map
 from bayes_cf.simulate import TrapezoidLeader, simulate_platoon
 from bayes_cf.specs import InferenceSpec, load_model_spec
 

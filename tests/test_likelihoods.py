@@ -1,6 +1,5 @@
 """The likelihoods against dense Gaussians, and the conditioning against the textbook formula."""
 
-import warnings
 
 import pyro
 import pytest

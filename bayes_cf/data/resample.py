@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pandas as pd
 
 from bayes_cf.data.table import NUMERIC, PairTable
 from bayes_cf.errors import DataError

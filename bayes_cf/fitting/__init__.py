@@ -1,9 +1,10 @@
 """Fitting: MAP training (resumable), the Bayesian IDM by NUTS or SVI, and loading fitted models."""
 
-from bayes_cf.fitting.bayes import BayesianIDM, BayesResult, fit_bayes, select_segments
+from bayes_cf.fitting.bayes import (BayesianIDM, BayesResult, compare_fits, fit_bayes, prior_predictive_check,
+                                    select_segments)
 from bayes_cf.fitting.map import FitResult, evaluate_nll, fit_map, fitted_parameters, load_fitted, segment_for
 
-__all__ = ["BayesResult", "BayesianIDM", "FitResult", "evaluate_nll", "fit", "fit_bayes", "fit_map",
+__all__ = ["BayesResult", "BayesianIDM", "FitResult", "compare_fits", "prior_predictive_check", "evaluate_nll", "fit", "fit_bayes", "fit_map",
            "fitted_parameters", "load_fitted", "segment_for", "select_segments"]
 
 

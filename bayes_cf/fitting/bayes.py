@@ -49,8 +49,8 @@ from bayes_cf.model import CarFollowingModel, ModelBatch, to_batch
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
-__all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "diagnostics", "fit_bayes", "posterior_draws",
-           "select_segments"]
+__all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "compare_fits", "diagnostics", "fit_bayes",
+           "posterior_draws", "prior_predictive_check", "select_segments"]
 
 POSTERIOR_FILE = "posterior.nc"
 WHITE_NUGGET = 1e-3
@@ -378,6 +378,48 @@ def diagnostics(idata, method: str) -> dict:
     return out
 
 
+def compare_fits(fits: dict, ic: str = "loo"):
+    """Rank Bayesian fits (``name -> InferenceData`` or :class:`BayesResult`) by LOO (``az.compare``).
+
+    All fits must score the same segments (same data, seed and ``bayes`` settings), so that their
+    pointwise log-likelihoods line up: across residual kernels, or pooled against hierarchical.
+    """
+    import arviz as az
+
+    data = {k: getattr(v, "idata", v) for k, v in fits.items()}
+    sizes = {k: int(d.log_likelihood.sizes["segment"]) for k, d in data.items()}
+    if len(set(sizes.values())) > 1:
+        raise SpecError("compare", f"the fits score different numbers of segments: {sizes}", key="bayes.n_segments")
+    return az.compare(data, ic=ic)
+
+
+def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: dict, n_draws: int = 100,
+                           horizon: float = 10.0, seed: int = 0, max_starts: int = 5) -> dict:
+    """Simulate rollouts with parameters drawn from the priors; report implausible outcomes.
+
+    Returns the share of rollouts with any ``|a| > 9 m/s^2``, the share that collide, and how many
+    rollouts and starts that covered.
+    """
+    from bayes_cf.simulate.rollout import simulate_rollouts, forecast_starts
+
+    rng = np.random.default_rng(seed)
+    names = list(IDM_PARAMS) + [k for k in ("lengthscale", "sigma", "sigma_0")
+                                if k != "lengthscale" or model.spec.residual in ("se", "matern52")]
+    draws = {k: priors[k][0] * np.exp(priors[k][1] * rng.standard_normal(n_draws)) for k in names}
+    if model.spec.residual == "white":
+        draws["sigma_0"] = np.full(n_draws, WHITE_NUGGET)
+    starts = forecast_starts(table, 60, every=10.0, horizon=horizon)
+    if len(starts) == 0:
+        return {"rollouts": 0, "note": "no pair long enough for a prior predictive check"}
+    starts = starts.iloc[np.linspace(0, len(starts) - 1, min(max_starts, len(starts))).astype(int)]
+    ro = simulate_rollouts(model, table, samples=n_draws, horizon=horizon, seed=seed, starts=starts,
+                           draws=draws, keep_scales=False)
+    big = (np.abs(ro.sim["a"]) > 9.0).any(-1)
+    return {"rollouts": ro.n_rollouts, "starts": len(starts), "share_abs_a_over_9": float(big.mean()),
+            "share_collisions": float(ro.collided.mean()),
+            "share_implausible": float((big | ro.collided).mean())}
+
+
 def _atomic_netcdf(idata, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".nc", dir=path.parent)
@@ -433,6 +475,8 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
     idata = _to_idata(bm, post, sstats, ll, pred, obs, prior, method, batch)
     diag = diagnostics(idata, method)
     diag["chain_errors"] = errors
+    if bs.prior_predictive:
+        diag["prior_predictive_check"] = prior_predictive_check(model, split.train, inference_spec.priors, seed=seed)
     diag["seconds"] = time.perf_counter() - t0
     # a model at the posterior mean (for single-model uses); simulation takes the draws
     named = bm.constrain(post)

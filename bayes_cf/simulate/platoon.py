@@ -19,7 +19,7 @@ import torch
 
 from bayes_cf import settings
 from bayes_cf.likelihoods import SlidingConditioner
-from bayes_cf.simulate.rollout import GAP_FLOOR, default_history
+from bayes_cf.simulate.rollout import GAP_FLOOR, advance, default_history
 
 __all__ = ["Platoon", "TrapezoidLeader", "simulate_platoon"]
 
@@ -167,25 +167,9 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
             v_lead = torch.cat([torch.tensor([V[0, k]], dtype=gp), v[:-1]])
             s = p_lead - vehicle_length - p
             collided |= s <= 0
-            x = torch.stack([s.clamp_min(GAP_FLOOR), v - v_lead, v], -1).to(torch.float32)
-            out, state = mean.step(x, state)
-            tk = torch.full((1, 1), k * dt, dtype=gp)
-            if spec.residual == "gibbs":
-                xn = torch.stack([tk.expand(N, 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
-            else:
-                xn = tk.reshape(1, 1, 1)
-            mu, var = cond.predict(xn)
-            delta = mu + var.sqrt() * z[k]
-            cond.push(xn, delta)
-            a = out.a.to(gp) + delta
-            v_new = v + a * dt
-            neg = v_new < 0
-            if bool(neg.any()):
-                clipped += neg.to(torch.int32)
-                a = torch.where(neg, -v / dt, a)
-                v_new = torch.where(neg, torch.zeros_like(v_new), v_new)
-            p = p + 0.5 * (v + v_new) * dt
-            v = v_new
+            x = torch.stack([s.clamp_min(GAP_FLOOR), v - v_lead, v], -1)
+            a, p, v, neg, state, _ = advance(model, cond, state, x, k * dt, z[k], p, v)
+            clipped += neg.to(torch.int32)
             P[1:, k + 1], V[1:, k + 1], A[1:, k] = p.numpy(), v.numpy(), a.numpy()
     return Platoon(t=t, p=P, v=V, a=A, vehicle_length=vehicle_length, leader=leader, collided=collided.numpy(),
                    speed_clipped=clipped.numpy(),

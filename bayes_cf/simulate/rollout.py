@@ -234,6 +234,35 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                     speed_clipped=clipped, history=H, dt=dt, seed=int(seed), info={"model": spec.name, "samples": M})
 
 
+def advance(model, cond: SlidingConditioner, state, x: torch.Tensor, t_now: float, z: torch.Tensor,
+            p: torch.Tensor, v: torch.Tensor, mean_kw: dict | None = None):
+    """One step of Algorithm 1 for a batch of vehicles.
+
+    The mean model at context ``x`` ``(n, 3)``, the residual drawn from the GP conditioned on each
+    vehicle's window (with standard normals ``z``) and pushed into it, then ``v += a dt`` and
+    ``p += (v_old + v_new) dt / 2``, a speed that would turn negative clipped at 0 (the applied
+    acceleration is then ``-v / dt``). Returns ``(a, p, v, clipped, state, mean_output)``.
+    """
+    gp = p.dtype
+    dt = model.dt
+    out, state = model.mean.step(x.to(torch.float32), state, **(mean_kw or {}))
+    tk = torch.full((1, 1), t_now, dtype=gp)
+    if model.spec.residual == "gibbs":
+        xn = torch.stack([tk.expand(x.shape[0], 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
+    else:
+        xn = tk.reshape(1, 1, 1)
+    mu, var = cond.predict(xn)
+    delta = mu + var.sqrt() * z
+    cond.push(xn, delta)
+    a = out.a.to(gp) + delta
+    v_new = v + a * dt
+    neg = v_new < 0
+    if bool(neg.any()):
+        v_new = torch.where(neg, torch.zeros_like(v_new), v_new)
+        a = torch.where(neg, -v / dt, a)
+    return a, p + 0.5 * (v + v_new) * dt, v_new, neg, state, out
+
+
 def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep):
     """Advance the rollouts of some starts (``M`` each) over ``S`` steps; arrays of ``(n * M, S)``."""
     gp = settings.gp_dtype.value()
@@ -283,24 +312,8 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep):
     for j in range(S):
         s_now = pl[:, j] - L - p
         x = torch.stack([s_now.clamp_min(GAP_FLOOR), v - vl[:, j], v], -1)
-        out, state = mean.step(x.to(torch.float32), state, **mean_kw)
-        tj = torch.full((1, 1), j * dt, dtype=gp)
-        if spec.residual == "gibbs":
-            xn = torch.stack([tj.expand(R, 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
-        else:
-            xn = tj.reshape(1, 1, 1)
-        mu, var = cond.predict(xn)
-        delta = mu + var.sqrt() * z[j]
-        cond.push(xn, delta)
-        a = out.a.to(gp) + delta
-        v_new = v + a * dt
-        neg = v_new < 0
-        if bool(neg.any()):
-            clipped += neg.to(torch.int32)
-            v_new = torch.where(neg, torch.zeros_like(v_new), v_new)
-            a = torch.where(neg, -v / dt, a)
-        p = p + 0.5 * (v + v_new) * dt
-        v = v_new
+        a, p, v, neg, state, out = advance(model, cond, state, x, j * dt, z[j], p, v, mean_kw)
+        clipped += neg.to(torch.int32)
         s_next = pl[:, j + 1] - L - p
         collided |= s_next <= 0
         out_a[j], out_v[j], out_s[j] = a, v, s_next
