@@ -3,6 +3,8 @@
 from dataclasses import replace
 
 import arviz as az
+import torch
+import pyro
 import numpy as np
 import pytest
 
@@ -147,3 +149,40 @@ def test_nuts_recovers_the_truth_and_svi_agrees():
     # stated tolerance: SVI's (AutoMultivariateNormal) means within 5 % of NUTS's for every parameter
     for k in NAMES:
         assert abs(m[k] - s.loc[k, "mean"]) <= 0.05 * abs(s.loc[k, "mean"]), (k, m[k], s.loc[k, "mean"])
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration_of_the_pooled_model():
+    """Draw parameters from the prior, observations from the model given them, fit by NUTS, and rank the
+    truth among the posterior draws: over replications the ranks are uniform (Talts et al. 2018)."""
+    from scipy import stats
+
+    from bayes_cf.fitting.bayes import BayesianIDM, _run_nuts
+    from bayes_cf.specs import DEFAULT_PRIORS, NutsSpec
+
+    data = simulate_truth(n_pairs=8, duration=30, idm=TRUTH, residual=Residual("white", 1.0, 0.3), seed=3)
+    batch, _ = bayes_mod.select_segments(data, 4, 40, seed=0)
+    model = bayes_mod.CarFollowingModel(_spec("white"), data.dt)
+    bm = BayesianIDM(model, DEFAULT_PRIORS)
+    ns = NutsSpec(chains=1, warmup=100, draws=150, max_tree_depth=6)
+    names = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma"]
+    ranks = {k: [] for k in names}
+    reps, thin = 20, 10
+    for rep in range(reps):
+        pyro.set_rng_seed(1000 + rep)
+        with torch.no_grad():
+            tr = pyro.poutine.trace(bm).get_trace(batch, obs=None)
+        truth = {k: float(tr.nodes[k]["value"]) for k in names}
+        fake = bayes_mod.ModelBatch(batch.context, batch.t, tr.nodes["obs"]["value"], batch.v, batch.p,
+                                    batch.warmup, batch.dt)
+        post, _, errors = _run_nuts(bm, fake, ns, seed=rep, quiet=True)
+        assert not errors
+        for k in names:
+            draws = post[k][0, ::thin]
+            ranks[k].append(int((draws < truth[k]).sum()))
+    n_draws = len(range(0, ns.draws, thin))
+    for k in names:
+        # the rank of the truth among n_draws thinned draws is uniform on 0..n_draws
+        u = (np.array(ranks[k]) + 0.5) / (n_draws + 1)
+        p = stats.kstest(u, "uniform").pvalue
+        assert p > 0.001, (k, ranks[k], p)

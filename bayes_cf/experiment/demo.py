@@ -76,6 +76,8 @@ def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool
 
     nuts_spec = load_inference_spec(inf_dir / "nuts.toml")
     nuts_spec = replace(nuts_spec, split=replace(nuts_spec.split, **split_kw))
+    # two chains of 300 + 300 keep the full demo inside its 30 minutes on two cores
+    nuts_spec = replace(nuts_spec, nuts=replace(nuts_spec.nuts, chains=2, warmup=300, draws=300))
     if quick:
         nuts_spec = replace(nuts_spec, nuts=replace(nuts_spec.nuts, chains=2, warmup=30, draws=30, max_tree_depth=5),
                             bayes=replace(nuts_spec.bayes, n_segments=6, segment_length=30,

@@ -138,12 +138,6 @@ class BayesianIDM:
             pyro.module("context", self.model.mean.context)
             pyro.module("heads", self.model.mean.heads)
         theta = self.idm_params()
-        a_mean = self.model.mean(batch.context, batch.warmup, params=theta).a
-        if not bool(torch.isfinite(a_mean).all()):
-            # outside the IDM's support (a warm-up proposal with, say, v0 near 0): zero density, a
-            # divergent transition for NUTS, rather than an error that would end the chain
-            pyro.factor("idm_outside_support", torch.tensor(-math.inf, dtype=torch.float64))
-            theta = {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in IDM_PARAMS}
         kp = None
         if self.residual in ("se", "matern52"):
             kp = {"lengthscale": _nc("lengthscale", self.priors["lengthscale"]),
@@ -152,6 +146,18 @@ class BayesianIDM:
             kp = {"sigma": _nc("sigma", self.priors["sigma"])}
         s0 = (torch.tensor(WHITE_NUGGET, dtype=torch.float64) if self.residual == "white"
               else _nc("sigma_0", self.priors["sigma_0"]))
+        a_mean = self.model.mean(batch.context, batch.warmup, params=theta).a
+        scales = [s0] + list((kp or {}).values())
+        if not (bool(torch.isfinite(a_mean).all())
+                and all(bool(((x > 1e-8) & (x < 1e6)).all()) for x in scales)):
+            # outside the support the sampler can handle (a warm-up proposal with v0 near 0, or a scale
+            # that over- or underflows): zero density, a divergent transition for NUTS, rather than an
+            # error that would end the chain
+            pyro.factor("outside_support", torch.tensor(-math.inf, dtype=torch.float64))
+            theta = {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in IDM_PARAMS}
+            kp = None if kp is None else {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in kp}
+            s0 = torch.tensor(WHITE_NUGGET if self.residual == "white" else self.priors["sigma_0"][0],
+                              dtype=torch.float64)
         d = self.model.distribution(batch, mean_kwargs={"params": theta}, kernel_params=kp, sigma_0=s0)
         if obs is True:
             obs = self.model.observations(batch, self.model.spec.likelihood)
