@@ -63,6 +63,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=200)
     ap.add_argument("--reference-rollouts", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=None, help="threads over rollout chunks (default: the library's)")
     args = ap.parse_args()
     table = simulate_truth(n_pairs=30, duration=96.0, idm=IDMParams(), residual=Residual("se", 1.2, 0.3), seed=0)
     for name, mean, residual in (("deepar-gibbs", "deepar", "gibbs"), ("idm-se", "idm", "se")):
@@ -71,7 +72,8 @@ def main() -> None:
         model.mean.scaler.fit(torch.tensor(table.frame[["s", "dv", "v"]].to_numpy()))
         model.eval()
         t0 = time.perf_counter()
-        ro = simulate_rollouts(model, table, samples=args.samples, history=H, seed=0, keep_scales=False)
+        ro = simulate_rollouts(model, table, samples=args.samples, history=H, seed=0, keep_scales=False,
+                               workers=args.workers)
         secs = time.perf_counter() - t0
         R, S = ro.n_rollouts, ro.sim["a"].shape[-1]
         rate = R * S / secs

@@ -107,3 +107,26 @@ def test_same_seed_same_rollouts_and_outcomes_counted(fhwa):
     r2 = _fit("deepar-se", fhwa)
     d = simulate_rollouts(r2.model, test, samples=2, seed=1)
     assert d.starts.equals(a.starts)
+
+
+def test_chunks_and_threads_do_not_change_the_rollouts(fhwa):
+    r = _fit("deepar-gibbs", fhwa)
+    test = fhwa.subset(r.split["test"][:2])
+    one = simulate_rollouts(r.model, test, samples=7, seed=3, chunk=10 ** 6, workers=1)
+    many = simulate_rollouts(r.model, test, samples=7, seed=3, chunk=7, workers=2)
+    for k in ("a", "v", "s"):
+        assert np.array_equal(one.sim[k], many.sim[k])
+
+
+def test_posterior_draws_per_rollout(fhwa):
+    r = _fit("idm-se", fhwa)
+    test = fhwa.subset(r.split["test"][:1])
+    own = {k: float(v) for k, v in r.model.mean.params().items()}
+    same = {k: np.full(4, v) for k, v in own.items()}
+    a = simulate_rollouts(r.model, test, samples=4, seed=0)
+    b = simulate_rollouts(r.model, test, samples=4, seed=0, draws=same)
+    assert np.allclose(a.sim["s"], b.sim["s"], atol=1e-9)
+    # a draw with a much larger time gap drops back: its gap grows
+    slow = dict(same, T=np.array([own["T"], own["T"], 3.0, 3.0]))
+    c = simulate_rollouts(r.model, test, samples=4, seed=0, draws=slow)
+    assert (c.sim["s"][:, 2:, -1] > c.sim["s"][:, :2, -1]).all()

@@ -148,7 +148,7 @@ FIRST_START = 12.0
 def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: float = 10.0, every: float = 5.0,
                       history: int | None = None, seed: int = 0, starts: pd.DataFrame | None = None,
                       draws: dict | None = None, keep_scales: bool = True, first_start: float = FIRST_START,
-                      chunk: int = 16384) -> Rollouts:
+                      chunk: int = 16384, workers: int | None = None) -> Rollouts:
     """Roll a fitted model forward from many starts, ``samples`` rollouts each.
 
     Parameters
@@ -178,6 +178,10 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
         Rollouts advanced together at most; they are independent, so the result does not depend on it
         (all random numbers are drawn up front), but chunks that fit the allocator's and the caches' sizes
         run faster than one huge batch.
+    workers : int, optional
+        Threads advancing chunks at the same time (the many small tensor operations of a step do not
+        use several cores on their own); default two where torch has two or more threads. The result
+        does not depend on it.
     """
     if abs(table.dt - model.dt) > 1e-9:
         raise DataError(table.name, f"the table's step {table.dt} s is not the model's {model.dt} s", column="t")
@@ -219,16 +223,31 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
         collided = np.zeros((n0, M), bool)
         clipped = np.zeros((n0, M), np.int32)
         per = max(int(chunk) // M, 1)
-        for i0 in range(0, n0, per):
-            i1 = min(i0 + per, n0)
-            part = {k: v[i0:i1] for k, v in arr.items()}
-            res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep)
-            for k in STATES:
+        spans = [(i0, min(i0 + per, n0)) for i0 in range(0, n0, per)]
+
+        def work(span):
+            i0, i1 = span
+            with torch.no_grad():  # grad mode is per thread
+                part = {k: v[i0:i1] for k, v in arr.items()}
+                res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep)
+            for k in STATES:  # disjoint slices: safe from several threads
                 sim[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
             for k in scales:
                 scales[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
             collided[i0:i1] = res["collided"].reshape(i1 - i0, M)
             clipped[i0:i1] = res["clipped"].reshape(i1 - i0, M)
+
+        if workers is None:
+            workers = 2 if torch.get_num_threads() >= 2 else 1
+        n_workers = max(1, min(int(workers), len(spans)))
+        if n_workers == 1:
+            for span in spans:
+                work(span)
+        else:  # chunks are independent and their random numbers are drawn: the result is the same
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(n_workers) as pool:
+                list(pool.map(work, spans))
     truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
     return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
                     speed_clipped=clipped, history=H, dt=dt, seed=int(seed), info={"model": spec.name, "samples": M})
