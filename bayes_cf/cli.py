@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     data = sub.add_parser("data", help="inspect car-following data", description="Inspect car-following data.")
     data_sub = data.add_subparsers(dest="data_command", metavar="ACTION")
     data_sub.required = True
-    info = data_sub.add_parser("info", help="print a JSON summary of a data source",
+    info = data_sub.add_parser("info", parents=[common], help="print a JSON summary of a data source",
                                description="Load SOURCE, validate it, and print a JSON summary: pairs, steps, "
                                            "duration, dt, sources and the pairs dropped by filters.")
     _add_source_options(info)
@@ -201,6 +201,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("bayes-cf: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (``| head``): not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except Exception as exc:  # an internal error: say so, traceback only with --debug
         if args.debug:
             traceback.print_exc()
