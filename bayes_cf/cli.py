@@ -82,37 +82,11 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from pathlib import Path
+    from bayes_cf.evaluate import evaluate_run, summary_table
 
-    from bayes_cf.errors import DataError
-    from bayes_cf.evaluate import evaluate_model, summary_table, write_scores
-    from bayes_cf.fitting import load_fitted
-
-    run = Path(args.run_dir)
-    fit_json = run / "fit.json"
-    if not fit_json.exists():
-        raise DataError(run, "not a run folder (no fit.json): fit a model there first")
-    fit = json.loads(fit_json.read_text())
-    model = load_fitted(run)
-    draws = None
-    if (run / "posterior.nc").exists():  # a Bayesian fit: each rollout uses its own posterior draw
-        import arviz as az
-
-        from bayes_cf.fitting.bayes import posterior_draws
-
-        draws = posterior_draws(az.from_netcdf(run / "posterior.nc"), args.samples, args.seed)
     table = _load_source(args)
-    if table.content_hash() == fit["data"]["hash"]:
-        test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
-        which = "the fit's test pairs"
-    else:
-        test, which = table, "every pair of SOURCE (not the data the model was fitted on)"
-    if len(test) == 0:
-        raise DataError(args.source, "no test pairs to evaluate on")
-    scores, ro = evaluate_model(model, test, samples=args.samples, horizon=args.horizon, seed=args.seed,
-                                draws=draws)
-    write_scores(scores, args.out, {"model": model.spec.name, "run": str(run), "pairs": which,
-                                    "rollouts": ro.summary()})
+    scores, ro, which = evaluate_run(args.run_dir, table, args.out, samples=args.samples, horizon=args.horizon,
+                                     seed=args.seed)
     print(summary_table(scores).to_string())
     print(json.dumps({"out": str(args.out), "pairs": which, **ro.summary()}))
     return 0

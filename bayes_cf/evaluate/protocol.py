@@ -19,7 +19,7 @@ from bayes_cf.evaluate.metrics import crps, energy_score, rmse
 from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
 from bayes_cf.simulate.rollout import STATES, Rollouts, simulate_rollouts
 
-__all__ = ["METRICS", "evaluate_model", "markdown_table", "score_rollouts", "summary_table", "write_scores"]
+__all__ = ["METRICS", "evaluate_model", "evaluate_run", "markdown_table", "score_rollouts", "summary_table", "write_scores"]
 
 METRICS = {"RMSE": rmse, "CRPS": crps, "ES": energy_score}
 RESIDUAL_ORDER = ("gibbs", "matern52", "se", "white")
@@ -47,6 +47,44 @@ def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 
                            draws=draws)
     spec = model.spec
     return score_rollouts(ro, spec.name, spec.mean, spec.residual), ro
+
+
+def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon: float = 10.0, seed: int = 0):
+    """Evaluate the model fitted in ``run_dir`` and write its scores to ``out_dir``.
+
+    The test pairs are the run's own test split when ``table`` is the data it was fitted on (same hash),
+    else every pair of ``table``. A Bayesian run (with ``posterior.nc``) gives each rollout its own
+    posterior draw. Returns ``(scores, rollouts, which)`` with ``which`` saying which pairs were used.
+    """
+    import json
+
+    from bayes_cf.errors import DataError
+    from bayes_cf.fitting import load_fitted
+
+    run = Path(run_dir)
+    fit_json = run / "fit.json"
+    if not fit_json.exists():
+        raise DataError(run, "not a run folder (no fit.json): fit a model there first")
+    fit = json.loads(fit_json.read_text())
+    model = load_fitted(run)
+    draws = None
+    if (run / "posterior.nc").exists():
+        import arviz as az
+
+        from bayes_cf.fitting.bayes import posterior_draws
+
+        draws = posterior_draws(az.from_netcdf(run / "posterior.nc"), samples, seed)
+    if table.content_hash() == fit["data"]["hash"]:
+        test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
+        which = "the fit's test pairs"
+    else:
+        test, which = table, "every pair of SOURCE (not the data the model was fitted on)"
+    if len(test) == 0:
+        raise DataError(table.name, "no test pairs to evaluate on")
+    scores, ro = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws)
+    write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run), "pairs": which,
+                                   "rollouts": ro.summary()})
+    return scores, ro, which
 
 
 def summary_table(scores: pd.DataFrame, digits: int = 3) -> pd.DataFrame:

@@ -20,9 +20,8 @@ from pathlib import Path
 import pandas as pd
 
 from bayes_cf.data import load
-from bayes_cf.evaluate import evaluate_model, markdown_table, summary_table
+from bayes_cf.evaluate import evaluate_run, markdown_table, summary_table
 from bayes_cf.fitting import fit_bayes, fit_map, load_fitted
-from bayes_cf.fitting.bayes import posterior_draws
 from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
 from bayes_cf.simulate import TrapezoidLeader, simulate_platoon
 from bayes_cf.specs import MEANS, RESIDUALS, load_inference_spec, load_model_spec
@@ -64,13 +63,10 @@ def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool
             spec = load_model_spec(models_dir / f"{name}.toml")
             run = out / "runs" / f"{name}-map"
             t0 = time.perf_counter()
-            if (run / "model.pt").exists() and (run / "fit.json").exists():
-                model = load_fitted(run, spec)
-                split = json.loads((run / "fit.json").read_text())["split"]
-            else:
-                res = fit_map(spec, map_spec, table, out_dir=run, seed=seed, quiet=quiet)
-                model, split = res.model, res.split
-            frames.append(_evaluate(model, table, split, run, samples, seed))
+            if not ((run / "model.pt").exists() and (run / "fit.json").exists()):
+                fit_map(spec, map_spec, table, out_dir=run, seed=seed, quiet=quiet)
+            load_fitted(run, spec)  # the run folder must hold this spec's fit
+            frames.append(_evaluate(run, table, samples, seed))
             wall[f"{name}-map"] = round(time.perf_counter() - t0, 2)
             _log(quiet, f"{name} (MAP): done in {wall[f'{name}-map']} s")
 
@@ -89,19 +85,11 @@ def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool
         run = out / "runs" / f"{name}-nuts"
         t0 = time.perf_counter()
         spec = load_model_spec(models_dir / f"{name}.toml")
-        if (run / "posterior.nc").exists() and (run / "diagnostics.json").exists():
-            import arviz as az
-
-            model = load_fitted(run, spec)
-            idata = az.from_netcdf(run / "posterior.nc")
-            diag = json.loads((run / "diagnostics.json").read_text())
-            split = json.loads((run / "fit.json").read_text())["split"]
-        else:
-            res = fit_bayes(spec, nuts_spec, table, out_dir=run, seed=seed, quiet=quiet)
-            model, idata, diag = res.model, res.idata, res.diagnostics
-            split = json.loads((run / "fit.json").read_text())["split"]
-        draws = posterior_draws(idata, samples, seed)
-        scores = _evaluate(model, table, split, run, samples, seed, draws=draws)
+        if not ((run / "posterior.nc").exists() and (run / "diagnostics.json").exists()):
+            fit_bayes(spec, nuts_spec, table, out_dir=run, seed=seed, quiet=quiet)
+        load_fitted(run, spec)
+        diag = json.loads((run / "diagnostics.json").read_text())
+        scores = _evaluate(run, table, samples, seed)  # each rollout with its own posterior draw
         scores["model"] = f"{name} (NUTS)"
         scores["mean"] = "idm-bayes"
         frames.append(scores)
@@ -149,16 +137,12 @@ def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool
     return summary
 
 
-def _evaluate(model, table, split, run: Path, samples: int, seed: int, draws=None) -> pd.DataFrame:
+def _evaluate(run: Path, table, samples: int, seed: int) -> pd.DataFrame:
+    """The run's scores on its test pairs: read back when an earlier demo wrote them."""
     path = run / "eval" / "scores.parquet"
     if path.exists():
         return pd.read_parquet(path)
-    from bayes_cf.evaluate import write_scores
-
-    test = table.subset(split["test"], name=f"{table.name}[test]")
-    scores, ro = evaluate_model(model, test, samples=samples, seed=seed, draws=draws)
-    write_scores(scores, run / "eval", {"model": model.spec.name, "rollouts": ro.summary()})
-    return scores
+    return evaluate_run(run, table, run / "eval", samples=samples, seed=seed)[0]
 
 
 def _bayes_rows(scores: pd.DataFrame) -> pd.DataFrame:
