@@ -92,17 +92,63 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
-def _cmd_demo(args) -> int:
-    from bayes_cf.experiment import run_demo
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds {text!r} are not comma-separated integers") from None
+    if not seeds:
+        raise argparse.ArgumentTypeError("no seeds given")
+    return seeds
 
-    summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, quiet=args.quiet)
-    print((__import__("pathlib").Path(args.out) / "report.md").read_text().split("## Pooled")[0])
-    print(json.dumps({"out": args.out, "wall_seconds": summary["wall_seconds"]["total"]}))
+
+def _cmd_ablate(args) -> int:
+    from bayes_cf.experiment import Protocol, grid_cells, run_grid
+
+    cells, skipped = grid_cells(args.models, args.inference, seeds=args.seeds, max_epochs=args.max_epochs)
+    table = _load_source(args)
+    protocol = Protocol(samples=args.samples, horizon=args.horizon, platoon_vehicles=args.platoon_vehicles,
+                        platoon_duration=args.platoon_duration)
+    result = run_grid(cells, table, args.out, protocol, scheduler=args.scheduler, workers=args.workers,
+                      quiet=args.quiet, skipped=skipped)
+    if len(result.scores):
+        print(result.summary().to_string())
+    print(json.dumps({"out": str(args.out), "cells": len(result.records), "failed": len(result.failed),
+                      "skipped": len(skipped)}))
     return 0
 
 
+def _cmd_report(args) -> int:
+    from bayes_cf.report import build_report
+
+    res = build_report(args.directory, out=args.out, title=args.title)
+    print(json.dumps({"html": res["html"], "markdown": res["markdown"], "figures": len(res["figures"]),
+                      "tables": len(res["tables"])}))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from bayes_cf.experiment import run_demo
+
+    summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, quiet=args.quiet, workers=args.workers,
+                       scheduler=args.scheduler)
+    result = summary["result"]
+    if len(result.scores):
+        print(result.summary().to_string())
+    print(json.dumps({"out": args.out, "report": summary["report"]["html"], "failed_cells": len(result.failed),
+                      "wall_seconds": summary["wall_seconds"]["total"]}))
+    return 1 if result.failed else 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (and exit status 2), pointing at ``--help``."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="bayes-cf",
         description="Stochastic car-following models: a mean model of the driving context plus a "
                     "Gaussian-process residual. Fit, simulate, score and report.")
@@ -110,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
     # the same two flags after the subcommand, too (without overriding a value given before it)
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -153,13 +199,60 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0, help="seed of the residual draws (default 0)")
     ev.set_defaults(func=_cmd_evaluate)
 
+    ab = sub.add_parser("ablate", help="run an ablation grid (model specs x inference specs x seeds) on Dask",
+                        description="Every model spec x inference spec x seed is one cell: fit, evaluate with the "
+                                    "protocol (rollouts, RMSE/CRPS/energy score, a platoon), save. Cells run as "
+                                    "tasks on a Dask LocalCluster (one worker per core), or on the scheduler at "
+                                    "--scheduler, whose workers must see --out at the same path. A rerun skips "
+                                    "finished cells; a cell whose worker died is retried; a cell that fails "
+                                    "records its error and the grid goes on. Writes cells/<cell>/, scores.csv, "
+                                    "scores.parquet, summary.md (mean and spread across seeds), grid.json and "
+                                    "grid.log to --out; `bayes-cf report DIR` turns them into a report.")
+    ab.add_argument("--models", nargs="+", required=True, metavar="SPEC",
+                    help="model spec files or folders of them (e.g. models/)")
+    ab.add_argument("--inference", action="append", required=True, metavar="SPEC",
+                    help="an inference spec (repeat for several), e.g. inference/map.toml; NUTS and SVI specs are "
+                         "paired with the IDM models only")
+    _add_source_options(ab, positional=False)
+    ab.add_argument("--seeds", type=_seeds, default=[0], metavar="LIST", help="comma-separated seeds (default 0)")
+    ab.add_argument("--out", required=True, metavar="DIR", help="the grid's folder")
+    ab.add_argument("--scheduler", metavar="ADDRESS",
+                    help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a LocalCluster)")
+    ab.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: one per core)")
+    ab.add_argument("--max-epochs", type=int, metavar="N", help="cap every MAP fit at N epochs")
+    ab.add_argument("--samples", type=int, default=200, help="rollouts per start (default 200)")
+    ab.add_argument("--horizon", type=float, default=10.0, help="seconds simulated per start (default 10)")
+    ab.add_argument("--platoon-vehicles", type=int, default=20, metavar="N",
+                    help="followers in each cell's platoon (default 20)")
+    ab.add_argument("--platoon-duration", type=float, default=300.0, metavar="SECONDS",
+                    help="seconds of each cell's platoon (default 300)")
+    ab.set_defaults(func=_cmd_ablate)
+
+    rp = sub.add_parser("report", help="write the HTML report and its Markdown twin for a grid or a fit",
+                        description="From a grid's folder (bayes-cf ablate, bayes-cf demo) or one fit's run folder "
+                                    "(bayes-cf fit): the summary table in the paper's layout (best per row marked, "
+                                    "spread across seeds), error distributions, the learned lengthscale against the "
+                                    "context, example rollouts with l(t), sigma(t) and the kernel matrix, the "
+                                    "platoon, ArviZ diagnostics of every Bayesian fit (summary, trace and rank plots, "
+                                    "posterior predictive check, LOO comparison) and the provenance. Writes "
+                                    "report.html (self-contained: figures embedded), report.md with report_files/, "
+                                    "and report.json.")
+    rp.add_argument("directory", metavar="DIR", help="a grid folder (grid.json) or a run folder (fit.json)")
+    rp.add_argument("--out", metavar="DIR", help="where to write the report (default DIR)")
+    rp.add_argument("--title", help="the report's title")
+    rp.set_defaults(func=_cmd_report)
+
     demo = sub.add_parser("demo", help="run the demo study on the bundled data",
                           description="The demo study on the bundled fhwa-hv pairs: the twelve MAP fits, the pooled "
                                       "Bayesian IDM by NUTS with the SE and Gibbs residuals, the evaluation protocol, "
-                                      "a platoon, and report.md with the summary table. Reruns resume.")
+                                      "a platoon per model, and the report (report.html, report.md), as a grid of "
+                                      "fourteen cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a "
+                                      "cell failed (its error is in the report and in cells/<cell>/cell.log).")
     demo.add_argument("--seed", type=int, default=0, help="seed of the split, the fits and the rollouts (default 0)")
     demo.add_argument("--quick", action="store_true", help="a small, fast version (for tests and CI)")
     demo.add_argument("--out", default="reports/demo", help="output folder (default reports/demo)")
+    demo.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: one per core)")
+    demo.add_argument("--scheduler", metavar="ADDRESS", help="run the cells on this Dask scheduler instead")
     demo.set_defaults(func=_cmd_demo)
     return parser
 

@@ -41,3 +41,12 @@ def cache_dir(tmp_path, monkeypatch):
     d = tmp_path / "cache"
     monkeypatch.setenv("BAYES_CF_CACHE", str(d))
     return d
+
+
+@pytest.fixture(scope="session")
+def quick_demo(tmp_path_factory):
+    """The quick demo study, run once per session: ``(out_dir, summary)``."""
+    from bayes_cf.experiment import run_demo
+
+    out = tmp_path_factory.mktemp("quick-demo") / "demo"
+    return out, run_demo(out=out, quick=True, seed=0, quiet=True)

@@ -1,4 +1,5 @@
-"""The main job, small: every piece runs and the report holds the paper's table and the provenance."""
+"""The main job, small: every piece runs, the report holds the paper's table, the diagnostics and the
+provenance, and a rerun resumes."""
 
 import json
 import subprocess
@@ -9,25 +10,38 @@ import pandas as pd
 from bayes_cf.experiment import run_demo
 
 
-def test_quick_demo_writes_the_study_and_resumes(tmp_path):
-    out = tmp_path / "demo"
-    summary = run_demo(out=out, quick=True, seed=0, quiet=True)
+def test_quick_demo_writes_the_study(quick_demo):
+    out, summary = quick_demo
     report = (out / "report.md").read_text()
-    assert "| RMSE(a) |" in report and "DeepAR" in report and "NUTS diagnostics" in report
-    assert "git_commit" in report
+    assert "| RMSE(a) |" in report and "DeepAR" in report and "IDM (NUTS)" in report
+    assert "idm-se-nuts-s0 (NUTS)" in report and "LOO comparison" in report and "git commit" in report
     scores = pd.read_parquet(out / "scores.parquet")
-    assert scores["model"].nunique() == 14  # twelve MAP fits and two NUTS fits
+    assert scores.groupby(["model", "method"]).ngroups == 14  # twelve MAP fits and two NUTS fits
     assert set(scores["metric"]) == {"RMSE", "CRPS", "ES"} and set(scores["state"]) == {"a", "v", "s"}
     assert summary["provenance"]["versions"]["torch"]
-    assert json.loads((out / "demo.json").read_text())["data"]["hash"] == summary["data"]["hash"]
-    # a rerun reads the finished fits and evaluations back and gives the same scores
+    demo = json.loads((out / "demo.json").read_text())
+    assert demo["data"]["hash"] == summary["data"]["hash"]
+    assert all(c["status"] == "done" for c in demo["cells"].values()) and len(demo["cells"]) == 14
+    assert set(demo["nuts"]) == {"idm-se-nuts-s0", "idm-gibbs-nuts-s0"}
+    assert demo["platoon"]["vehicles"] == 10
+
+
+def test_quick_demo_rerun_resumes(quick_demo):
+    out, summary = quick_demo
+    scores = pd.read_parquet(out / "scores.parquet")
     again = run_demo(out=out, quick=True, seed=0, quiet=True)
     assert pd.read_parquet(out / "scores.parquet").equals(scores)
+    assert "14 finished before, 0 to run" in (out / "grid.log").read_text()
     assert again["wall_seconds"]["total"] < summary["wall_seconds"]["total"]
 
 
-def test_demo_command_line(tmp_path):
+def test_demo_command_line(quick_demo, tmp_path):
+    import shutil
+
+    out, _ = quick_demo
+    shutil.copytree(out, tmp_path / "d")  # the finished cells: the command resumes, reports and prints
     proc = subprocess.run([sys.executable, "-m", "bayes_cf", "demo", "--quick", "--quiet", "--out",
                            str(tmp_path / "d")], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    assert "RMSE(a)" in proc.stdout and (tmp_path / "d" / "report.md").exists()
+    assert "RMSE(a)" in proc.stdout and (tmp_path / "d" / "report.html").exists()
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["failed_cells"] == 0

@@ -1,0 +1,498 @@
+"""Ablation grids: every model spec x inference spec x seed is one cell (fit, evaluate, save), run on Dask.
+
+A cell's folder is named after the cell and keyed by a hash of its model spec, inference spec, seed, the
+data's content hash and the evaluation protocol, so that
+
+* a rerun skips the cells whose folder already says ``done``,
+* a cell whose worker died is run again by the scheduler (Dask reschedules the tasks of a lost worker up
+  to ``distributed.scheduler.allowed-failures`` times), and a MAP fit continues from its last checkpoint,
+* a cell that raises records the error in its ``cell.json`` and ``cell.log``, and the grid goes on,
+* nothing finished is lost when the whole run is interrupted: every file is written atomically as soon
+  as its step is done.
+
+Cells run as tasks on Dask distributed: a ``LocalCluster`` sized to the machine by default, or the
+scheduler at ``scheduler="tcp://host:8786"`` (whose workers must see ``out`` at the same path, e.g. on a
+shared file system, since each cell writes its own folder). From Python::
+
+    from bayes_cf.data import load
+    from bayes_cf.experiment import grid_cells, run_grid
+
+    cells = grid_cells("models/", ["inference/map.toml"], seeds=[0, 1, 2])
+    result = run_grid(cells, load("fhwa-hv"), out="runs/ablation")
+    print(result.summary())
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import platform
+import socket
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bayes_cf.data.table import PairTable
+from bayes_cf.errors import SpecError
+from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
+from bayes_cf.specs import InferenceSpec, ModelSpec, load_inference_spec, load_model_spec
+
+__all__ = ["Cell", "GridResult", "Protocol", "collect", "grid_cells", "run_cell", "run_grid"]
+
+CELL_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """What every cell does after its fit.
+
+    ``samples`` rollouts per start over ``horizon`` seconds (the paper: 200, 10 s); a platoon of
+    ``platoon_vehicles`` followers for ``platoon_duration`` seconds; ``examples`` test pairs with
+    ``example_rollouts`` rollouts each kept for the report's figures.
+    """
+
+    samples: int = 200
+    horizon: float = 10.0
+    platoon_vehicles: int = 20
+    platoon_duration: float = 300.0
+    examples: int = 3
+    example_rollouts: int = 100
+
+    def __post_init__(self):
+        for key, low in (("samples", 2), ("platoon_vehicles", 1), ("examples", 0), ("example_rollouts", 2)):
+            if int(getattr(self, key)) < low:
+                raise SpecError("protocol", f"{key} must be at least {low}, got {getattr(self, key)}", key=key)
+        for key in ("horizon", "platoon_duration"):
+            if not float(getattr(self, key)) > 0:
+                raise SpecError("protocol", f"{key} must be positive, got {getattr(self, key)}", key=key)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One model spec x inference spec x seed; ``label`` names the inference spec (its file's stem)."""
+
+    model: ModelSpec
+    inference: InferenceSpec
+    seed: int
+    label: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.model.name}-{self.label}-s{self.seed}"
+
+    def key(self, data_hash: str, protocol: Protocol) -> str:
+        """A hash of everything the cell's results depend on."""
+        blob = json.dumps({"format": CELL_FORMAT, "model": self.model.to_dict(), "inference": self.inference.to_dict(),
+                           "seed": int(self.seed), "data": data_hash, "protocol": protocol.to_dict()},
+                          sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def folder(self, out, data_hash: str, protocol: Protocol) -> Path:
+        return Path(out) / "cells" / f"{self.name}-{self.key(data_hash, protocol)[:10]}"
+
+
+def _specs_from(items, loader, kind: str):
+    """Spec objects with labels from paths (files or folders of TOML files) or spec objects."""
+    if isinstance(items, (str, Path)):
+        items = [items]
+    out = []
+    for item in items:
+        if isinstance(item, (ModelSpec, InferenceSpec)):
+            out.append((item, getattr(item, "name", None) or item.method))
+            continue
+        path = Path(item)
+        if path.is_dir():
+            files = sorted(path.glob("*.toml"))
+            if not files:
+                raise SpecError(path, f"no {kind} specs (*.toml) in this folder")
+            out += [(loader(f), f.stem) for f in files]
+        else:
+            out.append((loader(path), path.stem))
+    return out
+
+
+def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None) -> tuple[list[Cell], list[dict]]:
+    """Every model spec x inference spec x seed; returns ``(cells, skipped)``.
+
+    ``models`` and ``inferences`` are spec files, folders of them, or spec objects. A Bayesian inference
+    spec (NUTS, SVI) is paired only with IDM models; the other pairs are listed in ``skipped`` with the
+    reason. ``max_epochs`` caps every MAP fit (and the MAP pre-fit of a Bayesian Gibbs model).
+    """
+    model_specs = _specs_from(models, load_model_spec, "model")
+    inf_specs = _specs_from(inferences, load_inference_spec, "inference")
+    labels = [lab for _, lab in inf_specs]
+    if len(set(labels)) != len(labels):
+        raise SpecError("inference specs", f"two inference specs share a name: {labels}")
+    cells, skipped = [], []
+    for inf, label in inf_specs:
+        if max_epochs is not None:
+            inf = replace(inf, map=replace(inf.map, max_epochs=int(max_epochs)))
+        for ms, _ in model_specs:
+            if inf.method != "map" and ms.mean != "idm":
+                skipped.append({"model": ms.name, "inference": label,
+                                "reason": f"{inf.method} fits the Bayesian IDM only (mean = idm)"})
+                continue
+            for seed in seeds:
+                cells.append(Cell(ms, inf, int(seed), label))
+    names = [c.name for c in cells]
+    if len(set(names)) != len(names):
+        raise SpecError("model specs", "two model specs share a name; give each its own [model] name")
+    return cells, skipped
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def is_done(folder: Path) -> bool:
+    rec = _read_json(Path(folder) / "cell.json")
+    return rec.get("status") == "done" and (Path(folder) / "scores.parquet").exists()
+
+
+def _parquet_bytes(df: pd.DataFrame) -> bytes:
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False)
+    return buf.getvalue()
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+THREADS_ENV = "BAYES_CF_TORCH_THREADS"
+
+
+def _worker_threads() -> int:
+    """Torch threads for a cell: what the grid's worker plugin set, else the cores over the worker's threads."""
+    if os.environ.get(THREADS_ENV, "").isdigit():
+        return max(1, int(os.environ[THREADS_ENV]))
+    try:
+        from distributed import get_worker
+
+        per = get_worker().state.nthreads
+    except (ImportError, ValueError, AttributeError):
+        per = 1
+    return max(1, (os.cpu_count() or 1) // max(per, 1))
+
+
+def _share_cores(client) -> None:
+    """Give each worker an equal share of its machine's cores for torch, so that several workers on one
+    machine do not oversubscribe it (a worker the nanny restarts, or one that joins later, gets the same
+    share through the plugin's setup)."""
+    from urllib.parse import urlparse
+
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    workers = client.scheduler_info()["workers"]
+    cpus = client.run(os.cpu_count)
+    load, cores = {}, {}
+    for addr, w in workers.items():
+        host = urlparse(addr).hostname
+        load[host] = load.get(host, 0) + int(w.get("nthreads", 1))
+        cores[host] = int(cpus.get(addr) or 1)
+    share = {h: max(1, cores[h] // load[h]) for h in load}
+
+    class TorchThreads(WorkerPlugin):
+        name = "bayes-cf-torch-threads"
+
+        def __init__(self, share):
+            self.share = share
+
+        def setup(self, worker):
+            host = urlparse(worker.address).hostname
+            n = self.share.get(host) or max(1, (os.cpu_count() or 1) // max(worker.state.nthreads, 1))
+            os.environ[THREADS_ENV] = str(n)
+
+    client.register_plugin(TorchThreads(share))
+
+
+def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol(), threads: int | None = None) -> dict:
+    """Fit, evaluate and save one cell in ``folder``; returns its record (also ``folder/cell.json``).
+
+    An exception inside the cell is caught and recorded (``status = "failed"``, ``error``, the traceback in
+    ``cell.log``); a fit interrupted earlier resumes from its checkpoint.
+    """
+    import torch
+
+    from bayes_cf.evaluate import evaluate_run
+    from bayes_cf.experiment.figdata import context_scales, example_rollouts, platoon_arrays
+    from bayes_cf.fitting import fit_bayes, fit_map, load_fitted
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    prev = _read_json(folder / "cell.json")
+    data_hash = table.content_hash()
+    record = {"format": CELL_FORMAT, "name": cell.name, "key": cell.key(data_hash, protocol),
+              "model": cell.model.name, "mean": cell.model.mean, "residual": cell.model.residual,
+              "likelihood": cell.model.likelihood, "inference": cell.label, "method": cell.inference.method,
+              "seed": cell.seed, "data": {"name": table.name, "hash": data_hash},
+              "model_spec": cell.model.to_dict(), "inference_spec": cell.inference.to_dict(),
+              "protocol": protocol.to_dict(), "attempts": int(prev.get("attempts", 0)) + 1,
+              "status": "running", "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+              "host": socket.gethostname(), "pid": os.getpid(), "wall_seconds": {}}
+    atomic_write_json(folder / "cell.json", record)
+    log = folder / "cell.log"
+
+    def note(line: str) -> None:
+        with open(log, "a") as fh:
+            fh.write(f"{time.strftime('%H:%M:%S')} {line}\n")
+
+    threads = threads or _worker_threads()
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    t_cell = time.perf_counter()
+    try:
+        note(f"attempt {record['attempts']} on {record['host']} (pid {os.getpid()}, {threads} torch threads)")
+        run = folder / "run"
+        t0 = time.perf_counter()
+        if not ((run / "model.pt").exists() and (run / "fit.json").exists()):
+            if cell.inference.method == "map":
+                fit_map(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True)
+            else:
+                fit_bayes(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True)
+        record["wall_seconds"]["fit"] = round(time.perf_counter() - t0, 3)
+        note(f"fit done in {record['wall_seconds']['fit']} s")
+        fit = json.loads((run / "fit.json").read_text())
+        record["parameters"] = fit.get("parameters")
+        if "diagnostics" in fit:
+            record["diagnostics"] = fit["diagnostics"]
+
+        t0 = time.perf_counter()
+        scores, ro, _ = evaluate_run(run, table, folder / "eval", samples=protocol.samples,
+                                     horizon=protocol.horizon, seed=cell.seed, workers=1)
+        scores = scores.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
+        record["rollouts"] = ro.summary()
+        record["wall_seconds"]["evaluate"] = round(time.perf_counter() - t0, 3)
+        note(f"evaluation done in {record['wall_seconds']['evaluate']} s")
+
+        t0 = time.perf_counter()
+        model = load_fitted(run)
+        test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
+        draws = None
+        if (run / "posterior.nc").exists():
+            import arviz as az
+
+            from bayes_cf.fitting.bayes import posterior_draws
+
+            draws = posterior_draws(az.from_netcdf(run / "posterior.nc"), protocol.example_rollouts, cell.seed)
+        figs = example_rollouts(model, test, n_pairs=protocol.examples, samples=protocol.example_rollouts,
+                                seed=cell.seed, draws=draws)
+        cs = context_scales(model, test)
+        if cs is not None:
+            atomic_write_bytes(folder / "context_scales.parquet", _parquet_bytes(cs))
+        atomic_write_bytes(folder / "examples.npz", _npz_bytes(figs))
+        plat, info, ss = platoon_arrays(model, protocol.platoon_vehicles, protocol.platoon_duration, cell.seed)
+        atomic_write_bytes(folder / "platoon.npz", _npz_bytes(plat))
+        atomic_write_text(folder / "platoon_string_stability.csv", ss.to_csv(index=False))
+        record["platoon"] = info
+        record["wall_seconds"]["figures_and_platoon"] = round(time.perf_counter() - t0, 3)
+
+        atomic_write_bytes(folder / "scores.parquet", _parquet_bytes(scores))
+        record["status"] = "done"
+        note("done")
+    except Exception as exc:  # the grid goes on; the record says what went wrong
+        record["status"] = "failed"
+        record["error"] = f"{type(exc).__name__}: {exc}"
+        note(f"failed: {record['error']}\n{traceback.format_exc()}")
+    finally:
+        torch.set_num_threads(old_threads)
+    record["wall_seconds"]["total"] = round(time.perf_counter() - t_cell, 3)
+    record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    atomic_write_json(folder / "cell.json", record)
+    return record
+
+
+@dataclass
+class GridResult:
+    """What a grid left in ``out``: the tidy scores of its finished cells and every cell's record."""
+
+    out: Path
+    scores: pd.DataFrame
+    records: list
+    skipped: list = field(default_factory=list)
+
+    @property
+    def failed(self) -> list:
+        return [r for r in self.records if r.get("status") != "done"]
+
+    def summary(self, mark: tuple[str, str] | None = None) -> pd.DataFrame:
+        """The paper's summary table, means and spread across seeds."""
+        from bayes_cf.evaluate import summary_table
+
+        return summary_table(self.scores, mark=mark)
+
+
+def _client(scheduler: str | None, workers: int | None, quiet: bool):
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler, timeout="30s"), None
+    n = int(workers or os.cpu_count() or 1)
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Protocol(), scheduler: str | None = None,
+             workers: int | None = None, quiet: bool = False, skipped: list | None = None) -> GridResult:
+    """Run the cells that are not finished on Dask and collect every cell's results in ``out``.
+
+    Parameters
+    ----------
+    cells : list of Cell
+        From :func:`grid_cells`.
+    data : PairTable
+        The data every cell splits (by its seed), fits and is evaluated on.
+    out : path
+        The grid's folder: ``cells/<name>-<key>/`` per cell, and the collected ``scores.parquet``,
+        ``scores.csv``, ``summary.md``, ``grid.json``, ``grid.log``.
+    scheduler : str, optional
+        The address of a running Dask scheduler; default a ``LocalCluster`` of ``workers`` processes
+        (default one per core) with one thread each.
+    quiet : bool
+        No progress output (``grid.log`` is always written).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_hash = data.content_hash()
+    folders = {c.name: c.folder(out, data_hash, protocol) for c in cells}
+    todo = [c for c in cells if not is_done(folders[c.name])]
+    log = out / "grid.log"
+    bar = None
+
+    def say(line: str) -> None:
+        with open(log, "a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}\n")
+        if quiet:
+            return
+        if bar is not None:
+            bar.write(f"[grid] {line}")
+        else:
+            print(f"[grid] {line}", flush=True)
+
+    t_start = time.perf_counter()
+    say(f"{len(cells)} cells, {len(cells) - len(todo)} finished before, {len(todo)} to run")
+    if todo:
+        from distributed import as_completed
+        from distributed.scheduler import KilledWorker
+
+        client, cluster = _client(scheduler, workers, quiet)
+        try:
+            say(f"scheduler {client.scheduler.address}, {len(client.scheduler_info()['workers'])} workers")
+            _share_cores(client)
+            [data_f] = client.scatter([data], broadcast=True)
+            futs = {client.submit(run_cell, c, data_f, str(folders[c.name]), protocol,
+                                  key=f"cell-{c.name}-{c.key(data_hash, protocol)}", pure=False): c for c in todo}
+            if not quiet and _tty():
+                from tqdm.auto import tqdm
+
+                bar = tqdm(total=len(futs), desc="grid", unit="cell")
+            for fut in as_completed(futs):
+                cell = futs[fut]
+                try:
+                    rec = fut.result()
+                except KilledWorker as exc:
+                    rec = _lost(cell, folders[cell.name], f"KilledWorker: the workers running this cell died "
+                                                          f"repeatedly ({exc})")
+                except Exception as exc:  # the task itself could not run (e.g. unpicklable input)
+                    rec = _lost(cell, folders[cell.name], f"{type(exc).__name__}: {exc}")
+                extra = f" after {rec['attempts']} attempts" if rec.get("attempts", 1) > 1 else ""
+                state = "done" if rec["status"] == "done" else f"FAILED ({rec.get('error')})"
+                say(f"{cell.name}: {state} in {rec['wall_seconds'].get('total', 0):.1f} s{extra}")
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            if bar is not None:
+                bar.close()
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    result = collect(out, cells, data, protocol, skipped=skipped or [],
+                     wall_seconds=round(time.perf_counter() - t_start, 2), scheduler=scheduler)
+    say(f"collected {len(result.records) - len(result.failed)} finished cells, {len(result.failed)} failed; "
+        f"{out / 'summary.md'}")
+    return result
+
+
+def _tty() -> bool:
+    import sys
+
+    return sys.stderr.isatty()
+
+
+def _lost(cell: Cell, folder: Path, error: str) -> dict:
+    rec = _read_json(folder / "cell.json") or {"name": cell.name, "model": cell.model.name, "seed": cell.seed,
+                                                "inference": cell.label, "attempts": 1}
+    rec.update(status="failed", error=error)
+    rec.setdefault("wall_seconds", {})
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(folder / "cell.json", rec)
+    return rec
+
+
+def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None, protocol: Protocol | None = None,
+            skipped: list | None = None, **extra) -> GridResult:
+    """Gather the finished cells under ``out/cells`` into the grid's tables and ``grid.json``.
+
+    With ``cells`` (and ``data``, ``protocol``) only those cells are collected; without, every cell
+    folder is.
+    """
+    from bayes_cf.evaluate import markdown_table, summary_table
+
+    out = Path(out)
+    if cells is not None:
+        folders = [c.folder(out, data.content_hash(), protocol) for c in cells]
+    else:
+        folders = sorted(p for p in (out / "cells").glob("*") if (p / "cell.json").exists())
+    records, frames = [], []
+    for f in folders:
+        rec = _read_json(f / "cell.json") or {"name": f.name, "status": "not run"}
+        rec["folder"] = str(f.relative_to(out)) if f.is_relative_to(out) else str(f)
+        records.append(rec)
+        if rec.get("status") == "done" and (f / "scores.parquet").exists():
+            frames.append(pd.read_parquet(f / "scores.parquet"))
+    scores = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
+        columns=["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric", "value", "seed",
+                 "inference", "cell"])
+    atomic_write_bytes(out / "scores.parquet", _parquet_bytes(scores))
+    atomic_write_text(out / "scores.csv", scores.to_csv(index=False))
+    if len(scores):
+        md = markdown_table(summary_table(scores, mark=("**", "**")))
+        seeds = sorted(set(scores["seed"]))
+        note = (f"Cells: Gibbs / Matérn-5/2 / SE / white noise; mean over forecast starts, then over seeds "
+                f"{seeds}{' (± their standard deviation)' if len(seeds) > 1 else ''}; the best of each row in bold. "
+                "Lower is better.")
+        atomic_write_text(out / "summary.md", md + "\n\n" + note + "\n")
+    grid = {"cells": records, "skipped": skipped or [], "data": {"name": data.name, "hash": data.content_hash(),
+                                                                 "pairs": len(data), "dt": data.dt} if data else None,
+            "protocol": protocol.to_dict() if protocol else None, "provenance": provenance(),
+            "machine": machine(), **extra}
+    atomic_write_json(out / "grid.json", grid)
+    return GridResult(out, scores, records, skipped or [])
+
+
+def machine() -> dict:
+    """What ran the grid: platform, processor, cores and memory (no paths, no user names)."""
+    info = {"platform": platform.platform(), "machine": platform.machine(), "python": platform.python_version(),
+            "cpus": os.cpu_count()}
+    try:
+        info["memory_gb"] = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+    except (ValueError, OSError, AttributeError):
+        pass
+    return info

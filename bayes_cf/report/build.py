@@ -1,0 +1,406 @@
+"""``bayes-cf report DIR``: one self-contained HTML file and its Markdown twin from a grid's or a fit's folder.
+
+The HTML embeds its figures (PNG as data URIs) and styles, so it opens anywhere without a network; the
+Markdown twin ``report.md`` links the same figures, written beside it in ``report_files/``. A
+``report.json`` lists what was rendered (sections, figures, tables) for tools and tests.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import re
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bayes_cf.errors import DataError
+from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+__all__ = ["Report", "build_report"]
+
+FEATURE_ORDER = ("deepar-gibbs", "mlp-gibbs", "idm-gibbs")
+
+
+@dataclass
+class Report:
+    """Blocks of a report, rendered to HTML and Markdown alike."""
+
+    title: str
+    blocks: list = field(default_factory=list)
+
+    def h(self, text: str, level: int = 2):
+        self.blocks.append(("h", level, text))
+
+    def p(self, text: str):
+        self.blocks.append(("p", text))
+
+    def table(self, df: pd.DataFrame, caption: str = ""):
+        self.blocks.append(("table", df, caption))
+
+    def figure(self, name: str, fig, caption: str):
+        from bayes_cf.report.figures import png
+
+        self.blocks.append(("figure", name, png(fig), caption))
+
+    def code(self, text: str, summary: str):
+        self.blocks.append(("code", text, summary))
+
+    # -- rendering -----------------------------------------------------------------------------------
+    def markdown(self, files_dir: str) -> tuple[str, dict]:
+        lines, files = [f"# {self.title}", ""], {}
+        for b in self.blocks:
+            if b[0] == "h":
+                lines += ["#" * b[1] + " " + b[2], ""]
+            elif b[0] == "p":
+                lines += [b[1], ""]
+            elif b[0] == "table":
+                from bayes_cf.evaluate import markdown_table
+
+                if b[2]:
+                    lines += [f"*{b[2]}*", ""]
+                lines += [markdown_table(b[1]), ""]
+            elif b[0] == "figure":
+                fname = f"{b[1]}.png"
+                files[fname] = b[2]
+                lines += [f"![{b[3]}]({files_dir}/{fname})", "", f"*{b[3]}*", ""]
+            elif b[0] == "code":
+                lines += [f"<details><summary>{b[2]}</summary>", "", "```json", b[1], "```", "", "</details>", ""]
+        return "\n".join(lines), files
+
+    def html(self) -> str:
+        body = []
+        for b in self.blocks:
+            if b[0] == "h":
+                body.append(f"<h{b[1]}>{html.escape(b[2])}</h{b[1]}>")
+            elif b[0] == "p":
+                body.append(f"<p>{_inline(b[1])}</p>")
+            elif b[0] == "table":
+                body.append(_html_table(b[1], b[2]))
+            elif b[0] == "figure":
+                data = base64.b64encode(b[2]).decode()
+                body.append(f'<figure id="{b[1]}"><img alt="{html.escape(b[3])}" src="data:image/png;base64,{data}">'
+                            f"<figcaption>{_inline(b[3])}</figcaption></figure>")
+            elif b[0] == "code":
+                body.append(f"<details><summary>{html.escape(b[2])}</summary><pre>{html.escape(b[1])}</pre></details>")
+        return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(self.title)}"
+                f"</title>\n<style>{CSS}</style></head>\n<body><main>\n<h1>{html.escape(self.title)}</h1>\n"
+                + "\n".join(body) + "\n</main></body></html>\n")
+
+    def manifest(self) -> dict:
+        return {"title": self.title,
+                "sections": [b[2] for b in self.blocks if b[0] == "h"],
+                "figures": [b[1] for b in self.blocks if b[0] == "figure"],
+                "tables": [b[2] for b in self.blocks if b[0] == "table"]}
+
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;color:#222;background:#fafafa;margin:0}
+main{max-width:1200px;margin:0 auto;padding:1.5rem 2rem;background:#fff}
+h1{border-bottom:2px solid #1b9e77;padding-bottom:.3rem}h2{margin-top:2.2rem;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;margin:.6rem 0 1.2rem;font-size:.85rem}
+th,td{border:1px solid #ccc;padding:.25rem .5rem;text-align:right;white-space:nowrap}
+th:first-child,td:first-child{text-align:left}thead th{background:#eef6f3}
+caption{caption-side:top;text-align:left;font-style:italic;padding:.3rem 0}
+figure{margin:1rem 0}figure img{max-width:100%;border:1px solid #eee}
+figcaption{font-size:.85rem;color:#555}pre{background:#f4f4f4;padding:.6rem;overflow-x:auto;font-size:.8rem}
+code{background:#f4f4f4;padding:0 .2rem}details{margin:.4rem 0}
+"""
+
+
+def _inline(text: str) -> str:
+    """Markdown's ``**bold**`` and ```code``` in escaped HTML."""
+    out = html.escape(text)
+    out = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", out)
+    return re.sub(r"`(.+?)`", r"<code>\1</code>", out)
+
+
+def _html_table(df: pd.DataFrame, caption: str) -> str:
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in [df.index.name or "", *df.columns])
+    rows = "".join("<tr>" + f"<td>{_inline(str(i))}</td>" + "".join(f"<td>{_inline(str(v))}</td>" for v in r) + "</tr>"
+                   for i, r in zip(df.index, df.to_numpy()))
+    cap = f"<caption>{_inline(caption)}</caption>" if caption else ""
+    return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>"
+
+
+def _read_json(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _fmt(x, digits: int = 3):
+    if isinstance(x, float):
+        return f"{x:.{digits}g}" if abs(x) < 1e-3 or abs(x) >= 1e4 else f"{x:.{digits}f}"
+    return x
+
+
+# -- sections ------------------------------------------------------------------------------------------
+
+def _scores_section(rep: Report, scores: pd.DataFrame, note: str):
+    from bayes_cf.evaluate import summary_table
+    from bayes_cf.report.figures import error_distributions
+
+    rep.h("10-second stochastic simulations: the paper's summary table")
+    seeds = sorted(set(scores["seed"])) if "seed" in scores else [0]
+    rep.p(f"Rows metric(state), columns mean model, cells Gibbs / Matérn-5/2 / SE / white noise. Each number is "
+          f"the mean over forecast starts on the test pairs{', then over seeds ' + str(seeds) + ' ± their standard deviation' if len(seeds) > 1 else ''}"
+          f"; the best of each row is in bold; `-` marks a residual not in the run. Lower is better. {note}")
+    rep.table(summary_table(scores, mark=("**", "**")), "summary table")
+    rep.h("Error distributions (Figure 5)")
+    rep.figure("fig5_error_distributions", error_distributions(scores),
+               "Per-start RMSE, CRPS and energy score of acceleration, speed and gap; one box per model "
+               "(colour = residual kernel), whiskers at 1.5 IQR, outliers not drawn.")
+
+
+def _feature(records: list) -> dict | None:
+    done = [r for r in records if r.get("status") == "done"]
+    for prefix in FEATURE_ORDER:
+        for r in sorted(done, key=lambda r: (r.get("seed", 0), r.get("method") != "map")):
+            if r.get("model") == prefix:
+                return r
+    return done[0] if done else None
+
+
+def _cell_figures(rep: Report, root: Path, records: list):
+    from bayes_cf.report.figures import context_scales_figure, example_pairs, platoon_figure
+
+    done = [r for r in records if r.get("status") == "done"]
+    with_scales = [r for r in done if r.get("residual") == "gibbs"
+                   and (root / r["folder"] / "context_scales.parquet").exists()]
+    if with_scales:
+        rep.h("Learned lengthscale against the context (Figure 2)")
+        seen = set()
+        for r in sorted(with_scales, key=lambda r: (r.get("seed", 0), r["model"])):
+            if r["model"] in seen or r.get("method") != "map":
+                continue
+            seen.add(r["model"])
+            cs = pd.read_parquet(root / r["folder"] / "context_scales.parquet")
+            rep.figure(f"fig2_{r['model']}", context_scales_figure(cs, r["model"]),
+                       f"{r['model']} (seed {r.get('seed')}): the lengthscale its network predicts along the test "
+                       "pairs against gap, closing speed, speed and acceleration; histograms on the diagonal, "
+                       "pairwise densities below.")
+    feat = _feature(records)
+    if feat is None:
+        return
+    folder = root / feat["folder"]
+    if (folder / "examples.npz").exists():
+        with np.load(folder / "examples.npz", allow_pickle=False) as z:
+            ex = {k: z[k] for k in z.files}
+        if ex:
+            rep.h("Example rollouts (Figure 4)")
+            rep.figure("fig4_examples", example_pairs(ex, feat["name"]),
+                       f"{feat['name']}: rollouts from the middle of the longest test pairs (thin lines; dashed: 5 % "
+                       "and 95 %) against the record (black; before 0 the history it conditions on), the simulated "
+                       "l(t) and σ(t), and the residual kernel matrix K over the 10 s horizon at the first rollout's "
+                       "scales.")
+    if (folder / "platoon.npz").exists():
+        with np.load(folder / "platoon.npz", allow_pickle=False) as z:
+            pl = {k: z[k] for k in z.files}
+        info = feat.get("platoon", {})
+        rep.h("Platoon (Figure 3)")
+        rep.figure("fig3_platoon", platoon_figure(pl, feat["name"]),
+                   f"{feat['name']}: {info.get('vehicles')} followers behind a trapezoidal leader for "
+                   f"{info.get('duration_s')} s; collisions {info.get('collisions')}, speed-clipped steps "
+                   f"{info.get('speed_clipped_steps')}.")
+    rows = [{"cell": r["name"], "collisions": r["platoon"].get("collisions"),
+             "speed-clipped steps": r["platoon"].get("speed_clipped_steps"),
+             "last follower's speed amplification": _fmt(r["platoon"].get("last_vehicle_amplification"))}
+            for r in done if r.get("platoon")]
+    if rows:
+        rep.table(pd.DataFrame(rows).set_index("cell"),
+                  "every cell's platoon: an amplification above 1 means the leader's speed oscillation grows "
+                  "along the platoon (string instability)")
+
+
+def _bayes_section(rep: Report, root: Path, records: list):
+    import arviz as az
+
+    from bayes_cf.fitting import compare_fits
+    from bayes_cf.report.figures import ppc_figure, rank_figure, trace_figure
+
+    bayes = [r for r in records if r.get("status") == "done" and (root / r["folder"] / "run" / "posterior.nc").exists()]
+    if not bayes:
+        return
+    rep.h("Bayesian fits: diagnostics")
+    loaded = {}
+    for r in bayes:
+        run = root / r["folder"] / "run"
+        idata = az.from_netcdf(run / "posterior.nc")
+        loaded[r["name"]] = (r, idata)
+        diag = _read_json(run / "diagnostics.json")
+        rep.h(f"{r['name']} ({r.get('method', '').upper()})", 3)
+        bits = []
+        if "divergences" in diag:
+            bits.append(f"divergences {diag['divergences']} (per chain {diag.get('divergences_per_chain')})")
+        if diag.get("bfmi"):
+            bits.append("BFMI " + ", ".join(f"{b:.2f}" for b in diag["bfmi"]))
+        if "max_r_hat" in diag:
+            bits.append(f"max R-hat {diag['max_r_hat']:.3f}, min bulk ESS {diag['min_ess_bulk']:.0f}")
+        if "mean_tree_depth" in diag:
+            bits.append(f"mean tree depth {diag['mean_tree_depth']:.1f}")
+        if diag.get("chain_errors"):
+            bits.append(f"**{len(diag['chain_errors'])} chains failed**: {diag['chain_errors']}")
+        rep.p("; ".join(bits) + "." if bits else "Variational fit (no chain diagnostics).")
+        names = diag.get("parameters") or [k for k in idata.posterior.data_vars if not k.startswith("z_")][:8]
+        summ = az.summary(idata, var_names=names, kind="all", round_to="none")
+        cols = [c for c in ("mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat") if c in summ]
+        rep.table(summ[cols].map(_fmt), f"{r['name']}: ArviZ summary (R-hat, bulk and tail ESS, MCSE)")
+        if r.get("method") == "nuts":
+            rep.figure(f"trace_{r['name']}", trace_figure(idata, names, r["name"]),
+                       f"{r['name']}: posterior densities per chain and the chains' draws.")
+            rep.figure(f"rank_{r['name']}", rank_figure(idata, names, r["name"]),
+                       f"{r['name']}: rank plots (near-uniform bars mean the chains mix).")
+        if "posterior_predictive" in idata.groups():
+            rep.figure(f"ppc_{r['name']}", ppc_figure(idata, r["name"]),
+                       f"{r['name']}: posterior predictive densities of the observed accelerations against the data.")
+        pp = diag.get("prior_predictive_check")
+        if pp:
+            rep.p("Prior predictive check: " + ", ".join(f"{k} {_fmt(v)}" for k, v in pp.items()) + ".")
+    groups = {}
+    for name, (r, idata) in loaded.items():
+        key = (r.get("seed"), json.dumps(r.get("inference_spec", {}).get("bayes"), sort_keys=True),
+               r.get("data", {}).get("hash"))
+        groups.setdefault(key, {})[name] = idata
+    rep.h("LOO comparison", 3)
+    compared = False
+    for key, fits in groups.items():
+        if len(fits) < 2:
+            continue
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                cmp = compare_fits(fits)
+            for w in {str(w.message).split(".")[0] for w in caught}:
+                rep.p(f"ArviZ warned: {w}.")
+        except Exception as exc:  # recorded in the report, not fatal to it
+            rep.p(f"Seed {key[0]}: the fits could not be compared ({type(exc).__name__}: {exc}).")
+            continue
+        cols = [c for c in ("rank", "elpd_loo", "p_loo", "elpd_diff", "weight", "se", "dse", "warning") if c in cmp]
+        rep.table(cmp[cols].map(_fmt), f"seed {key[0]}: fits on the same segments ranked by PSIS-LOO (az.compare)")
+        compared = True
+    if not compared:
+        rep.p("No two Bayesian fits share their segments (same seed, data and `bayes` settings): nothing to compare.")
+
+
+def _cells_section(rep: Report, records: list, skipped: list):
+    rep.h("Cells")
+    rows = []
+    for r in records:
+        w = r.get("wall_seconds", {})
+        rows.append({"cell": r.get("name"), "status": r.get("status"), "attempts": r.get("attempts"),
+                     "fit (s)": _fmt(w.get("fit")), "evaluate (s)": _fmt(w.get("evaluate")),
+                     "figures + platoon (s)": _fmt(w.get("figures_and_platoon")), "total (s)": _fmt(w.get("total")),
+                     "error": r.get("error", "")})
+    rep.table(pd.DataFrame(rows).set_index("cell"), "every cell: status, attempts and wall time")
+    if skipped:
+        rep.p("Not run: " + "; ".join(f"{s['model']} x {s['inference']} ({s['reason']})" for s in skipped) + ".")
+    params = [{"cell": r["name"], **{k: _fmt(v) for k, v in (r.get("parameters") or {}).items()}}
+              for r in records if r.get("status") == "done" and r.get("parameters")]
+    if params:
+        rep.table(pd.DataFrame(params).set_index("cell").fillna(""),
+                  "fitted parameters (MAP; posterior means for NUTS/SVI)")
+
+
+def _provenance_section(rep: Report, prov: dict, machine: dict, data: dict | None, records: list, extra: dict):
+    rep.h("Provenance")
+    v = prov.get("versions", {})
+    rep.p(f"git commit `{prov.get('git_commit')}`; data {data.get('name') if data else '?'} hash "
+          f"`{(data or {}).get('hash', '')}`; seeds {sorted({r.get('seed') for r in records if 'seed' in r})}; "
+          f"machine {machine.get('platform', '?')}, {machine.get('cpus', '?')} cores"
+          f"{', ' + str(machine['memory_gb']) + ' GB' if 'memory_gb' in machine else ''}.")
+    if v:
+        rep.table(pd.DataFrame({"version": v}).rename_axis("package"), "package versions")
+    specs = {r["name"]: {"model_spec": r.get("model_spec"), "inference_spec": r.get("inference_spec"),
+                         "seed": r.get("seed"), "protocol": r.get("protocol")} for r in records if "name" in r}
+    rep.code(json.dumps(specs, indent=1, default=str), "specs, seeds and protocol of every cell")
+    rep.code(json.dumps({"provenance": prov, "machine": machine, "data": data, **extra}, indent=1, default=str),
+             "full provenance record")
+
+
+# -- entry points ----------------------------------------------------------------------------------------
+
+def _grid_report(root: Path, title: str | None) -> Report:
+    grid = _read_json(root / "grid.json")
+    records = grid.get("cells", [])
+    scores = pd.read_parquet(root / "scores.parquet") if (root / "scores.parquet").exists() else pd.DataFrame()
+    data = grid.get("data") or {}
+    rep = Report(title or f"bayes_cf report: {root.name}")
+    done = [r for r in records if r.get("status") == "done"]
+    failed = [r for r in records if r.get("status") != "done"]
+    rep.p(f"{len(records)} cells ({len(done)} finished, {len(failed)} not) on `{data.get('name', '?')}` "
+          f"({data.get('pairs', '?')} pairs, step {data.get('dt', '?')} s); protocol "
+          + ", ".join(f"{k} {v}" for k, v in (grid.get("protocol") or {}).items()) + ".")
+    if failed:
+        rep.p("**Cells without results**: " + "; ".join(f"{r.get('name')}: {r.get('status')}"
+                                                       f"{' (' + r['error'] + ')' if r.get('error') else ''}"
+                                                       for r in failed) + ".")
+    if len(scores):
+        _scores_section(rep, scores, "")
+    _cell_figures(rep, root, records)
+    _bayes_section(rep, root, records)
+    _cells_section(rep, records, grid.get("skipped", []))
+    extra = {k: grid[k] for k in ("wall_seconds", "scheduler", "demo") if k in grid}
+    _provenance_section(rep, grid.get("provenance", {}), grid.get("machine", {}), data, records, extra)
+    return rep
+
+
+def _fit_report(root: Path, title: str | None) -> Report:
+    from bayes_cf.report.figures import training_curve
+
+    fit = _read_json(root / "fit.json")
+    spec, inf = fit.get("model_spec", {}), fit.get("inference_spec", {})
+    name = spec.get("name", root.name)
+    rep = Report(title or f"bayes_cf report: {name} ({inf.get('method', 'map').upper()})")
+    data = fit.get("data", {})
+    rep.p(f"Model `{name}` (mean {spec.get('mean')}, residual {spec.get('residual')}, likelihood "
+          f"{spec.get('likelihood')}) fitted by {inf.get('method', 'map').upper()} on `{data.get('name')}` "
+          f"({data.get('pairs')} pairs; test pairs {len(fit.get('split', {}).get('test', []))}); seed {fit.get('seed')}.")
+    if fit.get("parameters"):
+        rep.table(pd.DataFrame({"value": {k: _fmt(v) for k, v in fit["parameters"].items()}}).rename_axis("parameter"),
+                  "fitted parameters")
+    if fit.get("history"):
+        rep.h("Training")
+        rep.figure("training_curve", training_curve(fit["history"], name),
+                   f"{name}: NLL per step by epoch (best epoch {fit.get('best_epoch')}, stopped: {fit.get('stopped')}).")
+    ev = root / "eval" / "scores.parquet"
+    if ev.exists():
+        _scores_section(rep, pd.read_parquet(ev), "")
+    record = {"name": name, "folder": ".", "status": "done", "method": inf.get("method"), "seed": fit.get("seed"),
+              "inference_spec": inf, "data": data, "model_spec": spec}
+    if (root / "posterior.nc").exists():
+        _bayes_section(rep, root.parent, [{**record, "folder": root.name}])
+    _provenance_section(rep, fit.get("provenance", {}), {}, data, [record], {})
+    return rep
+
+
+def build_report(directory, out=None, title: str | None = None) -> dict:
+    """Write ``report.html``, ``report.md`` (+ ``report_files/``) and ``report.json`` for ``directory``.
+
+    ``directory`` is a grid's folder (``grid.json``, from :func:`~bayes_cf.experiment.run_grid`, the demo
+    or ``bayes-cf ablate``) or one fit's run folder (``fit.json``, from ``bayes-cf fit``). Returns the
+    paths written and the manifest.
+    """
+    root = Path(directory)
+    if (root / "grid.json").exists():
+        rep = _grid_report(root, title)
+    elif (root / "fit.json").exists():
+        rep = _fit_report(root, title)
+    else:
+        raise DataError(root, "nothing to report here: no grid.json (bayes-cf ablate / demo) or fit.json "
+                              "(bayes-cf fit)")
+    out = Path(out) if out is not None else root
+    out.mkdir(parents=True, exist_ok=True)
+    md, files = rep.markdown("report_files")
+    for fname, data in files.items():
+        atomic_write_bytes(out / "report_files" / fname, data)
+    for old in (out / "report_files").glob("*.png"):  # figures of an earlier report that this one has not
+        if old.name not in files:
+            old.unlink()
+    atomic_write_text(out / "report.md", md)
+    atomic_write_text(out / "report.html", rep.html())
+    manifest = rep.manifest()
+    atomic_write_json(out / "report.json", manifest)
+    return {"html": str(out / "report.html"), "markdown": str(out / "report.md"), **manifest}

@@ -1,0 +1,129 @@
+"""The report, checked as a person would: opened in a headless browser, every figure and table rendered;
+its Markdown twin; the report of a single fit; the command's errors."""
+
+import html
+import json
+import re
+import shutil
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from bayes_cf.data import load
+from bayes_cf.evaluate import evaluate_run
+from bayes_cf.fitting import fit_map
+from bayes_cf.report import build_report
+from bayes_cf.specs import load_inference_spec, load_model_spec
+
+# run once the page has loaded: what the browser made of every image and table
+CHECK = """<script>
+window.addEventListener("load", function () {
+  var imgs = Array.from(document.images).map(function (i) {
+    return {id: i.parentElement.id, ok: i.complete && i.naturalWidth > 0, width: i.naturalWidth,
+            shown: i.getBoundingClientRect().width};
+  });
+  var tables = Array.from(document.querySelectorAll("table")).map(function (t) {
+    return {caption: t.caption ? t.caption.textContent : "", rows: t.tBodies[0] ? t.tBodies[0].rows.length : 0,
+            cells: t.querySelectorAll("td").length, height: t.getBoundingClientRect().height};
+  });
+  var heads = Array.from(document.querySelectorAll("h2, h3")).map(function (h) { return h.textContent; });
+  var pre = document.createElement("pre");
+  pre.id = "bayes-cf-check";
+  pre.textContent = JSON.stringify({images: imgs, tables: tables, heads: heads});
+  document.body.appendChild(pre);
+});
+</script>"""
+
+
+def _browser():
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def _render(page, tmp_path) -> dict:
+    browser = _browser()
+    if browser is None:
+        pytest.skip("no Chromium on this machine: `python3 tasks.py test` installs Debian's chromium when it runs "
+                    "as root with apt-get; elsewhere install chromium to run this check")
+    check = tmp_path / "check.html"
+    check.write_text(page.read_text().replace("</body>", CHECK + "</body>"))
+    proc = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1280,1000",
+                           "--virtual-time-budget=15000", "--dump-dom", check.as_uri()],
+                          capture_output=True, text=True, timeout=180)
+    m = re.search(r'<pre id="bayes-cf-check">(.*?)</pre>', proc.stdout, re.S)
+    assert m, f"the browser did not run the page's check: {proc.stderr[-2000:]}"
+    return json.loads(html.unescape(m.group(1)))
+
+
+@pytest.fixture(scope="module")
+def demo_report(quick_demo):
+    out, _ = quick_demo
+    return out, json.loads((out / "report.json").read_text())
+
+
+def test_report_renders_every_figure_and_table_in_a_browser(demo_report, tmp_path):
+    out, manifest = demo_report
+    page = out / "report.html"
+    text = page.read_text()
+    assert not re.search(r'(src|href)="(https?:)?//', text), "the report must not load anything from a network"
+    got = _render(page, tmp_path)
+    assert [i["id"] for i in got["images"]] == manifest["figures"]
+    for img in got["images"]:
+        assert img["ok"] and img["width"] > 200 and img["shown"] > 200, img
+    assert [t["caption"] for t in got["tables"]] == manifest["tables"]
+    for t in got["tables"]:
+        assert t["rows"] >= 1 and t["cells"] >= 2 and t["height"] > 20, t
+    assert got["heads"] == manifest["sections"]
+    # the parts the issue asks for
+    figs = set(manifest["figures"])
+    assert {"fig5_error_distributions", "fig4_examples", "fig3_platoon"} <= figs
+    assert {"fig2_deepar-gibbs", "fig2_mlp-gibbs", "fig2_idm-gibbs"} <= figs
+    for name in ("idm-se-nuts-s0", "idm-gibbs-nuts-s0"):
+        assert {f"trace_{name}", f"rank_{name}", f"ppc_{name}"} <= figs
+    assert any("PSIS-LOO" in t for t in manifest["tables"])
+    assert "LOO comparison" in manifest["sections"] and "Provenance" in manifest["sections"]
+
+
+def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
+    out, manifest = demo_report
+    md = (out / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\((report_files/[^)]+)\)", md)
+    assert [link.split("/")[-1][:-4] for link in links] == manifest["figures"]
+    for link in links:
+        assert (out / link).stat().st_size > 1000
+    summary = md.split("*summary table*")[1].split("\n\n")[1]
+    rows = [r for r in summary.splitlines() if r.startswith("| RMSE") or r.startswith("| CRPS") or r.startswith("| ES")]
+    assert len(rows) == 9 and all(r.count("**") == 2 for r in rows)  # one best per row
+    # the bold number is the row's minimum
+    for row in rows:
+        nums = [float(x) for x in re.findall(r"\d+\.\d+", row.split("|", 2)[2].replace("**", ""))]
+        best = float(re.search(r"\*\*(\d+\.\d+)", row).group(1))
+        assert best == min(nums)
+    assert "git commit" in md and "fhwa-hv" in md and "package versions" in md
+
+
+def test_report_of_a_single_map_fit(tmp_path):
+    table = load("fhwa-hv")
+    spec = load_model_spec("models/idm-gibbs.toml")
+    run = tmp_path / "run"
+    fit_map(spec, load_inference_spec("inference/map.toml"), table, out_dir=run, max_epochs=2, quiet=True)
+    evaluate_run(run, table, run / "eval", samples=10)
+    res = build_report(run)
+    assert res["figures"] == ["training_curve", "fig5_error_distributions"]
+    assert "summary table" in res["tables"] and "fitted parameters" in res["tables"]
+    md = (run / "report.md").read_text()
+    assert "idm-gibbs" in md and "| CRPS(a) |" in md
+    assert pd.read_parquet(run / "eval" / "scores.parquet")["method"].eq("map").all()
+
+
+def test_report_command_errors_are_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "bayes_cf", "report", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "nothing to report" in proc.stderr
+    assert "Traceback" not in proc.stderr
