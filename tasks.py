@@ -7,7 +7,8 @@
 Both create (or reuse) a virtual environment in ``.venv`` beside this file, install ``torch==2.13.0``
 first when torch is absent (any other torch request would pull a multi-GB CUDA build), then install
 this project with its test extras. The install is skipped when ``pyproject.toml`` has not changed since
-the last one. Only the standard library is used here.
+the last one. ``test`` also installs Debian's chromium, when it is missing and this runs as root, for the
+report's browser test. Only the standard library is used here.
 """
 
 from __future__ import annotations
@@ -55,6 +56,25 @@ def _ensure_env() -> Path:
     return py
 
 
+def _ensure_browser() -> None:
+    """The report's browser test needs Chromium: install Debian's package when it is absent and we may."""
+    import shutil
+
+    if any(shutil.which(b) for b in ("chromium", "chromium-browser", "google-chrome")):
+        return
+    if not shutil.which("apt-get") or not hasattr(os, "geteuid") or os.geteuid() != 0:
+        print("[tasks] no Chromium and no way to install it here: the report's browser test will be skipped",
+              flush=True)
+        return
+    print("[tasks] installing Debian's chromium for the report's browser test", flush=True)
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    apt = ["apt-get", "install", "-y", "-q", "--no-install-recommends", "chromium"]
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    if _run(apt, env=env, **quiet) != 0 and (_run(["apt-get", "update", "-q"], env=env, **quiet) != 0
+                                             or _run(apt, env=env, **quiet) != 0):
+        print("[tasks] could not install chromium: the report's browser test will be skipped", flush=True)
+
+
 def main(argv: list[str]) -> int:
     if not argv or argv[0] not in {"demo", "test"}:
         print(__doc__.strip())
@@ -63,6 +83,7 @@ def main(argv: list[str]) -> int:
     py = _ensure_env()
     if task == "demo":
         return _run([py, "-m", "bayes_cf", "demo", *rest], cwd=ROOT)
+    _ensure_browser()
     return _run([py, "-m", "pytest", *rest], cwd=ROOT)
 
 

@@ -34,13 +34,34 @@ def test_tidy_scores_and_the_papers_layout(fitted, fhwa):
     for name, r in fitted.items():
         scores, ro = evaluate_model(r.model, fhwa.subset(r.split["test"]), samples=10, seed=0)
         frames.append(scores)
-        assert list(scores.columns) == ["model", "mean", "residual", "pair", "start", "t0", "state", "metric", "value"]
+        assert list(scores.columns) == ["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric",
+                                        "value"]
         assert len(scores) == len(ro.starts) * 9 and np.isfinite(scores["value"]).all()
     table = summary_table(pd.concat(frames))
     assert list(table.index) == [f"{m}({s})" for m in ("RMSE", "CRPS", "ES") for s in ("a", "v", "s")]
     assert list(table.columns) == ["DeepAR", "IDM"]
     cell = table.loc["RMSE(a)", "IDM"].split(" / ")
     assert len(cell) == 4 and cell[0] == "-" and cell[1] == "-" and cell[2] != "-" and cell[3] != "-"
+
+
+def test_summary_table_spread_across_seeds_and_the_best_marked():
+    rows = []
+    for seed, (g, w, nuts) in enumerate([(1.0, 2.0, 0.5), (3.0, 2.0, 0.7)]):
+        for start in range(2):  # the mean over starts first: each seed's value is the same for both starts
+            for metric in ("RMSE", "CRPS", "ES"):
+                for state in ("a", "v", "s"):
+                    rows += [("deepar-gibbs", "deepar", "gibbs", "map", g), ("deepar-white", "deepar", "white", "map", w),
+                             ("idm-se", "idm", "se", "nuts", nuts)]
+                    rows[-3:] = [(*r[:4], start, seed, metric, state, r[4]) for r in rows[-3:]]
+    scores = pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "start", "seed", "metric", "state",
+                                         "value"])
+    table = summary_table(scores, mark=("<", ">"))
+    assert list(table.columns) == ["DeepAR", "IDM (NUTS)"]
+    # gibbs: seeds 1 and 3 -> 2 ± 1.414; white: 2 ± 0; the NUTS IDM's SE: 0.6 ± 0.141, the row's best
+    assert table.loc["CRPS(v)", "DeepAR"] == "2.000±1.414 / - / - / 2.000±0.000"
+    assert table.loc["CRPS(v)", "IDM (NUTS)"] == "- / - / <0.600±0.141> / -"
+    single = summary_table(scores[scores["seed"] == 0])
+    assert single.loc["ES(a)", "DeepAR"] == "1.000 / - / - / 2.000"  # one seed: no spread, no marks
 
 
 def test_cli_evaluate_writes_tables(fhwa, tmp_path, capsys):

@@ -397,7 +397,7 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
             say(f"scheduler {client.scheduler.address}, {len(client.scheduler_info()['workers'])} workers")
             _share_cores(client)
             [data_f] = client.scatter([data], broadcast=True)
-            futs = {client.submit(run_cell, c, data_f, str(folders[c.name]), protocol,
+            futs = {client.submit(run_cell, c, data_f, str(folders[c.name]), protocol, priority=_cost(c),
                                   key=f"cell-{c.name}-{c.key(data_hash, protocol)}", pure=False): c for c in todo}
             if not quiet and _tty():
                 from tqdm.auto import tqdm
@@ -428,6 +428,11 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
     say(f"collected {len(result.records) - len(result.failed)} finished cells, {len(result.failed)} failed; "
         f"{out / 'summary.md'}")
     return result
+
+
+def _cost(cell: Cell) -> int:
+    """A rough rank of a cell's run time, so that the long cells start first (a shorter makespan)."""
+    return 2 if cell.inference.method != "map" else (1 if cell.model.mean != "idm" else 0)
 
 
 def _tty() -> bool:
