@@ -151,18 +151,26 @@ class SlidingConditioner:
             P = P.expand(*batch, self.H, self.H).clone()
         wj = w[..., j:j + 1]
         inv_g = g.reciprocal()
-        bvec = P[..., :, j] + w * (wj * inv_g)                    # column j after appending; bvec_j = beta
+        bvec = P[..., j, :] + w * (wj * inv_g)                    # column j after appending (P is symmetric:
+        #                                                           read as row j, contiguous); bvec_j = beta
         inv_beta = bvec[..., j:j + 1].reciprocal()
         wg = w * inv_g
         new_col = bvec * (wj * inv_g * inv_beta) - wg             # the new point against the kept slots
-        new_diag = inv_g - wj.square() * inv_g.square() * inv_beta
-        U = torch.stack([wg, bvec * -inv_beta], -2)               # (N, 2, H): P += U^T V, a rank-two update
-        V = torch.stack([w, bvec], -2)
+        new_col[..., j] = (inv_g - wj.square() * inv_g.square() * inv_beta).squeeze(-1)
+        # The kept slots take the rank-two correction wg w^T - bvec bvec^T / beta; slot j's row and column
+        # become new_col. Both go into one in-place pass over P as a rank-four update
+        #   P += wg w^T - (bvec / beta) bvec^T + e_j d^T + d e_j^T,
+        # where d is new_col minus what the rank-two part leaves in row j (halved at j, which both terms hit):
+        # no strided writes of column j, one sweep of memory.
+        row_j = P[..., j, :] + wg[..., j:j + 1] * w - bvec        # row j after the rank-two part (bvec_j = beta)
+        d = new_col - row_j
+        d[..., j] *= 0.5
+        e = torch.zeros_like(w)
+        e[..., j] = 1.0
+        U = torch.stack([wg, bvec * -inv_beta, e, d], -2)         # (N, 4, H): P += U^T V
+        V = torch.stack([w, bvec, d, e], -2)
         flat = P.reshape(-1, self.H, self.H)
-        flat.baddbmm_(U.reshape(-1, 2, self.H).mT, V.reshape(-1, 2, self.H))  # in place: one pass over P
-        P[..., :, j] = new_col
-        P[..., j, :] = new_col
-        P[..., j, j] = new_diag.squeeze(-1)
+        flat.baddbmm_(U.reshape(-1, 4, self.H).mT, V.reshape(-1, 4, self.H))
         self.P = P
         if self.X.shape[:-2] != x_next.shape[:-2]:
             self.X = self.X.expand(*torch.broadcast_shapes(self.X.shape[:-2], x_next.shape[:-2]),

@@ -67,13 +67,20 @@ class DeepARMean(nn.Module):
             state = (zeros, zeros)
         h0, c0 = state
         hs, cs = [], []
+        hid = lstm.hidden_size
+        ones = inp.new_ones(n, 1)
         for k in range(lstm.num_layers):
             w_ih, w_hh = getattr(lstm, f"weight_ih_l{k}"), getattr(lstm, f"weight_hh_l{k}")
             bias = getattr(lstm, f"bias_ih_l{k}") + getattr(lstm, f"bias_hh_l{k}")
-            gates = torch.addmm(bias, torch.cat([inp, h0[k]], 1), torch.cat([w_ih, w_hh], 1).T)
-            i, f, g, o = gates.chunk(4, 1)
-            c = torch.sigmoid(f) * c0[k] + torch.sigmoid(i) * torch.tanh(g)
-            h = torch.sigmoid(o) * torch.tanh(c)
+            # one product for the four gates with the bias as a column of the weights (no pass to broadcast
+            # it), the gates reordered (i, f, o | g) so that one sigmoid and one tanh cover them
+            W = torch.cat([w_ih, w_hh, bias[:, None]], 1)
+            W = torch.cat([W[:2 * hid], W[3 * hid:], W[2 * hid:3 * hid]], 0)
+            gates = torch.cat([inp, h0[k], ones], 1) @ W.T
+            sig = torch.sigmoid(gates[:, :3 * hid])
+            g = torch.tanh(gates[:, 3 * hid:])
+            c = sig[:, hid:2 * hid] * c0[k] + sig[:, :hid] * g
+            h = sig[:, 2 * hid:] * torch.tanh(c)
             hs.append(h)
             cs.append(c)
             inp = h if k == lstm.num_layers - 1 else nn.functional.dropout(h, lstm.dropout, self.training)

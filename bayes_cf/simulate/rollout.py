@@ -225,8 +225,10 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
         per = max(int(chunk) // M, 1)
         spans = [(i0, min(i0 + per, n0)) for i0 in range(0, n0, per)]
 
-        def work(span):
+        def work(span, one_thread=False):
             i0, i1 = span
+            if one_thread:  # several chunks at once: one core each, not a team of threads each
+                torch.set_num_threads(1)
             with torch.no_grad():  # grad mode is per thread
                 part = {k: v[i0:i1] for k, v in arr.items()}
                 res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep)
@@ -246,8 +248,12 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
         else:  # chunks are independent and their random numbers are drawn: the result is the same
             from concurrent.futures import ThreadPoolExecutor
 
-            with ThreadPoolExecutor(n_workers) as pool:
-                list(pool.map(work, spans))
+            threads = torch.get_num_threads()
+            try:
+                with ThreadPoolExecutor(n_workers) as pool:
+                    list(pool.map(lambda span: work(span, one_thread=True), spans))
+            finally:
+                torch.set_num_threads(threads)
     truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
     return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
                     speed_clipped=clipped, history=H, dt=dt, seed=int(seed), info={"model": spec.name, "samples": M})
