@@ -22,7 +22,7 @@ Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
     method = "map"               # map | nuts | svi
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size
     [split]                      # n_test, min_test_duration, val_fraction
-    [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit
+    [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler
     [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
     [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
     [priors]                     # name = [median, log_sd] for v0, T, s0, a, b, lengthscale, sigma, sigma_0
@@ -119,6 +119,7 @@ class NutsSpec:
     target_accept: float = 0.8
     max_tree_depth: int = 10
     jit: bool = False
+    sampler: str = "lean"   # lean (closed-form potential, NumPy NUTS; pooled accel models) | pyro
 
 
 @dataclass(frozen=True)
@@ -290,6 +291,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
                          priors=_priors(t.get("priors"), origin))
     if spec.svi.guide not in ("normal", "multivariate_normal", "delta"):
         raise SpecError(origin, "must be one of normal, multivariate_normal, delta", key="svi.guide")
+    if spec.nuts.sampler not in ("lean", "pyro"):
+        raise SpecError(origin, "must be one of lean, pyro", key="nuts.sampler")
     if spec.nuts.chains < 1 or spec.nuts.draws < 1 or not 0 < spec.nuts.target_accept < 1:
         raise SpecError(origin, "chains and draws must be at least 1 and target_accept in (0, 1)", key="nuts")
     if not 0 <= spec.split.val_fraction < 1:

@@ -3,12 +3,14 @@
     python benchmarks/nuts_ess.py [--warmup 150] [--draws 200]
 
 Two cases on synthetic truth: the white-noise residual on 2,000 steps (40 segments of 50), and the SE
-residual on 20 segments of 50 steps. The project: :class:`bayes_cf.fitting.BayesianIDM` (non-centred
-standard-normal sites, the closed-form Gaussian gradient, the diagonal likelihood for white noise).
-The reference: the same model written plainly in Pyro (log-normal priors on the parameters themselves,
-i.e. centred; ``MultivariateNormal``/``Normal`` likelihood; default NUTS, no JIT). One chain each, the
-same warm-up and draws; ESS (bulk, ArviZ) of ``T`` and the minimum over parameters, per second of
-sampling wall time.
+residual on 20 segments of 50 steps. The project: the lean sampler of :mod:`bayes_cf.fitting.nuts` (what
+``bayes-cf fit --inference inference/nuts.toml`` runs for these models: the closed-form potential of
+:class:`bayes_cf.fitting.BayesianIDM`'s non-centred posterior and a NumPy NUTS). Beside it, in the same
+run: ``pyro_ours``, Pyro's NUTS on the project's Pyro model (``sampler = "pyro"``), and the reference,
+the same model written plainly in Pyro (log-normal priors on the parameters themselves, i.e. centred;
+``MultivariateNormal``/``Normal`` likelihood; default NUTS, no JIT). One chain each, the same warm-up and
+draws; ESS (bulk, ArviZ) of ``T`` and the minimum over parameters, per second of sampling wall time
+(warm-up included).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from pyro.infer import MCMC, NUTS
 
 from bayes_cf.dynamics import IDMParams, Residual, idm_acceleration, simulate_truth
 from bayes_cf.fitting.bayes import BayesianIDM, RecordingNUTS, select_segments
+from bayes_cf.fitting.nuts import PooledIDMPotential, nuts_chain
 from bayes_cf.model import CarFollowingModel
 from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec
 from common import emit
@@ -73,20 +76,33 @@ def main() -> None:
         batch, _ = select_segments(data, n_seg, 50, seed=0)
         model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt)
         bm = BayesianIDM(model, DEFAULT_PRIORS)
+        pot = PooledIDMPotential(bm, batch)
+        rng = __import__("numpy").random.default_rng(0)
+        t0 = time.perf_counter()
+        q, stats, info = nuts_chain(pot, rng.uniform(-2, 2, pot.dim), args.warmup, args.draws, seed=0)
+        t_lean = time.perf_counter() - t0
+        lean = bm.constrain(pot.draws_to_sites(q[None]))
         ours, t_ours = run(RecordingNUTS(bm), (batch,), args.warmup, args.draws, 0)
         named = bm.constrain(ours)
         x = batch.context.double()
         plain, t_plain = run(NUTS(plain_model), (x, batch.a, batch.t, residual), args.warmup, args.draws, 0)
         keys = [k for k in (*NAMES, "sigma", "lengthscale", "sigma_0") if k in plain and k in named]
+        ess_l = {k: float(az.ess(lean[k])) for k in keys}
         ess_o = {k: float(az.ess(named[k])) for k in keys}
         ess_p = {k: float(az.ess(plain[k])) for k in keys}
         emit(bench=f"nuts_pooled_idm_{residual}", steps=int(batch.n_segments * batch.length), segments=n_seg,
-             warmup=args.warmup, draws=args.draws, ours_s=round(t_ours, 1), plain_s=round(t_plain, 1),
-             ours_ess_T_per_s=round(ess_o["T"] / t_ours, 2), plain_ess_T_per_s=round(ess_p["T"] / t_plain, 2),
-             ratio_T=round((ess_o["T"] / t_ours) / (ess_p["T"] / t_plain), 2),
-             ours_min_ess_per_s=round(min(ess_o.values()) / t_ours, 2),
+             warmup=args.warmup, draws=args.draws, lean_s=round(t_lean, 2), pyro_ours_s=round(t_ours, 1),
+             plain_s=round(t_plain, 1), lean_gradients=info["gradients"],
+             lean_ms_per_gradient=round(1e3 * t_lean / info["gradients"], 3),
+             lean_divergences=int(stats["diverging"].sum()),
+             lean_ess_T_per_s=round(ess_l["T"] / t_lean, 1), pyro_ours_ess_T_per_s=round(ess_o["T"] / t_ours, 2),
+             plain_ess_T_per_s=round(ess_p["T"] / t_plain, 2),
+             ratio_T=round((ess_l["T"] / t_lean) / (ess_p["T"] / t_plain), 1),
+             lean_min_ess_per_s=round(min(ess_l.values()) / t_lean, 1),
              plain_min_ess_per_s=round(min(ess_p.values()) / t_plain, 2),
-             posterior_mean_T={"ours": round(float(named["T"].mean()), 3), "plain": round(float(plain["T"].mean()), 3)},
+             ratio_min=round((min(ess_l.values()) / t_lean) / (min(ess_p.values()) / t_plain), 1),
+             posterior_mean_T={"lean": round(float(lean["T"].mean()), 3), "pyro_ours": round(float(named["T"].mean()), 3),
+                               "plain": round(float(plain["T"].mean()), 3)},
              target="ratio_T >= 10")
 
 

@@ -94,20 +94,36 @@ def test_loo_comparison_and_prior_predictive_check(synthetic):
     assert ppc["share_implausible"] >= max(ppc["share_abs_a_over_9"], ppc["share_collisions"])
 
 
-def test_a_failing_chain_keeps_the_others(synthetic, monkeypatch):
-    real = bayes_mod.MCMC.run
+@pytest.mark.parametrize("sampler", ["lean", "pyro"])
+def test_a_failing_chain_keeps_the_others(synthetic, monkeypatch, sampler):
+    import bayes_cf.fitting.nuts as nuts_mod
+
+    owner, attr = (nuts_mod, "nuts_chain") if sampler == "lean" else (bayes_mod.MCMC, "run")
+    real = getattr(owner, attr)
     calls = {"n": 0}
 
-    def flaky(self, *a, **k):
+    def flaky(*a, **k):
         calls["n"] += 1
         if calls["n"] == 1:
             raise RuntimeError("boom")
-        return real(self, *a, **k)
+        return real(*a, **k)
 
-    monkeypatch.setattr(bayes_mod.MCMC, "run", flaky)
-    r = fit_bayes(_spec(), _inf("nuts"), synthetic, seed=0, quiet=True)
-    assert r.idata.posterior.sizes["chain"] == 1
+    monkeypatch.setattr(owner, attr, flaky)
+    inf = _inf("nuts")
+    inf = replace(inf, nuts=replace(inf.nuts, sampler=sampler))
+    r = fit_bayes(_spec(), inf, synthetic, seed=0, quiet=True)
+    assert r.idata.posterior.sizes["chain"] == 1 and r.diagnostics["sampler"] == sampler
     assert r.chain_errors == [{"chain": 0, "error": "RuntimeError: boom"}]
+
+
+def test_lean_and_pyro_samplers_agree(synthetic):
+    inf = _inf("nuts")
+    lean = fit_bayes(_spec(), inf, synthetic, seed=0, quiet=True)
+    pyro_ = fit_bayes(_spec(), replace(inf, nuts=replace(inf.nuts, sampler="pyro")), synthetic, seed=0, quiet=True)
+    for k in ("T", "v0", "sigma_0"):
+        a, b = lean.idata.posterior[k].values.ravel(), pyro_.idata.posterior[k].values.ravel()
+        assert abs(a.mean() - b.mean()) < 0.5 * (a.std() + b.std()), k  # the same posterior, up to MC error
+    assert set(lean.idata.sample_stats.data_vars) == set(pyro_.idata.sample_stats.data_vars)
 
 
 def test_bayes_needs_the_idm_and_the_cli_runs(synthetic, tmp_path, capsys):
@@ -167,7 +183,7 @@ def test_simulation_based_calibration_of_the_pooled_model():
     ns = NutsSpec(chains=1, warmup=100, draws=150, max_tree_depth=6)
     names = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma"]
     ranks = {k: [] for k in names}
-    reps, thin = 20, 10
+    reps, thin = 50, 10  # the lean sampler makes fifty replications cheap
     for rep in range(reps):
         pyro.set_rng_seed(1000 + rep)
         with torch.no_grad():

@@ -44,8 +44,7 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
         map_spec = replace(map_spec, map=replace(map_spec.map, max_epochs=3, patience=3))
     nuts_spec = load_inference_spec(inf_dir / "nuts.toml")
     nuts_spec = replace(nuts_spec, split=replace(nuts_spec.split, **SPLIT))
-    # two chains of 300 + 300 keep the full demo inside its 30 minutes on two cores
-    nuts_spec = replace(nuts_spec, nuts=replace(nuts_spec.nuts, chains=2, warmup=300, draws=300))
+    # the spec's own four chains of 500 + 500: the lean sampler takes seconds for the pooled models
     if quick:
         nuts_spec = replace(nuts_spec, nuts=replace(nuts_spec.nuts, chains=2, warmup=30, draws=30, max_tree_depth=5),
                             bayes=replace(nuts_spec.bayes, n_segments=6, segment_length=30,

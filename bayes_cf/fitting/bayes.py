@@ -235,7 +235,52 @@ def posterior_draws(idata, n: int, seed: int = 0) -> dict:
     return {k: v[idx] for k, v in flat.items()}
 
 
+def _lean(bm: BayesianIDM, ns) -> bool:
+    from bayes_cf.fitting.nuts import supports
+
+    return ns.sampler == "lean" and supports(bm)
+
+
+def _run_lean_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
+    """The lean sampler (:mod:`bayes_cf.fitting.nuts`): chains one after another, each seeded."""
+    from bayes_cf.fitting.nuts import PooledIDMPotential, nuts_chain
+
+    pot = PooledIDMPotential(bm, batch)
+    chains, stats, errors = [], [], []
+    for c in range(ns.chains):
+        rng = np.random.default_rng(seed * 1009 + c)
+        q0 = rng.uniform(-2.0, 2.0, pot.dim)  # Pyro's init_to_uniform radius, in the standardised space
+        for _ in range(100):
+            if math.isfinite(pot(q0)[0]):
+                break
+            q0 = rng.uniform(-2.0, 2.0, pot.dim)
+        bar = None
+        if not quiet and _tty():
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=ns.warmup + ns.draws, desc=f"NUTS chain {c + 1}/{ns.chains}", unit="it", leave=False)
+        try:
+            draws, st, _ = nuts_chain(pot, q0, ns.warmup, ns.draws, seed=seed * 1009 + c,
+                                      target_accept=ns.target_accept, max_tree_depth=ns.max_tree_depth,
+                                      progress=(lambda i: bar.update(1)) if bar is not None else None)
+        except Exception as exc:  # one failing chain does not lose the others' draws
+            errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        finally:
+            if bar is not None:
+                bar.close()
+        chains.append(pot.draws_to_sites(draws))
+        stats.append(st)
+    if not chains:
+        raise RuntimeError(f"every NUTS chain failed: {errors}")
+    post = {k: np.stack([ch[k] for ch in chains]) for k in chains[0]}
+    sstats = {k: np.stack([st[k] for st in stats]) for k in stats[0]}
+    return post, sstats, errors
+
+
 def _run_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
+    if _lean(bm, ns):
+        return _run_lean_nuts(bm, batch, ns, seed, quiet)
     chains, stats, errors = [], [], []
     for c in range(ns.chains):
         pyro.set_rng_seed(seed * 1009 + c)
@@ -481,6 +526,8 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
     idata = _to_idata(bm, post, sstats, ll, pred, obs, prior, method, batch)
     diag = diagnostics(idata, method)
     diag["chain_errors"] = errors
+    if method == "nuts":
+        diag["sampler"] = "lean" if _lean(bm, inference_spec.nuts) else "pyro"
     if bs.prior_predictive:
         diag["prior_predictive_check"] = prior_predictive_check(model, split.train, inference_spec.priors, seed=seed)
     diag["seconds"] = time.perf_counter() - t0
