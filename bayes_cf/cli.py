@@ -151,7 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="bayes-cf",
         description="Stochastic car-following models: a mean model of the driving context plus a "
-                    "Gaussian-process residual. Fit, simulate, score and report.")
+                    "Gaussian-process residual. Fit, simulate, score and report.",
+        epilog="Exit status: 0 done; 2 bad input or usage (one line on stderr naming the file, column or key); "
+               "1 an internal error (its traceback with --debug). Run 'bayes-cf COMMAND --help' for a command.")
     parser.add_argument("--version", action="version", version=f"bayes-cf {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     parser.add_argument("--quiet", action="store_true", help="no progress output")

@@ -115,7 +115,8 @@ class PooledIDMPotential:
     def __call__(self, z: np.ndarray):
         """``(U, dU/dz)``; ``U = inf`` outside the model's support."""
         z = np.asarray(z, dtype=float)
-        theta = self.median * np.exp(self.log_sd * z)
+        with np.errstate(over="ignore"):  # a wild warm-up proposal: zero density below, not a warning
+            theta = self.median * np.exp(self.log_sd * z)
         if not np.all(np.isfinite(theta)) or np.any(theta < 1e-8) or np.any(theta > 1e6):
             return math.inf, np.zeros_like(z)
         with np.errstate(all="ignore"):
