@@ -45,6 +45,11 @@ def _add_source_options(p: argparse.ArgumentParser, positional: bool = True) -> 
                    help="drop pairs shorter than this (HighD: default 30 s)")
 
 
+def _add_protocol_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--samples", type=int, default=200, help="rollouts per start (default 200)")
+    p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated per start (default 10)")
+
+
 def _load_source(args):
     from bayes_cf.data import load
 
@@ -196,8 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by bayes-cf fit")
     _add_source_options(ev, positional=False)
     ev.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    ev.add_argument("--samples", type=int, default=200, help="rollouts per start (default 200)")
-    ev.add_argument("--horizon", type=float, default=10.0, help="seconds simulated per start (default 10)")
+    _add_protocol_options(ev)
     ev.add_argument("--seed", type=int, default=0, help="seed of the residual draws (default 0)")
     ev.set_defaults(func=_cmd_evaluate)
 
@@ -222,8 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a LocalCluster)")
     ab.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: one per core)")
     ab.add_argument("--max-epochs", type=int, metavar="N", help="cap every MAP fit at N epochs")
-    ab.add_argument("--samples", type=int, default=200, help="rollouts per start (default 200)")
-    ab.add_argument("--horizon", type=float, default=10.0, help="seconds simulated per start (default 10)")
+    _add_protocol_options(ab)
     ab.add_argument("--platoon-vehicles", type=int, default=20, metavar="N",
                     help="followers in each cell's platoon (default 20)")
     ab.add_argument("--platoon-duration", type=float, default=300.0, metavar="SECONDS",

@@ -22,7 +22,7 @@ Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
     method = "map"               # map | nuts | svi
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size
     [split]                      # n_test, min_test_duration, val_fraction
-    [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler
+    [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
     [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
     [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
     [priors]                     # name = [median, log_sd] for v0, T, s0, a, b, lengthscale, sigma, sigma_0
@@ -119,7 +119,8 @@ class NutsSpec:
     target_accept: float = 0.8
     max_tree_depth: int = 10
     jit: bool = False
-    sampler: str = "lean"   # lean (closed-form potential, NumPy NUTS; pooled accel models) | pyro
+    sampler: str = "lean"   # lean (closed-form potential, NumPy NUTS; acceleration-only models) | pyro
+    dense_mass: bool = False  # lean sampler: adapt a dense metric (needs long warm-up windows)
 
 
 @dataclass(frozen=True)

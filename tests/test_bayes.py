@@ -202,3 +202,43 @@ def test_simulation_based_calibration_of_the_pooled_model():
         u = (np.array(ranks[k]) + 0.5) / (n_draws + 1)
         p = stats.kstest(u, "uniform").pvalue
         assert p > 0.001, (k, ranks[k], p)
+
+
+@pytest.mark.slow
+def test_hierarchical_nuts_recovers_each_drivers_parameters():
+    """Observations drawn from the hierarchical model itself at known population and driver parameters
+    (behind real synthetic contexts), then fitted by the lean NUTS: the drivers' 90 % intervals cover their
+    true parameters about as often as they should, and the population's cover it."""
+    from bayes_cf.fitting.bayes import BayesianIDM, _run_nuts
+    from bayes_cf.specs import DEFAULT_PRIORS, NutsSpec
+
+    data = simulate_truth(n_pairs=4, duration=60, idm=TRUTH, residual=Residual("white", 1.0, 0.2), seed=4)
+    batch, driver = bayes_mod.select_segments(data, 12, 30, seed=0)
+    assert len(set(driver)) == 4
+    model = bayes_mod.CarFollowingModel(_spec("white"), data.dt)
+    bm = BayesianIDM(model, DEFAULT_PRIORS, hierarchical=True, driver=driver)
+    rng = np.random.default_rng(5)
+    truth = {"z_pop": torch.tensor([0.3, 0.2, 0.1, 0.2, 0.1], dtype=torch.float64),
+             "tau": torch.full((5,), 0.3, dtype=torch.float64),
+             "L_corr": torch.eye(5, dtype=torch.float64),
+             "z_driver": torch.as_tensor(rng.standard_normal((4, 5))),
+             "z_sigma": torch.tensor(-1.0, dtype=torch.float64)}  # sigma = 0.3 exp(-0.5) = 0.18
+    pyro.set_rng_seed(6)
+    with torch.no_grad():
+        tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=truth)).get_trace(batch, obs=None)
+    fake = bayes_mod.ModelBatch(batch.context, batch.t, tr.nodes["obs"]["value"], batch.v, batch.p, batch.warmup,
+                                batch.dt)
+    post, sstats, errors = _run_nuts(bm, fake, NutsSpec(chains=2, warmup=200, draws=200, max_tree_depth=8), seed=0,
+                                     quiet=True)
+    assert not errors
+    assert sstats["diverging"].mean() < 0.02
+    # each driver's log-parameters z_pop + tau * L e_d, from the draws and the truth
+    zd = post["z_pop"][..., None, :] + post["tau"][..., None, :] * np.einsum("cdij,cdkj->cdki", post["L_corr"],
+                                                                               post["z_driver"])
+    zd_true = (truth["z_pop"] + truth["tau"] * truth["z_driver"]).numpy()
+    lo, hi = np.quantile(zd.reshape(-1, 4, 5), [0.05, 0.95], axis=0)
+    covered = (lo <= zd_true) & (zd_true <= hi)
+    assert covered.sum() >= 15, covered  # of 20; under a right posterior P(fewer) is about 1 %
+    lo, hi = np.quantile(post["z_pop"].reshape(-1, 5), [0.005, 0.995], axis=0)
+    assert np.all((lo <= truth["z_pop"].numpy()) & (truth["z_pop"].numpy() <= hi))
+    assert az.rhat(az.convert_to_dataset({"z_pop": post["z_pop"]}))["z_pop"].values.max() < 1.05

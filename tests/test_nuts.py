@@ -11,32 +11,42 @@ from pyro.ops.integrator import potential_grad
 
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
 from bayes_cf.fitting.bayes import BayesianIDM, select_segments
-from bayes_cf.fitting.nuts import PooledIDMPotential, nuts_chain, warmup_windows
+from bayes_cf.fitting.nuts import nuts_chain, potential_for, warmup_windows
 from bayes_cf.model import CarFollowingModel
 from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec
 
 
+@pytest.mark.parametrize("hierarchical", [False, True], ids=["pooled", "hierarchical"])
 @pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])
-def test_potential_equals_pyros_up_to_a_constant(residual):
+def test_potential_equals_pyros_up_to_a_constant(residual, hierarchical):
     data = simulate_truth(n_pairs=12, duration=40, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
                           residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=1)
-    batch, _ = select_segments(data, 8, 30, seed=0)
+    batch, driver = select_segments(data, 8, 30, seed=0)
     torch.manual_seed(0)
     model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt)
     model.mean.scaler.fit(torch.tensor(data.frame[["s", "dv", "v"]].to_numpy()))
     model.eval()
-    bm = BayesianIDM(model, DEFAULT_PRIORS)
-    pot = PooledIDMPotential(bm, batch)
+    bm = BayesianIDM(model, DEFAULT_PRIORS, hierarchical=hierarchical, driver=driver if hierarchical else None)
+    pot = potential_for(bm, batch)
     _, pyro_pot, _, _ = initialize_model(bm, model_args=(batch,))
     rng = np.random.default_rng(0)
     diffs = []
     for _ in range(5):
         z = rng.uniform(-1.0, 1.0, pot.dim)
         U, g = pot(z)
-        params = {n: torch.tensor(z[i], dtype=torch.float64, requires_grad=True) for i, n in enumerate(pot.names)}
+        flat = torch.as_tensor(z, dtype=torch.float64)
+        params, i = {}, 0
+        if hierarchical:
+            for name, shape in pot.layout:
+                size = int(np.prod(shape))
+                params[name] = flat[i:i + size].reshape(shape).clone().requires_grad_()
+                i += size
+        else:
+            params = {n: flat[i].clone().requires_grad_() for i, n in enumerate(pot.names)}
         grads, u = potential_grad(pyro_pot, params)
         diffs.append(U - float(u))
-        np.testing.assert_allclose(g, [float(grads[n]) for n in pot.names], rtol=1e-8, atol=1e-8)
+        ref = np.concatenate([grads[n].detach().numpy().reshape(-1) for n in params])
+        np.testing.assert_allclose(g, ref, rtol=1e-7, atol=1e-7)
     assert np.ptp(diffs) < 1e-7 * max(1.0, abs(np.mean(diffs)))  # the same density, up to its constant
     assert pot(np.full(pot.dim, 60.0))[0] == math.inf  # overflowing parameters: zero density
 
@@ -53,8 +63,7 @@ def _gaussian(mean, cov):
 def test_nuts_samples_a_correlated_gaussian():
     mean = np.array([1.0, -2.0, 0.5])
     A = np.array([[1.0, 0.0, 0.0], [0.8, 0.6, 0.0], [0.1, -0.3, 2.0]])
-    cov = A @ A.T * np.array([1.0, 4.0, 0.25])[:, None] ** 0  # unequal scales and correlations
-    cov = np.diag([1.0, 3.0, 0.2]) @ cov @ np.diag([1.0, 3.0, 0.2])
+    cov = np.diag([1.0, 3.0, 0.2]) @ (A @ A.T) @ np.diag([1.0, 3.0, 0.2])  # unequal scales and correlations
     chains = [nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 1500, seed=c)[0] for c in range(4)]
     x = np.concatenate(chains)
     se = np.sqrt(np.diag(cov) / 1000)  # a conservative effective sample size
@@ -63,6 +72,11 @@ def test_nuts_samples_a_correlated_gaussian():
     _, stats, info = nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 500, seed=9)
     assert not stats["diverging"].any() and 0.6 < stats["acceptance_rate"].mean() < 0.97
     np.testing.assert_allclose(info["inverse_metric"], np.diag(cov), rtol=0.5)  # the adapted diagonal metric
+    # a dense metric learns the correlations: shorter trajectories, the same distribution
+    x, dense, info = nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 1500, seed=9, dense_mass=True)
+    np.testing.assert_allclose(info["inverse_metric"], cov, rtol=0.3, atol=0.1 * np.abs(cov).max())
+    assert dense["n_steps"].mean() < stats["n_steps"].mean()
+    assert np.all(np.abs(x.mean(0) - mean) < 4 * np.sqrt(np.diag(cov) / 500))
 
 
 def test_nuts_flags_divergences_in_a_funnel():

@@ -243,9 +243,9 @@ def _lean(bm: BayesianIDM, ns) -> bool:
 
 def _run_lean_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
     """The lean sampler (:mod:`bayes_cf.fitting.nuts`): chains one after another, each seeded."""
-    from bayes_cf.fitting.nuts import PooledIDMPotential, nuts_chain
+    from bayes_cf.fitting.nuts import nuts_chain, potential_for
 
-    pot = PooledIDMPotential(bm, batch)
+    pot = potential_for(bm, batch)
     chains, stats, errors = [], [], []
     for c in range(ns.chains):
         rng = np.random.default_rng(seed * 1009 + c)
@@ -262,7 +262,7 @@ def _run_lean_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
         try:
             draws, st, _ = nuts_chain(pot, q0, ns.warmup, ns.draws, seed=seed * 1009 + c,
                                       target_accept=ns.target_accept, max_tree_depth=ns.max_tree_depth,
-                                      progress=(lambda i: bar.update(1)) if bar is not None else None)
+                                      dense_mass=ns.dense_mass, progress=(lambda i: bar.update(1)) if bar is not None else None)
         except Exception as exc:  # one failing chain does not lose the others' draws
             errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
             continue

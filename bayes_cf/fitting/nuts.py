@@ -14,8 +14,9 @@ model whose arithmetic takes tens of microseconds. Here the same posterior is ev
   the generalised U-turn criterion and the extra checks across subtrees, a diagonal metric, dual-averaging
   step-size adaptation and Stan's windowed warm-up (initial buffer, doubling windows, terminal buffer).
 
-The pooled model with the acceleration-only likelihood takes this path; the hierarchical model and the
-multi-state likelihood go through Pyro's NUTS.
+The pooled and the hierarchical model (:class:`HierarchicalIDMPotential`: the likelihood in closed form
+per segment, the small map from the hyper-parameters to the drivers' parameters by torch) with the
+acceleration-only likelihood take this path; the multi-state likelihood goes through Pyro's NUTS.
 """
 
 from __future__ import annotations
@@ -26,79 +27,79 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["PooledIDMPotential", "nuts_chain", "supports"]
+__all__ = ["HierarchicalIDMPotential", "PooledIDMPotential", "nuts_chain", "potential_for", "supports"]
 
 IDM = ("v0", "T", "s0", "a", "b")
 DIVERGENCE = 1000.0
 
 
 def supports(bm) -> bool:
-    """Whether the lean sampler takes this Bayesian model (pooled, acceleration-only)."""
-    return not bm.hierarchical and bm.model.spec.likelihood == "accel"
+    """Whether the lean sampler takes this Bayesian model (the acceleration-only likelihood)."""
+    return bm.model.spec.likelihood == "accel"
 
 
-class PooledIDMPotential:
-    """``U(z)`` and ``dU/dz`` of the pooled Bayesian IDM on one batch of segments.
+def potential_for(bm, batch):
+    """The lean potential of a Bayesian IDM: pooled or hierarchical."""
+    return HierarchicalIDMPotential(bm, batch) if bm.hierarchical else PooledIDMPotential(bm, batch)
 
-    ``names`` are the sampled sites (``z_v0`` ... in the order of the flat vector ``z``).
+
+def _kernel_sites(residual: str) -> list:
+    if residual in ("se", "matern52"):
+        return ["lengthscale", "sigma", "sigma_0"]
+    return ["sigma"] if residual == "white" else ["sigma_0"]
+
+
+class _Likelihood:
+    """``log p(a | IDM parameters, kernel parameters)`` and its gradient, in closed form.
+
+    The IDM parameters may be per segment (arrays of shape ``(n, 1)``); the gradient then is per segment.
     """
 
     def __init__(self, bm, batch):
         from bayes_cf.fitting.bayes import WHITE_NUGGET
 
         if not supports(bm):
-            raise ValueError("the lean potential takes the pooled IDM with the acceleration-only likelihood")
+            raise ValueError("the lean potential takes the acceleration-only likelihood")
         model = bm.model
         self.residual = model.spec.residual
-        self.priors = bm.priors
         x = batch.context[:, batch.warmup:].double().numpy()
         self.s, self.dv, self.v = x[..., 0], x[..., 1], x[..., 2]
         self.y = model.observations(batch, "accel").double().numpy()
         self.n, self.T = self.y.shape
-        sites = list(IDM)
-        if self.residual in ("se", "matern52"):
-            sites += ["lengthscale", "sigma", "sigma_0"]
-        elif self.residual == "white":
-            sites += ["sigma"]
+        self.kernel_sites = _kernel_sites(self.residual)
+        if self.residual == "white":
             self.white_nugget2 = WHITE_NUGGET ** 2
-        else:  # gibbs: the network's K per segment, fixed; the nugget sampled
-            sites += ["sigma_0"]
+        elif self.residual == "gibbs":  # the network's K per segment, fixed under NUTS; the nugget sampled
             with torch.no_grad():
                 K = model.covariance(batch.t, model.mean_outputs(batch))
                 K = K.to_dense() if hasattr(K, "to_dense") else K
             lam, Q = np.linalg.eigh(K.double().numpy())
             self.lam, self.Q = np.clip(lam, 0.0, None), Q
-        self.sites = sites
-        self.names = [f"z_{k}" for k in sites]
-        self.median = np.array([self.priors[k][0] for k in sites])
-        self.log_sd = np.array([self.priors[k][1] for k in sites])
-        if self.residual in ("se", "matern52"):
+        else:
             t = batch.t.double().numpy()
             r = np.abs(t[:, :, None] - t[:, None, :])
             if not np.allclose(r, r[:1], atol=1e-9):
                 raise ValueError("the segments' time grids differ: the lean potential needs one shared grid")
             self.r = r[0]
-        self.dim = len(sites)
 
-    # -- the IDM and its partial derivatives -------------------------------------------------------------
     def _idm(self, v0, T, s0, a, b):
+        """The IDM mean ``(n, T)`` and its partial derivatives ``(5, n, T)`` (``max(0, .)``'s subgradient 0)."""
         s, dv, v = self.s, self.dv, self.v
-        sq = math.sqrt(a * b)
-        i2 = v * dv / (2.0 * sq)
+        i2 = v * dv / (2.0 * np.sqrt(a * b))
         inter = v * T + i2
         on = inter > 0
         s_star = s0 + np.where(on, inter, 0.0)
         ratio = s_star / s
         vv = (v / v0) ** 4
         base = 1.0 - vv - ratio ** 2
-        mean = a * base
         c = -2.0 * a * ratio / s                          # d mean / d s_star
+        ones = np.ones_like(s)
         grads = np.stack([a * 4.0 * vv / v0,              # v0
                           c * np.where(on, v, 0.0),       # T
-                          c,                              # s0
+                          c * ones,                       # s0
                           base + c * np.where(on, -i2 / (2.0 * a), 0.0),   # a
                           c * np.where(on, -i2 / (2.0 * b), 0.0)])         # b
-        return mean, grads
+        return a * base, grads
 
     def _stationary(self, ell, sig):
         r = self.r
@@ -112,58 +113,164 @@ class PooledIDMPotential:
             dk_dell = sig * sig * u * u * (1.0 + u) / (3.0 * ell) * e
         return k, dk_dell, 2.0 * k / sig
 
-    def __call__(self, z: np.ndarray):
-        """``(U, dU/dz)``; ``U = inf`` outside the model's support."""
-        z = np.asarray(z, dtype=float)
-        with np.errstate(over="ignore"):  # a wild warm-up proposal: zero density below, not a warning
-            theta = self.median * np.exp(self.log_sd * z)
-        if not np.all(np.isfinite(theta)) or np.any(theta < 1e-8) or np.any(theta > 1e6):
-            return math.inf, np.zeros_like(z)
+    def __call__(self, idm, kern):
+        """``(ll, d ll / d idm (5, n), d ll / d kern)`` for IDM parameters ``idm`` (5 scalars or ``(5, n, 1)``)
+        and kernel parameters ``kern`` (in the order of ``kernel_sites``); ``ll = -inf`` outside the support."""
+        fail = (-math.inf, None, None)
         with np.errstate(all="ignore"):
-            mean, dmean = self._idm(*theta[:5])
+            mean, dmean = self._idm(*idm)
             if not np.all(np.isfinite(mean)):
-                return math.inf, np.zeros_like(z)
+                return fail
             res = self.y - mean
-            g_theta = np.zeros_like(theta)             # d log p / d theta
+            g_k = np.zeros(len(kern))
             if self.residual == "white":
-                var = theta[5] ** 2 + self.white_nugget2
+                var = kern[0] ** 2 + self.white_nugget2
                 ll = -0.5 * np.sum(res * res) / var - 0.5 * res.size * math.log(2.0 * math.pi * var)
                 alpha = res / var
-                g_theta[5] = (0.5 * np.sum(res * res) / var ** 2 - 0.5 * res.size / var) * 2.0 * theta[5]
+                g_k[0] = (0.5 * np.sum(res * res) / var ** 2 - 0.5 * res.size / var) * 2.0 * kern[0]
             elif self.residual == "gibbs":
-                s02 = theta[5] ** 2
-                d = self.lam + s02                                             # (n, T)
+                d = self.lam + kern[0] ** 2                                    # (n, T)
                 proj = np.einsum("nij,ni->nj", self.Q, res)                    # Q^T r
                 ll = -0.5 * np.sum(proj * proj / d) - 0.5 * np.sum(np.log(d)) - 0.5 * res.size * math.log(2 * math.pi)
                 alpha = np.einsum("nij,nj->ni", self.Q, proj / d)              # C^-1 r
-                g_theta[5] = 0.5 * (np.sum(alpha * alpha) - np.sum(1.0 / d)) * 2.0 * theta[5]
+                g_k[0] = 0.5 * (np.sum(alpha * alpha) - np.sum(1.0 / d)) * 2.0 * kern[0]
             else:
-                ell, sig, s0n = theta[5], theta[6], theta[7]
+                ell, sig, s0n = kern
                 k, dk_dell, dk_dsig = self._stationary(ell, sig)
                 C = k + s0n * s0n * np.eye(self.T)
                 try:
                     L = np.linalg.cholesky(C)
                 except np.linalg.LinAlgError:
-                    return math.inf, np.zeros_like(z)
+                    return fail
                 Linv = _tri_inv(L)
                 Cinv = Linv.T @ Linv
                 alpha = res @ Cinv                                             # C symmetric: rows are C^-1 r
                 ll = (-0.5 * np.sum(alpha * res) - self.n * np.sum(np.log(np.diag(L)))
                       - 0.5 * res.size * math.log(2 * math.pi))
                 G = 0.5 * (alpha.T @ alpha - self.n * Cinv)                    # d ll / d C
-                g_theta[5] = np.sum(G * dk_dell)
-                g_theta[6] = np.sum(G * dk_dsig)
-                g_theta[7] = np.trace(G) * 2.0 * s0n
-            g_theta[:5] = np.einsum("pnt,nt->p", dmean, alpha)
+                g_k[:] = np.sum(G * dk_dell), np.sum(G * dk_dsig), np.trace(G) * 2.0 * s0n
+            g_idm = np.einsum("pnt,nt->pn", dmean, alpha)
         if not np.isfinite(ll):
+            return fail
+        return float(ll), g_idm, g_k
+
+
+def _lognormal(priors, names, z):
+    median = np.array([priors[k][0] for k in names])
+    log_sd = np.array([priors[k][1] for k in names])
+    with np.errstate(over="ignore"):  # a wild warm-up proposal: zero density, not a warning
+        theta = median * np.exp(log_sd * z)
+    return theta, log_sd
+
+
+def _in_support(theta) -> bool:
+    return bool(np.all(np.isfinite(theta)) and np.all(theta > 1e-8) and np.all(theta < 1e6))
+
+
+class PooledIDMPotential:
+    """``U(z)`` and ``dU/dz`` of the pooled Bayesian IDM on one batch of segments.
+
+    ``names`` are the sampled sites (``z_v0`` ... in the order of the flat vector ``z``).
+    """
+
+    def __init__(self, bm, batch):
+        if bm.hierarchical:
+            raise ValueError("a hierarchical model: use HierarchicalIDMPotential")
+        self.lik = _Likelihood(bm, batch)
+        self.priors = bm.priors
+        self.sites = list(IDM) + self.lik.kernel_sites
+        self.names = [f"z_{k}" for k in self.sites]
+        self.dim = len(self.sites)
+
+    def __call__(self, z: np.ndarray):
+        """``(U, dU/dz)``; ``U = inf`` outside the model's support."""
+        z = np.asarray(z, dtype=float)
+        theta, log_sd = _lognormal(self.priors, self.sites, z)
+        if not _in_support(theta):
             return math.inf, np.zeros_like(z)
-        U = 0.5 * float(z @ z) - float(ll)
-        grad = z - g_theta * self.log_sd * theta
-        return U, grad
+        ll, g_idm, g_k = self.lik(theta[:5], theta[5:])
+        if not math.isfinite(ll):
+            return math.inf, np.zeros_like(z)
+        g_theta = np.concatenate([g_idm.sum(-1), g_k])
+        return 0.5 * float(z @ z) - ll, z - g_theta * log_sd * theta
 
     def draws_to_sites(self, q: np.ndarray) -> dict:
         """Flat draws ``(..., dim)`` to ``{z_name: (...)}``."""
         return {name: q[..., i] for i, name in enumerate(self.names)}
+
+
+class HierarchicalIDMPotential:
+    """``U`` and its gradient for the hierarchical Bayesian IDM, over the unconstrained sites.
+
+    Sites, as in :class:`~bayes_cf.fitting.bayes.BayesianIDM`: ``z_pop`` (5), ``tau`` (5, HalfNormal(0.3),
+    sampled as ``log tau``), ``L_corr`` (LKJCholesky(5, 2), sampled through torch's ``corr_cholesky``
+    bijection, 10 numbers), ``z_driver`` (drivers x 5) and the pooled kernel sites. The likelihood and its
+    gradient with respect to every segment's IDM parameters are closed-form (:class:`_Likelihood`); the
+    small map from the sites to those parameters is differentiated by torch.
+    """
+
+    def __init__(self, bm, batch):
+        import pyro.distributions as dist
+        from torch.distributions import biject_to, constraints
+
+        self.lik = _Likelihood(bm, batch)
+        self.priors = bm.priors
+        self.driver = bm.driver.numpy()
+        self.D = bm.n_drivers
+        self.kernel_sites = self.lik.kernel_sites
+        self.k = len(self.kernel_sites)
+        self.corr = biject_to(constraints.corr_cholesky)
+        self.lkj = dist.LKJCholesky(5, torch.tensor(2.0, dtype=torch.float64))
+        self.half = dist.HalfNormal(torch.full((5,), 0.3, dtype=torch.float64))
+        self.median = torch.tensor([self.priors[k][0] for k in IDM], dtype=torch.float64)
+        self.log_sd = torch.tensor([self.priors[k][1] for k in IDM], dtype=torch.float64)
+        self.layout = [("z_pop", (5,)), ("tau", (5,)), ("L_corr", (10,)), ("z_driver", (self.D, 5))]
+        self.layout += [(f"z_{k}", ()) for k in self.kernel_sites]
+        self.dim = sum(int(np.prod(sh)) for _, sh in self.layout)
+        self.names = [n for n, _ in self.layout]
+
+    def _split(self, q):
+        out, i = {}, 0
+        for name, shape in self.layout:
+            size = int(np.prod(shape))
+            out[name] = q[..., i:i + size].reshape(tuple(q.shape[:-1]) + tuple(shape))
+            i += size
+        return out
+
+    def __call__(self, q: np.ndarray):
+        q = np.asarray(q, dtype=float)
+        qt = torch.tensor(q, dtype=torch.float64, requires_grad=True)
+        p = self._split(qt)
+        tau = p["tau"].exp()
+        L = self.corr(p["L_corr"])
+        lp = (-0.5 * (p["z_pop"] ** 2).sum() - 0.5 * (p["z_driver"] ** 2).sum()
+              + self.half.log_prob(tau).sum() + p["tau"].sum()
+              + self.lkj.log_prob(L) + self.corr.log_abs_det_jacobian(p["L_corr"], L))
+        zk = torch.stack([p[f"z_{k}"] for k in self.kernel_sites]) if self.k else qt.new_zeros(0)
+        lp = lp - 0.5 * (zk ** 2).sum()
+        zd = p["z_pop"] + (tau.unsqueeze(-1) * L @ p["z_driver"].unsqueeze(-1)).squeeze(-1)   # (D, 5)
+        theta_seg = self.median * torch.exp(self.log_sd * zd[self.driver])                   # (n, 5)
+        kmed = torch.tensor([self.priors[k][0] for k in self.kernel_sites], dtype=torch.float64)
+        klsd = torch.tensor([self.priors[k][1] for k in self.kernel_sites], dtype=torch.float64)
+        kern = kmed * torch.exp(klsd * zk)
+        th, kn = theta_seg.detach().numpy(), kern.detach().numpy()
+        if not (_in_support(th) and _in_support(kn) and torch.isfinite(lp)):
+            return math.inf, np.zeros_like(q)
+        ll, g_idm, g_k = self.lik(th.T[:, :, None], kn)
+        if not math.isfinite(ll):
+            return math.inf, np.zeros_like(q)
+        # a surrogate whose gradient is the posterior's: the likelihood's gradient held as a constant
+        surrogate = lp + (theta_seg * torch.as_tensor(g_idm.T)).sum() + (kern * torch.as_tensor(g_k)).sum()
+        (grad,) = torch.autograd.grad(surrogate, qt)
+        return -(float(lp) + ll), -grad.numpy()
+
+    def draws_to_sites(self, q: np.ndarray) -> dict:
+        """Flat draws ``(..., dim)`` to the model's sites, constrained (``tau > 0``, ``L_corr`` 5 x 5)."""
+        p = self._split(torch.as_tensor(q, dtype=torch.float64))
+        out = {k: v.numpy() for k, v in p.items()}
+        out["tau"] = np.exp(out["tau"])
+        out["L_corr"] = self.corr(p["L_corr"]).numpy()
+        return out
 
 
 def _tri_inv(L: np.ndarray) -> np.ndarray:
@@ -195,22 +302,41 @@ class _Tree:
     n: int
 
 
-def _uturn(rho, p_left, p_right, minv) -> bool:
-    return float(np.dot(minv * p_left, rho)) <= 0.0 or float(np.dot(minv * p_right, rho)) <= 0.0
+def _uturn(rho, p_left, p_right, ham) -> bool:
+    return float(np.dot(ham.velocity(p_left), rho)) <= 0.0 or float(np.dot(ham.velocity(p_right), rho)) <= 0.0
 
 
 class _Hamiltonian:
+    """Euclidean kinetic energy ``p^T M^-1 p / 2`` with a diagonal (vector) or dense (matrix) ``M^-1``."""
+
     def __init__(self, potential, minv):
-        self.potential, self.minv = potential, minv
+        self.potential = potential
+        self.set_metric(minv)
         self.n_grad = 0
 
+    def set_metric(self, minv):
+        self.minv = np.asarray(minv, float)
+        if self.minv.ndim == 2:  # momenta ~ N(0, M) with M = minv^-1: p = L^-T z for minv = L L^T
+            self._chol = np.linalg.cholesky(self.minv)
+
+    def velocity(self, p):
+        return self.minv @ p if self.minv.ndim == 2 else self.minv * p
+
+    def momentum(self, rng, shape):
+        z = rng.standard_normal(shape)
+        if self.minv.ndim == 2:
+            from scipy.linalg import solve_triangular
+
+            return solve_triangular(self._chol.T, z, lower=False)
+        return z / np.sqrt(self.minv)
+
     def energy(self, pt: _Point) -> float:
-        h = pt.U + 0.5 * float(np.dot(self.minv * pt.p, pt.p))
+        h = pt.U + 0.5 * float(np.dot(self.velocity(pt.p), pt.p))
         return h if math.isfinite(h) else math.inf
 
     def leapfrog(self, pt: _Point, eps: float) -> _Point:
         p = pt.p - 0.5 * eps * pt.g
-        q = pt.q + eps * self.minv * p
+        q = pt.q + eps * self.velocity(p)
         U, g = self.potential(q)
         self.n_grad += 1
         if not math.isfinite(U):
@@ -218,13 +344,13 @@ class _Hamiltonian:
         return _Point(q, p - 0.5 * eps * g, U, g)
 
 
-def _merge_checks(left: _Tree, right: _Tree, rho, minv) -> bool:
+def _merge_checks(left: _Tree, right: _Tree, rho, ham) -> bool:
     """The U-turn criterion over the merged tree and across its two halves (Stan's extra checks)."""
-    if _uturn(rho, left.left.p, right.right.p, minv):
+    if _uturn(rho, left.left.p, right.right.p, ham):
         return True
-    if _uturn(left.rho + right.left.p, left.left.p, right.left.p, minv):
+    if _uturn(left.rho + right.left.p, left.left.p, right.left.p, ham):
         return True
-    return _uturn(right.rho + left.right.p, left.right.p, right.right.p, minv)
+    return _uturn(right.rho + left.right.p, left.right.p, right.right.p, ham)
 
 
 def _build(ham: _Hamiltonian, pt: _Point, direction: int, depth: int, eps: float, H0: float, rng) -> _Tree:
@@ -246,12 +372,12 @@ def _build(ham: _Hamiltonian, pt: _Point, direction: int, depth: int, eps: float
     log_w = float(np.logaddexp(t1.log_w, t2.log_w))
     proposal = t2.proposal if rng.random() < math.exp(t2.log_w - log_w) else t1.proposal  # multinomial
     rho = t1.rho + t2.rho
-    return _Tree(left.left, right.right, proposal, log_w, rho, _merge_checks(left, right, rho, ham.minv), False,
+    return _Tree(left.left, right.right, proposal, log_w, rho, _merge_checks(left, right, rho, ham), False,
                  sum_acc, n)
 
 
 def _transition(ham: _Hamiltonian, pt: _Point, eps: float, max_depth: int, rng):
-    p = rng.standard_normal(pt.q.shape) / np.sqrt(ham.minv)
+    p = ham.momentum(rng, pt.q.shape)
     start = _Point(pt.q, p, pt.U, pt.g)
     H0 = ham.energy(start)
     tree = _Tree(start, start, start, 0.0, p.copy(), False, False, 0.0, 0)
@@ -271,7 +397,7 @@ def _transition(ham: _Hamiltonian, pt: _Point, eps: float, max_depth: int, rng):
             sample = sub.proposal
         left, right = (tree, sub) if direction > 0 else (sub, tree)
         rho = tree.rho + sub.rho
-        turning = _merge_checks(left, right, rho, ham.minv)
+        turning = _merge_checks(left, right, rho, ham)
         tree = _Tree(left.left, right.right, sample, float(np.logaddexp(tree.log_w, sub.log_w)), rho, turning, False,
                      0.0, 0)
         if turning:
@@ -284,7 +410,7 @@ def _transition(ham: _Hamiltonian, pt: _Point, eps: float, max_depth: int, rng):
 def _reasonable_step(ham: _Hamiltonian, pt: _Point, eps: float, rng) -> float:
     """Hoffman and Gelman's heuristic: double (or halve) the step while one leapfrog's acceptance stays
     above (or below) 1/2."""
-    p = rng.standard_normal(pt.q.shape) / np.sqrt(ham.minv)
+    p = ham.momentum(rng, pt.q.shape)
     start = _Point(pt.q, p, pt.U, pt.g)
     H0 = ham.energy(start)
 
@@ -340,11 +466,13 @@ def warmup_windows(warmup: int) -> tuple[int, int, list]:
 
 
 def nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, target_accept: float = 0.8,
-               max_tree_depth: int = 10, progress=None):
+               max_tree_depth: int = 10, dense_mass: bool = False, progress=None):
     """Run one chain; returns ``(draws (draws, dim), stats {name: (draws,)}, info)``.
 
-    ``potential(q) -> (U, dU/dq)``; ``q0`` a start with finite ``U``. ``progress(i)`` is called after
-    each iteration, if given.
+    ``potential(q) -> (U, dU/dq)``; ``q0`` a start with finite ``U``. ``dense_mass`` adapts a dense
+    metric (the warm-up draws' regularised covariance) instead of a diagonal one: worth it when the
+    posterior's parameters are correlated, as the IDM's are. ``progress(i)`` is called after each
+    iteration, if given.
     """
     rng = np.random.default_rng(seed)
     dim = len(q0)
@@ -369,8 +497,12 @@ def nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, ta
             if ends and i + 1 in ends:  # a metric window closes: new metric, step size found afresh
                 w = np.asarray(window)
                 k = len(w)
-                var = w.var(0, ddof=1) if k > 1 else np.ones(dim)
-                ham.minv = (k / (k + 5.0)) * var + 1e-3 * (5.0 / (k + 5.0))
+                shrink = k / (k + 5.0)  # Stan's regularisation towards 1e-3 I
+                if dense_mass and k > 1:
+                    ham.set_metric(shrink * np.cov(w.T).reshape(dim, dim) + 1e-3 * (1.0 - shrink) * np.eye(dim))
+                else:
+                    var = w.var(0, ddof=1) if k > 1 else np.ones(dim)
+                    ham.set_metric(shrink * var + 1e-3 * (1.0 - shrink))
                 window = []
                 eps = _reasonable_step(ham, pt, eps, rng)
                 da = _DualAveraging(eps, target_accept)
@@ -382,4 +514,5 @@ def nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, ta
         if progress is not None:
             progress(i)
     sstats = {k: np.array([s[k] for s in stats]) for k in stats[0]} if stats else {}
-    return out, sstats, {"gradients": ham.n_grad, "step_size": eps, "inverse_metric": ham.minv.tolist()}
+    return out, sstats, {"gradients": ham.n_grad, "step_size": eps, "inverse_metric": ham.minv.tolist(),
+                         "dense_mass": bool(dense_mass)}
