@@ -123,6 +123,22 @@ def test_report_of_a_single_map_fit(tmp_path):
     assert pd.read_parquet(run / "eval" / "scores.parquet")["method"].eq("map").all()
 
 
+def test_report_of_a_single_nuts_fit(tmp_path):
+    from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
+    from bayes_cf.fitting import fit_bayes
+    from bayes_cf.specs import InferenceSpec, ModelSpec
+
+    data = simulate_truth(n_pairs=8, duration=30, idm=IDMParams(), residual=Residual("se", 1.0, 0.2), seed=0)
+    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 2, "warmup": 30, "draws": 30},
+                                   "split": {"n_test": 0}, "bayes": {"n_segments": 4, "segment_length": 20,
+                                                                    "posterior_predictive_draws": 5}})
+    run = tmp_path / "nuts"
+    fit_bayes(ModelSpec.from_dict(dict(name="idm-se", mean="idm", residual="se")), inf, data, out_dir=run, quiet=True)
+    res = build_report(run)
+    assert res["figures"] == ["trace_idm-se", "rank_idm-se", "ppc_idm-se"]
+    assert any("ArviZ summary" in t for t in res["tables"]) and "Bayesian fits: diagnostics" in res["sections"]
+
+
 def test_report_command_errors_are_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "bayes_cf", "report", str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "nothing to report" in proc.stderr

@@ -215,19 +215,19 @@ def _cell_figures(rep: Report, root: Path, records: list):
                   "along the platoon (string instability)")
 
 
-def _bayes_section(rep: Report, root: Path, records: list):
+def _bayes_section(rep: Report, runs: list):
+    """Diagnostics of every Bayesian fit in ``runs``, a list of ``(record, run folder)``."""
     import arviz as az
 
     from bayes_cf.fitting import compare_fits
     from bayes_cf.report.figures import ppc_figure, rank_figure, trace_figure
 
-    bayes = [r for r in records if r.get("status") == "done" and (root / r["folder"] / "run" / "posterior.nc").exists()]
+    bayes = [(r, run) for r, run in runs if r.get("status") == "done" and (run / "posterior.nc").exists()]
     if not bayes:
         return
     rep.h("Bayesian fits: diagnostics")
     loaded = {}
-    for r in bayes:
-        run = root / r["folder"] / "run"
+    for r, run in bayes:
         idata = az.from_netcdf(run / "posterior.nc")
         loaded[r["name"]] = (r, idata)
         diag = _read_json(run / "diagnostics.json")
@@ -340,7 +340,7 @@ def _grid_report(root: Path, title: str | None) -> Report:
     if len(scores):
         _scores_section(rep, scores, "")
     _cell_figures(rep, root, records)
-    _bayes_section(rep, root, records)
+    _bayes_section(rep, [(r, root / r["folder"] / "run") for r in records if "folder" in r])
     _cells_section(rep, records, grid.get("skipped", []))
     extra = {k: grid[k] for k in ("wall_seconds", "scheduler", "demo") if k in grid}
     _provenance_section(rep, grid.get("provenance", {}), grid.get("machine", {}), data, records, extra)
@@ -370,8 +370,7 @@ def _fit_report(root: Path, title: str | None) -> Report:
         _scores_section(rep, pd.read_parquet(ev), "")
     record = {"name": name, "folder": ".", "status": "done", "method": inf.get("method"), "seed": fit.get("seed"),
               "inference_spec": inf, "data": data, "model_spec": spec}
-    if (root / "posterior.nc").exists():
-        _bayes_section(rep, root.parent, [{**record, "folder": root.name}])
+    _bayes_section(rep, [(record, root)])
     _provenance_section(rep, fit.get("provenance", {}), {}, data, [record], {})
     return rep
 
