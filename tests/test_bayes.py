@@ -150,7 +150,8 @@ def test_nuts_recovers_the_truth_and_svi_agrees():
     # estimate of the IDM's a is pulled low when the residual is smooth (see the README's notes)
     data = simulate_truth(n_pairs=40, duration=80, idm=TRUTH, residual=Residual("se", 0.4, 0.1), nugget=0.05, seed=0)
     bayes = {"n_segments": 20, "segment_length": 50, "prior_predictive": False, "posterior_predictive_draws": 10}
-    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 4, "warmup": 300, "draws": 300},
+    # the spec's own 4 x 500 + 500: R-hat's own noise with 300 draws a chain is close to the 0.01 it is held to
+    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 4, "warmup": 500, "draws": 500},
                                    "split": {"n_test": 0}, "bayes": bayes})
     r = fit_bayes(_spec(), inf, data, seed=0, quiet=True)
     s = az.summary(r.idata, var_names=NAMES, hdi_prob=0.9, round_to="none")

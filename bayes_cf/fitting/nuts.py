@@ -331,17 +331,20 @@ class _Hamiltonian:
         return z / np.sqrt(self.minv)
 
     def energy(self, pt: _Point) -> float:
-        h = pt.U + 0.5 * float(np.dot(self.velocity(pt.p), pt.p))
+        with np.errstate(all="ignore"):  # a diverging trajectory overflows: infinite energy, a divergence
+            h = pt.U + 0.5 * float(np.dot(self.velocity(pt.p), pt.p))
         return h if math.isfinite(h) else math.inf
 
     def leapfrog(self, pt: _Point, eps: float) -> _Point:
-        p = pt.p - 0.5 * eps * pt.g
-        q = pt.q + eps * self.velocity(p)
+        with np.errstate(all="ignore"):
+            p = pt.p - 0.5 * eps * pt.g
+            q = pt.q + eps * self.velocity(p)
         U, g = self.potential(q)
         self.n_grad += 1
-        if not math.isfinite(U):
+        if not (math.isfinite(U) and np.all(np.isfinite(q))):
             return _Point(q, p, math.inf, np.zeros_like(q))
-        return _Point(q, p - 0.5 * eps * g, U, g)
+        with np.errstate(all="ignore"):
+            return _Point(q, p - 0.5 * eps * g, U, g)
 
 
 def _merge_checks(left: _Tree, right: _Tree, rho, ham) -> bool:
