@@ -85,7 +85,7 @@ class _Likelihood:
     def _idm(self, v0, T, s0, a, b):
         """The IDM mean ``(n, T)`` and its partial derivatives ``(5, n, T)`` (``max(0, .)``'s subgradient 0)."""
         s, dv, v = self.s, self.dv, self.v
-        i2 = v * dv / (2.0 * np.sqrt(a * b))
+        i2 = v * dv * (0.5 / np.sqrt(a * b))
         inter = v * T + i2
         on = inter > 0
         s_star = s0 + np.where(on, inter, 0.0)
@@ -93,12 +93,12 @@ class _Likelihood:
         vv = (v / v0) ** 4
         base = 1.0 - vv - ratio ** 2
         c = -2.0 * a * ratio / s                          # d mean / d s_star
-        ones = np.ones_like(s)
-        grads = np.stack([a * 4.0 * vv / v0,              # v0
-                          c * np.where(on, v, 0.0),       # T
-                          c * ones,                       # s0
-                          base + c * np.where(on, -i2 / (2.0 * a), 0.0),   # a
-                          c * np.where(on, -i2 / (2.0 * b), 0.0)])         # b
+        c_on = np.where(on, c, 0.0)
+        grads = (a * 4.0 * vv / v0,                       # v0
+                 c_on * v,                                # T
+                 c,                                       # s0
+                 base - c_on * i2 / (2.0 * a),            # a
+                 -c_on * i2 / (2.0 * b))                  # b
         return a * base, grads
 
     def _stationary(self, ell, sig):
@@ -113,9 +113,10 @@ class _Likelihood:
             dk_dell = sig * sig * u * u * (1.0 + u) / (3.0 * ell) * e
         return k, dk_dell, 2.0 * k / sig
 
-    def __call__(self, idm, kern):
-        """``(ll, d ll / d idm (5, n), d ll / d kern)`` for IDM parameters ``idm`` (5 scalars or ``(5, n, 1)``)
-        and kernel parameters ``kern`` (in the order of ``kernel_sites``); ``ll = -inf`` outside the support."""
+    def __call__(self, idm, kern, per_segment: bool = False):
+        """``(ll, d ll / d idm, d ll / d kern)`` for IDM parameters ``idm`` (5 scalars, or ``(5, n, 1)`` per
+        segment) and kernel parameters ``kern`` (in the order of ``kernel_sites``); the IDM gradient is
+        ``(5,)``, or ``(5, n)`` with ``per_segment``; ``ll = -inf`` outside the support."""
         fail = (-math.inf, None, None)
         with np.errstate(all="ignore"):
             mean, dmean = self._idm(*idm)
@@ -149,7 +150,10 @@ class _Likelihood:
                       - 0.5 * res.size * math.log(2 * math.pi))
                 G = 0.5 * (alpha.T @ alpha - self.n * Cinv)                    # d ll / d C
                 g_k[:] = np.sum(G * dk_dell), np.sum(G * dk_dsig), np.trace(G) * 2.0 * s0n
-            g_idm = np.einsum("pnt,nt->pn", dmean, alpha)
+            if per_segment:
+                g_idm = np.stack([np.sum(d * alpha, -1) for d in dmean])      # (5, n)
+            else:
+                g_idm = np.array([float(np.vdot(d, alpha)) for d in dmean])  # (5,)
         if not np.isfinite(ll):
             return fail
         return float(ll), g_idm, g_k
@@ -191,7 +195,7 @@ class PooledIDMPotential:
         ll, g_idm, g_k = self.lik(theta[:5], theta[5:])
         if not math.isfinite(ll):
             return math.inf, np.zeros_like(z)
-        g_theta = np.concatenate([g_idm.sum(-1), g_k])
+        g_theta = np.concatenate([g_idm, g_k])
         return 0.5 * float(z @ z) - ll, z - g_theta * log_sd * theta
 
     def draws_to_sites(self, q: np.ndarray) -> dict:
@@ -256,7 +260,7 @@ class HierarchicalIDMPotential:
         th, kn = theta_seg.detach().numpy(), kern.detach().numpy()
         if not (_in_support(th) and _in_support(kn) and torch.isfinite(lp)):
             return math.inf, np.zeros_like(q)
-        ll, g_idm, g_k = self.lik(th.T[:, :, None], kn)
+        ll, g_idm, g_k = self.lik(th.T[:, :, None], kn, per_segment=True)
         if not math.isfinite(ll):
             return math.inf, np.zeros_like(q)
         # a surrogate whose gradient is the posterior's: the likelihood's gradient held as a constant
