@@ -258,7 +258,7 @@ class HierarchicalIDMPotential:
         klsd = torch.tensor([self.priors[k][1] for k in self.kernel_sites], dtype=torch.float64)
         kern = kmed * torch.exp(klsd * zk)
         th, kn = theta_seg.detach().numpy(), kern.detach().numpy()
-        if not (_in_support(th) and _in_support(kn) and torch.isfinite(lp)):
+        if not (_in_support(th) and _in_support(kn) and bool(torch.isfinite(lp.detach()))):
             return math.inf, np.zeros_like(q)
         ll, g_idm, g_k = self.lik(th.T[:, :, None], kn, per_segment=True)
         if not math.isfinite(ll):
@@ -266,7 +266,7 @@ class HierarchicalIDMPotential:
         # a surrogate whose gradient is the posterior's: the likelihood's gradient held as a constant
         surrogate = lp + (theta_seg * torch.as_tensor(g_idm.T)).sum() + (kern * torch.as_tensor(g_k)).sum()
         (grad,) = torch.autograd.grad(surrogate, qt)
-        return -(float(lp) + ll), -grad.numpy()
+        return -(lp.detach().item() + ll), -grad.numpy()
 
     def draws_to_sites(self, q: np.ndarray) -> dict:
         """Flat draws ``(..., dim)`` to the model's sites, constrained (``tau > 0``, ``L_corr`` 5 x 5)."""
