@@ -11,7 +11,8 @@ import tempfile
 from importlib import metadata
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "atomic_torch_save", "git_commit", "package_versions",
+__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_npz", "atomic_write_parquet", "atomic_write_text",
+           "atomic_torch_save", "git_commit", "package_versions",
            "provenance"]
 
 PACKAGES = ("bayes_cf", "torch", "pyro-ppl", "gpytorch", "numpy", "pandas", "arviz", "dask", "distributed")
@@ -85,6 +86,18 @@ def atomic_write_text(path, text: str) -> Path:
 
 def atomic_write_json(path, obj) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=str))
+
+
+def atomic_write_parquet(path, frame) -> Path:
+    """A pandas frame as parquet (without its index), atomically."""
+    return _atomic(path, lambda fh: frame.to_parquet(fh, index=False))
+
+
+def atomic_write_npz(path, arrays: dict) -> Path:
+    """NumPy arrays as a compressed ``.npz`` (plain arrays: it loads with ``allow_pickle=False``), atomically."""
+    import numpy as np
+
+    return _atomic(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
 def atomic_torch_save(path, obj) -> Path:

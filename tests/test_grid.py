@@ -145,13 +145,15 @@ def test_ablate_on_a_scheduler_with_two_workers_retries_a_killed_workers_cell(sc
                      "inference/map.toml", "--data", "fhwa-hv", "--seeds", "0,1", "--max-epochs", "12",
                      "--out", str(out), "--scheduler", scheduler, "--quiet", *TINY_ARGS)
 
-    def running_deepar():
-        for name, rec in _records(out).items():
-            if name.startswith("deepar-gibbs-map-s0") and rec.get("status") == "running":
-                return rec
+    def both_deepar_cells_started():  # the two long cells start first, one on each worker
+        recs = {n.rsplit("-", 1)[0]: r for n, r in _records(out).items()}
+        s0, s1 = recs.get("deepar-gibbs-map-s0"), recs.get("deepar-gibbs-map-s1")
+        if s0 and s1 and s0.get("status") == "running":
+            return s0, s1
         return None
 
-    rec = _wait(running_deepar, 180, proc, "a DeepAR cell to start")
+    rec, other = _wait(both_deepar_cells_started, 180, proc, "both DeepAR cells to start")
+    assert other["pid"] != rec["pid"]  # the grid uses both workers
     os.kill(rec["pid"], signal.SIGKILL)  # the worker process dies mid-fit; its nanny starts a new one
     stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr
@@ -162,7 +164,6 @@ def test_ablate_on_a_scheduler_with_two_workers_retries_a_killed_workers_cell(sc
     assert killed["attempts"] == 2 and killed["pid"] != rec["pid"]
     assert "attempt 2" in (out / "cells" / next(n for n in recs if n.startswith("deepar-gibbs-map-s0")) /
                            "cell.log").read_text()
-    assert len({r["pid"] for r in recs.values()}) >= 2  # the cells ran on both workers
     assert json.loads((out / "grid.json").read_text())["scheduler"] == scheduler
 
 

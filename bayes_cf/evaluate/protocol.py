@@ -16,7 +16,7 @@ import pandas as pd
 
 from bayes_cf.data.table import PairTable
 from bayes_cf.evaluate.metrics import crps, energy_score, rmse
-from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
+from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text
 from bayes_cf.simulate.rollout import STATES, Rollouts, simulate_rollouts
 
 __all__ = ["METRICS", "column_label", "evaluate_model", "evaluate_run", "markdown_table", "score_rollouts",
@@ -168,14 +168,10 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
 
 def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None) -> dict:
     """Write ``scores.csv``, ``scores.parquet``, ``summary.md`` and ``summary.json`` atomically."""
-    import io
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "scores.csv", scores.to_csv(index=False))
-    buf = io.BytesIO()
-    scores.to_parquet(buf, index=False)
-    atomic_write_bytes(out_dir / "scores.parquet", buf.getvalue())
+    atomic_write_parquet(out_dir / "scores.parquet", scores)
     table = summary_table(scores)
     note = ("Cells: Gibbs / Matérn-5/2 / SE / white noise; each the mean over forecast starts. "
             "Lower is better.")

@@ -25,7 +25,6 @@ shared file system, since each cell writes its own folder). From Python::
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import platform
@@ -35,12 +34,11 @@ import traceback
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import SpecError
-from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
+from bayes_cf.provenance import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec, load_inference_spec, load_model_spec
 
 __all__ = ["Cell", "GridResult", "Protocol", "collect", "grid_cells", "run_cell", "run_grid"]
@@ -159,18 +157,6 @@ def _read_json(path: Path) -> dict:
 def is_done(folder: Path) -> bool:
     rec = _read_json(Path(folder) / "cell.json")
     return rec.get("status") == "done" and (Path(folder) / "scores.parquet").exists()
-
-
-def _parquet_bytes(df: pd.DataFrame) -> bytes:
-    buf = io.BytesIO()
-    df.to_parquet(buf, index=False)
-    return buf.getvalue()
-
-
-def _npz_bytes(arrays: dict) -> bytes:
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
 
 
 THREADS_ENV = "BAYES_CF_TORCH_THREADS"
@@ -293,15 +279,15 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
                                 seed=cell.seed, draws=draws)
         cs = context_scales(model, test)
         if cs is not None:
-            atomic_write_bytes(folder / "context_scales.parquet", _parquet_bytes(cs))
-        atomic_write_bytes(folder / "examples.npz", _npz_bytes(figs))
+            atomic_write_parquet(folder / "context_scales.parquet", cs)
+        atomic_write_npz(folder / "examples.npz", figs)
         plat, info, ss = platoon_arrays(model, protocol.platoon_vehicles, protocol.platoon_duration, cell.seed)
-        atomic_write_bytes(folder / "platoon.npz", _npz_bytes(plat))
+        atomic_write_npz(folder / "platoon.npz", plat)
         atomic_write_text(folder / "platoon_string_stability.csv", ss.to_csv(index=False))
         record["platoon"] = info
         record["wall_seconds"]["figures_and_platoon"] = round(time.perf_counter() - t0, 3)
 
-        atomic_write_bytes(folder / "scores.parquet", _parquet_bytes(scores))
+        atomic_write_parquet(folder / "scores.parquet", scores)
         record["status"] = "done"
         note("done")
     except Exception as exc:  # the grid goes on; the record says what went wrong
@@ -475,7 +461,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     scores = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
         columns=["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric", "value", "seed",
                  "inference", "cell"])
-    atomic_write_bytes(out / "scores.parquet", _parquet_bytes(scores))
+    atomic_write_parquet(out / "scores.parquet", scores)
     atomic_write_text(out / "scores.csv", scores.to_csv(index=False))
     if len(scores):
         md = markdown_table(summary_table(scores, mark=("**", "**")))
