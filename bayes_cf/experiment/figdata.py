@@ -63,7 +63,7 @@ def _kernel_matrix(model, l: np.ndarray, sigma: np.ndarray, dt: float) -> np.nda
             K = kernel.forward(t[None, :, None], t[None, :, None], **kp)[0]
         else:
             K = kernel.forward(t[:, None], t[:, None])
-    return torch.as_tensor(K).to_dense().double().numpy() if hasattr(K, "to_dense") else np.asarray(K, float)
+    return K.double().numpy()  # the kernels' forward gives dense tensors
 
 
 def example_rollouts(model, table: PairTable, n_pairs: int = 3, samples: int = 100, horizon: float = 10.0,

@@ -447,8 +447,9 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     from bayes_cf.evaluate import markdown_table, summary_table
 
     out = Path(out)
+    data_hash = data.content_hash() if data is not None else None  # hashes the whole table: once
     if cells is not None:
-        folders = [c.folder(out, data.content_hash(), protocol) for c in cells]
+        folders = [c.folder(out, data_hash, protocol) for c in cells]
     else:
         folders = sorted(p for p in (out / "cells").glob("*") if (p / "cell.json").exists())
     records, frames = [], []
@@ -470,7 +471,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
                 f"{seeds}{' (± their standard deviation)' if len(seeds) > 1 else ''}; the best of each row in bold. "
                 "Lower is better.")
         atomic_write_text(out / "summary.md", md + "\n\n" + note + "\n")
-    grid = {"cells": records, "skipped": skipped or [], "data": {"name": data.name, "hash": data.content_hash(),
+    grid = {"cells": records, "skipped": skipped or [], "data": {"name": data.name, "hash": data_hash,
                                                                  "pairs": len(data), "dt": data.dt} if data else None,
             "protocol": protocol.to_dict() if protocol else None, "provenance": provenance(),
             "machine": machine(), **extra}

@@ -70,9 +70,8 @@ class _Likelihood:
         if self.residual == "white":
             self.white_nugget2 = WHITE_NUGGET ** 2
         elif self.residual == "gibbs":  # the network's K per segment, fixed under NUTS; the nugget sampled
-            with torch.no_grad():
+            with torch.no_grad():  # the kernels' forward gives dense tensors
                 K = model.covariance(batch.t, model.mean_outputs(batch))
-                K = K.to_dense() if hasattr(K, "to_dense") else K
             lam, Q = np.linalg.eigh(K.double().numpy())
             self.lam, self.Q = np.clip(lam, 0.0, None), Q
         else:
