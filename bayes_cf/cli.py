@@ -48,6 +48,11 @@ def _add_source_options(p: argparse.ArgumentParser, positional: bool = True) -> 
 def _add_protocol_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=200, help="rollouts per start (default 200)")
     p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated per start (default 10)")
+    p.add_argument("--conditioning", choices=("exact", "paper"), default="exact",
+                   help="how rollouts condition on their own simulated residuals: exact (no nugget on simulated "
+                        "slots, the default) or paper (the nugget on every slot, Algorithm 1 as printed)")
+    p.add_argument("--decompose", action="store_true",
+                   help="also score every model with the residual unconditioned and off (the mean alone)")
 
 
 def _load_source(args):
@@ -91,7 +96,7 @@ def _cmd_evaluate(args) -> int:
 
     table = _load_source(args)
     scores, ro, which = evaluate_run(args.run_dir, table, args.out, samples=args.samples, horizon=args.horizon,
-                                     seed=args.seed)
+                                     seed=args.seed, conditioning=args.conditioning, decompose=args.decompose)
     print(summary_table(scores).to_string())
     print(json.dumps({"out": str(args.out), "pairs": which, **ro.summary()}))
     return 0
@@ -113,7 +118,8 @@ def _cmd_ablate(args) -> int:
     cells, skipped = grid_cells(args.models, args.inference, seeds=args.seeds, max_epochs=args.max_epochs)
     table = _load_source(args)
     protocol = Protocol(samples=args.samples, horizon=args.horizon, platoon_vehicles=args.platoon_vehicles,
-                        platoon_duration=args.platoon_duration)
+                        platoon_duration=args.platoon_duration, conditioning=args.conditioning,
+                        decompose=args.decompose)
     result = run_grid(cells, table, args.out, protocol, scheduler=args.scheduler, workers=args.workers,
                       quiet=args.quiet, skipped=skipped)
     if len(result.scores):

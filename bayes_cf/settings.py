@@ -11,6 +11,9 @@ gp_dtype
 cholesky_jitter
     First jitter tried when a Cholesky factorisation fails, relative to the mean of the matrix's
     diagonal (default 1e-10).
+simulation_jitter
+    Noise variance of a residual the simulation drew, relative to its prior variance ``k(x, x)``, when a
+    rollout conditions on it (``conditioning = "exact"``; default 1e-6, as the synthetic truth uses).
 cholesky_max_tries
     Times the jitter is multiplied by 10 and tried again before giving up (default 6, so up to 1e-5
     relative).
@@ -23,7 +26,7 @@ from contextlib import contextmanager
 
 import torch
 
-__all__ = ["cholesky_jitter", "cholesky_max_tries", "gp_dtype"]
+__all__ = ["cholesky_jitter", "cholesky_max_tries", "gp_dtype", "simulation_jitter"]
 
 
 class _Knob:
@@ -74,3 +77,4 @@ def _dtype(x):
 gp_dtype = _Knob("gp_dtype", torch.float64, _dtype)
 cholesky_jitter = _Knob("cholesky_jitter", 1e-10, _positive_float)
 cholesky_max_tries = _Knob("cholesky_max_tries", 6, _count)
+simulation_jitter = _Knob("simulation_jitter", 1e-6, _positive_float)

@@ -21,7 +21,7 @@ Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
 
     method = "map"               # map | nuts | svi
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size
-    [split]                      # n_test, min_test_duration, val_fraction
+    [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest)
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
     [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
     [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
@@ -109,6 +109,7 @@ class SplitSpec:
     n_test: int = 30
     min_test_duration: float = 50.0
     val_fraction: float = 0.3
+    test_selection: str = "random"   # random (the paper: a seeded draw among the long pairs) | longest
 
 
 @dataclass(frozen=True)
@@ -296,6 +297,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be one of lean, pyro", key="nuts.sampler")
     if spec.nuts.chains < 1 or spec.nuts.draws < 1 or not 0 < spec.nuts.target_accept < 1:
         raise SpecError(origin, "chains and draws must be at least 1 and target_accept in (0, 1)", key="nuts")
+    if spec.split.test_selection not in ("random", "longest"):
+        raise SpecError(origin, "must be one of random, longest", key="split.test_selection")
     if not 0 <= spec.split.val_fraction < 1:
         raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
     if spec.map.batch_size < 1 or spec.map.max_epochs < 1:

@@ -134,3 +134,20 @@ def test_segments_cover_pairs_without_padding():
     assert short.n_segments == 2 and not short.dropped
     tails = segment(t, length=25, warmup=5, min_span=20)
     assert tails.dropped == {"pair tails shorter than 20 steps": 2}
+
+
+def test_test_pairs_are_a_seeded_draw_among_the_long_pairs():
+    lengths = [400, 390, 380, 370, 360, 350, 340, 330, 100, 90, 80, 70]
+    f = pd.concat([canonical_frame(1, n, 0.2, i).assign(pair_id=f"P{i}") for i, n in enumerate(lengths)],
+                  ignore_index=True)
+    table = PairTable(f, pd.DataFrame(index=pd.Index(f.pair_id.unique(), name="pair_id")), 0.2)
+    long = {f"P{i}" for i in range(8)}                      # the pairs longer than 50 s
+    draws = [frozenset(split_pairs(table, n_test=3, seed=s).test.pair_ids) for s in range(12)]
+    assert all(len(d) == 3 and d <= long for d in draws)
+    assert len(set(draws)) > 3                               # the draw moves with the seed ...
+    assert split_pairs(table, n_test=3, seed=5).ids() == split_pairs(table, n_test=3, seed=5).ids()  # ... and only
+    assert set().union(*draws) - {"P0", "P1", "P2"}          # not always the longest
+    longest = split_pairs(table, n_test=3, seed=5, test_selection="longest")
+    assert longest.test.pair_ids == ["P0", "P1", "P2"]
+    with pytest.raises(DataError, match="test_selection"):
+        split_pairs(table, n_test=3, test_selection="shortest")

@@ -34,9 +34,11 @@ def test_tidy_scores_and_the_papers_layout(fitted, fhwa):
     for name, r in fitted.items():
         scores, ro = evaluate_model(r.model, fhwa.subset(r.split["test"]), samples=10, seed=0)
         frames.append(scores)
-        assert list(scores.columns) == ["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric",
-                                        "value"]
-        assert len(scores) == len(ro.starts) * 9 and np.isfinite(scores["value"]).all()
+        assert list(scores.columns) == ["model", "mean", "residual", "method", "conditioning", "mode", "pair", "start",
+                                        "t0", "state", "metric", "value"]
+        assert set(scores["metric"]) == {"RMSE", "CRPS", "ES", "COV50", "COV90"}
+        assert (scores["conditioning"] == "exact").all() and (scores["mode"] == "conditioned").all()
+        assert len(scores) == len(ro.starts) * 15 and np.isfinite(scores["value"]).all()
     table = summary_table(pd.concat(frames))
     assert list(table.index) == [f"{m}({s})" for m in ("RMSE", "CRPS", "ES") for s in ("a", "v", "s")]
     assert list(table.columns) == ["DeepAR", "IDM"]
@@ -73,10 +75,21 @@ def test_cli_evaluate_writes_tables(fhwa, tmp_path, capsys):
     stdout = capsys.readouterr().out
     info = json.loads(stdout.strip().splitlines()[-1])
     assert info["pairs"] == "the fit's test pairs" and info["rollouts"] == info["starts"] * 8
-    for f in ("scores.csv", "scores.parquet", "summary.md", "summary.json"):
+    for f in ("scores.csv", "scores.parquet", "summary.md", "summary.json", "calibration.csv", "calibration.parquet"):
         assert (out / f).exists()
     assert pd.read_parquet(out / "scores.parquet").equals(pd.read_csv(out / "scores.csv"))
-    assert "RMSE(a)" in (out / "summary.md").read_text()
+    md = (out / "summary.md").read_text()
+    assert "RMSE(a)" in md and "Calibration" in md and "conditioning: exact" in md
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["conditioning"] == "exact" and {r["state"] for r in summary["calibration"]} == {"a", "v", "s"}
+    # the paper's rule and the decomposition, recorded in every output
+    paper = tmp_path / "eval-paper"
+    assert main(["evaluate", str(run), "--data", "fhwa-hv", "--out", str(paper), "--samples", "8",
+                 "--conditioning", "paper", "--decompose", "--quiet"]) == 0
+    sc = pd.read_parquet(paper / "scores.parquet")
+    assert set(sc["conditioning"]) == {"paper"} and set(sc["mode"]) == {"conditioned", "unconditioned", "off"}
+    assert "Decomposition" in (paper / "summary.md").read_text()
+    assert json.loads((paper / "summary.json").read_text())["rollouts"]["conditioning"] == "paper"
     # not a run folder: one line, exit 2
     assert main(["evaluate", str(tmp_path), "--data", "fhwa-hv", "--out", str(out)]) == 2
     assert "no fit.json" in capsys.readouterr().err
@@ -98,3 +111,24 @@ def test_platoon_runs_and_reports_string_stability(fitted):
     assert np.array_equal(again.p, pl.p)
     # followers start at the model's equilibrium gap behind each other
     assert np.allclose(pl.gap[:, 0], pl.info["initial_gap"])
+
+
+def test_decomposition_modes(fitted, fhwa):
+    """Off is the mean alone (no spread, one trajectory per start); unconditioned and conditioned differ
+    only in the history the residual sees; the conditioned scores are the protocol's."""
+    from bayes_cf.evaluate import decomposition_table
+
+    r = fitted["idm-se"]
+    test = fhwa.subset(r.split["test"][:2])
+    scores, ro, cal = evaluate_model(r.model, test, samples=30, seed=0, decompose=True, calibration=True)
+    assert set(scores["mode"]) == {"off", "unconditioned", "conditioned"}
+    off = cal[cal["mode"] == "off"]
+    assert np.allclose(off["spread2"], 0.0) and ro.info["residual"] == "conditioned"
+    t = decomposition_table(scores)
+    assert list(t.columns) == [f"CRPS({s}) {m}" for s in ("v", "s") for m in ("off", "unconditioned", "conditioned")]
+    # the residual's history helps the first steps: conditioned beats unconditioned on a at step 1
+    a1 = cal[(cal["state"] == "a") & (cal["step"] == 1)].set_index("mode")["error2"]
+    assert a1["conditioned"] < a1["unconditioned"]
+    # the summary table shows the protocol's numbers only
+    only = summary_table(scores[scores["mode"] == "conditioned"])
+    assert summary_table(scores).equals(only)

@@ -150,8 +150,12 @@ def test_predict_next_matches_textbook(name):
         assert torch.allclose(mean, torch.zeros_like(mean)) and torch.allclose(var, torch.full_like(var, 0.09))
 
 
+@pytest.mark.parametrize("rule", ["exact", "paper"])
 @pytest.mark.parametrize("name", ["gibbs", "se", "matern52", "white"])
-def test_sliding_conditioner_agrees_with_scratch(name):
+def test_sliding_conditioner_agrees_with_scratch(name, rule):
+    """Mixed noise: sigma_0^2 on the recorded slots, the jitter (exact) or sigma_0^2 (paper) on pushed ones."""
+    from bayes_cf import settings
+
     N, H, steps = 5, 15, 40
     x = _gibbs_K((N,), H + steps, seed=4)
     if name == "gibbs":
@@ -160,15 +164,82 @@ def test_sliding_conditioner_agrees_with_scratch(name):
         k = {"se": SEKernel, "matern52": Matern52Kernel, "white": WhiteNoiseKernel}[name](lengthscale=0.9, sigma=0.3)
         xx = x[:1, :, :1]                      # one shared time grid for all rollouts
     r = torch.randn(N, H + steps, dtype=D) * 0.2
-    cond = SlidingConditioner(k, xx[:, :H], r[:, :H], 0.05)
+    z = torch.randn(N, steps, dtype=D)
+    tol = 1e-10 if rule == "paper" else 1e-7
+    cond = SlidingConditioner(k, xx[:, :H], r[:, :H], 0.05, conditioning=rule)
+    with torch.no_grad():
+        prior = k.forward(xx, xx, diag=True).expand(N, H + steps)
+    pushed = 0.05 ** 2 if rule == "paper" else settings.simulation_jitter.value() * prior
+    noise = torch.where(torch.arange(H + steps) < H, torch.full_like(prior, 0.05 ** 2), pushed)
     for i in range(steps):
         xn = xx[:, H + i:H + i + 1]
         m1, v1 = cond.predict(xn)
-        m2, v2 = predict_next(k, xx[:, i:H + i], r[:, i:H + i], xn, 0.05)
-        assert torch.allclose(m1, m2, atol=1e-10) and torch.allclose(v1, v2, atol=1e-10), i
+        m2, v2 = predict_next(k, xx[:, i:H + i], r[:, i:H + i], xn, noise_var=noise[:, i:H + i])
+        # near-noise-free slots make the window ill-conditioned (~1e6): both ways agree to ~1e-8 of 0.09
+        assert torch.allclose(m1, m2, atol=tol) and torch.allclose(v1, v2, atol=tol), i
+        r[:, H + i] = m1 + v1.sqrt() * z[:, i]   # what a rollout pushes: a draw of the process
         cond.push(xn, r[:, H + i])
     if name != "gibbs":
         assert cond.P.shape[0] == 1            # stayed shared
+
+
+def test_paper_rule_is_the_nugget_on_every_slot():
+    """conditioning="paper" is exactly the old rule: scratch conditioning with sigma_0 on every slot."""
+    N, H, steps = 3, 10, 25
+    k = SEKernel(lengthscale=0.8, sigma=0.3)
+    t = (torch.arange(H + steps, dtype=D) * 0.2)[None, :, None]
+    r = torch.randn(N, H + steps, dtype=D, generator=torch.Generator().manual_seed(1)) * 0.2
+    cond = SlidingConditioner(k, t[:, :H], r[:, :H], 0.1, conditioning="paper")
+    for i in range(steps):
+        m1, v1 = cond.predict(t[:, H + i:H + i + 1])
+        m2, v2 = predict_next(k, t[:, i:H + i], r[:, i:H + i], t[:, H + i:H + i + 1], 0.1)
+        assert torch.allclose(m1, m2, atol=1e-10) and torch.allclose(v1, v2, atol=1e-10)
+        cond.push(t[:, H + i:H + i + 1], r[:, H + i])
+
+
+@pytest.mark.parametrize("kind", ["se", "matern52", "gibbs"])
+def test_simulated_residuals_have_the_kernels_sd_and_autocorrelation(kind):
+    """Draws of the exact rule, chained through the sliding window, are draws of the fitted process:
+    marginal sd and autocorrelation at lags 1, 5, 10 within Monte Carlo error (the paper's rule
+    under-disperses them)."""
+    from bayes_cf.likelihoods import unobserved_variance
+
+    N, H, steps, dt, ell, sig = 1500, 15, 160, 0.2, 0.8, 0.3
+    g = torch.Generator().manual_seed(11)
+    t = (torch.arange(-H, steps, dtype=D) * dt)[None, :, None]
+    if kind == "gibbs":                      # constant l, sigma: the process is stationary and equals SE
+        k = GibbsKernel()
+        x = torch.cat([t.expand(N, -1, -1), torch.full((N, H + steps, 1), ell, dtype=D),
+                       torch.full((N, H + steps, 1), sig, dtype=D)], -1)
+        ref = SEKernel(lengthscale=ell, sigma=sig)
+    else:
+        k = {"se": SEKernel, "matern52": Matern52Kernel}[kind](lengthscale=ell, sigma=sig)
+        x, ref = t, k
+    out = {}
+    for rule in ("exact", "paper"):
+        cond = SlidingConditioner(k, x[:, :H], torch.zeros(N, H, dtype=D), 0.1, conditioning=rule,
+                                  history_var=unobserved_variance(sig ** 2) * torch.ones(N, H, dtype=D))
+        draws = []
+        with torch.no_grad():
+            for i in range(steps):
+                xn = x[:, H + i:H + i + 1]
+                m, v = cond.predict(xn)
+                d = m + v.sqrt() * torch.randn(N, generator=g, dtype=D)
+                cond.push(xn, d)
+                draws.append(d)
+        out[rule] = torch.stack(draws, 1)[:, 40:]
+    X = out["exact"]
+    lags = (1, 5, 10)
+    with torch.no_grad():
+        z = torch.zeros(1, 1, 1, dtype=D)
+        true_acf = [float(ref.forward(z, torch.full((1, 1, 1), L * dt, dtype=D)).squeeze()) / sig ** 2 for L in lags]
+    # rollouts are independent: the sd over rollouts of a per-rollout statistic gives its Monte Carlo error
+    sd_r = X.pow(2).mean(1).sqrt()
+    assert abs(float(sd_r.mean()) - sig) < 4 * float(sd_r.std()) / N ** 0.5 + 0.005
+    for L, rho in zip(lags, true_acf):
+        per = (X[:, :-L] * X[:, L:]).mean(1) / sig ** 2
+        assert abs(float(per.mean()) - rho) < 4 * float(per.std()) / N ** 0.5 + 0.01, (L, float(per.mean()), rho)
+    assert float(out["paper"].std()) < 0.85 * sig          # the literal rule is under-dispersed
 
 
 def test_sliding_conditioner_refuses_batch_mean_kernels():
@@ -190,8 +261,9 @@ def test_batch_gaussian_gradients_match_dense():
     x = _gibbs_K((3,), 25, seed=2)
     l = x[..., 1].clone().requires_grad_()
     s0 = torch.tensor(0.06, dtype=D, requires_grad=True)
-    loc = torch.randn(3, 25, dtype=D, requires_grad=True)
-    a = torch.randn(3, 25, dtype=D)
+    g = torch.Generator().manual_seed(2)  # its own numbers: the result must not depend on the tests run before
+    loc = torch.randn(3, 25, dtype=D, generator=g).requires_grad_()
+    a = torch.randn(3, 25, dtype=D, generator=g)
     K = GibbsKernel()(torch.stack([x[..., 0], l, x[..., 2]], -1)).to_dense()
     ours = BatchGaussian(loc, K, s0).log_prob(a).sum()
     ref = MultivariateNormal(loc, K + s0 ** 2 * torch.eye(25, dtype=D)).log_prob(a).sum()

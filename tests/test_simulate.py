@@ -27,14 +27,18 @@ def _fit(name, data):
     return fit_map(load_model_spec(ROOT / "models" / f"{name}.toml"), inf, data, quiet=True)
 
 
-def reference_rollout(model, g, k0, H, S, z, W):
-    """One rollout, step by step, from scratch: the textbook conditional on the full window each step."""
+def reference_rollout(model, g, k0, H, S, z, W, conditioning="exact"):
+    """One rollout, step by step, from scratch: the textbook conditional on the full window each step, with
+    the nugget on the recorded slots and (``exact``) the jitter or (``paper``) the nugget on simulated ones."""
+    from bayes_cf import settings
+
     dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
     ctx = torch.as_tensor(g[["s", "dv", "v"]].to_numpy()[k0 - W:k0], dtype=torch.float32)[None]
     out_h, state = mean.prime(ctx)
     n = out_h.a.shape[1]
     a_obs = torch.as_tensor(g["a"].to_numpy()[k0 - H:k0], dtype=D)
     r = list((a_obs - out_h.a[0, n - H:].double()).numpy())
+    noise = [float(model.sigma_0) ** 2] * H
     t = list(np.arange(-H, 0) * dt)
     ls = list(out_h.l[0, n - H:].double().numpy()) if out_h.l is not None else None
     ss = list(out_h.sigma[0, n - H:].double().numpy()) if out_h.l is not None else None
@@ -55,8 +59,11 @@ def reference_rollout(model, g, k0, H, S, z, W):
         else:
             xh = torch.tensor(t[-H:], dtype=D)[None, :, None]
             xn = torch.tensor([[[tj]]], dtype=D)
-        mu, var = predict_next(kernel, xh, torch.tensor(r[-H:], dtype=D)[None], xn, model.sigma_0, **kp)
+        mu, var = predict_next(kernel, xh, torch.tensor(r[-H:], dtype=D)[None], xn,
+                               noise_var=torch.tensor(noise[-H:], dtype=D)[None], **kp)
         delta = float(mu) + float(var) ** 0.5 * float(z[j])
+        prior = float(kernel.forward(xn, xn, diag=True, **kp).reshape(-1)[0])
+        noise.append(float(model.sigma_0) ** 2 if conditioning == "paper" else settings.simulation_jitter.value() * prior)
         a = float(out.a) + delta
         r.append(delta)
         t.append(tj)
@@ -73,12 +80,14 @@ def reference_rollout(model, g, k0, H, S, z, W):
     return np.array(a_out), np.array(s_out)
 
 
-@pytest.mark.parametrize("name", ["deepar-gibbs", "idm-se", "mlp-matern52"])
-def test_batched_rollouts_match_the_reference_loop(name, fhwa):
+@pytest.mark.parametrize("name,rule", [("deepar-gibbs", "exact"), ("idm-se", "exact"), ("mlp-matern52", "exact"),
+                                       ("deepar-gibbs", "paper"), ("idm-se", "paper")])
+def test_batched_rollouts_match_the_reference_loop(name, rule, fhwa):
     r = _fit(name, fhwa)
     test = fhwa.subset(r.split["test"][:2])
     M, seed = 3, 7
-    ro = simulate_rollouts(r.model, test, samples=M, horizon=4.0, every=20.0, seed=seed)
+    ro = simulate_rollouts(r.model, test, samples=M, horizon=4.0, every=20.0, seed=seed, conditioning=rule)
+    assert ro.summary()["conditioning"] == rule
     S = ro.sim["a"].shape[-1]
     gen = torch.Generator().manual_seed(seed)
     z = torch.randn(len(ro.starts) * M, S, generator=gen, dtype=D)
@@ -87,9 +96,12 @@ def test_batched_rollouts_match_the_reference_loop(name, fhwa):
     with torch.no_grad():
         for i, (pid, k0) in enumerate(zip(ro.starts["pair_id"], ro.starts["k0"])):
             for m in range(M):
-                a, s = reference_rollout(r.model, groups[pid], int(k0), ro.history, S, z[i * M + m], W)
-                assert np.allclose(ro.sim["a"][i, m], a, atol=1e-8), (i, m)
-                assert np.allclose(ro.sim["s"][i, m], s, atol=1e-8), (i, m)
+                a, s = reference_rollout(r.model, groups[pid], int(k0), ro.history, S, z[i * M + m], W, rule)
+                # exact: simulated slots are nearly noise-free, the window ill-conditioned (~1e6), and round-off
+                # of two correct computations drifts apart by ~1e-6 over the horizon; a wrong rule moves O(0.1)
+                tol = 1e-8 if rule == "paper" else 1e-4
+                assert np.allclose(ro.sim["a"][i, m], a, atol=tol), (i, m)
+                assert np.allclose(ro.sim["s"][i, m], s, atol=tol), (i, m)
 
 
 def test_same_seed_same_rollouts_and_outcomes_counted(fhwa):
@@ -126,7 +138,9 @@ def test_posterior_draws_per_rollout(fhwa):
     a = simulate_rollouts(r.model, test, samples=4, seed=0)
     b = simulate_rollouts(r.model, test, samples=4, seed=0, draws=same)
     assert np.allclose(a.sim["s"], b.sim["s"], atol=1e-9)
-    # a draw with a much larger time gap drops back: its gap grows
+    # a draw with a much larger time gap drops back: its gap grows (the mean alone, so that the residual's
+    # draws do not blur what the parameter does)
     slow = dict(same, T=np.array([own["T"], own["T"], 3.0, 3.0]))
-    c = simulate_rollouts(r.model, test, samples=4, seed=0, draws=slow)
+    c = simulate_rollouts(r.model, test, samples=4, seed=0, draws=slow, residual="off")
     assert (c.sim["s"][:, 2:, -1] > c.sim["s"][:, :2, -1]).all()
+    assert np.array_equal(c.sim["s"][:, 0], c.sim["s"][:, 1])      # off: no randomness left

@@ -9,7 +9,7 @@ import numpy as np
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError
 
-__all__ = ["Split", "split_pairs"]
+__all__ = ["Split", "TEST_SELECTIONS", "split_pairs"]
 
 
 @dataclass
@@ -25,13 +25,19 @@ class Split:
         return {"train": self.train.pair_ids, "val": self.val.pair_ids, "test": self.test.pair_ids}
 
 
+#: How the test pairs are chosen among those longer than ``min_test_duration``.
+TEST_SELECTIONS = ("random", "longest")
+
+
 def split_pairs(table: PairTable, n_test: int = 30, min_test_duration: float = 50.0,
-                val_fraction: float = 0.3, seed: int = 0) -> Split:
+                val_fraction: float = 0.3, seed: int = 0, test_selection: str = "random") -> Split:
     """Split by pair, following the paper's protocol.
 
-    The test set is the ``n_test`` longest pairs that last longer than ``min_test_duration`` seconds (all
-    that qualify, if fewer; ties broken by pair id). The remaining pairs are shuffled with ``seed`` and
-    split into ``1 - val_fraction`` for training and ``val_fraction`` for validation.
+    The test set is ``n_test`` pairs drawn at random (with ``seed``) among the pairs that last longer than
+    ``min_test_duration`` seconds, as the paper draws its 30 (all that qualify, if fewer); with
+    ``test_selection="longest"`` it is the ``n_test`` longest of them instead (ties broken by pair id). The
+    remaining pairs are shuffled with ``seed`` and split into ``1 - val_fraction`` for training and
+    ``val_fraction`` for validation.
 
     Parameters
     ----------
@@ -43,17 +49,27 @@ def split_pairs(table: PairTable, n_test: int = 30, min_test_duration: float = 5
     val_fraction : float
         Share of the non-test pairs used for validation (default 0.3).
     seed : int
-        Seed of the train/validation shuffle.
+        Seed of the test draw and of the train/validation shuffle.
+    test_selection : {"random", "longest"}
+        A seeded random draw among the long pairs (the paper's protocol, the default) or the longest.
     """
+    if test_selection not in TEST_SELECTIONS:
+        raise DataError(table.name, f"test_selection must be one of {', '.join(TEST_SELECTIONS)}, "
+                                    f"got {test_selection!r}")
     if not 0.0 <= val_fraction < 1.0:
         raise DataError(table.name, f"val_fraction must be in [0, 1), got {val_fraction}")
     dur = table.durations()
     order = sorted(dur.index, key=lambda p: (-dur[p], str(p)))
-    test = [p for p in order if dur[p] > min_test_duration][: max(int(n_test), 0)]
+    long = [p for p in order if dur[p] > min_test_duration]
+    rng = np.random.default_rng(seed)
+    if test_selection == "random":  # a draw that depends on the seed and the set of pairs only
+        pool = sorted(long, key=str)
+        long = [pool[i] for i in rng.permutation(len(pool))]
+    chosen = set(long[: max(int(n_test), 0)])
+    test = [p for p in order if p in chosen]  # longest first, whichever way they were chosen
     rest = sorted(set(dur.index) - set(test), key=str)
     if not rest:
         raise DataError(table.name, "no pairs left for training after taking the test set")
-    rng = np.random.default_rng(seed)
     perm = [rest[i] for i in rng.permutation(len(rest))]
     n_val = int(round(val_fraction * len(perm)))
     if len(perm) > 1:

@@ -10,13 +10,27 @@ For samples ``X`` of shape ``(..., M, S)`` (``M`` rollouts over ``S`` steps) and
   ``mean_m ||X_m - y|| - sum_{m,k} ||X_m - X_k|| / (2 M^2)``.
 
 Lower is better for all three. NumPy only; the tests check them against scoringrules.
+
+Calibration, per time step (``(..., S)`` each):
+
+- :func:`pit`: the probability integral transform of the truth among the ensemble, randomised over
+  ties, ``(#{X_m < y} + U (#{X_m = y} + 1)) / (M + 1)`` with ``U ~ U(0, 1)``; uniform on ``[0, 1]``
+  when the truth is exchangeable with the ensemble members (a calibrated forecast);
+- :func:`interval_coverage`: whether the truth lies in the ensemble's central ``level`` interval, read
+  off the randomised PIT, ``|PIT - 1/2| < level / 2``: exactly nominal for a calibrated ensemble of any
+  size (the interval between the ensemble's empirical quantiles covers an exchangeable truth only about
+  ``level (M - 1) / (M + 1)`` of the time: 0.84 for 30 members, 0.89 for 200);
+- :func:`spread_skill`: the ensemble's standard deviation and the error of its mean; the spread-skill
+  ratio of a set of forecasts is ``sqrt(mean spread^2 (M + 1) / M) / sqrt(mean error^2)``
+  (:func:`spread_skill_ratio`), near 1 for a calibrated ensemble, below 1 when it is under-dispersed.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["crps", "energy_score", "rmse"]
+__all__ = ["crps", "crps_per_step", "energy_score", "interval_coverage", "pit", "rmse", "spread_skill",
+           "spread_skill_ratio"]
 
 
 def rmse(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -58,3 +72,39 @@ def energy_score(samples: np.ndarray, truth: np.ndarray, chunk: int = 64) -> np.
         spread = np.sqrt(np.clip(d2, 0.0, None)).sum((-2, -1)) / (2.0 * M * M)
         out[c:c + chunk] = skill - spread
     return out.reshape(lead)
+
+
+def pit(samples: np.ndarray, truth: np.ndarray, rng: np.random.Generator | int | None = 0) -> np.ndarray:
+    """Randomised PIT of the truth among the ensemble at each step: ``(..., S)`` in ``[0, 1]``.
+
+    ``rng`` (a generator or a seed) breaks ties; without ties the result is
+    ``(#{X_m < y} + U) / (M + 1)``.
+    """
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    M = samples.shape[-2]
+    y = truth[..., None, :]
+    below = (samples < y).sum(axis=-2)
+    equal = (samples == y).sum(axis=-2)
+    u = rng.random(below.shape)
+    return (below + u * (equal + 1)) / (M + 1)
+
+
+def interval_coverage(samples: np.ndarray, truth: np.ndarray, level: float,
+                      rng: np.random.Generator | int | None = 0, pit_values: np.ndarray | None = None) -> np.ndarray:
+    """``(..., S)`` booleans: the truth lies within the ensemble's central ``level`` interval, i.e. its
+    randomised PIT (``pit_values``, or computed with ``rng``) is within ``level / 2`` of 1/2."""
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    u = pit(samples, truth, rng) if pit_values is None else pit_values
+    return np.abs(u - 0.5) < level / 2
+
+
+def spread_skill(samples: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ensemble's standard deviation (``ddof=1``) and its mean's error ``mean_m X_m - y``, ``(..., S)`` each."""
+    return samples.std(axis=-2, ddof=1), samples.mean(axis=-2) - truth
+
+
+def spread_skill_ratio(spread: np.ndarray, error: np.ndarray, members: int) -> float:
+    """``sqrt(mean spread^2 (M + 1) / M) / sqrt(mean error^2)`` over all the values given (NaN-free)."""
+    den = float(np.sqrt(np.mean(np.square(error))))
+    return float(np.sqrt(np.mean(np.square(spread)) * (members + 1) / members)) / den if den > 0 else float("nan")

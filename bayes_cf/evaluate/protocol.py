@@ -3,9 +3,20 @@
 Test pairs, forecast starts every 5 s along each pair (from :data:`~bayes_cf.simulate.rollout.FIRST_START`
 seconds in, the same starts for every model), a 10 s horizon, 200 rollouts per start, at 5 Hz: RMSE, CRPS
 and energy score of acceleration, speed and gap per start, in a tidy table with the columns
-``model, mean, residual, method, pair, start, t0, state, metric, value``; :func:`summary_table` lays several
-models out as the paper's Table 3 (rows metric x state, columns mean model, cells
-Gibbs / Matérn / SE / white).
+``model, mean, residual, method, conditioning, mode, pair, start, t0, state, metric, value``;
+:func:`summary_table` lays several models out as the paper's Table 3 (rows metric x state, columns mean
+model, cells Gibbs / Matérn / SE / white).
+
+Beside the scores, every evaluation measures calibration: per model, state and horizon step the PIT
+histogram of the record among the rollouts, the coverage of the central 50 % and 90 % intervals and the
+spread-skill ratio (:func:`calibration_frame`, written as ``calibration.csv``/``.parquet``), and per
+start the metrics ``COV50`` and ``COV90`` (the share of the horizon covered) in the tidy scores.
+
+``conditioning`` (``exact`` by default, ``paper`` as an option) says how the rollouts conditioned their
+residual on simulated history; ``mode`` is ``conditioned`` (the protocol), ``unconditioned`` (the residual
+drawn with no history) or ``off`` (the mean alone). With ``decompose=True`` every model is scored in all
+three modes, so that :func:`decomposition_table` shows how much of a score comes from the mean, the
+residual's marginal and its conditioning on the record; the summary table uses ``conditioned`` only.
 """
 
 from __future__ import annotations
@@ -15,12 +26,16 @@ from pathlib import Path
 import pandas as pd
 
 from bayes_cf.data.table import PairTable
-from bayes_cf.evaluate.metrics import crps, energy_score, rmse
-from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text
-from bayes_cf.simulate.rollout import STATES, Rollouts, simulate_rollouts
+import numpy as np
 
-__all__ = ["METRICS", "column_label", "evaluate_model", "evaluate_run", "markdown_table", "score_rollouts",
-           "summary_numbers", "summary_table", "write_scores"]
+from bayes_cf.evaluate.metrics import (crps, energy_score, interval_coverage, pit, rmse, spread_skill,
+                                       spread_skill_ratio)
+from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text
+from bayes_cf.simulate.rollout import RESIDUAL_MODES, STATES, Rollouts, simulate_rollouts
+
+__all__ = ["METRICS", "PIT_BINS", "calibration_frame", "calibration_summary", "column_label", "decomposition_table",
+           "evaluate_model", "evaluate_run", "markdown_table", "score_rollouts", "summary_numbers", "summary_table",
+           "write_scores"]
 
 METRICS = {"RMSE": rmse, "CRPS": crps, "ES": energy_score}
 RESIDUAL_ORDER = ("gibbs", "matern52", "se", "white")
@@ -28,36 +43,138 @@ MEAN_ORDER = ("deepar", "mlp", "idm")
 MEAN_LABEL = {"deepar": "DeepAR", "mlp": "MLP (delay embedding)", "idm": "IDM"}
 
 
+#: Per-start calibration metrics in the tidy scores: the share of the horizon's steps whose record lies in
+#: the rollouts' central 50 % / 90 % interval.
+CALIBRATION_METRICS = {"COV50": lambda X, y: interval_coverage(X, y, 0.5).mean(-1),
+                       "COV90": lambda X, y: interval_coverage(X, y, 0.9).mean(-1)}
+PIT_BINS = 10
+
+
+def _labels(ro: Rollouts) -> dict:
+    return {"conditioning": ro.info.get("conditioning", "exact"), "mode": ro.info.get("residual", "conditioned")}
+
+
 def score_rollouts(ro: Rollouts, model_name: str, mean: str, residual: str, method: str = "map") -> pd.DataFrame:
-    """The tidy score table of one model's rollouts."""
+    """The tidy score table of one model's rollouts (the scores and the per-start coverages)."""
+    frames = []
+    lab = _labels(ro)
+    for state in STATES:
+        X, y = ro.sim[state], ro.truth[state]
+        for metric, fn in {**METRICS, **CALIBRATION_METRICS}.items():
+            frames.append(pd.DataFrame({
+                "model": model_name, "mean": mean, "residual": residual, "method": method, **lab,
+                "pair": ro.starts["pair_id"].to_numpy(), "start": ro.starts["k0"].to_numpy(),
+                "t0": ro.starts["t0"].to_numpy(), "state": state, "metric": metric, "value": fn(X, y)}))
+    return pd.concat(frames, ignore_index=True)
+
+
+def calibration_frame(ro: Rollouts, model_name: str, mean: str, residual: str, method: str = "map",
+                      seed: int = 0) -> pd.DataFrame:
+    """Calibration of one model's rollouts per state and horizon step, over all starts.
+
+    Columns: the model's labels, ``state``, ``step`` (1 .. S), ``lead`` (s), ``n`` (starts), ``members``
+    (rollouts per start), ``cov50``, ``cov90`` (the share of starts whose record lies in the central
+    interval), ``spread2`` and ``error2`` (the mean squared ensemble spread and error of the ensemble
+    mean, which add up across runs; ``ssr`` is their spread-skill ratio) and ``pit_0 .. pit_9`` (the PIT
+    histogram's counts over ten equal bins). ``seed`` seeds the PIT's tie-breaking.
+    """
+    rng = np.random.default_rng(seed)
     frames = []
     for state in STATES:
         X, y = ro.sim[state], ro.truth[state]
-        for metric, fn in METRICS.items():
-            frames.append(pd.DataFrame({
-                "model": model_name, "mean": mean, "residual": residual, "method": method, "pair": ro.starts["pair_id"].to_numpy(),
-                "start": ro.starts["k0"].to_numpy(), "t0": ro.starts["t0"].to_numpy(), "state": state,
-                "metric": metric, "value": fn(X, y)}))
+        n, M, S = X.shape
+        u = pit(X, y, rng)
+        sp, err = spread_skill(X, y)
+        c50, c90 = (interval_coverage(X, y, lev, pit_values=u) for lev in (0.5, 0.9))
+        df = pd.DataFrame({"model": model_name, "mean": mean, "residual": residual, "method": method, **_labels(ro),
+                           "state": state, "step": np.arange(1, S + 1), "lead": np.arange(1, S + 1) * ro.dt,
+                           "n": n, "members": M, "cov50": c50.mean(0),
+                           "cov90": c90.mean(0), "spread2": np.square(sp).mean(0),
+                           "error2": np.square(err).mean(0)})
+        df["ssr"] = np.sqrt(df["spread2"] * (M + 1) / M / df["error2"].where(df["error2"] > 0))
+        bins = np.minimum((u * PIT_BINS).astype(int), PIT_BINS - 1)
+        for b in range(PIT_BINS):
+            df[f"pit_{b}"] = (bins == b).sum(0)
+        frames.append(df)
     return pd.concat(frames, ignore_index=True)
+
+
+def _pit_pvalue(counts: np.ndarray) -> float:
+    """Chi-square test of a PIT histogram against uniform (NaN without counts)."""
+    from scipy.stats import chisquare
+
+    counts = np.asarray(counts, float)
+    return float(chisquare(counts).pvalue) if counts.sum() > 0 else float("nan")
+
+
+def calibration_summary(cal: pd.DataFrame) -> pd.DataFrame:
+    """Per model (and conditioning, mode) and state: 50 % / 90 % coverage over all steps, the spread-skill
+    ratio, and the PIT's uniformity p-value (chi-square, ten bins) at the horizon's last step and at its
+    middle step, over the starts (steps of one start are correlated; starts are nearly independent)."""
+    keys = [k for k in ("model", "mean", "residual", "method", "conditioning", "mode", "state") if k in cal]
+    pit_cols = [f"pit_{b}" for b in range(PIT_BINS)]
+    rows = []
+    for key, g in cal.groupby(keys, sort=False):
+        steps = sorted(g["step"].unique())
+        last, mid = steps[-1], steps[len(steps) // 2]
+        w = g["n"].to_numpy(float)
+        members = int(g["members"].iloc[0])
+        rows.append({**dict(zip(keys, key)), "cov50": float(np.average(g["cov50"], weights=w)),
+                     "cov90": float(np.average(g["cov90"], weights=w)),
+                     "ssr": spread_skill_ratio(np.sqrt(np.average(g["spread2"], weights=w)),
+                                               np.sqrt(np.average(g["error2"], weights=w)), members),
+                     "pit_p_last": _pit_pvalue(g.loc[g["step"] == last, pit_cols].sum().to_numpy()),
+                     "pit_p_mid": _pit_pvalue(g.loc[g["step"] == mid, pit_cols].sum().to_numpy())})
+    return pd.DataFrame(rows)
+
+
+def decomposition_table(scores: pd.DataFrame, metric: str = "CRPS", states=("v", "s")) -> pd.DataFrame:
+    """``metric`` per model and state with the residual off, unconditioned and conditioned (means over starts
+    and seeds): rows ``model``, columns ``metric(state) mode``. Models scored in one mode only show ``NaN``
+    in the others."""
+    if "mode" not in scores:
+        scores = scores.assign(mode="conditioned")
+    df = scores[(scores["metric"] == metric) & scores["state"].isin(states)]
+    if "conditioning" in df:
+        df = df[df["conditioning"] == df["conditioning"].iloc[0]] if len(df) else df
+    t = df.groupby(["model", "state", "mode"])["value"].mean().unstack(["state", "mode"])
+    cols = [(st, m) for st in states for m in ("off", "unconditioned", "conditioned") if (st, m) in t.columns]
+    t = t[cols]
+    t.columns = [f"{metric}({st}) {m}" for st, m in cols]
+    return t
 
 
 def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 10.0, every: float = 5.0,
                    history: int | None = None, seed: int = 0, draws: dict | None = None, method: str = "map",
-                   workers: int | None = None):
-    """Simulate and score one fitted model on the test pairs; returns ``(scores, rollouts)``.
+                   workers: int | None = None, conditioning: str = "exact", decompose: bool = False,
+                   calibration: bool = False):
+    """Simulate and score one fitted model on the test pairs; returns ``(scores, rollouts)``, or
+    ``(scores, rollouts, calibration)`` with ``calibration=True``.
 
-    ``method`` (``map``, ``nuts``, ``svi``) labels the scores; ``workers`` is passed to
-    :func:`~bayes_cf.simulate.simulate_rollouts`.
+    ``method`` (``map``, ``nuts``, ``svi``) labels the scores; ``workers`` and ``conditioning`` are passed to
+    :func:`~bayes_cf.simulate.simulate_rollouts`. ``decompose`` also scores the model with the residual
+    unconditioned and off (same seed); the rollouts returned are the conditioned ones.
     """
-    ro = simulate_rollouts(model, test, samples=samples, horizon=horizon, every=every, history=history, seed=seed,
-                           draws=draws, workers=workers)
     spec = model.spec
-    return score_rollouts(ro, spec.name, spec.mean, spec.residual, method), ro
+    modes = RESIDUAL_MODES if decompose else ("conditioned",)
+    scores, cals, main = [], [], None
+    for mode in modes:
+        ro = simulate_rollouts(model, test, samples=samples, horizon=horizon, every=every, history=history, seed=seed,
+                               draws=draws, workers=workers, conditioning=conditioning, residual=mode)
+        scores.append(score_rollouts(ro, spec.name, spec.mean, spec.residual, method))
+        if calibration:
+            cals.append(calibration_frame(ro, spec.name, spec.mean, spec.residual, method, seed=seed))
+        if mode == "conditioned":
+            main = ro
+    scores = pd.concat(scores, ignore_index=True)
+    if calibration:
+        return scores, main, pd.concat(cals, ignore_index=True)
+    return scores, main
 
 
 def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon: float = 10.0, seed: int = 0,
-                 workers: int | None = None):
-    """Evaluate the model fitted in ``run_dir`` and write its scores to ``out_dir``.
+                 workers: int | None = None, conditioning: str = "exact", decompose: bool = False):
+    """Evaluate the model fitted in ``run_dir`` and write its scores and calibration to ``out_dir``.
 
     The test pairs are the run's own test split when ``table`` is the data it was fitted on (same hash),
     else every pair of ``table``. A Bayesian run (with ``posterior.nc``) gives each rollout its own
@@ -89,10 +206,12 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
     if len(test) == 0:
         raise DataError(table.name, "no test pairs to evaluate on")
     method = fit.get("inference_spec", {}).get("method", "map")
-    scores, ro = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws, method=method,
-                                workers=workers)
+    scores, ro, cal = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws,
+                                     method=method, workers=workers, conditioning=conditioning, decompose=decompose,
+                                     calibration=True)
     write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run), "pairs": which,
-                                   "rollouts": ro.summary()})
+                                   "rollouts": ro.summary(), "conditioning": conditioning, "decompose": decompose},
+                 calibration=cal)
     return scores, ro, which
 
 
@@ -112,6 +231,9 @@ def summary_numbers(scores: pd.DataFrame) -> pd.DataFrame:
     per-seed mean over starts), ``sd`` (across seeds; NaN with one seed) and ``seeds``.
     """
     df = scores
+    if "mode" in df:  # the protocol's numbers: the residual conditioned on the record
+        df = df[df["mode"] == "conditioned"]
+    df = df[df["metric"].isin(list(METRICS))]
     if "method" not in df:
         df = df.assign(method="map")
     if "seed" not in df:
@@ -166,18 +288,36 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
     return pd.DataFrame(rows).set_index("")
 
 
-def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None) -> dict:
-    """Write ``scores.csv``, ``scores.parquet``, ``summary.md`` and ``summary.json`` atomically."""
+def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None,
+                 calibration: pd.DataFrame | None = None) -> dict:
+    """Write ``scores.csv``, ``scores.parquet``, ``summary.md`` and ``summary.json`` atomically, and with
+    ``calibration`` also ``calibration.csv`` and ``calibration.parquet`` (and its summary in both)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "scores.csv", scores.to_csv(index=False))
     atomic_write_parquet(out_dir / "scores.parquet", scores)
     table = summary_table(scores)
+    rule = ", ".join(sorted(scores["conditioning"].unique())) if "conditioning" in scores else "exact"
     note = ("Cells: Gibbs / Matérn-5/2 / SE / white noise; each the mean over forecast starts. "
-            "Lower is better.")
-    atomic_write_text(out_dir / "summary.md", markdown_table(table) + "\n\n" + note + "\n")
-    agg = scores.groupby(["model", "state", "metric"])["value"].agg(["mean", "std", "count"]).reset_index()
-    summary = {"by_model": agg.to_dict(orient="records"), **(extra or {})}
+            f"Lower is better. Residual conditioning: {rule}.")
+    parts = [markdown_table(table), note]
+    summary = {**(extra or {})}
+    if calibration is not None:
+        atomic_write_text(out_dir / "calibration.csv", calibration.to_csv(index=False))
+        atomic_write_parquet(out_dir / "calibration.parquet", calibration)
+        cs = calibration_summary(calibration)
+        summary["calibration"] = cs.to_dict(orient="records")
+        shown = cs[cs["mode"] == "conditioned"] if "mode" in cs else cs
+        parts += ["Calibration (conditioned rollouts; nominal 0.50 and 0.90 coverage, spread-skill ratio 1, "
+                  "PIT p-values of a chi-square test of uniformity at the last and middle step of the horizon):",
+                  markdown_table(shown.set_index("model")[["state", "cov50", "cov90", "ssr", "pit_p_last",
+                                                           "pit_p_mid"]].round(3))]
+    if "mode" in scores and scores["mode"].nunique() > 1:
+        parts += ["Decomposition (CRPS with the residual off, unconditioned, conditioned):",
+                  markdown_table(decomposition_table(scores).round(3))]
+    atomic_write_text(out_dir / "summary.md", "\n\n".join(parts) + "\n")
+    agg = scores.groupby(["model", "mode", "state", "metric"] if "mode" in scores else ["model", "state", "metric"])
+    summary["by_model"] = agg["value"].agg(["mean", "std", "count"]).reset_index().to_dict(orient="records")
     atomic_write_json(out_dir / "summary.json", summary)
     return summary
 

@@ -57,8 +57,8 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
 
 def demo_protocol(quick: bool = False) -> Protocol:
     if quick:
-        return Protocol(samples=20, platoon_vehicles=10, platoon_duration=300.0, example_rollouts=20)
-    return Protocol(samples=200, platoon_vehicles=100, platoon_duration=1000.0, example_rollouts=100)
+        return Protocol(samples=20, platoon_vehicles=10, platoon_duration=300.0, example_rollouts=20, decompose=True)
+    return Protocol(samples=200, platoon_vehicles=100, platoon_duration=1000.0, example_rollouts=100, decompose=True)
 
 
 def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool = False,

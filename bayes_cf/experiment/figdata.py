@@ -67,7 +67,8 @@ def _kernel_matrix(model, l: np.ndarray, sigma: np.ndarray, dt: float) -> np.nda
 
 
 def example_rollouts(model, table: PairTable, n_pairs: int = 3, samples: int = 100, horizon: float = 10.0,
-                     seed: int = 0, draws: dict | None = None, before: float = 10.0) -> dict:
+                     seed: int = 0, draws: dict | None = None, before: float = 10.0,
+                     conditioning: str = "exact") -> dict:
     """Rollouts from the middle of the ``n_pairs`` longest pairs, for plotting; a dict of arrays.
 
     Keys: ``pair_id (P,)``, ``t0 (P,)``, ``t (S,)`` (seconds after the start), ``sim_a, sim_v, sim_s
@@ -91,7 +92,7 @@ def example_rollouts(model, table: PairTable, n_pairs: int = 3, samples: int = 1
     if draws is not None:
         draws = {k: np.asarray(v)[:samples] for k, v in draws.items()}
     ro = simulate_rollouts(model, table, samples=samples, horizon=horizon, seed=seed, starts=starts, draws=draws,
-                           workers=1)
+                           workers=1, conditioning=conditioning)
     groups = dict(table.groups())
     out = {"pair_id": np.array([str(p) for p in starts["pair_id"]]),
            "t0": np.array([float(groups[p]["t"].iloc[k]) for p, k in rows]), "t": np.arange(S) * dt,
@@ -121,13 +122,15 @@ def leader_for(duration: float) -> TrapezoidLeader:
                            ramp_up=min(40.0, 0.1 * d))
 
 
-def platoon_arrays(model, n_vehicles: int, duration: float, seed: int = 0, every: int = 5):
+def platoon_arrays(model, n_vehicles: int, duration: float, seed: int = 0, every: int = 5,
+                   conditioning: str = "exact"):
     """A platoon behind :func:`leader_for` ``(duration)``: ``(arrays, info, string_stability)``.
 
     Arrays (every ``every``-th step): ``t (K,)``, ``v, p (N + 1, K)`` (row 0 the leader), ``gap, dv
     (N, K)``, ``collided (N,)``.
     """
-    pl = simulate_platoon(model, n_vehicles=n_vehicles, duration=duration, leader=leader_for(duration), seed=seed)
+    pl = simulate_platoon(model, n_vehicles=n_vehicles, duration=duration, leader=leader_for(duration), seed=seed,
+                          conditioning=conditioning)
     k = slice(None, None, every)
     arrays = {"t": pl.t[k], "v": pl.v[:, k].astype(np.float32), "p": pl.p[:, k], "gap": pl.gap[:, k].astype(np.float32),
               "dv": pl.closing_speed[:, k].astype(np.float32), "collided": np.asarray(pl.collided)}

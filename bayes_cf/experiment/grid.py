@@ -52,7 +52,9 @@ class Protocol:
 
     ``samples`` rollouts per start over ``horizon`` seconds (the paper: 200, 10 s); a platoon of
     ``platoon_vehicles`` followers for ``platoon_duration`` seconds; ``examples`` test pairs with
-    ``example_rollouts`` rollouts each kept for the report's figures.
+    ``example_rollouts`` rollouts each kept for the report's figures. ``conditioning`` is how rollouts
+    treat their own simulated residuals (``exact``, the default, or the paper's literal ``paper``);
+    ``decompose`` also scores each model with the residual unconditioned and off.
     """
 
     samples: int = 200
@@ -61,8 +63,15 @@ class Protocol:
     platoon_duration: float = 300.0
     examples: int = 3
     example_rollouts: int = 100
+    conditioning: str = "exact"
+    decompose: bool = False
 
     def __post_init__(self):
+        from bayes_cf.likelihoods import CONDITIONING_RULES
+
+        if self.conditioning not in CONDITIONING_RULES:
+            raise SpecError("protocol", f"must be one of {', '.join(CONDITIONING_RULES)}, got {self.conditioning!r}",
+                            key="conditioning")
         for key, low in (("samples", 2), ("platoon_vehicles", 1), ("examples", 0), ("example_rollouts", 2)):
             if int(getattr(self, key)) < low:
                 raise SpecError("protocol", f"{key} must be at least {low}, got {getattr(self, key)}", key=key)
@@ -259,8 +268,11 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
 
         t0 = time.perf_counter()
         scores, ro, _ = evaluate_run(run, table, folder / "eval", samples=protocol.samples,
-                                     horizon=protocol.horizon, seed=cell.seed, workers=1)
+                                     horizon=protocol.horizon, seed=cell.seed, workers=1,
+                                     conditioning=protocol.conditioning, decompose=protocol.decompose)
         scores = scores.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
+        cal = pd.read_parquet(folder / "eval" / "calibration.parquet")
+        cal = cal.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
         record["rollouts"] = ro.summary()
         record["wall_seconds"]["evaluate"] = round(time.perf_counter() - t0, 3)
         note(f"evaluation done in {record['wall_seconds']['evaluate']} s")
@@ -276,17 +288,19 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
 
             draws = posterior_draws(az.from_netcdf(run / "posterior.nc"), protocol.example_rollouts, cell.seed)
         figs = example_rollouts(model, test, n_pairs=protocol.examples, samples=protocol.example_rollouts,
-                                seed=cell.seed, draws=draws)
+                                seed=cell.seed, draws=draws, conditioning=protocol.conditioning)
         cs = context_scales(model, test)
         if cs is not None:
             atomic_write_parquet(folder / "context_scales.parquet", cs)
         atomic_write_npz(folder / "examples.npz", figs)
-        plat, info, ss = platoon_arrays(model, protocol.platoon_vehicles, protocol.platoon_duration, cell.seed)
+        plat, info, ss = platoon_arrays(model, protocol.platoon_vehicles, protocol.platoon_duration, cell.seed,
+                                        conditioning=protocol.conditioning)
         atomic_write_npz(folder / "platoon.npz", plat)
         atomic_write_text(folder / "platoon_string_stability.csv", ss.to_csv(index=False))
         record["platoon"] = info
         record["wall_seconds"]["figures_and_platoon"] = round(time.perf_counter() - t0, 3)
 
+        atomic_write_parquet(folder / "calibration.parquet", cal)
         atomic_write_parquet(folder / "scores.parquet", scores)
         record["status"] = "done"
         note("done")
@@ -444,7 +458,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     With ``cells`` (and ``data``, ``protocol``) only those cells are collected; without, every cell
     folder is.
     """
-    from bayes_cf.evaluate import markdown_table, summary_table
+    from bayes_cf.evaluate import calibration_summary, decomposition_table, markdown_table, summary_table
 
     out = Path(out)
     data_hash = data.content_hash() if data is not None else None  # hashes the whole table: once
@@ -452,13 +466,15 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
         folders = [c.folder(out, data_hash, protocol) for c in cells]
     else:
         folders = sorted(p for p in (out / "cells").glob("*") if (p / "cell.json").exists())
-    records, frames = [], []
+    records, frames, cals = [], [], []
     for f in folders:
         rec = _read_json(f / "cell.json") or {"name": f.name, "status": "not run"}
         rec["folder"] = str(f.relative_to(out)) if f.is_relative_to(out) else str(f)
         records.append(rec)
         if rec.get("status") == "done" and (f / "scores.parquet").exists():
             frames.append(pd.read_parquet(f / "scores.parquet"))
+            if (f / "calibration.parquet").exists():
+                cals.append(pd.read_parquet(f / "calibration.parquet"))
     scores = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
         columns=["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric", "value", "seed",
                  "inference", "cell"])
@@ -467,10 +483,25 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     if len(scores):
         md = markdown_table(summary_table(scores, mark=("**", "**")))
         seeds = sorted(set(scores["seed"]))
+        rule = ", ".join(sorted(scores["conditioning"].unique())) if "conditioning" in scores else "exact"
         note = (f"Cells: Gibbs / Matérn-5/2 / SE / white noise; mean over forecast starts, then over seeds "
                 f"{seeds}{' (± their standard deviation)' if len(seeds) > 1 else ''}; the best of each row in bold. "
-                "Lower is better.")
-        atomic_write_text(out / "summary.md", md + "\n\n" + note + "\n")
+                f"Lower is better. Residual conditioning: {rule}.")
+        parts = [md, note]
+        if cals:
+            cal = pd.concat(cals, ignore_index=True)
+            atomic_write_parquet(out / "calibration.parquet", cal)
+            atomic_write_text(out / "calibration.csv", cal.to_csv(index=False))
+            cs = calibration_summary(cal)
+            cs = cs[cs["mode"] == "conditioned"] if "mode" in cs else cs
+            parts += ["Calibration of the conditioned rollouts (nominal coverage 0.50 / 0.90, spread-skill ratio 1; "
+                      "PIT uniformity p-values at the last and the middle step of the horizon):",
+                      markdown_table(cs.set_index("model")[["method", "state", "cov50", "cov90", "ssr", "pit_p_last",
+                                                            "pit_p_mid"]].round(3))]
+        if "mode" in scores and scores["mode"].nunique() > 1:
+            parts += ["Decomposition: CRPS with the residual off (the mean alone), unconditioned (no history) and "
+                      "conditioned (the protocol):", markdown_table(decomposition_table(scores).round(3))]
+        atomic_write_text(out / "summary.md", "\n\n".join(parts) + "\n")
     grid = {"cells": records, "skipped": skipped or [], "data": {"name": data.name, "hash": data_hash,
                                                                  "pairs": len(data), "dt": data.dt} if data else None,
             "protocol": protocol.to_dict() if protocol else None, "provenance": provenance(),

@@ -7,8 +7,10 @@ non-centred, round posterior for NUTS; ``theta`` itself is recorded in the poste
 
 - IDM: ``v0, T, s0, a, b`` (delta 4).
 - Residual: for a stationary kernel its ``lengthscale`` and ``sigma``; with the white-noise kernel only
-  ``sigma`` (``K + sigma_0^2 I = (sigma^2 + sigma_0^2) I`` cannot tell the two apart, so the nugget is
-  fixed at 1e-3 m/s^2 there); with the Gibbs kernel the network that predicts ``l(t)``, ``sigma(t)`` is a
+  ``sigma``: under the acceleration-only likelihood ``K + sigma_0^2 I = (sigma^2 + sigma_0^2) I`` cannot
+  tell the two apart, so the nugget is fixed at the model spec's ``noise.sigma_0`` (the measurement
+  noise the user states) and ``sigma`` is the process noise that enters the state, the same treatment
+  as MAP's and the simulation's (:func:`white_nugget`); with the Gibbs kernel the network that predicts ``l(t)``, ``sigma(t)`` is a
   point estimate: fitted by MAP first and held fixed under NUTS, or learned jointly under SVI (its
   weights are ``pyro.module`` parameters, i.e. a point-mass guide) while the IDM and the nugget stay
   Bayesian.
@@ -46,14 +48,14 @@ from bayes_cf.errors import DataError, SpecError
 from bayes_cf.linalg import JitterWarning
 from bayes_cf.means import IDM_PARAMS
 from bayes_cf.model import CarFollowingModel, ModelBatch, to_batch
+from bayes_cf.model.car_following import nugget_treatment, white_nugget
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
 __all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "compare_fits", "diagnostics", "fit_bayes",
-           "posterior_draws", "prior_predictive_check", "select_segments"]
+           "posterior_draws", "prior_predictive_check", "select_segments", "white_nugget"]
 
 POSTERIOR_FILE = "posterior.nc"
-WHITE_NUGGET = 1e-3
 
 
 def select_segments(table: PairTable, n_segments: int, length: int, seed: int = 0) -> tuple[ModelBatch, np.ndarray]:
@@ -144,7 +146,8 @@ class BayesianIDM:
                   "sigma": _nc("sigma", self.priors["sigma"])}
         elif self.residual == "white":
             kp = {"sigma": _nc("sigma", self.priors["sigma"])}
-        s0 = (torch.tensor(WHITE_NUGGET, dtype=torch.float64) if self.residual == "white"
+        fixed = white_nugget(self.model.spec)
+        s0 = (torch.tensor(fixed, dtype=torch.float64) if fixed is not None
               else _nc("sigma_0", self.priors["sigma_0"]))
         a_mean = self.model.mean(batch.context, batch.warmup, params=theta).a
         scales = [s0] + list((kp or {}).values())
@@ -156,8 +159,7 @@ class BayesianIDM:
             pyro.factor("outside_support", torch.tensor(-math.inf, dtype=torch.float64))
             theta = {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in IDM_PARAMS}
             kp = None if kp is None else {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in kp}
-            s0 = torch.tensor(WHITE_NUGGET if self.residual == "white" else self.priors["sigma_0"][0],
-                              dtype=torch.float64)
+            s0 = torch.tensor(fixed if fixed is not None else self.priors["sigma_0"][0], dtype=torch.float64)
         d = self.model.distribution(batch, mean_kwargs={"params": theta}, kernel_params=kp, sigma_0=s0)
         if obs is True:
             obs = self.model.observations(batch, self.model.spec.likelihood)
@@ -173,8 +175,9 @@ class BayesianIDM:
         if self.hierarchical and "z_pop" in z:
             for i, k in enumerate(IDM_PARAMS):
                 out[f"{k}_pop"] = self.priors[k][0] * np.exp(self.priors[k][1] * np.asarray(z["z_pop"])[..., i])
-        if self.residual == "white":
-            out["sigma_0"] = np.full(np.shape(next(iter(z.values())))[:2] if z else (), WHITE_NUGGET)
+        fixed = white_nugget(self.model.spec)
+        if fixed is not None:
+            out["sigma_0"] = np.full(np.shape(next(iter(z.values())))[:2] if z else (), fixed)
         return out
 
 
@@ -457,8 +460,8 @@ def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: d
     names = list(IDM_PARAMS) + [k for k in ("lengthscale", "sigma", "sigma_0")
                                 if k != "lengthscale" or model.spec.residual in ("se", "matern52")]
     draws = {k: priors[k][0] * np.exp(priors[k][1] * rng.standard_normal(n_draws)) for k in names}
-    if model.spec.residual == "white":
-        draws["sigma_0"] = np.full(n_draws, WHITE_NUGGET)
+    if white_nugget(model.spec) is not None:
+        draws["sigma_0"] = np.full(n_draws, white_nugget(model.spec))
     starts = forecast_starts(table, 60, every=10.0, horizon=horizon)
     if len(starts) == 0:
         return {"rollouts": 0, "note": "no pair long enough for a prior predictive check"}
@@ -501,7 +504,7 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
     bs = inference_spec.bayes
     sp = inference_spec.split
     split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
-                        val_fraction=sp.val_fraction, seed=seed)
+                        val_fraction=sp.val_fraction, seed=seed, test_selection=sp.test_selection)
     if model_spec.residual == "gibbs":
         pre = fit_map(model_spec, replace(inference_spec, method="map"), data, seed=seed, quiet=quiet)
         model = pre.model
@@ -541,7 +544,7 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
             model.kernel.lengthscale = float(np.mean(named["lengthscale"]))
         if "sigma" in named:
             model.kernel.sigma = float(np.mean(named["sigma"]))
-        if "sigma_0" in named and model_spec.residual != "white":
+        if "sigma_0" in named and white_nugget(model_spec) is None:
             model.raw_sigma_0.copy_(model.positive.inverse_transform(
                 torch.tensor(float(np.mean(named["sigma_0"])), dtype=settings.gp_dtype.value())))
     result = BayesResult(idata, diag, model, errors, out_dir)
@@ -556,6 +559,7 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
             "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed,
             "data": {"name": data.name, "hash": data.content_hash(), "dt": data.dt, "pairs": len(data)},
             "split": split.ids(), "segments": {"n_segments": batch.n_segments, "segment_length": batch.length},
-            "parameters": fitted_parameters(model), "diagnostics": {k: v for k, v in diag.items() if k != "summary"},
+            "parameters": fitted_parameters(model), "nugget": nugget_treatment(model_spec),
+            "diagnostics": {k: v for k, v in diag.items() if k != "summary"},
             "provenance": provenance()})
     return result

@@ -28,6 +28,7 @@ from bayes_cf.data.split import split_pairs
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, NumericalError, SpecError
 from bayes_cf.model import CarFollowingModel, to_batch
+from bayes_cf.model.car_following import nugget_treatment
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
@@ -137,7 +138,7 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
     data_hash = data.content_hash()
     sp = inference_spec.split
     split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
-                        val_fraction=sp.val_fraction, seed=seed)
+                        val_fraction=sp.val_fraction, seed=seed, test_selection=sp.test_selection)
     train_segs = segment_for(model_spec, split.train)
     train = _batches_of(train_segs, data.dt)
     val = _batches_of(segment_for(model_spec, split.val), data.dt) if len(split.val) else []
@@ -266,6 +267,7 @@ def save_fitted(result: FitResult, out_dir, inference_spec: InferenceSpec, data:
         "data": {"name": data.name, "hash": result.data_hash, "dt": data.dt, "pairs": len(data)},
         "split": result.split, "segments": result.segments, "best_epoch": result.best_epoch,
         "stopped": result.stopped, "history": result.history, "parameters": fitted_parameters(m),
+        "nugget": nugget_treatment(m.spec),
         "provenance": provenance()})
 
 

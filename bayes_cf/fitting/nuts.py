@@ -56,7 +56,7 @@ class _Likelihood:
     """
 
     def __init__(self, bm, batch):
-        from bayes_cf.fitting.bayes import WHITE_NUGGET
+        from bayes_cf.fitting.bayes import white_nugget
 
         if not supports(bm):
             raise ValueError("the lean potential takes the acceleration-only likelihood")
@@ -68,7 +68,7 @@ class _Likelihood:
         self.n, self.T = self.y.shape
         self.kernel_sites = _kernel_sites(self.residual)
         if self.residual == "white":
-            self.white_nugget2 = WHITE_NUGGET ** 2
+            self.white_nugget2 = white_nugget(model.spec) ** 2
         elif self.residual == "gibbs":  # the network's K per segment, fixed under NUTS; the nugget sampled
             with torch.no_grad():  # the kernels' forward gives dense tensors
                 K = model.covariance(batch.t, model.mean_outputs(batch))

@@ -29,11 +29,29 @@ from bayes_cf.means import MeanOutput, make_mean
 from bayes_cf.model.batch import ModelBatch
 from bayes_cf.specs import ModelSpec
 
-__all__ = ["CarFollowingModel", "PLATE", "SITE_ACCEL", "SITE_STATES"]
+__all__ = ["CarFollowingModel", "PLATE", "SITE_ACCEL", "SITE_STATES", "nugget_treatment", "white_nugget"]
 
 SITE_ACCEL = "a"
 SITE_STATES = "avp"
 PLATE = "segments"
+
+
+def white_nugget(spec: ModelSpec) -> float | None:
+    """The fixed nugget of a white-noise model under the acceleration-only likelihood (else ``None``).
+
+    There ``sigma^2 + sigma_0^2`` is all the data identify; every method (MAP, NUTS, SVI) fixes
+    ``sigma_0`` at the spec's ``noise.sigma_0``, and learns ``sigma``, which the simulation draws.
+    """
+    return float(spec.noise.sigma_0) if spec.residual == "white" and spec.likelihood == "accel" else None
+
+
+def nugget_treatment(spec: ModelSpec) -> str:
+    """How a fit treats the nugget ``sigma_0``, in words (recorded in ``fit.json``)."""
+    fixed = white_nugget(spec)
+    if fixed is None:
+        return "learned (measurement noise of the recorded acceleration; not drawn in simulations)"
+    return (f"fixed at noise.sigma_0 = {fixed:g} m/s^2: with a white residual under the acceleration-only likelihood "
+            "only sigma^2 + sigma_0^2 is identified; sigma is learned and drawn in simulations")
 
 
 class CarFollowingModel(nn.Module):
@@ -66,7 +84,8 @@ class CarFollowingModel(nn.Module):
         self.kernel = GibbsKernel() if spec.residual == "gibbs" else make_kernel(
             spec.residual, lengthscale=init.lengthscale, sigma=init.sigma)
         self.positive = Positive()
-        self.raw_sigma_0 = nn.Parameter(self.positive.inverse_transform(torch.tensor(spec.noise.sigma_0, dtype=gp)))
+        self.raw_sigma_0 = nn.Parameter(self.positive.inverse_transform(torch.tensor(spec.noise.sigma_0, dtype=gp)),
+                                        requires_grad=white_nugget(spec) is None)  # white + accel: fixed
         if spec.likelihood == "multistate":
             self.raw_sigma_vp = nn.Parameter(self.positive.inverse_transform(
                 torch.tensor([spec.noise.sigma_v, spec.noise.sigma_p], dtype=gp)))

@@ -6,7 +6,9 @@ sees its own gap, closing speed and speed, its residual is drawn from the GP con
 ``H`` residuals (:class:`~bayes_cf.likelihoods.SlidingConditioner`), and all vehicles are integrated
 together with :func:`~bayes_cf.dynamics.integrate_step`. Followers start at the leader's speed at the
 model's own equilibrium gap (the gap at which its mean acceleration is closest to zero at that speed,
-found on a grid; the IDM's closed form for the IDM), with a residual history of zeros.
+found on a grid; the IDM's closed form for the IDM). With ``conditioning="exact"`` (the default) their
+residuals start with no history (a draw of the stationary process); with ``"paper"`` from a history of
+zeros observed with the nugget, as before.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import pandas as pd
 import torch
 
 from bayes_cf import settings
-from bayes_cf.likelihoods import SlidingConditioner
+from bayes_cf.likelihoods import SlidingConditioner, unobserved_variance
 from bayes_cf.simulate.rollout import GAP_FLOOR, advance, default_history
 
 __all__ = ["Platoon", "TrapezoidLeader", "simulate_platoon"]
@@ -103,7 +105,8 @@ def _equilibrium_gap(model, v: float, warm: int) -> float:
 
 
 def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, leader: TrapezoidLeader | None = None,
-                     vehicle_length: float = 5.0, history: int | None = None, seed: int = 0) -> Platoon:
+                     vehicle_length: float = 5.0, history: int | None = None, seed: int = 0,
+                     conditioning: str = "exact") -> Platoon:
     """Simulate ``n_vehicles`` followers behind a trapezoidal leader for ``duration`` seconds.
 
     Parameters
@@ -120,6 +123,8 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
     history : int, optional
         Residual history in steps (default from the kernel's lengthscale).
     seed : int
+    conditioning : {"exact", "paper"}
+        How the residual window treats simulated residuals (see :func:`~bayes_cf.simulate.simulate_rollouts`).
     """
     leader = leader or TrapezoidLeader()
     model.eval()
@@ -148,7 +153,11 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
             X = t_hist.reshape(1, H, 1)
             if mean.uses_scales:
                 kp = {"lengthscale": out_h.l[:, -1].to(gp), "sigma": out_h.sigma[:, -1].to(gp)}
-        cond = SlidingConditioner(kernel, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp), **kp)
+        hist_var = None
+        if conditioning == "exact":  # no recorded history: the window's initial slots carry no information
+            hist_var = unobserved_variance(kernel.forward(X, X, diag=True, **kp)).expand(N, H)
+        cond = SlidingConditioner(kernel, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp),
+                                  conditioning=conditioning, history_var=hist_var, **kp)
         gen = torch.Generator().manual_seed(int(seed))
         z = torch.randn(K, N, generator=gen, dtype=gp)
 
@@ -174,4 +183,5 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
     return Platoon(t=t, p=P, v=V, a=A, vehicle_length=vehicle_length, leader=leader, collided=collided.numpy(),
                    speed_clipped=clipped.numpy(),
                    info={"model": spec.name, "history": H, "initial_gap": s_eq, "seed": int(seed),
+                         "conditioning": conditioning,
                          "collisions": int(collided.sum()), "speed_clipped_steps": int(clipped.sum())})

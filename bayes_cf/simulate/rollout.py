@@ -8,9 +8,17 @@ step of the horizon
    state, the MLP its delay window);
 2. conditions the residual GP on that rollout's last ``H`` residuals (observed ``a - a_mean`` before the
    start, simulated after) and draws the next residual from ``N(mu, sigma^2)`` with
-   ``mu = k*^T (K + s0^2 I)^-1 r`` and ``sigma^2 = k** - k*^T (K + s0^2 I)^-1 k*`` (the paper's
-   eq. for ``a_{T+1}``; the nugget is not added to the draw);
+   ``mu = k*^T (K + N)^-1 r`` and ``sigma^2 = k** - k*^T (K + N)^-1 k*`` (the nugget is not added to
+   the draw). ``N`` is diagonal per slot: ``s0^2`` for a residual computed from the record, a jitter for
+   one the simulation drew (``conditioning="exact"``, the default), or ``s0^2`` for every slot
+   (``conditioning="paper"``, the paper's Algorithm 1 taken literally, which under-disperses the draws:
+   see :mod:`bayes_cf.likelihoods.conditioning`);
 3. integrates ``v += a dt``, ``p += (v_old + v_new) dt / 2``.
+
+``residual="unconditioned"`` draws the residual with no history (the window's recorded slots carry no
+information) and ``residual="off"`` drops it (the mean model alone, deterministic given the parameters):
+with the default ``"conditioned"`` they decompose a score into what the mean, the residual's marginal
+and its conditioning on the record contribute.
 
 All rollouts of all starts of all pairs advance together; the conditioning is the sliding-window update
 of :class:`~bayes_cf.likelihoods.SlidingConditioner` (per rollout for Gibbs, one shared matrix for a
@@ -35,12 +43,16 @@ import torch
 from bayes_cf import settings
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError
-from bayes_cf.likelihoods import SlidingConditioner
+from bayes_cf.likelihoods import CONDITIONING_RULES, SlidingConditioner, unobserved_variance
 
-__all__ = ["FIRST_START", "Rollouts", "default_history", "forecast_starts", "simulate_rollouts", "STATES"]
+__all__ = ["FIRST_START", "RESIDUAL_MODES", "Rollouts", "default_history", "forecast_starts", "simulate_rollouts",
+           "STATES"]
 
 STATES = ("a", "v", "s")
 GAP_FLOOR = 0.1
+#: What the rollouts do with the residual: condition it on the record (the protocol), draw it with no
+#: history, or leave it out (the mean model alone).
+RESIDUAL_MODES = ("conditioned", "unconditioned", "off")
 
 
 def default_history(lengthscale: float, dt: float) -> int:
@@ -90,7 +102,9 @@ class Rollouts:
     def summary(self) -> dict:
         return {"starts": len(self.starts), "rollouts": self.n_rollouts, "steps": int(self.sim["a"].shape[-1]),
                 "history": self.history, "collisions": int(self.collided.sum()),
-                "speed_clipped_steps": int(self.speed_clipped.sum()), "seed": self.seed}
+                "speed_clipped_steps": int(self.speed_clipped.sum()), "seed": self.seed,
+                "conditioning": self.info.get("conditioning", "exact"),
+                "residual": self.info.get("residual", "conditioned")}
 
 
 def forecast_starts(table: PairTable, first: int, every: float = 5.0, horizon: float = 10.0) -> pd.DataFrame:
@@ -148,7 +162,8 @@ FIRST_START = 12.0
 def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: float = 10.0, every: float = 5.0,
                       history: int | None = None, seed: int = 0, starts: pd.DataFrame | None = None,
                       draws: dict | None = None, keep_scales: bool = True, first_start: float = FIRST_START,
-                      chunk: int = 16384, workers: int | None = None) -> Rollouts:
+                      chunk: int = 16384, workers: int | None = None, conditioning: str = "exact",
+                      residual: str = "conditioned") -> Rollouts:
     """Roll a fitted model forward from many starts, ``samples`` rollouts each.
 
     Parameters
@@ -182,7 +197,17 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
         Threads advancing chunks at the same time (the many small tensor operations of a step do not
         use several cores on their own); default two where torch has two or more threads. The result
         does not depend on it.
+    conditioning : {"exact", "paper"}
+        The noise of the window's simulated slots: a jitter (``exact``: every draw is a draw of the fitted
+        process given the noisy record) or the nugget (``paper``, Algorithm 1 as printed).
+    residual : {"conditioned", "unconditioned", "off"}
+        Condition the residual on the recorded history (the protocol), draw it with no history, or
+        simulate the mean model alone.
     """
+    if conditioning not in CONDITIONING_RULES:
+        raise ValueError(f"conditioning must be one of {', '.join(CONDITIONING_RULES)}, got {conditioning!r}")
+    if residual not in RESIDUAL_MODES:
+        raise ValueError(f"residual must be one of {', '.join(RESIDUAL_MODES)}, got {residual!r}")
     if abs(table.dt - model.dt) > 1e-9:
         raise DataError(table.name, f"the table's step {table.dt} s is not the model's {model.dt} s", column="t")
     model.eval()
@@ -231,7 +256,8 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                 torch.set_num_threads(1)
             with torch.no_grad():  # grad mode is per thread
                 part = {k: v[i0:i1] for k, v in arr.items()}
-                res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep)
+                res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep,
+                                      conditioning, residual)
             for k in STATES:  # disjoint slices: safe from several threads
                 sim[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
             for k in scales:
@@ -256,7 +282,8 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                 torch.set_num_threads(threads)
     truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
     return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
-                    speed_clipped=clipped, history=H, dt=dt, seed=int(seed), info={"model": spec.name, "samples": M})
+                    speed_clipped=clipped, history=H, dt=dt, seed=int(seed),
+                    info={"model": spec.name, "samples": M, "conditioning": conditioning, "residual": residual})
 
 
 def advance(model, cond: SlidingConditioner, state, x: torch.Tensor, t_now: float, z: torch.Tensor,
@@ -266,20 +293,23 @@ def advance(model, cond: SlidingConditioner, state, x: torch.Tensor, t_now: floa
     The mean model at context ``x`` ``(n, 3)``, the residual drawn from the GP conditioned on each
     vehicle's window (with standard normals ``z``) and pushed into it, then ``v += a dt`` and
     ``p += (v_old + v_new) dt / 2``, a speed that would turn negative clipped at 0 (the applied
-    acceleration is then ``-v / dt``). Returns ``(a, p, v, clipped, state, mean_output)``.
+    acceleration is then ``-v / dt``). With ``cond=None`` there is no residual (the mean alone).
+    Returns ``(a, p, v, clipped, state, mean_output)``.
     """
     gp = p.dtype
     dt = model.dt
     out, state = model.mean.step(x.to(torch.float32), state, **(mean_kw or {}))
-    tk = torch.full((1, 1), t_now, dtype=gp)
-    if model.spec.residual == "gibbs":
-        xn = torch.stack([tk.expand(x.shape[0], 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
-    else:
-        xn = tk.reshape(1, 1, 1)
-    mu, var = cond.predict(xn)
-    delta = mu + var.sqrt() * z
-    cond.push(xn, delta)
-    a = out.a.to(gp) + delta
+    a = out.a.to(gp)
+    if cond is not None:
+        tk = torch.full((1, 1), t_now, dtype=gp)
+        if model.spec.residual == "gibbs":
+            xn = torch.stack([tk.expand(x.shape[0], 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
+        else:
+            xn = tk.reshape(1, 1, 1)
+        mu, var = cond.predict(xn)
+        delta = mu + var.sqrt() * z
+        cond.push(xn, delta)
+        a = a + delta
     v_new = v + a * dt
     neg = v_new < 0
     if bool(neg.any()):
@@ -288,7 +318,7 @@ def advance(model, cond: SlidingConditioner, state, x: torch.Tensor, t_now: floa
     return a, p + 0.5 * (v + v_new) * dt, v_new, neg, state, out
 
 
-def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep):
+def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="exact", residual="conditioned"):
     """Advance the rollouts of some starts (``M`` each) over ``S`` steps; arrays of ``(n * M, S)``."""
     gp = settings.gp_dtype.value()
     dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
@@ -323,7 +353,13 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep):
                                               n0, M, gp),
                   "sigma": _per_rollout(draws.get("sigma", np.full(M, float(kernel.sigma.mean()))), n0, M, gp)}
     s0 = _per_rollout(draws["sigma_0"], n0, M, gp) if "sigma_0" in draws else model.sigma_0.to(gp)
-    cond = SlidingConditioner(kernel, X, r_hist, s0, **kp)
+    cond = None
+    if residual != "off":
+        hist_var = None
+        if residual == "unconditioned":  # the window's recorded slots carry no information
+            prior = kernel.forward(X, X, diag=True, **kp)
+            hist_var = unobserved_variance(prior).expand(R, H)
+        cond = SlidingConditioner(kernel, X, r_hist, s0, conditioning=conditioning, history_var=hist_var, **kp)
 
     rep = lambda x: torch.as_tensor(x, dtype=gp).repeat_interleave(M, 0)  # noqa: E731
     p, v = rep(arr["p0"]), rep(arr["v0"])
