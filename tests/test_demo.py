@@ -17,7 +17,13 @@ def test_quick_demo_writes_the_study(quick_demo):
     assert "idm-se-nuts-s0 (NUTS)" in report and "LOO comparison" in report and "git commit" in report
     scores = pd.read_parquet(out / "scores.parquet")
     assert scores.groupby(["model", "method"]).ngroups == 14  # twelve MAP fits and two NUTS fits
-    assert set(scores["metric"]) == {"RMSE", "CRPS", "ES"} and set(scores["state"]) == {"a", "v", "s"}
+    assert set(scores["metric"]) == {"RMSE", "CRPS", "ES", "COV50", "COV90"} and set(scores["state"]) == {"a", "v", "s"}
+    assert set(scores["mode"]) == {"conditioned", "unconditioned", "off"} and set(scores["conditioning"]) == {"exact"}
+    cal = pd.read_parquet(out / "calibration.parquet")
+    assert cal.groupby(["model", "method"]).ngroups == 14 and set(cal["state"]) == {"a", "v", "s"}
+    assert "Calibration of the rollouts" in report and "Decomposition" in report and "conditioning: **exact**" in report
+    manifest = json.loads((out / "report.json").read_text())
+    assert {"calibration_coverage", "calibration_pit"} <= set(manifest["figures"])
     assert summary["provenance"]["versions"]["torch"]
     demo = json.loads((out / "demo.json").read_text())
     assert demo["data"]["hash"] == summary["data"]["hash"]

@@ -116,10 +116,10 @@ def test_report_of_a_single_map_fit(tmp_path):
     fit_map(spec, load_inference_spec("inference/map.toml"), table, out_dir=run, max_epochs=2, quiet=True)
     evaluate_run(run, table, run / "eval", samples=10)
     res = build_report(run)
-    assert res["figures"] == ["training_curve", "fig5_error_distributions"]
+    assert res["figures"] == ["training_curve", "fig5_error_distributions", "calibration_coverage", "calibration_pit"]
     assert "summary table" in res["tables"] and "fitted parameters" in res["tables"]
     md = (run / "report.md").read_text()
-    assert "idm-gibbs" in md and "| CRPS(a) |" in md
+    assert "idm-gibbs" in md and "| CRPS(a) |" in md and "## Calibration of the rollouts" in md
     assert pd.read_parquet(run / "eval" / "scores.parquet")["method"].eq("map").all()
 
 

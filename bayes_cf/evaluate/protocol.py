@@ -147,12 +147,13 @@ def decomposition_table(scores: pd.DataFrame, metric: str = "CRPS", states=("v",
 def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 10.0, every: float = 5.0,
                    history: int | None = None, seed: int = 0, draws: dict | None = None, method: str = "map",
                    workers: int | None = None, conditioning: str = "exact", decompose: bool = False,
-                   calibration: bool = False):
+                   calibration: bool = False, limits=None):
     """Simulate and score one fitted model on the test pairs; returns ``(scores, rollouts)``, or
     ``(scores, rollouts, calibration)`` with ``calibration=True``.
 
     ``method`` (``map``, ``nuts``, ``svi``) labels the scores; ``workers`` and ``conditioning`` are passed to
-    :func:`~bayes_cf.simulate.simulate_rollouts`. ``decompose`` also scores the model with the residual
+    :func:`~bayes_cf.simulate.simulate_rollouts`, and so are ``limits`` (a
+    :class:`~bayes_cf.simulate.PhysicalLimits`). ``decompose`` also scores the model with the residual
     unconditioned and off (same seed); the rollouts returned are the conditioned ones.
     """
     spec = model.spec
@@ -160,7 +161,8 @@ def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 
     scores, cals, main = [], [], None
     for mode in modes:
         ro = simulate_rollouts(model, test, samples=samples, horizon=horizon, every=every, history=history, seed=seed,
-                               draws=draws, workers=workers, conditioning=conditioning, residual=mode)
+                               draws=draws, workers=workers, conditioning=conditioning, residual=mode,
+                               limits=limits)
         scores.append(score_rollouts(ro, spec.name, spec.mean, spec.residual, method))
         if calibration:
             cals.append(calibration_frame(ro, spec.name, spec.mean, spec.residual, method, seed=seed))
@@ -173,7 +175,7 @@ def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 
 
 
 def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon: float = 10.0, seed: int = 0,
-                 workers: int | None = None, conditioning: str = "exact", decompose: bool = False):
+                 workers: int | None = None, conditioning: str = "exact", decompose: bool = False, limits=None):
     """Evaluate the model fitted in ``run_dir`` and write its scores and calibration to ``out_dir``.
 
     The test pairs are the run's own test split when ``table`` is the data it was fitted on (same hash),
@@ -208,7 +210,7 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
     method = fit.get("inference_spec", {}).get("method", "map")
     scores, ro, cal = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws,
                                      method=method, workers=workers, conditioning=conditioning, decompose=decompose,
-                                     calibration=True)
+                                     calibration=True, limits=limits)
     write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run), "pairs": which,
                                    "rollouts": ro.summary(), "conditioning": conditioning, "decompose": decompose},
                  calibration=cal)

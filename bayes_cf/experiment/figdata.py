@@ -18,10 +18,10 @@ import torch
 
 from bayes_cf import settings
 from bayes_cf.data.table import PairTable
-from bayes_cf.simulate import TrapezoidLeader, simulate_platoon, simulate_rollouts
+from bayes_cf.simulate import simulate_platoon, simulate_rollouts
 from bayes_cf.simulate.rollout import FIRST_START
 
-__all__ = ["context_scales", "example_rollouts", "leader_for", "platoon_arrays"]
+__all__ = ["context_scales", "example_rollouts", "platoon_arrays"]
 
 
 def context_scales(model, table: PairTable) -> pd.DataFrame | None:
@@ -114,27 +114,21 @@ def example_rollouts(model, table: PairTable, n_pairs: int = 3, samples: int = 1
     return out
 
 
-def leader_for(duration: float) -> TrapezoidLeader:
-    """The default trapezoidal leader, its phases shrunk for runs shorter than 1,000 s so that the
-    manoeuvre ends well before the run does."""
-    d = float(duration)
-    return TrapezoidLeader(t_start=min(200.0, 0.25 * d), ramp_down=min(20.0, 0.05 * d), hold=min(60.0, 0.15 * d),
-                           ramp_up=min(40.0, 0.1 * d))
-
-
 def platoon_arrays(model, n_vehicles: int, duration: float, seed: int = 0, every: int = 5,
-                   conditioning: str = "exact"):
-    """A platoon behind :func:`leader_for` ``(duration)``: ``(arrays, info, string_stability)``.
+                   conditioning: str = "exact", limits=None):
+    """A platoon behind :func:`~bayes_cf.simulate.default_leader` (inside the model's training speeds):
+    ``(arrays, info, string_stability)``; ``info`` holds the safety figures and the contact events.
 
     Arrays (every ``every``-th step): ``t (K,)``, ``v, p (N + 1, K)`` (row 0 the leader), ``gap, dv
     (N, K)``, ``collided (N,)``.
     """
-    pl = simulate_platoon(model, n_vehicles=n_vehicles, duration=duration, leader=leader_for(duration), seed=seed,
-                          conditioning=conditioning)
+    pl = simulate_platoon(model, n_vehicles=n_vehicles, duration=duration, seed=seed, conditioning=conditioning,
+                          limits=limits)
     k = slice(None, None, every)
     arrays = {"t": pl.t[k], "v": pl.v[:, k].astype(np.float32), "p": pl.p[:, k], "gap": pl.gap[:, k].astype(np.float32),
               "dv": pl.closing_speed[:, k].astype(np.float32), "collided": np.asarray(pl.collided)}
     ss = pl.string_stability()
     info = {**{k: (v.item() if hasattr(v, "item") else v) for k, v in pl.info.items()}, "vehicles": n_vehicles,
+            "events": pl.events.head(50).to_dict(orient="records"),
             "duration_s": duration, "leader": asdict(pl.leader), "last_vehicle_amplification": float(ss["amplification"].iloc[-1])}
     return arrays, info, ss

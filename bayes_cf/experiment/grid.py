@@ -54,7 +54,8 @@ class Protocol:
     ``platoon_vehicles`` followers for ``platoon_duration`` seconds; ``examples`` test pairs with
     ``example_rollouts`` rollouts each kept for the report's figures. ``conditioning`` is how rollouts
     treat their own simulated residuals (``exact``, the default, or the paper's literal ``paper``);
-    ``decompose`` also scores each model with the residual unconditioned and off.
+    ``decompose`` also scores each model with the residual unconditioned and off. ``a_min`` and ``a_max``
+    bound the applied acceleration of every simulated follower (m/s^2; hits are counted).
     """
 
     samples: int = 200
@@ -65,6 +66,14 @@ class Protocol:
     example_rollouts: int = 100
     conditioning: str = "exact"
     decompose: bool = False
+    a_min: float = -9.0
+    a_max: float = 5.0
+
+    @property
+    def limits(self):
+        from bayes_cf.simulate import PhysicalLimits
+
+        return PhysicalLimits(a_min=float(self.a_min), a_max=float(self.a_max))
 
     def __post_init__(self):
         from bayes_cf.likelihoods import CONDITIONING_RULES
@@ -78,6 +87,8 @@ class Protocol:
         for key in ("horizon", "platoon_duration"):
             if not float(getattr(self, key)) > 0:
                 raise SpecError("protocol", f"{key} must be positive, got {getattr(self, key)}", key=key)
+        if not (float(self.a_min) < 0 < float(self.a_max)):
+            raise SpecError("protocol", f"need a_min < 0 < a_max, got {self.a_min} and {self.a_max}", key="a_min")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -269,7 +280,8 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         t0 = time.perf_counter()
         scores, ro, _ = evaluate_run(run, table, folder / "eval", samples=protocol.samples,
                                      horizon=protocol.horizon, seed=cell.seed, workers=1,
-                                     conditioning=protocol.conditioning, decompose=protocol.decompose)
+                                     conditioning=protocol.conditioning, decompose=protocol.decompose,
+                                     limits=protocol.limits)
         scores = scores.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
         cal = pd.read_parquet(folder / "eval" / "calibration.parquet")
         cal = cal.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
@@ -294,7 +306,7 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
             atomic_write_parquet(folder / "context_scales.parquet", cs)
         atomic_write_npz(folder / "examples.npz", figs)
         plat, info, ss = platoon_arrays(model, protocol.platoon_vehicles, protocol.platoon_duration, cell.seed,
-                                        conditioning=protocol.conditioning)
+                                        conditioning=protocol.conditioning, limits=protocol.limits)
         atomic_write_npz(folder / "platoon.npz", plat)
         atomic_write_text(folder / "platoon_string_stability.csv", ss.to_csv(index=False))
         record["platoon"] = info

@@ -511,6 +511,8 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
     else:
         torch.manual_seed(seed)
         model = CarFollowingModel(model_spec, data.dt)
+        train_rows = split.train.frame[["s", "dv", "v"]].to_numpy()
+        model.mean.scaler.fit(torch.as_tensor(train_rows))  # the training range, for the simulations' checks
     model.eval()
     batch, driver = select_segments(split.train, bs.n_segments, bs.segment_length, seed)
     bm = BayesianIDM(model, inference_spec.priors, hierarchical=bs.hierarchical,

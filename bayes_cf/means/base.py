@@ -8,7 +8,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-__all__ = ["MeanOutput", "ContextScaler", "PositiveHeads", "inverse_softplus", "L_MIN", "SIGMA_MIN"]
+__all__ = ["MeanOutput", "ContextScaler", "PositiveHeads", "QUANTILE_LEVELS", "inverse_softplus", "L_MIN", "SIGMA_MIN"]
 
 #: Floors added after the softplus of the lengthscale (s) and scale (m/s^2) heads, so that a kernel
 #: matrix never degenerates numerically; both are far below the values the data support.
@@ -32,20 +32,34 @@ def inverse_softplus(y: float) -> float:
     return y + math.log(-math.expm1(-y))
 
 
+#: Levels of the training contexts' quantiles a fitted model keeps (its range, and where simulations
+#: leave it).
+QUANTILE_LEVELS = (0.01, 0.1, 0.5, 0.9, 0.99)
+
+
 class ContextScaler(nn.Module):
-    """Standardises ``(s, dv, v)`` with statistics of the training split (saved as buffers)."""
+    """Standardises ``(s, dv, v)`` with statistics of the training split (saved as buffers), and keeps the
+    training contexts' quantiles at :data:`QUANTILE_LEVELS` (``quantiles``, ``(5, 3)``; NaN until fitted)."""
 
     def __init__(self):
         super().__init__()
         self.register_buffer("loc", torch.zeros(3))
         self.register_buffer("scale", torch.ones(3))
+        self.register_buffer("quantiles", torch.full((len(QUANTILE_LEVELS), 3), float("nan")))
 
     def fit(self, context: torch.Tensor) -> "ContextScaler":
         """Set the statistics from rows ``(..., 3)`` of training context."""
         flat = context.reshape(-1, 3).double()
         self.loc.copy_(flat.mean(0))
         self.scale.copy_(flat.std(0).clamp_min(1e-6))
+        levels = torch.tensor(QUANTILE_LEVELS, dtype=flat.dtype)
+        self.quantiles.copy_(torch.quantile(flat[:: max(1, flat.shape[0] // 200_000)], levels, dim=0))
         return self
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # a model saved before the quantiles were kept: their range is unknown (NaN)
+        state_dict.setdefault(prefix + "quantiles", torch.full((len(QUANTILE_LEVELS), 3), float("nan")))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, context: torch.Tensor) -> torch.Tensor:
         return (context - self.loc.to(context)) / self.scale.to(context)

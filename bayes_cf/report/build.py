@@ -140,9 +140,15 @@ def _fmt(x, digits: int = 3):
 # -- sections ------------------------------------------------------------------------------------------
 
 def _scores_section(rep: Report, scores: pd.DataFrame, note: str):
-    from bayes_cf.evaluate import summary_table
+    from bayes_cf.evaluate import METRICS, summary_table
     from bayes_cf.report.figures import error_distributions
 
+    full = scores
+    if "mode" in scores:
+        scores = scores[scores["mode"] == "conditioned"]
+    rule = ", ".join(sorted(scores["conditioning"].unique())) if "conditioning" in scores else "exact"
+    note = (f"{note} Residual conditioning: **{rule}** (exact: the rollouts' own draws enter the conditioning "
+            "window without the nugget; paper: with it, as the paper's Algorithm 1 writes it).").strip()
     rep.h("10-second stochastic simulations: the paper's summary table")
     seeds = sorted(set(scores["seed"])) if "seed" in scores else [0]
     rep.p(f"Rows metric(state), columns mean model, cells Gibbs / Matérn-5/2 / SE / white noise. Each number is "
@@ -150,9 +156,48 @@ def _scores_section(rep: Report, scores: pd.DataFrame, note: str):
           f"; the best of each row is in bold; `-` marks a residual not in the run. Lower is better. {note}")
     rep.table(summary_table(scores, mark=("**", "**")), "summary table")
     rep.h("Error distributions (Figure 5)")
-    rep.figure("fig5_error_distributions", error_distributions(scores),
+    rep.figure("fig5_error_distributions", error_distributions(scores[scores["metric"].isin(list(METRICS))]),
                "Per-start RMSE, CRPS and energy score of acceleration, speed and gap; one box per model "
                "(colour = residual kernel), whiskers at 1.5 IQR, outliers not drawn.")
+    _decomposition_section(rep, full)
+
+
+def _decomposition_section(rep: Report, scores: pd.DataFrame):
+    from bayes_cf.evaluate import decomposition_table
+
+    if "mode" not in scores or scores["mode"].nunique() < 2:
+        return
+    rep.h("Decomposition: the mean, the residual, and its conditioning")
+    rep.p("CRPS of speed and gap with the residual **off** (the mean model alone, deterministic), "
+          "**unconditioned** (the residual drawn with no recorded history) and **conditioned** (the protocol: "
+          "conditioned on the residuals of the record before the start). Off minus unconditioned is what the "
+          "residual's spread adds; unconditioned minus conditioned what the recorded history adds.")
+    rep.table(decomposition_table(scores).map(_fmt), "CRPS by residual mode (mean over starts and seeds)")
+
+
+def _calibration_section(rep: Report, cal: pd.DataFrame):
+    from bayes_cf.evaluate import calibration_summary
+    from bayes_cf.report.figures import coverage_figure, pit_figure
+
+    if "mode" in cal:
+        cal = cal[cal["mode"] == "conditioned"]
+    if not len(cal):
+        return
+    rep.h("Calibration of the rollouts")
+    rep.p("Is each model's spread right, not only its score? For every state and horizon step: the coverage of "
+          "the rollouts' central 50 % and 90 % intervals (read off the randomised PIT, so nominal for a calibrated "
+          "ensemble of any size), the spread-skill ratio (ensemble spread over the error of the ensemble mean; 1 "
+          "when calibrated, below 1 when under-dispersed) and the PIT histogram. The p-values are chi-square tests "
+          "of the PIT's uniformity over the starts at the horizon's last and middle step.")
+    cs = calibration_summary(cal)
+    show = [c for c in ("model", "method", "state", "cov50", "cov90", "ssr", "pit_p_last", "pit_p_mid") if c in cs]
+    rep.table(cs[show].set_index("model").map(_fmt), "coverage, spread-skill ratio and PIT uniformity per model and "
+                                                     "state (conditioned rollouts)")
+    rep.figure("calibration_coverage", coverage_figure(cal),
+               "Coverage of the central 90 % (top) and 50 % (bottom) intervals against the horizon, per model.")
+    rep.figure("calibration_pit", pit_figure(cal),
+               "PIT histograms per model and state: flat at the dashed line is calibrated, a U shape "
+               "under-dispersed, a hump over-dispersed.")
 
 
 def _feature(records: list) -> dict | None:
@@ -203,16 +248,31 @@ def _cell_figures(rep: Report, root: Path, records: list):
         rep.h("Platoon (Figure 3)")
         rep.figure("fig3_platoon", platoon_figure(pl, feat["name"]),
                    f"{feat['name']}: {info.get('vehicles')} followers behind a trapezoidal leader for "
-                   f"{info.get('duration_s')} s; collisions {info.get('collisions')}, speed-clipped steps "
-                   f"{info.get('speed_clipped_steps')}.")
+                   f"{info.get('duration_s')} s (leader between {_speeds(info)} m/s, inside the training speeds); "
+                   f"collisions {info.get('collisions')}, speed-clipped steps {info.get('speed_clipped_steps')}.")
     rows = [{"cell": r["name"], "collisions": r["platoon"].get("collisions"),
+             "vehicles collided": r["platoon"].get("vehicles_collided"),
+             "min gap (m)": _fmt(r["platoon"].get("min_gap")),
+             "time with TTC < 1.5 s": _fmt(r["platoon"].get("share_ttc_under_1_5s")),
+             "bound hits": r["platoon"].get("bound_hits"),
+             "outside training range": _fmt(r["platoon"].get("outside_training_share")),
              "speed-clipped steps": r["platoon"].get("speed_clipped_steps"),
              "last follower's speed amplification": _fmt(r["platoon"].get("last_vehicle_amplification"))}
             for r in done if r.get("platoon")]
     if rows:
+        rep.h("Closed loop: every model's platoon", 3)
+        rep.p("Followers that would reach the vehicle ahead stop at a zero gap behind it (a collision, counted with "
+              "its closing speed); accelerations are bounded (bound hits: clipped steps); the leader's manoeuvre lies "
+              "between the 10th and 90th percentile of the model's training speeds; 'outside training range' is the "
+              "share of simulated contexts outside the 1st-99th percentile box of the training contexts.")
         rep.table(pd.DataFrame(rows).set_index("cell"),
                   "every cell's platoon: an amplification above 1 means the leader's speed oscillation grows "
                   "along the platoon (string instability)")
+
+
+def _speeds(info: dict) -> str:
+    sp = info.get("leader_speeds") or [info.get("leader", {}).get("v_low"), info.get("leader", {}).get("v_high")]
+    return " and ".join(str(x) for x in sp)
 
 
 def _bayes_section(rep: Report, runs: list):
@@ -339,6 +399,8 @@ def _grid_report(root: Path, title: str | None) -> Report:
                                                        for r in failed) + ".")
     if len(scores):
         _scores_section(rep, scores, "")
+    if (root / "calibration.parquet").exists():
+        _calibration_section(rep, pd.read_parquet(root / "calibration.parquet"))
     _cell_figures(rep, root, records)
     _bayes_section(rep, [(r, root / r["folder"] / "run") for r in records if "folder" in r])
     _cells_section(rep, records, grid.get("skipped", []))
@@ -368,6 +430,8 @@ def _fit_report(root: Path, title: str | None) -> Report:
     ev = root / "eval" / "scores.parquet"
     if ev.exists():
         _scores_section(rep, pd.read_parquet(ev), "")
+    if (root / "eval" / "calibration.parquet").exists():
+        _calibration_section(rep, pd.read_parquet(root / "eval" / "calibration.parquet"))
     record = {"name": name, "folder": ".", "status": "done", "method": inf.get("method"), "seed": fit.get("seed"),
               "inference_spec": inf, "data": data, "model_spec": spec}
     _bayes_section(rep, [(record, root)])

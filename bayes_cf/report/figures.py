@@ -11,8 +11,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-__all__ = ["context_scales_figure", "error_distributions", "example_pairs", "platoon_figure", "png",
-           "ppc_figure", "rank_figure", "trace_figure", "training_curve"]
+__all__ = ["context_scales_figure", "coverage_figure", "error_distributions", "example_pairs", "pit_figure",
+           "platoon_figure", "png", "ppc_figure", "rank_figure", "trace_figure", "training_curve"]
 
 RESIDUAL_COLOURS = {"gibbs": "#1b9e77", "matern52": "#d95f02", "se": "#7570b3", "white": "#888888"}
 RESIDUAL_LABEL = {"gibbs": "Gibbs", "matern52": "Matérn-5/2", "se": "SE", "white": "white"}
@@ -231,4 +231,63 @@ def ppc_figure(idata, title: str, draws: int = 50) -> Figure:
     az.plot_ppc(idata, var_names=["obs"], ax=ax, num_pp_samples=min(draws, n), random_seed=0, show=False)
     ax.set_title(f"{title}: posterior predictive check", fontsize=10)
     ax.set_xlabel("acceleration (m/s²)")
+    return fig
+
+
+def _calibration_models(cal: pd.DataFrame) -> list:
+    keys = [k for k in ("model", "method") if k in cal]
+    return list(dict.fromkeys(map(tuple, cal[keys].to_numpy())))
+
+
+def coverage_figure(cal: pd.DataFrame) -> Figure:
+    """Coverage of the central 50 % and 90 % intervals against the horizon, one line per model, one
+    panel per state and level; the nominal level dashed."""
+    models = _calibration_models(cal)
+    fig = Figure(figsize=(12.0, 6.5), layout="constrained")
+    axes = fig.subplots(2, 3, sharex=True)
+    cmap = __import__("matplotlib").colormaps["tab20"]
+    for i, (col, level) in enumerate((("cov90", 0.9), ("cov50", 0.5))):
+        for j, state in enumerate(("a", "v", "s")):
+            ax = axes[i, j]
+            sub = cal[cal["state"] == state]
+            for c, key in enumerate(models):
+                g = sub[(sub["model"] == key[0]) & ((sub["method"] == key[1]) if len(key) > 1 else True)]
+                g = g.groupby("lead")[[col, "n"]].apply(lambda d: np.average(d[col], weights=d["n"]))
+                label = f"{key[0]} ({key[1]})" if len(key) > 1 and key[1] != "map" else key[0]
+                ax.plot(g.index, g.to_numpy(), color=cmap(c % 20), lw=1.2, label=label if i == j == 0 else None)
+            ax.axhline(level, color="k", ls="--", lw=0.8)
+            ax.set_ylim(0, 1.02)
+            ax.set_title(f"{int(level * 100)} % interval, {STATE_LABEL[state]}", fontsize=9)
+            ax.grid(alpha=0.3)
+            if i == 1:
+                ax.set_xlabel("horizon (s)")
+    fig.legend(loc="outside right upper", fontsize=7)
+    fig.suptitle("Coverage of the rollouts' central intervals against the horizon (nominal dashed)")
+    return fig
+
+
+def pit_figure(cal: pd.DataFrame) -> Figure:
+    """PIT histograms per model (rows) and state (columns), over all starts and horizon steps; a flat
+    histogram at 1 is calibrated, a U shape under-dispersed, a hump over-dispersed."""
+    models = _calibration_models(cal)
+    bins = [c for c in cal.columns if c.startswith("pit_")]
+    fig = Figure(figsize=(7.5, max(2.0, 1.1 * len(models) + 0.8)), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(models), 3, sharex=True, squeeze=False))
+    width = 1.0 / len(bins)
+    for i, key in enumerate(models):
+        for j, state in enumerate(("a", "v", "s")):
+            ax = axes[i, j]
+            g = cal[(cal["state"] == state) & (cal["model"] == key[0])
+                    & ((cal["method"] == key[1]) if len(key) > 1 else True)]
+            counts = g[bins].sum().to_numpy(float)
+            dens = counts / max(counts.sum(), 1) / width
+            ax.bar(np.arange(len(bins)) * width, dens, width=width, align="edge", color="#7570b3", alpha=0.8)
+            ax.axhline(1.0, color="k", ls="--", lw=0.7)
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(STATE_LABEL[state], fontsize=8)
+            if j == 0:
+                label = f"{key[0]} ({key[1]})" if len(key) > 1 and key[1] != "map" else key[0]
+                ax.set_ylabel(label, rotation=0, ha="right", va="center", fontsize=7)
+    fig.suptitle("PIT of the record among the rollouts (all starts and steps)", fontsize=10)
     return fig

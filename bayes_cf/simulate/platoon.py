@@ -21,9 +21,13 @@ import torch
 
 from bayes_cf import settings
 from bayes_cf.likelihoods import SlidingConditioner, unobserved_variance
+from bayes_cf.simulate.physics import PhysicalLimits, outside_training
 from bayes_cf.simulate.rollout import GAP_FLOOR, advance, default_history
 
-__all__ = ["Platoon", "TrapezoidLeader", "simulate_platoon"]
+__all__ = ["Platoon", "TrapezoidLeader", "default_leader", "simulate_platoon"]
+
+#: Time-to-collision (s) below which a follower counts as in a critical situation.
+TTC_CRITICAL = 1.5
 
 
 def _smoothstep(x):
@@ -50,6 +54,28 @@ class TrapezoidLeader:
         return self.v_high - (self.v_high - self.v_low) * (down - up)
 
 
+def default_leader(model, duration: float = 1000.0) -> TrapezoidLeader:
+    """A trapezoidal leader inside the speeds the model was trained on.
+
+    It cruises at the 90th percentile of the training split's follower speeds and slows to the 10th
+    (at least 1 m/s), so that the platoon asks the model about speeds it has seen; its phases are the
+    paper's (start at 200 s, 20 s down, 60 s hold, 40 s up), shrunk for runs shorter than 1,000 s so that
+    the manoeuvre ends well before the run does. A model that does not know its training range gets
+    :class:`TrapezoidLeader`'s defaults (15 and 5 m/s).
+    """
+    d = float(duration)
+    phases = dict(t_start=min(200.0, 0.25 * d), ramp_down=min(20.0, 0.05 * d), hold=min(60.0, 0.15 * d),
+                  ramp_up=min(40.0, 0.1 * d))
+    q = getattr(model.mean.scaler, "quantiles", None)
+    if q is None or not bool(torch.isfinite(q).all()):
+        return TrapezoidLeader(**phases)
+    v_low, v_high = float(q[1, 2]), float(q[3, 2])
+    v_low = max(v_low, 1.0)
+    if v_high < v_low + 1.0:
+        v_high = v_low + 1.0
+    return TrapezoidLeader(v_high=round(v_high, 2), v_low=round(v_low, 2), **phases)
+
+
 @dataclass
 class Platoon:
     """Trajectories of the platoon; row ``i`` is vehicle ``i`` (0 the leader), column ``k`` time ``t[k]``."""
@@ -62,7 +88,19 @@ class Platoon:
     leader: TrapezoidLeader
     collided: np.ndarray
     speed_clipped: np.ndarray
+    events: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=["t", "vehicle", "closing_speed"]))
     info: dict = field(default_factory=dict)
+
+    def safety(self) -> dict:
+        """Collisions (contact events), vehicles that collided, the minimum gap, the share of follower-time
+        with a time-to-collision under 1.5 s, and the speed amplification of the last follower."""
+        gap, dv = self.gap, self.closing_speed
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ttc = np.where(dv > 0, gap / dv, np.inf)
+        ss = self.string_stability()
+        return {"collisions": int(len(self.events)), "vehicles_collided": int(np.asarray(self.collided).sum()),
+                "min_gap": float(gap.min()), "share_ttc_under_1_5s": float((ttc < TTC_CRITICAL).mean()),
+                "last_vehicle_amplification": float(ss["amplification"].iloc[-1])}
 
     @property
     def gap(self) -> np.ndarray:
@@ -71,15 +109,20 @@ class Platoon:
 
     @property
     def closing_speed(self) -> np.ndarray:
+        """``(N, K)`` closing speeds ``v_follower - v_leader`` (positive when approaching)."""
         return self.v[1:] - self.v[:-1]
 
     def string_stability(self) -> pd.DataFrame:
         """Speed-oscillation amplitude (max - min after the manoeuvre starts) against platoon position, and
         its ratio to the leader's; a ratio growing along the platoon means string instability."""
         after = self.t >= self.leader.t_start
+        if not after.any():  # a run that ends before the manoeuvre: the whole run
+            after = np.ones_like(after)
         amp = self.v[:, after].max(1) - self.v[:, after].min(1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = amp / amp[0] if amp[0] > 0 else np.full_like(amp, np.nan)
         return pd.DataFrame({"vehicle": np.arange(len(amp)), "speed_amplitude": amp,
-                             "amplification": amp / amp[0], "speed_std": self.v[:, after].std(1)})
+                             "amplification": ratio, "speed_std": self.v[:, after].std(1)})
 
     def time_space(self, every: int = 5) -> pd.DataFrame:
         """Long table ``vehicle, t, p, v`` (every ``every``-th step) for a time-space diagram."""
@@ -106,7 +149,7 @@ def _equilibrium_gap(model, v: float, warm: int) -> float:
 
 def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, leader: TrapezoidLeader | None = None,
                      vehicle_length: float = 5.0, history: int | None = None, seed: int = 0,
-                     conditioning: str = "exact") -> Platoon:
+                     conditioning: str = "exact", limits: PhysicalLimits | None = None) -> Platoon:
     """Simulate ``n_vehicles`` followers behind a trapezoidal leader for ``duration`` seconds.
 
     Parameters
@@ -117,7 +160,8 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
         Followers (the paper: 100).
     duration : float
         Seconds (the paper: 1,000), at the model's step.
-    leader : TrapezoidLeader
+    leader : TrapezoidLeader, optional
+        Default :func:`default_leader`: inside the speeds the model was trained on.
     vehicle_length : float
         Length of every vehicle (m).
     history : int, optional
@@ -125,8 +169,13 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
     seed : int
     conditioning : {"exact", "paper"}
         How the residual window treats simulated residuals (see :func:`~bayes_cf.simulate.simulate_rollouts`).
+    limits : PhysicalLimits, optional
+        Bounds on the applied acceleration (default -9 and +5 m/s^2). A follower that would reach the
+        vehicle ahead stops at a zero gap behind it, moving on at most at its speed; each contact is an
+        event (``Platoon.events``: time, vehicle, closing speed).
     """
-    leader = leader or TrapezoidLeader()
+    leader = leader or default_leader(model, duration)
+    limits = limits or PhysicalLimits()
     model.eval()
     gp = settings.gp_dtype.value()
     dt, N = model.dt, int(n_vehicles)
@@ -169,19 +218,63 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
         p = torch.tensor(P[0, 0] - np.arange(1, N + 1) * (s_eq + vehicle_length), dtype=gp)
         v = torch.full((N,), v_start, dtype=gp)
         P[1:, 0], V[1:, 0] = p.numpy(), v.numpy()
-        collided = torch.zeros(N, dtype=torch.bool)
+        collided = np.zeros(N, dtype=bool)
+        in_contact = np.zeros(N, dtype=bool)
         clipped = torch.zeros(N, dtype=torch.int32)
+        hits = torch.zeros(N, dtype=torch.int32)
+        outside = 0
+        events = []
+        q = getattr(mean.scaler, "quantiles", None)
         for k in range(K):
             p_lead = torch.cat([torch.tensor([P[0, k]], dtype=gp), p[:-1]])
             v_lead = torch.cat([torch.tensor([V[0, k]], dtype=gp), v[:-1]])
             s = p_lead - vehicle_length - p
-            collided |= s <= 0
             x = torch.stack([s.clamp_min(GAP_FLOOR), v - v_lead, v], -1)
-            a, p, v, neg, state, _ = advance(model, cond, state, x, k * dt, z[k], p, v)
+            outside += int(outside_training(x, q).sum())
+            v_old = v
+            a, p, v, neg, state, _, hit = advance(model, cond, state, x, k * dt, z[k], p, v, limits=limits)
             clipped += neg.to(torch.int32)
-            P[1:, k + 1], V[1:, k + 1], A[1:, k] = p.numpy(), v.numpy(), a.numpy()
-    return Platoon(t=t, p=P, v=V, a=A, vehicle_length=vehicle_length, leader=leader, collided=collided.numpy(),
-                   speed_clipped=clipped.numpy(),
-                   info={"model": spec.name, "history": H, "initial_gap": s_eq, "seed": int(seed),
-                         "conditioning": conditioning,
-                         "collisions": int(collided.sum()), "speed_clipped_steps": int(clipped.sum())})
+            hits += hit.to(torch.int32)
+            pn, vn, an = p.numpy().copy(), v.numpy().copy(), a.numpy().copy()
+            contact = _stop_behind_platoon(pn, vn, P[0, k + 1], V[0, k + 1], vehicle_length)
+            if contact.any():
+                an[contact] = (vn[contact] - v_old.numpy()[contact]) / dt
+                lead_v = np.concatenate([[V[0, k + 1]], vn[:-1]])
+                for i in np.flatnonzero(contact & ~in_contact):  # a new contact: an event
+                    events.append((float(t[k + 1]), int(i + 1), float(v.numpy()[i] - lead_v[i])))
+                collided |= contact
+                p, v = torch.from_numpy(pn), torch.from_numpy(vn)
+            in_contact = contact
+            P[1:, k + 1], V[1:, k + 1], A[1:, k] = pn, vn, an
+    ev = pd.DataFrame(events, columns=["t", "vehicle", "closing_speed"])
+    pl = Platoon(t=t, p=P, v=V, a=A, vehicle_length=vehicle_length, leader=leader, collided=collided,
+                 speed_clipped=clipped.numpy(), events=ev,
+                 info={"model": spec.name, "history": H, "initial_gap": s_eq, "seed": int(seed),
+                       "conditioning": conditioning, "limits": limits.to_dict(),
+                       "speed_clipped_steps": int(clipped.sum()), "bound_hits": int(hits.sum()),
+                       "outside_training_share": outside / (N * K) if q is not None and bool(torch.isfinite(q).all())
+                       else None,
+                       "leader_speeds": [leader.v_low, leader.v_high]})
+    pl.info.update(pl.safety())
+    return pl
+
+
+def _stop_behind_platoon(p: np.ndarray, v: np.ndarray, p_leader: float, v_leader: float, length: float) -> np.ndarray:
+    """Stop every follower that would reach the vehicle ahead at a zero gap behind it, in place, front to
+    back (a stopped vehicle can stop the one behind it); returns where contact happened.
+
+    Positions: ``q_i = min(p_i, q_{i-1} - length)``, i.e. ``q_i + i length`` is the running minimum of
+    ``p_j + j length`` with the leader as ``j = 0``; a vehicle in contact moves on at most at the speed of
+    the vehicle ahead."""
+    n = p.shape[0]
+    offs = np.arange(1, n + 1) * length
+    chain = np.minimum.accumulate(np.concatenate([[p_leader], p + offs]))[1:] - offs
+    contact = chain < p - 1e-9 * max(1.0, abs(p_leader))   # (the offsets' round-off is not a contact)
+    if contact.any():
+        p[:] = np.where(contact, chain, p)
+        ahead = v_leader
+        for i in range(n):  # speeds: a vehicle in contact is no faster than the one ahead of it
+            if contact[i] and v[i] > ahead:
+                v[i] = max(ahead, 0.0)
+            ahead = v[i]
+    return contact

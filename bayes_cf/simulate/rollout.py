@@ -26,9 +26,12 @@ stationary kernel with its own parameters). A stationary kernel fed by a network
 the means of the network's ``l`` and ``sigma`` over the conditioning window at the start, held for the
 horizon (the batch-mean rule of training, applied to the window the rollout conditions on).
 
-Physical outcomes are reported, not hidden: a rollout whose gap reaches 0 is flagged as a collision and
-counted (its mean model sees the gap clamped at 0.1 m so that the simulation stays finite); a speed that
-would turn negative is clipped at 0 (the applied acceleration is then ``-v / dt``) and counted.
+Physical outcomes are reported, not hidden (:mod:`bayes_cf.simulate.physics`): the applied acceleration
+is bounded (default -9 to +5 m/s^2) and each clipped step counted; a rollout that would reach its recorded
+leader stops at a zero gap behind it and the contact is recorded as a collision with its step and closing
+speed (its mean model then sees the gap clamped at 0.1 m); a speed that would turn negative is clipped at
+0 (the applied acceleration is then ``-v / dt``) and counted; and the steps whose context lies outside the
+training data's 1st-99th percentiles are counted.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from bayes_cf import settings
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError
 from bayes_cf.likelihoods import CONDITIONING_RULES, SlidingConditioner, unobserved_variance
+from bayes_cf.simulate.physics import PhysicalLimits, bound_acceleration, outside_training, stop_behind
 
 __all__ = ["FIRST_START", "RESIDUAL_MODES", "Rollouts", "default_history", "forecast_starts", "simulate_rollouts",
            "STATES"]
@@ -78,10 +82,15 @@ class Rollouts:
     scales : dict of numpy.ndarray
         The mean model's ``l`` and ``sigma`` along each rollout (when it predicts them).
     collided : numpy.ndarray
-        ``(n_starts, samples)``: the rollout's gap reached 0.
+        ``(n_starts, samples)``: the rollout reached its leader (and was stopped behind it).
     speed_clipped : numpy.ndarray
         ``(n_starts, samples)``: steps at which the speed was clipped at 0.
     history, dt, seed : int, float, int
+    events : dict of numpy.ndarray
+        ``(n_starts, samples)`` each: ``bound_hits`` (steps whose acceleration was clipped to the limits),
+        ``outside`` (steps whose context lay outside the training data's 1st-99th percentiles),
+        ``contact_step`` (the first step of contact with the leader, -1 for none) and ``contact_speed``
+        (the closing speed at that contact, m/s).
     """
 
     starts: pd.DataFrame
@@ -93,6 +102,7 @@ class Rollouts:
     history: int
     dt: float
     seed: int
+    events: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
     @property
@@ -100,9 +110,16 @@ class Rollouts:
         return int(self.collided.size)
 
     def summary(self) -> dict:
-        return {"starts": len(self.starts), "rollouts": self.n_rollouts, "steps": int(self.sim["a"].shape[-1]),
+        steps = int(self.sim["a"].shape[-1])
+        ev = self.events
+        speeds = ev["contact_speed"][ev["contact_step"] >= 0] if ev else np.array([])
+        return {"starts": len(self.starts), "rollouts": self.n_rollouts, "steps": steps,
                 "history": self.history, "collisions": int(self.collided.sum()),
-                "speed_clipped_steps": int(self.speed_clipped.sum()), "seed": self.seed,
+                "collision_closing_speed_max": float(speeds.max()) if speeds.size else None,
+                "speed_clipped_steps": int(self.speed_clipped.sum()),
+                "bound_hits": int(ev["bound_hits"].sum()) if ev else 0,
+                "outside_training_share": float(ev["outside"].sum() / (self.n_rollouts * steps)) if ev else None,
+                "seed": self.seed, "limits": self.info.get("limits"),
                 "conditioning": self.info.get("conditioning", "exact"),
                 "residual": self.info.get("residual", "conditioned")}
 
@@ -163,7 +180,7 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                       history: int | None = None, seed: int = 0, starts: pd.DataFrame | None = None,
                       draws: dict | None = None, keep_scales: bool = True, first_start: float = FIRST_START,
                       chunk: int = 16384, workers: int | None = None, conditioning: str = "exact",
-                      residual: str = "conditioned") -> Rollouts:
+                      residual: str = "conditioned", limits: PhysicalLimits | None = None) -> Rollouts:
     """Roll a fitted model forward from many starts, ``samples`` rollouts each.
 
     Parameters
@@ -203,7 +220,11 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     residual : {"conditioned", "unconditioned", "off"}
         Condition the residual on the recorded history (the protocol), draw it with no history, or
         simulate the mean model alone.
+    limits : PhysicalLimits, optional
+        Bounds on the applied acceleration (default -9 and +5 m/s^2); hits are counted. A follower that
+        would reach its recorded leader stops at a zero gap behind it (:mod:`bayes_cf.simulate.physics`).
     """
+    limits = limits or PhysicalLimits()
     if conditioning not in CONDITIONING_RULES:
         raise ValueError(f"conditioning must be one of {', '.join(CONDITIONING_RULES)}, got {conditioning!r}")
     if residual not in RESIDUAL_MODES:
@@ -247,6 +268,8 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
         scales = {k: np.empty((n0, M, S), dtype=np.float32) for k in ("l", "sigma")} if keep else {}
         collided = np.zeros((n0, M), bool)
         clipped = np.zeros((n0, M), np.int32)
+        events = {"bound_hits": np.zeros((n0, M), np.int32), "outside": np.zeros((n0, M), np.int32),
+                  "contact_step": np.full((n0, M), -1, np.int32), "contact_speed": np.full((n0, M), np.nan)}
         per = max(int(chunk) // M, 1)
         spans = [(i0, min(i0 + per, n0)) for i0 in range(0, n0, per)]
 
@@ -257,13 +280,15 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
             with torch.no_grad():  # grad mode is per thread
                 part = {k: v[i0:i1] for k, v in arr.items()}
                 res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep,
-                                      conditioning, residual)
+                                      conditioning, residual, limits)
             for k in STATES:  # disjoint slices: safe from several threads
                 sim[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
             for k in scales:
                 scales[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
             collided[i0:i1] = res["collided"].reshape(i1 - i0, M)
             clipped[i0:i1] = res["clipped"].reshape(i1 - i0, M)
+            for k in events:
+                events[k][i0:i1] = res[k].reshape(i1 - i0, M)
 
         if workers is None:
             workers = 2 if torch.get_num_threads() >= 2 else 1
@@ -282,19 +307,22 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                 torch.set_num_threads(threads)
     truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
     return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
-                    speed_clipped=clipped, history=H, dt=dt, seed=int(seed),
-                    info={"model": spec.name, "samples": M, "conditioning": conditioning, "residual": residual})
+                    speed_clipped=clipped, history=H, dt=dt, seed=int(seed), events=events,
+                    info={"model": spec.name, "samples": M, "conditioning": conditioning, "residual": residual,
+                          "limits": limits.to_dict()})
 
 
-def advance(model, cond: SlidingConditioner, state, x: torch.Tensor, t_now: float, z: torch.Tensor,
-            p: torch.Tensor, v: torch.Tensor, mean_kw: dict | None = None):
+def advance(model, cond: SlidingConditioner | None, state, x: torch.Tensor, t_now: float, z: torch.Tensor,
+            p: torch.Tensor, v: torch.Tensor, mean_kw: dict | None = None, limits: PhysicalLimits | None = None):
     """One step of Algorithm 1 for a batch of vehicles.
 
     The mean model at context ``x`` ``(n, 3)``, the residual drawn from the GP conditioned on each
-    vehicle's window (with standard normals ``z``) and pushed into it, then ``v += a dt`` and
+    vehicle's window (with standard normals ``z``) and pushed into it, the sum bounded by ``limits``
+    (:class:`~bayes_cf.simulate.physics.PhysicalLimits`), then ``v += a dt`` and
     ``p += (v_old + v_new) dt / 2``, a speed that would turn negative clipped at 0 (the applied
     acceleration is then ``-v / dt``). With ``cond=None`` there is no residual (the mean alone).
-    Returns ``(a, p, v, clipped, state, mean_output)``.
+    Returns ``(a, p, v, clipped, state, mean_output, bound_hit)``; the caller stops a vehicle behind its
+    leader (:func:`~bayes_cf.simulate.physics.stop_behind`).
     """
     gp = p.dtype
     dt = model.dt
@@ -310,15 +338,17 @@ def advance(model, cond: SlidingConditioner, state, x: torch.Tensor, t_now: floa
         delta = mu + var.sqrt() * z
         cond.push(xn, delta)
         a = a + delta
+    a, hit = bound_acceleration(a, limits or PhysicalLimits())
     v_new = v + a * dt
     neg = v_new < 0
     if bool(neg.any()):
         v_new = torch.where(neg, torch.zeros_like(v_new), v_new)
         a = torch.where(neg, -v / dt, a)
-    return a, p + 0.5 * (v + v_new) * dt, v_new, neg, state, out
+    return a, p + 0.5 * (v + v_new) * dt, v_new, neg, state, out, hit
 
 
-def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="exact", residual="conditioned"):
+def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="exact", residual="conditioned",
+                    limits=None):
     """Advance the rollouts of some starts (``M`` each) over ``S`` steps; arrays of ``(n * M, S)``."""
     gp = settings.gp_dtype.value()
     dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
@@ -370,18 +400,33 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
     z = z.T.contiguous()
     collided = torch.zeros(R, dtype=torch.bool)
     clipped = torch.zeros(R, dtype=torch.int32)
+    bound_hits = torch.zeros(R, dtype=torch.int32)
+    outside = torch.zeros(R, dtype=torch.int32)
+    contact_step = torch.full((R,), -1, dtype=torch.int32)
+    contact_speed = torch.full((R,), float("nan"), dtype=gp)
+    q = getattr(mean.scaler, "quantiles", None)
     for j in range(S):
         s_now = pl[:, j] - L - p
         x = torch.stack([s_now.clamp_min(GAP_FLOOR), v - vl[:, j], v], -1)
-        a, p, v, neg, state, out = advance(model, cond, state, x, j * dt, z[j], p, v, mean_kw)
+        outside += outside_training(x, q).to(torch.int32)
+        v_old = v
+        a, p, v, neg, state, out, hit = advance(model, cond, state, x, j * dt, z[j], p, v, mean_kw, limits)
+        p, v, contact, closing = stop_behind(p, v, pl[:, j + 1] - L, vl[:, j + 1])
+        if bool(contact.any()):  # stopped behind the leader: the applied acceleration is what it took
+            a = torch.where(contact, (v - v_old) / dt, a)
+            first = contact & (contact_step < 0)
+            contact_step = torch.where(first, torch.full_like(contact_step, j), contact_step)
+            contact_speed = torch.where(first, closing, contact_speed)
         clipped += neg.to(torch.int32)
+        bound_hits += hit.to(torch.int32)
         s_next = pl[:, j + 1] - L - p
-        collided |= s_next <= 0
+        collided |= contact
         out_a[j], out_v[j], out_s[j] = a, v, s_next
         if keep:
             out_l[j], out_sig[j] = out.l, out.sigma
     res = {"a": out_a.T.numpy(), "v": out_v.T.numpy(), "s": out_s.T.numpy(), "collided": collided.numpy(),
-           "clipped": clipped.numpy()}
+           "clipped": clipped.numpy(), "bound_hits": bound_hits.numpy(), "outside": outside.numpy(),
+           "contact_step": contact_step.numpy(), "contact_speed": contact_speed.numpy()}
     if keep:
         res.update(l=out_l.T.numpy(), sigma=out_sig.T.numpy())
     return res

@@ -1,0 +1,71 @@
+"""Closed-loop physics of a simulated follower: bounded acceleration, no passing through the leader, and
+how far the simulation strays from the contexts a model was trained on.
+
+A mean model plus a GP residual can ask for any acceleration and knows nothing of solid vehicles, so the
+simulators apply three stated rules after the model has spoken:
+
+1. **Bounded acceleration.** The applied acceleration is clipped to ``[a_min, a_max]``
+   (:class:`PhysicalLimits`, default -9 m/s^2, about the braking limit of a car on a dry road, and
+   +5 m/s^2, beyond a passenger car's traction-limited launch); each clipped step is counted.
+2. **No passing through.** A follower whose integrated position would reach its leader's rear stops at a
+   zero gap behind it, moving on at most at the leader's speed; the contact is an event, recorded with its
+   time, vehicle and closing speed at impact, and counted as a collision. The residual window keeps the
+   residual the model drew: contact changes the state, not the model.
+3. **Speeds do not turn negative** (clipped at 0, the applied acceleration then ``-v / dt``), counted.
+
+:func:`outside_training` measures the share of simulated contexts ``(s, dv, v)`` outside the central
+98 % (the 1st to 99th percentile, per column) of the model's training contexts, which every fitted model
+keeps (:class:`~bayes_cf.means.ContextScaler`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+__all__ = ["PhysicalLimits", "bound_acceleration", "outside_training", "stop_behind"]
+
+
+@dataclass(frozen=True)
+class PhysicalLimits:
+    """Bounds on the applied acceleration (m/s^2)."""
+
+    a_min: float = -9.0
+    a_max: float = 5.0
+
+    def __post_init__(self):
+        if not (self.a_min < 0 < self.a_max):
+            raise ValueError(f"need a_min < 0 < a_max, got a_min={self.a_min}, a_max={self.a_max}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def bound_acceleration(a: torch.Tensor, limits: PhysicalLimits) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(clipped a, hit)``: the acceleration within the limits and where it was clipped."""
+    hit = (a < limits.a_min) | (a > limits.a_max)
+    return a.clamp(limits.a_min, limits.a_max), hit
+
+
+def stop_behind(p_new: torch.Tensor, v_new: torch.Tensor, rear: torch.Tensor, v_lead: torch.Tensor):
+    """Stop a follower at a zero gap behind its leader's rear ``rear`` when it would reach it.
+
+    Returns ``(p, v, contact, closing_speed)``: the position clamped at ``rear``, the speed at most the
+    leader's there, where contact happened, and the closing speed ``v_new - v_lead`` it would have hit with.
+    """
+    contact = p_new >= rear
+    closing = v_new - v_lead
+    p = torch.where(contact, rear, p_new)
+    v = torch.where(contact, torch.minimum(v_new, v_lead.clamp_min(0.0)), v_new)
+    return p, v, contact, closing
+
+
+def outside_training(x: torch.Tensor, quantiles: torch.Tensor | None) -> torch.Tensor:
+    """``(n,)`` booleans: a context row ``(s, dv, v)`` lies outside the training data's 1st-99th percentile
+    box in any column (all False when the model does not know its training range)."""
+    if quantiles is None or not bool(torch.isfinite(quantiles).all()):
+        return torch.zeros(x.shape[0], dtype=torch.bool)
+    q = quantiles.to(x.dtype)
+    lo, hi = q[0], q[-1]
+    return ((x < lo) | (x > hi)).any(-1)
