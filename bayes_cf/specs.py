@@ -20,7 +20,8 @@ Model spec (``models/<mean>-<residual>.toml``)::
 Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
 
     method = "map"               # map | nuts | svi
-    [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size
+    [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
+                                 # min_steps
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest)
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
     [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
@@ -101,7 +102,8 @@ class MapSpec:
     clip_norm: float = 1.0
     max_epochs: int = 500
     patience: int = 20
-    batch_size: int = 64
+    batch_size: int = 1      # spans per optimiser step: 1, the paper's unit (one span of consecutive steps)
+    min_steps: int = 2000    # optimiser steps before early stopping may end a fit
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,6 @@
 """MAP training: every spec trains, resuming is exact, fitted models save and load; recovery (slow)."""
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -147,3 +148,43 @@ def test_gibbs_model_recovers_a_context_dependent_lengthscale():
     ls, truth = np.concatenate(ls), np.concatenate(truth)
     corr = np.corrcoef(ls, truth)[0, 1]
     assert corr > 0.6, corr
+
+
+def test_training_unit_min_steps_and_step_counts(fhwa, tmp_path):
+    """One span per optimiser step by default; early stopping waits for min_steps; the log counts steps."""
+    spec = load_model_spec(ROOT / "models" / "idm-white.toml")
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 6, "patience": 1, "min_steps": 10 ** 6},
+                                   "split": {"n_test": 10}})
+    r = fit_map(spec, inf, fhwa, out_dir=tmp_path / "run", seed=0, quiet=True)
+    n_segments = r.segments["train_segments"]
+    assert r.segments["batch_size"] == 1
+    assert all(h["optimizer_steps"] == n_segments for h in r.history)        # one step per span
+    assert r.history[-1]["optimizer_steps_total"] == 6 * n_segments == r.segments["optimizer_steps"]
+    assert len(r.history) == 6 and r.stopped == "max epochs"                  # patience 1, but min_steps not met
+    logged = [json.loads(x) for x in (tmp_path / "run" / "fit.log").read_text().splitlines() if x.startswith("{")]
+    assert logged[-1]["optimizer_steps_total"] == 6 * n_segments
+    early = replace(inf, map=replace(inf.map, min_steps=1))
+    r2 = fit_map(spec, early, fhwa, seed=0, quiet=True)
+    assert r2.stopped == "early stopping" or len(r2.history) == 6
+
+
+def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):
+    """An untrained DeepAR (one tiny epoch) outputs nearly a constant: fit.json, fit.log and the console say so;
+    the IDM's mean responds to the gap and the closing speed with the IDM's signs."""
+    spec = load_model_spec(ROOT / "models" / "deepar-gibbs.toml")
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 1, "batch_size": 64},
+                                   "split": {"n_test": 10}})
+    r = fit_map(spec, inf, fhwa, out_dir=tmp_path / "run", seed=0, quiet=False)
+    d = json.loads((tmp_path / "run" / "fit.json").read_text())["mean_diagnostics"]
+    assert d["validation"]["degenerate"] is True and "constant" in d["validation"]["reason"]
+    assert d["validation"]["spread_ratio"] < 0.1 and abs(d["validation"]["explained_variance"]) < 0.05
+    assert "the fitted mean is degenerate" in (tmp_path / "run" / "fit.log").read_text()
+    assert "the fitted mean is degenerate" in capsys.readouterr().err
+    # the IDM at its textbook values: brakes harder when closer and when closing faster
+    from bayes_cf.model import CarFollowingModel
+    from bayes_cf.model.diagnostics import mean_diagnostics
+
+    idm = CarFollowingModel(load_model_spec(ROOT / "models" / "idm-se.toml"), fhwa.dt)
+    md = mean_diagnostics(idm, fhwa.subset(r.split["val"]))
+    assert md["slope_gap"] > 0 and md["slope_closing_speed"] < 0 and md["spread_ratio"] > 0.1
+    assert len(md["response"]["gap"]["x"]) == len(md["response"]["gap"]["a"]) == 25

@@ -24,6 +24,8 @@ def test_twelve_model_specs_parse_and_are_named_after_their_file():
 def test_map_spec_has_the_papers_settings():
     s = load_inference_spec(ROOT / "inference" / "map.toml")
     assert (s.map.lr, s.map.weight_decay, s.map.clip_norm, s.map.max_epochs) == (1e-3, 1e-3, 1.0, 500)
+    assert s.map.batch_size == 1 and s.map.min_steps >= 1000   # one span per optimiser step, as the paper
+    assert s.split.test_selection == "random"
     assert InferenceSpec.from_dict(s.to_dict()) == s
 
 

@@ -24,7 +24,7 @@ from bayes_cf.specs import MEANS, RESIDUALS, load_inference_spec, load_model_spe
 __all__ = ["demo_cells", "run_demo"]
 
 ROOT = Path(__file__).resolve().parents[2]
-#: fhwa-hv has 15 pairs longer than 50 s: the ten longest are the test pairs
+#: fhwa-hv has 15 pairs longer than 50 s: ten of them, drawn with the seed, are the test pairs
 SPLIT = {"n_test": 10, "min_test_duration": 50.0, "val_fraction": 0.3}
 
 
@@ -40,8 +40,8 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
     models_dir, inf_dir = _spec_dirs()
     map_spec = load_inference_spec(inf_dir / "map.toml")
     map_spec = replace(map_spec, split=replace(map_spec.split, **SPLIT))
-    if quick:
-        map_spec = replace(map_spec, map=replace(map_spec.map, max_epochs=3, patience=3))
+    if quick:  # eight spans per optimiser step only here, to keep the small version fast (recorded in its specs)
+        map_spec = replace(map_spec, map=replace(map_spec.map, max_epochs=3, patience=3, batch_size=8))
     nuts_spec = load_inference_spec(inf_dir / "nuts.toml")
     nuts_spec = replace(nuts_spec, split=replace(nuts_spec.split, **SPLIT))
     # the spec's own four chains of 500 + 500: the lean sampler takes seconds for the pooled models
@@ -49,7 +49,7 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
         nuts_spec = replace(nuts_spec, nuts=replace(nuts_spec.nuts, chains=2, warmup=30, draws=30, max_tree_depth=5),
                             bayes=replace(nuts_spec.bayes, n_segments=6, segment_length=30,
                                           posterior_predictive_draws=10),
-                            map=replace(nuts_spec.map, max_epochs=3, patience=3))
+                            map=replace(nuts_spec.map, max_epochs=3, patience=3, batch_size=8))
     cells = [Cell(load_model_spec(models_dir / f"{m}-{r}.toml"), map_spec, seed, "map") for m in MEANS for r in RESIDUALS]
     cells += [Cell(load_model_spec(models_dir / f"idm-{r}.toml"), nuts_spec, seed, "nuts") for r in ("se", "gibbs")]
     return cells

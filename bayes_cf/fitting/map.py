@@ -4,7 +4,15 @@ The paper's settings by default (``inference/map.toml``): Adam, learning rate 1e
 the networks' weights (not on the IDM's physical parameters, the kernel's or the noise, which have their
 own learning rate ``physical_lr``, 1e-2 by default, since the paper gives none), gradient-norm
 clipping at 1, up to 500 epochs, early stopping on the validation NLL with the best parameters kept.
-Each optimiser step scores up to ``batch_size`` segments of one span length.
+Each optimiser step scores ``batch_size`` segments of one span length: one span of 256 consecutive steps
+by default, the paper's unit (several spans per step divide the number of steps by that many, and on
+small data the networks then never leave their initialisation). Early stopping cannot end a fit before
+``min_steps`` optimiser steps; the log records the steps of every epoch and in total.
+
+After the fit, :func:`~bayes_cf.model.diagnostics.mean_diagnostics` checks what the mean learned (its
+teacher-forced explained variance and its response to the gap and closing speed) on the training and
+validation pairs; ``fit.json`` keeps the figures, and a degenerate mean (nearly constant, or explaining
+almost nothing) is a warning in ``fit.log``, on the console and in the report.
 
 A checkpoint is written atomically after every epoch (parameters, optimiser state, RNG states, the best
 parameters so far, the history, the specs, seed and data hash); a run that finds one for the same specs,
@@ -29,6 +37,7 @@ from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, NumericalError, SpecError
 from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.model.car_following import nugget_treatment
+from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
@@ -52,6 +61,7 @@ class FitResult:
     seed: int
     out_dir: Path | None = None
     segments: dict = field(default_factory=dict)
+    mean_diagnostics: dict = field(default_factory=dict)
 
 
 def segment_for(spec: ModelSpec, table: PairTable) -> Segments:
@@ -152,7 +162,7 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
     opt = torch.optim.Adam(groups, lr=ms.lr)
     gen = torch.Generator().manual_seed(seed)
 
-    history, best_val, best_epoch, bad, epoch = [], float("inf"), 0, 0, 0
+    history, best_val, best_epoch, bad, epoch, opt_steps = [], float("inf"), 0, 0, 0, 0
     best_state = copy.deepcopy(model.state_dict())
     ck_path = out_dir / CHECKPOINT if out_dir else None
     log = None
@@ -168,17 +178,18 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
         gen.set_state(ck["shuffle_rng"])
         best_state, best_val, best_epoch = ck["best_state"], ck["best_val"], ck["best_epoch"]
         bad, epoch, history = ck["bad_epochs"], ck["epoch"], list(ck["history"])
+        opt_steps = int(ck.get("optimizer_steps", sum(r.get("optimizer_steps", 0) for r in history)))
         _log(log, f"resumed from {ck_path} after epoch {epoch}")
 
     stopped = "max epochs"
-    if bad >= ms.patience:
+    if bad >= ms.patience and opt_steps >= ms.min_steps:
         stopped = "early stopping"
     progress = _progress(max_epochs, epoch, quiet, model_spec.name)
     try:
         while epoch < max_epochs and stopped != "early stopping":
             t0 = time.perf_counter()
             model.train()
-            total, steps = 0.0, 0
+            total, steps, n_opt = 0.0, 0, 0
             for gi, idx in _plan(train, ms.batch_size, gen):
                 batch = train[gi][idx]
                 opt.zero_grad(set_to_none=True)
@@ -189,9 +200,11 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), ms.clip_norm)
                 opt.step()
+                n_opt += 1
                 total += nll.item()
                 steps += n
             epoch += 1
+            opt_steps += n_opt
             train_nll = total / steps
             val_nll = evaluate_nll(model, val)
             if val_nll < best_val:
@@ -200,15 +213,17 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
             else:
                 bad += 1
             record = {"epoch": epoch, "train_nll": train_nll, "val_nll": val_nll,
-                      "seconds": time.perf_counter() - t0, "steps": steps}
+                      "seconds": time.perf_counter() - t0, "steps": steps, "optimizer_steps": n_opt,
+                      "optimizer_steps_total": opt_steps}
             history.append(record)
-            if bad >= ms.patience:
+            if bad >= ms.patience and opt_steps >= ms.min_steps:
                 stopped = "early stopping"
             if ck_path is not None:
                 atomic_torch_save(ck_path, {
                     "format": FORMAT, "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
                     "best_state": best_state, "best_val": best_val, "best_epoch": best_epoch, "bad_epochs": bad,
                     "history": history, "torch_rng": torch.get_rng_state(), "shuffle_rng": gen.get_state(),
+                    "optimizer_steps": opt_steps,
                     "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),
                     "seed": seed, "data_hash": data_hash, "dt": data.dt})
             _log(log, json.dumps(record))
@@ -221,10 +236,24 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
             log.close()
     model.load_state_dict(best_state)
     model.eval()
+    diag = {"train": mean_diagnostics(model, split.train)}
+    if len(split.val):
+        diag["validation"] = mean_diagnostics(model, split.val)
+    judged = diag.get("validation", diag["train"])
+    if judged.get("degenerate"):
+        line = (f"warning: {model_spec.name}: the fitted mean is degenerate on the "
+                f"{'validation' if 'validation' in diag else 'training'} pairs: {judged['reason']}")
+        if out_dir:
+            with open(out_dir / "fit.log", "a") as fh:
+                _log(fh, line)
+        if not quiet:
+            print(f"[fit] {line}", file=sys.stderr, flush=True)
     result = FitResult(model=model, history=history, best_epoch=best_epoch, stopped=stopped, split=split.ids(),
                        data_hash=data_hash, seed=seed, out_dir=out_dir,
                        segments={"train_segments": train_segs.n_segments, "train_steps": train_segs.n_steps,
-                                 "dropped": train_segs.dropped})
+                                 "dropped": train_segs.dropped, "batch_size": ms.batch_size,
+                                 "optimizer_steps": opt_steps},
+                       mean_diagnostics=diag)
     if out_dir:
         save_fitted(result, out_dir, inference_spec, data)
     return result
@@ -267,7 +296,7 @@ def save_fitted(result: FitResult, out_dir, inference_spec: InferenceSpec, data:
         "data": {"name": data.name, "hash": result.data_hash, "dt": data.dt, "pairs": len(data)},
         "split": result.split, "segments": result.segments, "best_epoch": result.best_epoch,
         "stopped": result.stopped, "history": result.history, "parameters": fitted_parameters(m),
-        "nugget": nugget_treatment(m.spec),
+        "nugget": nugget_treatment(m.spec), "mean_diagnostics": result.mean_diagnostics,
         "provenance": provenance()})
 
 

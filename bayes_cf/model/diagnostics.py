@@ -1,0 +1,92 @@
+"""What a fitted mean model learned: its teacher-forced fit and its response to the gap and closing speed.
+
+A fit whose loss fell can still have a mean that outputs a constant while the GP residual explains the
+data (a smooth, nearly noise-free residual interpolates recorded accelerations better than any function
+of the context). :func:`mean_diagnostics` measures, on recorded pairs:
+
+- the **teacher-forced** mean ``f(x_t)`` (fed the recorded context, as in training) against the recorded
+  acceleration: its RMSE, the **explained variance** ``1 - var(a - f) / var(a)``, the correlation and the
+  ratio of the mean's standard deviation to the data's;
+- its **response curves**: the mean acceleration over the data's range (1st to 99th percentile) of the
+  gap at ``dv = 0``, and of the closing speed at the median gap, at the median speed, each context held
+  for the mean's warm-up so that a recurrent or delay-embedded mean sees it as steady; the slopes of a
+  least-squares line through each curve (``da/ds`` in 1/s^2, ``da/d(dv)`` in 1/s) summarise them (the IDM
+  brakes harder when closer and when closing faster: ``da/ds > 0``, ``da/d(dv) < 0``);
+- a **degenerate** flag, raised when the explained variance is below :data:`MIN_EXPLAINED` or the mean's
+  spread is below :data:`MIN_SPREAD` of the data's, with the reason in words.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from bayes_cf.model.batch import to_batch
+
+__all__ = ["MIN_EXPLAINED", "MIN_SPREAD", "mean_diagnostics", "response_curves"]
+
+#: A mean explaining less than this share of the acceleration variance is flagged as degenerate.
+MIN_EXPLAINED = 0.05
+#: ... and so is one whose output varies less than this share of the data's standard deviation.
+MIN_SPREAD = 0.1
+
+
+def _teacher_forced(model, table) -> tuple[np.ndarray, np.ndarray]:
+    from bayes_cf.data.segments import segment
+
+    s = model.spec.segments
+    segs = segment(table, length=s.length, warmup=max(s.warmup, getattr(model.mean, "delay", 1) - 1),
+                   min_span=min(s.min_span, s.length), lengths="pow2")
+    pred, obs = [], []
+    with torch.no_grad():
+        for sb in segs.batches:
+            b = to_batch(sb, table.dt)
+            pred.append(model.mean_outputs(b).a.double().reshape(-1).numpy())
+            obs.append(b.a.reshape(-1).numpy())
+    if not pred:
+        return np.array([]), np.array([])
+    return np.concatenate(pred), np.concatenate(obs)
+
+
+def response_curves(model, table, points: int = 25) -> dict:
+    """Mean acceleration against the gap (``dv = 0``) and against the closing speed (median gap), both at the
+    median speed, over the 1st-99th percentile of ``table``'s contexts; a dict of lists."""
+    x = table.frame[["s", "dv", "v"]].to_numpy(float)
+    q = np.quantile(x, [0.01, 0.5, 0.99], axis=0)
+    s_med, v_med = float(q[1, 0]), float(q[1, 2])
+    gaps = np.linspace(max(q[0, 0], 0.5), q[2, 0], points)
+    dvs = np.linspace(q[0, 1], q[2, 1], points)
+    warm = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1) - 1, 1)
+    ctx_s = np.stack([gaps, np.zeros(points), np.full(points, v_med)], -1)
+    ctx_dv = np.stack([np.full(points, s_med), dvs, np.full(points, v_med)], -1)
+    out = {}
+    with torch.no_grad():
+        for name, ctx, grid in (("gap", ctx_s, gaps), ("closing_speed", ctx_dv, dvs)):
+            c = torch.as_tensor(ctx, dtype=torch.float32)[:, None].expand(-1, warm + 1, 3).contiguous()
+            a = model.mean.forward(c, warm).a[:, -1].double().numpy()
+            out[name] = {"x": grid.tolist(), "a": a.tolist(), "slope": float(np.polyfit(grid, a, 1)[0])}
+    out["at"] = {"s": s_med, "v": v_med}
+    return out
+
+
+def mean_diagnostics(model, table) -> dict:
+    """Teacher-forced fit, response curves and a degenerate flag of ``model``'s mean on ``table``'s pairs."""
+    model.eval()
+    f, a = _teacher_forced(model, table)
+    if f.size < 2:
+        return {"steps": int(f.size), "degenerate": None, "reason": "too few steps to judge the mean"}
+    var_a = float(a.var())
+    explained = 1.0 - float((a - f).var()) / var_a if var_a > 0 else float("nan")
+    spread = float(f.std() / a.std()) if a.std() > 0 else float("nan")
+    corr = float(np.corrcoef(f, a)[0, 1]) if f.std() > 0 else 0.0
+    reasons = []
+    if explained < MIN_EXPLAINED:
+        reasons.append(f"explains {explained:.1%} of the acceleration variance (< {MIN_EXPLAINED:.0%})")
+    if spread < MIN_SPREAD:
+        reasons.append(f"its output varies {spread:.1%} as much as the data (< {MIN_SPREAD:.0%}): nearly constant")
+    resp = response_curves(model, table)
+    return {"steps": int(f.size), "rmse": float(np.sqrt(np.mean((a - f) ** 2))), "data_sd": float(a.std()),
+            "mean_sd": float(f.std()), "explained_variance": explained, "spread_ratio": spread,
+            "correlation": corr, "slope_gap": resp["gap"]["slope"],
+            "slope_closing_speed": resp["closing_speed"]["slope"], "response": resp,
+            "degenerate": bool(reasons), "reason": "; ".join(reasons)}
