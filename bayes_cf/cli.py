@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import traceback
+from pathlib import Path
 
 from bayes_cf import __version__
 from bayes_cf.errors import BayesCFError
@@ -85,9 +86,12 @@ def _cmd_fit(args) -> int:
     result = fit_map(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed,
                      max_epochs=args.max_epochs, quiet=args.quiet)
     last = result.history[-1] if result.history else {}
+    md = result.mean_diagnostics.get("validation", result.mean_diagnostics.get("train", {}))
     print(json.dumps({"model": model_spec.name, "out": str(args.out), "epochs": len(result.history),
                       "best_epoch": result.best_epoch, "stopped": result.stopped,
-                      "train_nll": last.get("train_nll"), "val_nll": last.get("val_nll")}))
+                      "optimizer_steps": result.segments.get("optimizer_steps"),
+                      "train_nll": last.get("train_nll"), "val_nll": last.get("val_nll"),
+                      "mean_explained_variance": md.get("explained_variance"), "mean_degenerate": md.get("degenerate")}))
     return 0
 
 
@@ -98,7 +102,11 @@ def _cmd_evaluate(args) -> int:
     scores, ro, which = evaluate_run(args.run_dir, table, args.out, samples=args.samples, horizon=args.horizon,
                                      seed=args.seed, conditioning=args.conditioning, decompose=args.decompose)
     print(summary_table(scores).to_string())
-    print(json.dumps({"out": str(args.out), "pairs": which, **ro.summary()}))
+    md = json.loads((Path(args.out) / "summary.json").read_text()).get("mean_diagnostics", {})
+    if md.get("degenerate"):
+        print(f"bayes-cf: warning: the fitted mean is degenerate on these pairs: {md['reason']}", file=sys.stderr)
+    print(json.dumps({"out": str(args.out), "pairs": which, **ro.summary(),
+                      "mean_explained_variance": md.get("explained_variance"), "mean_degenerate": md.get("degenerate")}))
     return 0
 
 

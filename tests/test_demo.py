@@ -23,7 +23,11 @@ def test_quick_demo_writes_the_study(quick_demo):
     assert cal.groupby(["model", "method"]).ngroups == 14 and set(cal["state"]) == {"a", "v", "s"}
     assert "Calibration of the rollouts" in report and "Decomposition" in report and "conditioning: **exact**" in report
     manifest = json.loads((out / "report.json").read_text())
-    assert {"calibration_coverage", "calibration_pit"} <= set(manifest["figures"])
+    assert {"calibration_coverage", "calibration_pit", "mean_response"} <= set(manifest["figures"])
+    assert "What the mean models learned" in report and "Closed loop: every model's platoon" in report
+    grid = json.loads((out / "grid.json").read_text())
+    for rec in grid["cells"]:
+        assert {"train", "test"} <= set(rec["mean_diagnostics"]) and "min_gap" in rec["platoon"]
     assert summary["provenance"]["versions"]["torch"]
     demo = json.loads((out / "demo.json").read_text())
     assert demo["data"]["hash"] == summary["data"]["hash"]

@@ -75,6 +75,7 @@ def test_cli_evaluate_writes_tables(fhwa, tmp_path, capsys):
     stdout = capsys.readouterr().out
     info = json.loads(stdout.strip().splitlines()[-1])
     assert info["pairs"] == "the fit's test pairs" and info["rollouts"] == info["starts"] * 8
+    assert isinstance(info["mean_degenerate"], bool) and "bound_hits" in info and "outside_training_share" in info
     for f in ("scores.csv", "scores.parquet", "summary.md", "summary.json", "calibration.csv", "calibration.parquet"):
         assert (out / f).exists()
     assert pd.read_parquet(out / "scores.parquet").equals(pd.read_csv(out / "scores.csv"))

@@ -17,7 +17,8 @@ from bayes_cf.model import to_batch
 from bayes_cf.specs import InferenceSpec, ModelSpec, load_model_spec
 
 ROOT = Path(__file__).resolve().parents[1]
-QUICK = InferenceSpec.from_dict({"method": "map", "map": {"lr": 3e-3, "max_epochs": 3, "patience": 10},
+# 16 spans per optimiser step here: the per-epoch loss of single-span steps is too noisy to fall in 3 epochs
+QUICK = InferenceSpec.from_dict({"method": "map", "map": {"lr": 3e-3, "max_epochs": 3, "patience": 10, "batch_size": 16},
                                  "split": {"n_test": 10}})
 
 

@@ -116,10 +116,12 @@ def test_report_of_a_single_map_fit(tmp_path):
     fit_map(spec, load_inference_spec("inference/map.toml"), table, out_dir=run, max_epochs=2, quiet=True)
     evaluate_run(run, table, run / "eval", samples=10)
     res = build_report(run)
-    assert res["figures"] == ["training_curve", "fig5_error_distributions", "calibration_coverage", "calibration_pit"]
+    assert res["figures"] == ["training_curve", "fig5_error_distributions", "calibration_coverage", "calibration_pit",
+                              "mean_response"]
     assert "summary table" in res["tables"] and "fitted parameters" in res["tables"]
     md = (run / "report.md").read_text()
     assert "idm-gibbs" in md and "| CRPS(a) |" in md and "## Calibration of the rollouts" in md
+    assert "## What the mean models learned" in md and "teacher-forced mean diagnostics" in res["tables"]
     assert pd.read_parquet(run / "eval" / "scores.parquet")["method"].eq("map").all()
 
 
@@ -135,7 +137,7 @@ def test_report_of_a_single_nuts_fit(tmp_path):
     run = tmp_path / "nuts"
     fit_bayes(ModelSpec.from_dict(dict(name="idm-se", mean="idm", residual="se")), inf, data, out_dir=run, quiet=True)
     res = build_report(run)
-    assert res["figures"] == ["trace_idm-se", "rank_idm-se", "ppc_idm-se"]
+    assert res["figures"] == ["mean_response", "trace_idm-se", "rank_idm-se", "ppc_idm-se"]
     assert any("ArviZ summary" in t for t in res["tables"]) and "Bayesian fits: diagnostics" in res["sections"]
 
 

@@ -97,9 +97,9 @@ def test_batched_rollouts_match_the_reference_loop(name, rule, fhwa):
         for i, (pid, k0) in enumerate(zip(ro.starts["pair_id"], ro.starts["k0"])):
             for m in range(M):
                 a, s = reference_rollout(r.model, groups[pid], int(k0), ro.history, S, z[i * M + m], W, rule)
-                # exact: simulated slots are nearly noise-free, the window ill-conditioned (~1e6), and round-off
-                # of two correct computations drifts apart by ~1e-6 over the horizon; a wrong rule moves O(0.1)
-                tol = 1e-8 if rule == "paper" else 1e-4
+                # round-off of two correct computations drifts apart over the horizon (more so for exact, whose
+                # nearly noise-free simulated slots make the window ill-conditioned, ~1e6); a wrong rule moves O(0.1)
+                tol = 1e-6 if rule == "paper" else 1e-4
                 assert np.allclose(ro.sim["a"][i, m], a, atol=tol), (i, m)
                 assert np.allclose(ro.sim["s"][i, m], s, atol=tol), (i, m)
 

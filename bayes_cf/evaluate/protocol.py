@@ -211,8 +211,12 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
     scores, ro, cal = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws,
                                      method=method, workers=workers, conditioning=conditioning, decompose=decompose,
                                      calibration=True, limits=limits)
+    from bayes_cf.model.diagnostics import mean_diagnostics
+
+    md = mean_diagnostics(model, test)
     write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run), "pairs": which,
-                                   "rollouts": ro.summary(), "conditioning": conditioning, "decompose": decompose},
+                                   "rollouts": ro.summary(), "conditioning": conditioning, "decompose": decompose,
+                                   "mean_diagnostics": md},
                  calibration=cal)
     return scores, ro, which
 

@@ -274,6 +274,8 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         note(f"fit done in {record['wall_seconds']['fit']} s")
         fit = json.loads((run / "fit.json").read_text())
         record["parameters"] = fit.get("parameters")
+        record["mean_diagnostics"] = {k: {kk: vv for kk, vv in v.items() if kk != "response"}
+                                      for k, v in (fit.get("mean_diagnostics") or {}).items()}
         if "diagnostics" in fit:
             record["diagnostics"] = fit["diagnostics"]
 
@@ -286,6 +288,9 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         cal = pd.read_parquet(folder / "eval" / "calibration.parquet")
         cal = cal.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
         record["rollouts"] = ro.summary()
+        test_md = _read_json(folder / "eval" / "summary.json").get("mean_diagnostics")
+        if test_md:
+            record["mean_diagnostics"]["test"] = test_md
         record["wall_seconds"]["evaluate"] = round(time.perf_counter() - t0, 3)
         note(f"evaluation done in {record['wall_seconds']['evaluate']} s")
 

@@ -49,6 +49,7 @@ from bayes_cf.linalg import JitterWarning
 from bayes_cf.means import IDM_PARAMS
 from bayes_cf.model import CarFollowingModel, ModelBatch, to_batch
 from bayes_cf.model.car_following import nugget_treatment, white_nugget
+from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
@@ -562,6 +563,8 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
             "data": {"name": data.name, "hash": data.content_hash(), "dt": data.dt, "pairs": len(data)},
             "split": split.ids(), "segments": {"n_segments": batch.n_segments, "segment_length": batch.length},
             "parameters": fitted_parameters(model), "nugget": nugget_treatment(model_spec),
+            "mean_diagnostics": {"train": mean_diagnostics(model, split.train),
+                                 **({"validation": mean_diagnostics(model, split.val)} if len(split.val) else {})},
             "diagnostics": {k: v for k, v in diag.items() if k != "summary"},
             "provenance": provenance()})
     return result

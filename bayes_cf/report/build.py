@@ -209,6 +209,36 @@ def _feature(records: list) -> dict | None:
     return done[0] if done else None
 
 
+def _means_section(rep: Report, rows: list):
+    """What every mean learned: ``rows`` of ``(name, diagnostics)`` (the test pairs' where known)."""
+    from bayes_cf.report.figures import response_figure
+
+    rows = [(n, d) for n, d in rows if d and d.get("degenerate") is not None]
+    if not rows:
+        return
+    rep.h("What the mean models learned")
+    bad = [n for n, d in rows if d.get("degenerate")]
+    if bad:
+        rep.p(f"**Warning: {len(bad)} degenerate mean{'s' if len(bad) > 1 else ''}** ({', '.join(bad)}): nearly "
+              "constant or explaining almost none of the acceleration variance, so the residual GP does the work "
+              "and their columns in the tables above describe a Gaussian process with a (nearly) constant mean, "
+              "not the mean model.")
+    rep.p("The teacher-forced mean (fed the recorded context, as in training) against the recorded acceleration: "
+          "its RMSE, the share of the acceleration variance it explains, its spread relative to the data's, and "
+          "the slopes of its response to the gap (positive: brakes harder when closer) and to the closing speed "
+          "(negative: brakes harder when closing faster), as the IDM does.")
+    table = pd.DataFrame([{"model": n, "RMSE": d.get("rmse"), "explained variance": d.get("explained_variance"),
+                           "spread ratio": d.get("spread_ratio"), "correlation": d.get("correlation"),
+                           "da/ds": d.get("slope_gap"), "da/d(dv)": d.get("slope_closing_speed"),
+                           "degenerate": "**yes**" if d.get("degenerate") else "no"} for n, d in rows]).set_index("model")
+    rep.table(table.map(_fmt), "teacher-forced mean diagnostics")
+    curves = {n: d["response"] for n, d in rows if d.get("response")}
+    if curves:
+        rep.figure("mean_response", response_figure(curves),
+                   "Mean acceleration against the gap and the closing speed at the median speed (solid: IDM means; "
+                   "dashed: neural means). A flat line is a mean that ignores the context.")
+
+
 def _cell_figures(rep: Report, root: Path, records: list):
     from bayes_cf.report.figures import context_scales_figure, example_pairs, platoon_figure
 
@@ -401,6 +431,11 @@ def _grid_report(root: Path, title: str | None) -> Report:
         _scores_section(rep, scores, "")
     if (root / "calibration.parquet").exists():
         _calibration_section(rep, pd.read_parquet(root / "calibration.parquet"))
+    md_rows = []
+    for r in sorted(done, key=lambda r: (r.get("seed", 0), r.get("name", ""))):
+        md = r.get("mean_diagnostics") or {}
+        md_rows.append((r["name"], md.get("test") or md.get("validation") or md.get("train")))
+    _means_section(rep, md_rows)
     _cell_figures(rep, root, records)
     _bayes_section(rep, [(r, root / r["folder"] / "run") for r in records if "folder" in r])
     _cells_section(rep, records, grid.get("skipped", []))
@@ -432,6 +467,9 @@ def _fit_report(root: Path, title: str | None) -> Report:
         _scores_section(rep, pd.read_parquet(ev), "")
     if (root / "eval" / "calibration.parquet").exists():
         _calibration_section(rep, pd.read_parquet(root / "eval" / "calibration.parquet"))
+    md = _read_json(root / "eval" / "summary.json").get("mean_diagnostics") or (
+        (fit.get("mean_diagnostics") or {}).get("validation") or (fit.get("mean_diagnostics") or {}).get("train"))
+    _means_section(rep, [(name, md)])
     record = {"name": name, "folder": ".", "status": "done", "method": inf.get("method"), "seed": fit.get("seed"),
               "inference_spec": inf, "data": data, "model_spec": spec}
     _bayes_section(rep, [(record, root)])

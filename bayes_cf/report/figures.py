@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-__all__ = ["context_scales_figure", "coverage_figure", "error_distributions", "example_pairs", "pit_figure",
+__all__ = ["context_scales_figure", "coverage_figure", "response_figure", "error_distributions", "example_pairs", "pit_figure",
            "platoon_figure", "png", "ppc_figure", "rank_figure", "trace_figure", "training_curve"]
 
 RESIDUAL_COLOURS = {"gibbs": "#1b9e77", "matern52": "#d95f02", "se": "#7570b3", "white": "#888888"}
@@ -290,4 +290,26 @@ def pit_figure(cal: pd.DataFrame) -> Figure:
                 label = f"{key[0]} ({key[1]})" if len(key) > 1 and key[1] != "map" else key[0]
                 ax.set_ylabel(label, rotation=0, ha="right", va="center", fontsize=7)
     fig.suptitle("PIT of the record among the rollouts (all starts and steps)", fontsize=10)
+    return fig
+
+
+def response_figure(responses: dict) -> Figure:
+    """Each model's mean acceleration against the gap (``dv = 0``) and the closing speed (median gap), at the
+    median speed of the pairs it was checked on (``responses``: model name -> the ``response`` of
+    :func:`~bayes_cf.model.diagnostics.mean_diagnostics`)."""
+    fig = Figure(figsize=(11.0, 4.0), layout="constrained")
+    ax_s, ax_dv = fig.subplots(1, 2)
+    cmap = __import__("matplotlib").colormaps["tab20"]
+    for c, (name, r) in enumerate(responses.items()):
+        style = "-" if name.startswith("idm") else "--"
+        ax_s.plot(r["gap"]["x"], r["gap"]["a"], style, color=cmap(c % 20), lw=1.3, label=name)
+        ax_dv.plot(r["closing_speed"]["x"], r["closing_speed"]["a"], style, color=cmap(c % 20), lw=1.3)
+    ax_s.set_xlabel("gap s (m), dv = 0")
+    ax_dv.set_xlabel("closing speed dv (m/s), median gap")
+    for ax in (ax_s, ax_dv):
+        ax.set_ylabel("mean acceleration (m/s²)")
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.grid(alpha=0.3)
+    fig.legend(loc="outside right upper", fontsize=7)
+    fig.suptitle("What the mean models learned: response to the gap and the closing speed (flat = degenerate)")
     return fig
