@@ -195,7 +195,6 @@ class SlidingConditioner:
         self._pending = None
         j = self.oldest
         n_new = self.s0sq if self.conditioning == "paper" else self.jitter * kss
-        n_new = torch.as_tensor(n_new, dtype=var.dtype).expand_as(var)
         g = (var + n_new).unsqueeze(-1)                           # gamma = k** + n* - k*^T P k*
         P = self.P
         batch = torch.broadcast_shapes(P.shape[:-2], w.shape[:-1])
@@ -229,10 +228,12 @@ class SlidingConditioner:
                                    *self.X.shape[-2:]).clone()
         self.X[..., j, :] = x_next[..., 0, :]
         self.R[..., j] = r_next
-        if self.noise.shape[:-1] != n_new.shape:
-            self.noise = self.noise.expand(*torch.broadcast_shapes(self.noise.shape[:-1], n_new.shape),
-                                           self.H).clone()
-        self.noise[..., j] = n_new
+        if self.refresh:  # the slots' noise is only needed to refactor from scratch
+            n_new = torch.as_tensor(n_new, dtype=var.dtype).expand_as(var)
+            if self.noise.shape[:-1] != n_new.shape:
+                self.noise = self.noise.expand(*torch.broadcast_shapes(self.noise.shape[:-1], n_new.shape),
+                                               self.H).clone()
+            self.noise[..., j] = n_new
         self._pushes += 1
         if self.refresh and self._pushes % self.refresh == 0:
             self._refactor()

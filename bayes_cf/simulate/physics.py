@@ -44,17 +44,20 @@ class PhysicalLimits:
 
 def bound_acceleration(a: torch.Tensor, limits: PhysicalLimits) -> tuple[torch.Tensor, torch.Tensor]:
     """``(clipped a, hit)``: the acceleration within the limits and where it was clipped."""
-    hit = (a < limits.a_min) | (a > limits.a_max)
-    return a.clamp(limits.a_min, limits.a_max), hit
+    clipped = a.clamp(limits.a_min, limits.a_max)
+    return clipped, clipped != a
 
 
 def stop_behind(p_new: torch.Tensor, v_new: torch.Tensor, rear: torch.Tensor, v_lead: torch.Tensor):
     """Stop a follower at a zero gap behind its leader's rear ``rear`` when it would reach it.
 
     Returns ``(p, v, contact, closing_speed)``: the position clamped at ``rear``, the speed at most the
-    leader's there, where contact happened, and the closing speed ``v_new - v_lead`` it would have hit with.
+    leader's there, where contact happened, and the closing speed ``v_new - v_lead`` it would have hit with
+    (``None`` when nothing touched).
     """
     contact = p_new >= rear
+    if not bool(contact.any()):  # the common case: nothing to do
+        return p_new, v_new, contact, None
     closing = v_new - v_lead
     p = torch.where(contact, rear, p_new)
     v = torch.where(contact, torch.minimum(v_new, v_lead.clamp_min(0.0)), v_new)

@@ -404,26 +404,31 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
     outside = torch.zeros(R, dtype=torch.int32)
     contact_step = torch.full((R,), -1, dtype=torch.int32)
     contact_speed = torch.full((R,), float("nan"), dtype=gp)
-    q = getattr(mean.scaler, "quantiles", None)
+    v_start, s_start = v, pl[:, 0] - L - p
     for j in range(S):
         s_now = pl[:, j] - L - p
         x = torch.stack([s_now.clamp_min(GAP_FLOOR), v - vl[:, j], v], -1)
-        outside += outside_training(x, q).to(torch.int32)
         v_old = v
         a, p, v, neg, state, out, hit = advance(model, cond, state, x, j * dt, z[j], p, v, mean_kw, limits)
         p, v, contact, closing = stop_behind(p, v, pl[:, j + 1] - L, vl[:, j + 1])
-        if bool(contact.any()):  # stopped behind the leader: the applied acceleration is what it took
+        if closing is not None:  # stopped behind the leader: the applied acceleration is what it took
             a = torch.where(contact, (v - v_old) / dt, a)
             first = contact & (contact_step < 0)
             contact_step = torch.where(first, torch.full_like(contact_step, j), contact_step)
             contact_speed = torch.where(first, closing, contact_speed)
-        clipped += neg.to(torch.int32)
-        bound_hits += hit.to(torch.int32)
-        s_next = pl[:, j + 1] - L - p
-        collided |= contact
-        out_a[j], out_v[j], out_s[j] = a, v, s_next
+            collided |= contact
+        clipped += neg
+        bound_hits += hit
+        out_a[j], out_v[j], out_s[j] = a, v, pl[:, j + 1] - L - p
         if keep:
             out_l[j], out_sig[j] = out.l, out.sigma
+    # the contexts the mean saw, all steps at once: (S, R) each
+    q = getattr(mean.scaler, "quantiles", None)
+    if q is not None and bool(torch.isfinite(q).all()):
+        s_seen = torch.cat([s_start[None], out_s[:-1]]).clamp_min(GAP_FLOOR)
+        v_seen = torch.cat([v_start[None], out_v[:-1]])
+        x_seen = torch.stack([s_seen, v_seen - vl[:, :S].T, v_seen], -1)
+        outside = outside_training(x_seen.reshape(-1, 3), q).reshape(S, R).sum(0, dtype=torch.int32)
     res = {"a": out_a.T.numpy(), "v": out_v.T.numpy(), "s": out_s.T.numpy(), "collided": collided.numpy(),
            "clipped": clipped.numpy(), "bound_hits": bound_hits.numpy(), "outside": outside.numpy(),
            "contact_step": contact_step.numpy(), "contact_speed": contact_speed.numpy()}
