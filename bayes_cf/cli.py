@@ -13,9 +13,22 @@ import traceback
 from pathlib import Path
 
 from bayes_cf import __version__
+from bayes_cf.arguments import RULES
 from bayes_cf.errors import BayesCFError
 
 __all__ = ["main"]
+
+
+def _rule(name: str):
+    """An argparse type from the shared rule ``name`` (bayes_cf.arguments): a bad value is a usage error."""
+    def convert(text):
+        try:
+            return RULES[name](text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = name  # argparse names the type in its message
+    return convert
 
 
 def _columns(text: str) -> dict:
@@ -38,17 +51,17 @@ def _add_source_options(p: argparse.ArgumentParser, positional: bool = True) -> 
     p.add_argument("--units", choices=("si", "ft"), default="si", help="units of a CSV/parquet file (default si)")
     p.add_argument("--columns", type=_columns, metavar="MAP",
                    help="column map for a CSV/parquet file, e.g. 's=Space_Headway,v=v_Vel'")
-    p.add_argument("--dt", type=float, default=0.2, help="resample to this step in seconds (default 0.2)")
+    p.add_argument("--dt", type=_rule("dt"), default=None, help="resample to this step in seconds (default 0.2)")
     p.add_argument("--native", action="store_true", help="keep the source's own step (no resampling)")
     p.add_argument("--resample", choices=("take", "mean"), default="take",
                    help="downsample by taking every k-th frame (default) or by averaging")
-    p.add_argument("--min-duration", type=float, metavar="SECONDS",
+    p.add_argument("--min-duration", type=_rule("min_duration"), metavar="SECONDS",
                    help="drop pairs shorter than this (HighD: default 30 s)")
 
 
 def _add_protocol_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--samples", type=int, default=200, help="rollouts per start (default 200)")
-    p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated per start (default 10)")
+    p.add_argument("--samples", type=_rule("samples"), default=200, help="rollouts per start (default 200)")
+    p.add_argument("--horizon", type=_rule("horizon"), default=10.0, help="seconds simulated per start (default 10)")
     p.add_argument("--conditioning", choices=("exact", "paper"), default="exact",
                    help="how rollouts condition on their own simulated residuals: exact (no nugget on simulated "
                         "slots, the default) or paper (the nugget on every slot, Algorithm 1 as printed)")
@@ -59,8 +72,11 @@ def _add_protocol_options(p: argparse.ArgumentParser) -> None:
 def _load_source(args):
     from bayes_cf.data import load
 
+    if args.native and args.dt is not None:
+        raise BayesCFError("--dt and --native contradict each other: --native keeps the source's own step")
     return load(args.source, format=args.format, units=args.units, columns=args.columns,
-                dt=None if args.native else args.dt, resample=args.resample, min_duration=args.min_duration)
+                dt=None if args.native else (args.dt if args.dt is not None else 0.2), resample=args.resample,
+                min_duration=args.min_duration)
 
 
 def _cmd_data_info(args) -> int:
@@ -77,14 +93,15 @@ def _cmd_fit(args) -> int:
     inference_spec = load_inference_spec(args.inference) if args.inference else InferenceSpec()
     table = _load_source(args)
     if inference_spec.method != "map":
-        res = fit_bayes(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed, quiet=args.quiet)
+        res = fit_bayes(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed, quiet=args.quiet,
+                        overwrite=args.overwrite)
         d = res.diagnostics
         print(json.dumps({"model": model_spec.name, "method": inference_spec.method, "out": str(args.out),
                           **{k: d[k] for k in ("divergences", "max_r_hat", "min_ess_bulk", "bfmi") if k in d},
                           "chain_errors": len(res.chain_errors)}))
         return 0
     result = fit_map(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed,
-                     max_epochs=args.max_epochs, quiet=args.quiet)
+                     max_epochs=args.max_epochs, quiet=args.quiet, overwrite=args.overwrite)
     last = result.history[-1] if result.history else {}
     md = result.mean_diagnostics.get("validation", result.mean_diagnostics.get("train", {}))
     print(json.dumps({"model": model_spec.name, "out": str(args.out), "epochs": len(result.history),
@@ -100,7 +117,8 @@ def _cmd_evaluate(args) -> int:
 
     table = _load_source(args)
     scores, ro, which = evaluate_run(args.run_dir, table, args.out, samples=args.samples, horizon=args.horizon,
-                                     seed=args.seed, conditioning=args.conditioning, decompose=args.decompose)
+                                     seed=args.seed, conditioning=args.conditioning, decompose=args.decompose,
+                                     overwrite=args.overwrite)
     print(summary_table(scores).to_string())
     md = json.loads((Path(args.out) / "summary.json").read_text()).get("mean_diagnostics", {})
     if md.get("degenerate"):
@@ -112,11 +130,13 @@ def _cmd_evaluate(args) -> int:
 
 def _seeds(text: str) -> list[int]:
     try:
-        seeds = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seeds {text!r} are not comma-separated integers") from None
+        seeds = [RULES["seed"](x.strip()) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"seeds {text!r}: {exc}") from None
     if not seeds:
         raise argparse.ArgumentTypeError("no seeds given")
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"seeds {text!r} repeat a seed")
     return seeds
 
 
@@ -203,8 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--inference", metavar="SPEC", help="an inference spec, e.g. inference/map.toml")
     _add_source_options(fit, positional=False)
     fit.add_argument("--out", required=True, metavar="DIR", help="run folder")
-    fit.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    fit.add_argument("--max-epochs", type=int, metavar="N", help="override the spec's max_epochs")
+    fit.add_argument("--seed", type=_rule("seed"), default=0, help="seed (default 0)")
+    fit.add_argument("--max-epochs", type=_rule("epochs"), metavar="N", help="override the spec's max_epochs")
+    fit.add_argument("--overwrite", action="store_true",
+                     help="replace a finished fit of other specs, seed or data in --out (its outputs are removed)")
     fit.set_defaults(func=_cmd_fit)
 
     ev = sub.add_parser("evaluate", help="simulate and score a fitted model",
@@ -216,7 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_source_options(ev, positional=False)
     ev.add_argument("--out", required=True, metavar="DIR", help="output folder")
     _add_protocol_options(ev)
-    ev.add_argument("--seed", type=int, default=0, help="seed of the residual draws (default 0)")
+    ev.add_argument("--seed", type=_rule("seed"), default=0, help="seed of the residual draws (default 0)")
+    ev.add_argument("--overwrite", action="store_true",
+                    help="replace an evaluation of another run or protocol in --out")
     ev.set_defaults(func=_cmd_evaluate)
 
     ab = sub.add_parser("ablate", help="run an ablation grid (model specs x inference specs x seeds) on Dask",
@@ -238,12 +262,13 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--out", required=True, metavar="DIR", help="the grid's folder")
     ab.add_argument("--scheduler", metavar="ADDRESS",
                     help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a LocalCluster)")
-    ab.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: one per core)")
-    ab.add_argument("--max-epochs", type=int, metavar="N", help="cap every MAP fit at N epochs")
+    ab.add_argument("--workers", type=_rule("workers"), metavar="N",
+                    help="LocalCluster worker processes (default: one per core)")
+    ab.add_argument("--max-epochs", type=_rule("epochs"), metavar="N", help="cap every MAP fit at N epochs")
     _add_protocol_options(ab)
-    ab.add_argument("--platoon-vehicles", type=int, default=20, metavar="N",
+    ab.add_argument("--platoon-vehicles", type=_rule("vehicles"), default=20, metavar="N",
                     help="followers in each cell's platoon (default 20)")
-    ab.add_argument("--platoon-duration", type=float, default=300.0, metavar="SECONDS",
+    ab.add_argument("--platoon-duration", type=_rule("duration"), default=300.0, metavar="SECONDS",
                     help="seconds of each cell's platoon (default 300)")
     ab.set_defaults(func=_cmd_ablate)
 
@@ -267,10 +292,12 @@ def build_parser() -> argparse.ArgumentParser:
                                       "a platoon per model, and the report (report.html, report.md), as a grid of "
                                       "fourteen cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a "
                                       "cell failed (its error is in the report and in cells/<cell>/cell.log).")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the split, the fits and the rollouts (default 0)")
+    demo.add_argument("--seed", type=_rule("seed"), default=0,
+                      help="seed of the split, the fits and the rollouts (default 0)")
     demo.add_argument("--quick", action="store_true", help="a small, fast version (for tests and CI)")
     demo.add_argument("--out", default="reports/demo", help="output folder (default reports/demo)")
-    demo.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: one per core)")
+    demo.add_argument("--workers", type=_rule("workers"), metavar="N",
+                      help="LocalCluster worker processes (default: one per core)")
     demo.add_argument("--scheduler", metavar="ADDRESS", help="run the cells on this Dask scheduler instead")
     demo.set_defaults(func=_cmd_demo)
     return parser
@@ -285,13 +312,17 @@ def main(argv=None) -> int:
         print(f"bayes-cf: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("bayes-cf: interrupted", file=sys.stderr)
+        print("bayes-cf: interrupted (finished work is kept; rerun the same command to resume)", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # the reader went away (``| head``): not an error of ours
-        import os
+    except OSError as exc:  # the file system said no: a full disk, no permission, a file where a folder goes
+        if isinstance(exc, BrokenPipeError):
+            import os
 
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 0
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"bayes-cf: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # an internal error: say so, traceback only with --debug
         if args.debug:
             traceback.print_exc()

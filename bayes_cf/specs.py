@@ -31,6 +31,7 @@ Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -40,6 +41,10 @@ from bayes_cf.errors import SpecError
 __all__ = ["InferenceSpec", "ModelSpec", "load_inference_spec", "load_model_spec", "MEANS", "RESIDUALS"]
 
 MEANS = ("deepar", "mlp", "idm")
+#: Integers above this in a spec are taken as typing errors (and would overflow torch's sizes).
+MAX_INT = 10 ** 7
+#: Network sizes that must be at least 1 (a zero-size network fits nothing).
+SIZE_KEYS = ("hidden", "layers", "head_hidden", "delay", "depth", "context_hidden")
 RESIDUALS = ("gibbs", "matern52", "se", "white")
 LIKELIHOODS = ("accel", "multistate")
 
@@ -193,8 +198,12 @@ def _typed(value, default, origin, key):
         ok = isinstance(value, want)
     if not ok:
         raise SpecError(origin, f"must be {want.__name__}, got {type(value).__name__} {value!r}", key=key)
+    if isinstance(value, float) and not math.isfinite(value):
+        raise SpecError(origin, f"must be a finite number, got {value!r}", key=key)
     if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
         raise SpecError(origin, f"must not be negative, got {value!r}", key=key)
+    if isinstance(value, int) and not isinstance(value, bool) and value > MAX_INT:
+        raise SpecError(origin, f"must be at most {MAX_INT:,}, got {value!r}", key=key)
     return value
 
 
@@ -246,8 +255,11 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
             raise SpecError(origin, f"unknown key for the {mean} mean (known: {', '.join(defaults)})",
                             key=f"mean_options.{k}")
         opts[k] = _typed(v, defaults[k], origin, f"mean_options.{k}")
-    if mean == "deepar" and not 0 <= opts["dropout"] < 1:
-        raise SpecError(origin, "must be in [0, 1)", key="mean_options.dropout")
+    if "dropout" in opts and not 0 <= opts["dropout"] < 1:
+        raise SpecError(origin, f"must be in [0, 1), got {opts['dropout']}", key="mean_options.dropout")
+    for k in SIZE_KEYS:
+        if k in opts and not 1 <= opts[k] <= 100_000:
+            raise SpecError(origin, f"must be between 1 and 100,000, got {opts[k]}", key=f"mean_options.{k}")
     seg = _section(SegmentSpec, t.get("segments"), origin, "segments")
     if seg.length < 2 or seg.min_span < 2 or seg.min_span > seg.length:
         raise SpecError(origin, "need 2 <= min_span <= length", key="segments")
@@ -303,8 +315,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be one of random, longest", key="split.test_selection")
     if not 0 <= spec.split.val_fraction < 1:
         raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
-    if spec.map.batch_size < 1 or spec.map.max_epochs < 1:
-        raise SpecError(origin, "batch_size and max_epochs must be at least 1", key="map")
+    if spec.map.batch_size < 1 or spec.map.max_epochs < 1 or spec.map.patience < 1:
+        raise SpecError(origin, "batch_size, max_epochs and patience must be at least 1", key="map")
     return spec
 
 

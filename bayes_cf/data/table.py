@@ -45,6 +45,8 @@ NUMERIC = COLUMNS[1:]
 MAX_SPEED = 70.0
 #: Accelerations above this in magnitude (m/s^2) are taken as a unit error.
 MAX_ACCEL = 30.0
+#: Gaps above this (m) are no car-following interaction (sensor ranges end near 250 m).
+MAX_GAP = 500.0
 #: Relative tolerance on the step inside and across pairs.
 DT_RTOL = 0.01
 
@@ -192,8 +194,22 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
     """
     if len(frame) == 0:
         raise DataError(origin, "no data rows")
+    if frame.columns.duplicated().any():
+        dup = frame.columns[frame.columns.duplicated()][0]
+        raise DataError(origin, "the column appears more than once: keep one", column=str(dup))
+    pair = frame["pair_id"]
+    blank = pair.isna() | (pair.astype(str).str.strip() == "")
+    if blank.any():
+        pos = int(np.flatnonzero(blank.to_numpy())[0])
+        raise DataError(origin, "a missing pair id (empty or NA): every row needs the id of its pair",
+                        column="pair_id", row=_line(frame, pos))
     for c in NUMERIC:
         col = frame[c]
+        if pd.api.types.is_bool_dtype(col):
+            raise DataError(origin, "holds true/false values where numbers belong", column=c, row=_line(frame, 0))
+        if pd.api.types.is_datetime64_any_dtype(col) or pd.api.types.is_timedelta64_dtype(col):
+            raise DataError(origin, f"holds dates or durations ({col.dtype}) where {'seconds' if c == 't' else 'numbers'}"
+                                    " belong: convert it to seconds first", column=c, row=_line(frame, 0))
         if not pd.api.types.is_numeric_dtype(col):
             bad = pd.to_numeric(col, errors="coerce").isna() & col.notna()
             pos = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
@@ -243,6 +259,10 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
         pos = int(np.flatnonzero(s <= 0)[0])
         raise DataError(origin, f"gap must be positive, got {s[pos]:g} m (pair {pid[pos]!r})", column="s",
                         row=_line(frame, pos))
+    if (s > MAX_GAP).any():
+        pos = int(np.flatnonzero(s > MAX_GAP)[0])
+        raise DataError(origin, f"gap {s[pos]:g} m exceeds {MAX_GAP:g} m: not a car following another (or a unit "
+                                "error)", column="s", row=_line(frame, pos))
     for c in ("v", "v_leader"):
         v = frame[c].to_numpy(np.float64)
         if (v < -0.5).any():

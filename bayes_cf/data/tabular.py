@@ -47,6 +47,12 @@ def read_frame(path: Path, fmt: str | None = None) -> pd.DataFrame:
             return pd.read_parquet(path)
         if path.stat().st_size == 0:
             raise DataError(path, "the file is empty")
+        # pandas renames a repeated column 'x' to 'x.1' and reads on: read the header as it is written
+        names = [str(c) for c in pd.read_csv(path, nrows=1, header=None).iloc[0].tolist()]
+        dup = [c for c in dict.fromkeys(names) if names.count(c) > 1]
+        if dup:
+            raise DataError(path, f"the header names this column {names.count(dup[0])} times: keep one",
+                            column=dup[0])
         return pd.read_csv(path, dtype={"pair_id": str})
     except DataError:
         raise
@@ -96,6 +102,11 @@ def load_table(path, fmt: str | None = None, units: str = "si", columns: dict | 
     frame = raw.copy()
     first_line = 1 if (fmt or "") == "parquet" or path.suffix.lower() in (".parquet", ".pq") else 2
     frame["_line"] = np.arange(len(frame)) + first_line
+    missing_id = frame["pair_id"].isna() | (frame["pair_id"].astype(str).str.strip() == "")
+    if missing_id.any():
+        pos = int(np.flatnonzero(missing_id.to_numpy())[0])
+        raise DataError(origin, "a missing pair id (empty or NA): every row needs the id of its pair",
+                        column="pair_id", row=int(frame["_line"].iloc[pos]))
     frame["pair_id"] = frame["pair_id"].astype(str)
     for c in REQUIRED[1:] + OPTIONAL:
         if c in frame.columns:
@@ -113,7 +124,15 @@ def load_table(path, fmt: str | None = None, units: str = "si", columns: dict | 
 
 def _check_finite(frame: pd.DataFrame, c: str, origin: str) -> None:
     """A column must hold finite numbers (the row of the first that is not is named)."""
-    vals = pd.to_numeric(frame[c], errors="coerce").to_numpy(np.float64)
+    col = frame[c]
+    if pd.api.types.is_bool_dtype(col):
+        raise DataError(origin, "holds true/false values where numbers belong", column=c,
+                        row=int(frame["_line"].iloc[0]))
+    if pd.api.types.is_datetime64_any_dtype(col) or pd.api.types.is_timedelta64_dtype(col):
+        raise DataError(origin, f"holds dates or durations ({col.dtype}) where "
+                                f"{'seconds' if c == 't' else 'numbers'} belong: convert it to seconds first",
+                        column=c, row=int(frame["_line"].iloc[0]))
+    vals = pd.to_numeric(col, errors="coerce").to_numpy(np.float64)
     bad = ~np.isfinite(vals)
     if bad.any():
         pos = int(np.flatnonzero(bad)[0])

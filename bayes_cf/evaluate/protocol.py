@@ -33,9 +33,9 @@ from bayes_cf.evaluate.metrics import (crps, energy_score, interval_coverage, pi
 from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text
 from bayes_cf.simulate.rollout import RESIDUAL_MODES, STATES, Rollouts, simulate_rollouts
 
-__all__ = ["METRICS", "PIT_BINS", "calibration_frame", "calibration_summary", "column_label", "decomposition_table",
-           "evaluate_model", "evaluate_run", "markdown_table", "score_rollouts", "summary_numbers", "summary_table",
-           "write_scores"]
+__all__ = ["EVAL_OUTPUTS", "METRICS", "PIT_BINS", "calibration_frame", "calibration_summary", "column_label",
+           "decomposition_table", "evaluate_model", "evaluate_run", "load_posterior", "markdown_table", "score_rollouts",
+           "summary_numbers", "summary_table", "write_scores"]
 
 METRICS = {"RMSE": rmse, "CRPS": crps, "ES": energy_score}
 RESIDUAL_ORDER = ("gibbs", "matern52", "se", "white")
@@ -174,34 +174,64 @@ def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 
     return scores, main
 
 
+EVAL_OUTPUTS = ("scores.csv", "scores.parquet", "summary.md", "summary.json", "calibration.csv",
+                "calibration.parquet")
+
+
 def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon: float = 10.0, seed: int = 0,
-                 workers: int | None = None, conditioning: str = "exact", decompose: bool = False, limits=None):
+                 workers: int | None = None, conditioning: str = "exact", decompose: bool = False, limits=None,
+                 overwrite: bool = False, lock: bool = True):
     """Evaluate the model fitted in ``run_dir`` and write its scores and calibration to ``out_dir``.
 
     The test pairs are the run's own test split when ``table`` is the data it was fitted on (same hash),
     else every pair of ``table``. A Bayesian run (with ``posterior.nc``) gives each rollout its own
     posterior draw. Returns ``(scores, rollouts, which)`` with ``which`` saying which pairs were used.
+    ``out_dir`` is locked while written (``lock=False`` when the caller holds a lock above it); one that
+    holds an evaluation of another run or protocol is refused unless ``overwrite``.
     """
-    import json
+    from bayes_cf.runfolder import check_identity, clear, ensure_folder, locked
 
+    protocol = {"samples": int(samples), "horizon": float(horizon), "seed": int(seed), "conditioning": conditioning,
+                "decompose": bool(decompose), "data_hash": table.content_hash(),
+                "limits": None if limits is None else limits.to_dict()}
+    want = {"run": str(Path(run_dir).resolve()), "protocol": protocol}
+
+    def work():
+        if check_identity(out_dir, "summary.json", want, overwrite, "evaluation"):
+            clear(out_dir, EVAL_OUTPUTS)
+        return _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, conditioning, decompose,
+                             limits, protocol)
+
+    if not lock:
+        ensure_folder(out_dir)
+        return work()
+    with locked(out_dir, "evaluation folder"):
+        return work()
+
+
+def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, conditioning, decompose, limits,
+                  protocol):
     from bayes_cf.errors import DataError
     from bayes_cf.fitting import load_fitted
+    from bayes_cf.runfolder import read_json
 
     run = Path(run_dir)
     fit_json = run / "fit.json"
     if not fit_json.exists():
         raise DataError(run, "not a run folder (no fit.json): fit a model there first")
-    fit = json.loads(fit_json.read_text())
+    fit = read_json(fit_json, "fit record")
+    for key in ("data", "split"):
+        if not isinstance(fit.get(key), dict):
+            raise DataError(fit_json, f"this fit record has no '{key}' table: it is damaged or not bayes_cf's; "
+                                      "refit into a new folder")
     model = load_fitted(run)
     draws = None
     if (run / "posterior.nc").exists():
-        import arviz as az
-
         from bayes_cf.fitting.bayes import posterior_draws
 
-        draws = posterior_draws(az.from_netcdf(run / "posterior.nc"), samples, seed)
-    if table.content_hash() == fit["data"]["hash"]:
-        test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
+        draws = posterior_draws(load_posterior(run / "posterior.nc"), samples, seed)
+    if table.content_hash() == fit["data"].get("hash"):
+        test = table.subset(fit["split"].get("test", []), name=f"{table.name}[test]")
         which = "the fit's test pairs"
     else:
         test, which = table, "every pair of SOURCE (not the data the model was fitted on)"
@@ -214,11 +244,24 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
     from bayes_cf.model.diagnostics import mean_diagnostics
 
     md = mean_diagnostics(model, test)
-    write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run), "pairs": which,
+    write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run.resolve()), "pairs": which,
                                    "rollouts": ro.summary(), "conditioning": conditioning, "decompose": decompose,
-                                   "mean_diagnostics": md},
+                                   "protocol": protocol, "mean_diagnostics": md},
                  calibration=cal)
     return scores, ro, which
+
+
+def load_posterior(path):
+    """An ArviZ ``InferenceData`` from a run folder's ``posterior.nc``; a damaged file is bad input."""
+    import arviz as az
+
+    from bayes_cf.errors import DataError
+
+    try:
+        return az.from_netcdf(path)
+    except Exception as exc:  # netCDF/HDF5 raise OSError, ValueError, KeyError ... for damaged files
+        raise DataError(path, f"this posterior is damaged or not bayes_cf's ({type(exc).__name__}); refit into "
+                              "a new folder") from None
 
 
 METHOD_ORDER = ("map", "nuts", "svi")

@@ -39,6 +39,7 @@ import pandas as pd
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import SpecError
 from bayes_cf.provenance import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, provenance
+from bayes_cf.runfolder import ensure_folder, locked, read_json
 from bayes_cf.specs import InferenceSpec, ModelSpec, load_inference_spec, load_model_spec
 
 __all__ = ["Cell", "GridResult", "Protocol", "collect", "grid_cells", "run_cell", "run_grid"]
@@ -266,13 +267,14 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         run = folder / "run"
         t0 = time.perf_counter()
         if not ((run / "model.pt").exists() and (run / "fit.json").exists()):
+            # the grid's lock covers its cells (a retried cell may run on another host than its first attempt)
             if cell.inference.method == "map":
-                fit_map(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True)
+                fit_map(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True, lock=False)
             else:
-                fit_bayes(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True)
+                fit_bayes(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True, lock=False)
         record["wall_seconds"]["fit"] = round(time.perf_counter() - t0, 3)
         note(f"fit done in {record['wall_seconds']['fit']} s")
-        fit = json.loads((run / "fit.json").read_text())
+        fit = read_json(run / "fit.json", "fit record")
         record["parameters"] = fit.get("parameters")
         record["mean_diagnostics"] = {k: {kk: vv for kk, vv in v.items() if kk != "response"}
                                       for k, v in (fit.get("mean_diagnostics") or {}).items()}
@@ -283,7 +285,7 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         scores, ro, _ = evaluate_run(run, table, folder / "eval", samples=protocol.samples,
                                      horizon=protocol.horizon, seed=cell.seed, workers=1,
                                      conditioning=protocol.conditioning, decompose=protocol.decompose,
-                                     limits=protocol.limits)
+                                     limits=protocol.limits, overwrite=True, lock=False)
         scores = scores.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
         cal = pd.read_parquet(folder / "eval" / "calibration.parquet")
         cal = cal.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
@@ -299,11 +301,10 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
         draws = None
         if (run / "posterior.nc").exists():
-            import arviz as az
-
+            from bayes_cf.evaluate import load_posterior
             from bayes_cf.fitting.bayes import posterior_draws
 
-            draws = posterior_draws(az.from_netcdf(run / "posterior.nc"), protocol.example_rollouts, cell.seed)
+            draws = posterior_draws(load_posterior(run / "posterior.nc"), protocol.example_rollouts, cell.seed)
         figs = example_rollouts(model, test, n_pairs=protocol.examples, samples=protocol.example_rollouts,
                                 seed=cell.seed, draws=draws, conditioning=protocol.conditioning)
         cs = context_scales(model, test)
@@ -384,9 +385,15 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
         (default one per core) with one thread each.
     quiet : bool
         No progress output (``grid.log`` is always written).
+
+    The grid's folder is locked while the grid runs (a second grid on it gets
+    :class:`~bayes_cf.runfolder.FolderBusyError`; a lock left by a killed run is taken over).
     """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with locked(ensure_folder(out), "grid folder"):
+        return _run_grid(cells, data, Path(out), protocol, scheduler, workers, quiet, skipped)
+
+
+def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped) -> GridResult:
     data_hash = data.content_hash()
     folders = {c.name: c.folder(out, data_hash, protocol) for c in cells}
     todo = [c for c in cells if not is_done(folders[c.name])]

@@ -488,12 +488,28 @@ def _atomic_netcdf(idata, path: Path) -> None:
 
 
 def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0,
-              quiet: bool = False) -> BayesResult:
+              quiet: bool = False, overwrite: bool = False, lock: bool = True) -> BayesResult:
     """Fit the Bayesian IDM by NUTS or SVI; write ``posterior.nc``, ``diagnostics.json``, ``model.pt``.
 
     For the Gibbs residual the context network is first fitted by MAP (``inference_spec.map``) and, under
-    NUTS, held fixed.
+    NUTS, held fixed. ``out_dir`` is locked while written (``lock=False`` when the caller holds a lock above
+    it); a folder holding another fit's finished result is refused unless ``overwrite``.
     """
+    if out_dir is None:
+        return _fit_bayes(model_spec, inference_spec, data, None, seed, quiet)
+    from bayes_cf.fitting.map import guard_run_folder
+    from bayes_cf.runfolder import ensure_folder, locked
+
+    if not lock:
+        ensure_folder(out_dir)
+        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
+        return _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet)
+    with locked(out_dir, "run folder"):
+        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
+        return _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet)
+
+
+def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesResult:
     from bayes_cf.fitting.map import fit_map, fitted_parameters
 
     method = inference_spec.method
@@ -513,7 +529,7 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
         torch.manual_seed(seed)
         model = CarFollowingModel(model_spec, data.dt)
         train_rows = split.train.frame[["s", "dv", "v"]].to_numpy()
-        model.mean.scaler.fit(torch.as_tensor(train_rows))  # the training range, for the simulations' checks
+        model.mean.scaler.fit(torch.tensor(train_rows))  # the training range, for the simulations' checks
     model.eval()
     batch, driver = select_segments(split.train, bs.n_segments, bs.segment_length, seed)
     bm = BayesianIDM(model, inference_spec.priors, hierarchical=bs.hierarchical,

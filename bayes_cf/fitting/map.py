@@ -41,7 +41,8 @@ from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
-__all__ = ["FitResult", "fit_map", "load_fitted", "save_fitted", "segment_for", "CHECKPOINT", "MODEL_FILE"]
+__all__ = ["FitResult", "RUN_OUTPUTS", "fit_map", "guard_run_folder", "load_fitted", "save_fitted", "segment_for",
+           "CHECKPOINT", "MODEL_FILE"]
 
 CHECKPOINT = "checkpoint.pt"
 MODEL_FILE = "model.pt"
@@ -117,9 +118,52 @@ def _check_resume(ck: dict, model_spec, inference_spec, seed, data_hash, path):
                             "use another output folder or remove it", key=key)
 
 
+#: What a run folder holds: removed together when ``overwrite`` replaces another fit's result.
+RUN_OUTPUTS = ("model.pt", "fit.json", "checkpoint.pt", "fit.log", "eval", "posterior.nc", "diagnostics.json",
+               "report.html", "report.md", "report.json", "report_files")
+
+
+def guard_run_folder(out_dir, model_spec: ModelSpec, inference_spec: InferenceSpec, seed: int, data: PairTable,
+                     overwrite: bool = False, data_hash: str | None = None) -> None:
+    """Refuse to write a fit into a folder holding another fit's finished result (other specs, seed or data)
+    or a checkpoint of another fit, unless ``overwrite``; with it, remove the old outputs first."""
+    from bayes_cf.runfolder import check_identity, clear, torch_load
+
+    out_dir = Path(out_dir)
+    data_hash = data_hash or data.content_hash()
+    want = {"model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed}
+    other = check_identity(out_dir, "fit.json", want, overwrite, "fit")
+    if not other and (out_dir / "fit.json").exists():
+        from bayes_cf.runfolder import read_json
+
+        if (read_json(out_dir / "fit.json", "fit record").get("data") or {}).get("hash") != data_hash:
+            if not overwrite:
+                from bayes_cf.runfolder import OverwriteError
+
+                raise OverwriteError(f"{out_dir}: holds a finished fit made with different data; use another "
+                                     "output folder, or --overwrite to replace it")
+            other = True
+    ck = out_dir / CHECKPOINT
+    if not other and ck.exists() and inference_spec.method == "map":
+        blob = torch_load(ck, "checkpoint", required=("model_spec", "inference_spec", "seed", "data_hash"))
+        try:
+            _check_resume(blob, model_spec, inference_spec, seed, data_hash, ck)
+        except SpecError:
+            if not overwrite:
+                raise
+            other = True
+    if other:
+        clear(out_dir, RUN_OUTPUTS)
+
+
 def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0,
-            max_epochs: int | None = None, quiet: bool = False, resume: bool = True, callback=None) -> FitResult:
+            max_epochs: int | None = None, quiet: bool = False, resume: bool = True, callback=None,
+            overwrite: bool = False, lock: bool = True) -> FitResult:
     """Fit a model by MAP.
+
+    The run folder is locked while the fit writes it (a second writer gets
+    :class:`~bayes_cf.runfolder.FolderBusyError`; ``lock=False`` when the caller holds a lock above it, as a
+    grid does); a folder holding a finished result of another fit is refused unless ``overwrite``.
 
     Parameters
     ----------
@@ -138,12 +182,32 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
         Resume from ``out_dir``'s checkpoint when it matches.
     callback : callable, optional
         Called as ``callback(epoch, record)`` after each epoch's checkpoint is written.
+    overwrite : bool
+        Replace another fit's finished result in ``out_dir`` (its outputs are removed first).
+    lock : bool
+        Hold ``out_dir``'s lock while writing.
     """
+    if out_dir is None:
+        return _fit_map(model_spec, inference_spec, data, None, seed, max_epochs, quiet, resume, callback)
+    from bayes_cf.runfolder import ensure_folder, locked
+
+    if not lock:
+        ensure_folder(out_dir)
+        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
+        return _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback)
+    with locked(out_dir, "run folder"):
+        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
+        return _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback)
+
+
+def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback) -> FitResult:
     if inference_spec.method != "map":
         raise SpecError("inference spec", f"fit_map needs method = 'map', got {inference_spec.method!r}",
                         key="method")
     ms = inference_spec.map
     max_epochs = ms.max_epochs if max_epochs is None else int(max_epochs)
+    if max_epochs < 1:
+        raise SpecError("--max-epochs", f"must be at least 1, got {max_epochs}")
     out_dir = Path(out_dir) if out_dir is not None else None
     data_hash = data.content_hash()
     sp = inference_spec.split
@@ -170,7 +234,9 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
         out_dir.mkdir(parents=True, exist_ok=True)
         log = open(out_dir / "fit.log", "a")
     if ck_path is not None and ck_path.exists() and resume:
-        ck = torch.load(ck_path, weights_only=True)
+        from bayes_cf.runfolder import torch_load
+
+        ck = torch_load(ck_path, "checkpoint", required=("model", "optimizer", "epoch", "history", "best_state"))
         _check_resume(ck, model_spec, inference_spec, seed, data_hash, ck_path)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -328,12 +394,20 @@ def load_fitted(path, spec: ModelSpec | None = None) -> CarFollowingModel:
         path = path / MODEL_FILE
     if not path.exists():
         raise DataError(path, "no fitted model here (model.pt)")
-    blob = torch.load(path, weights_only=True)
+    from bayes_cf.runfolder import torch_load
+
+    blob = torch_load(path, "fitted model", required=("model_spec", "dt", "state"))
+    if not isinstance(blob["model_spec"], dict):
+        raise DataError(path, "this fitted model is not bayes_cf's (its model_spec is not a table); refit")
     saved = ModelSpec.from_dict(blob["model_spec"], str(path))
     if spec is not None and spec.to_dict() != saved.to_dict():
         diff = [k for k in spec.to_dict() if spec.to_dict()[k] != saved.to_dict().get(k)]
         raise SpecError(path, f"the model was fitted with a different spec ({', '.join(diff)} differ)", key=diff[0])
     model = CarFollowingModel(saved, blob["dt"])
-    model.load_state_dict(blob["state"])
+    try:
+        model.load_state_dict(blob["state"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        raise DataError(path, f"this fitted model does not match its own spec ({str(exc).splitlines()[0][:120]}); "
+                              "refit into a new folder") from None
     model.eval()
     return model

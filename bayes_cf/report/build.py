@@ -128,7 +128,9 @@ def _html_table(df: pd.DataFrame, caption: str) -> str:
 
 
 def _read_json(path: Path) -> dict:
-    return json.loads(path.read_text()) if path.exists() else {}
+    from bayes_cf.runfolder import read_json
+
+    return read_json(path, path.name) if path.exists() else {}
 
 
 def _fmt(x, digits: int = 3):
@@ -309,6 +311,7 @@ def _bayes_section(rep: Report, runs: list):
     """Diagnostics of every Bayesian fit in ``runs``, a list of ``(record, run folder)``."""
     import arviz as az
 
+    from bayes_cf.evaluate import load_posterior
     from bayes_cf.fitting import compare_fits
     from bayes_cf.report.figures import ppc_figure, rank_figure, trace_figure
 
@@ -318,7 +321,7 @@ def _bayes_section(rep: Report, runs: list):
     rep.h("Bayesian fits: diagnostics")
     loaded = {}
     for r, run in bayes:
-        idata = az.from_netcdf(run / "posterior.nc")
+        idata = load_posterior(run / "posterior.nc")
         loaded[r["name"]] = (r, idata)
         diag = _read_json(run / "diagnostics.json")
         rep.h(f"{r['name']} ({r.get('method', '').upper()})", 3)

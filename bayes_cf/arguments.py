@@ -1,0 +1,68 @@
+"""What a valid run argument is, defined once: the command line, the grid's protocol and the Python API
+check samples, horizons, steps, seeds, epochs, durations and worker counts by these rules.
+
+Each checker takes the value (a string from the command line, or a number) and returns it converted, or
+raises :class:`ValueError` with a message that says what is allowed (the command line turns it into its
+one-line usage error, exit status 2).
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["RULES", "check"]
+
+#: Largest seed: NumPy's and torch's generators take seeds below 2^32 here.
+MAX_SEED = 2 ** 32 - 1
+#: Counts above this are taken as typing errors (and would overflow torch's sizes).
+MAX_COUNT = 10 ** 7
+
+
+def _int(value, name: str, low: int, high: int = MAX_COUNT) -> int:
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a whole number, got {value!r}")
+    try:
+        as_float = float(value)
+        number = int(as_float) if float(as_float).is_integer() else None
+    except (TypeError, ValueError, OverflowError):
+        number = None
+    if number is None:
+        raise ValueError(f"{name} must be a whole number, got {value!r}")
+    if not low <= number <= high:
+        raise ValueError(f"{name} must be between {low} and {high:,}, got {number}")
+    return number
+
+
+def _float(value, name: str, low: float, strict: bool, high: float = math.inf) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(number):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if (number <= low if strict else number < low) or number > high:
+        bound = f"greater than {low:g}" if strict else f"at least {low:g}"
+        raise ValueError(f"{name} must be {bound}{'' if high == math.inf else f' and at most {high:g}'}, "
+                         f"got {number:g}")
+    return number
+
+
+#: name -> checker. ``samples``: rollouts per start (the fair CRPS needs two); ``horizon``, ``duration``:
+#: seconds; ``dt``: the step in seconds (at most 10 s); ``min_duration``: seconds (0 keeps every pair).
+RULES = {
+    "samples": lambda v: _int(v, "samples", 2, 100_000),
+    "horizon": lambda v: _float(v, "horizon", 0.0, strict=True, high=3600.0),
+    "dt": lambda v: _float(v, "dt", 0.0, strict=True, high=10.0),
+    "seed": lambda v: _int(v, "seed", 0, MAX_SEED),
+    "epochs": lambda v: _int(v, "epochs", 1, 1_000_000),
+    "min_duration": lambda v: _float(v, "min-duration", 0.0, strict=False),
+    "duration": lambda v: _float(v, "duration", 0.0, strict=True, high=1e6),
+    "workers": lambda v: _int(v, "workers", 1, 1024),
+    "vehicles": lambda v: _int(v, "vehicles", 1, 100_000),
+    "count": lambda v: _int(v, "count", 0),
+}
+
+
+def check(name: str, value):
+    """``value`` checked and converted by the rule ``name`` (see :data:`RULES`)."""
+    return RULES[name](value)

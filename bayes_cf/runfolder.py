@@ -1,0 +1,191 @@
+"""Run folders that cannot be clobbered: one writer at a time, no silent overwrite, damaged files as bad input.
+
+A run folder (``bayes-cf fit``), an evaluation folder (``bayes-cf evaluate``) and a grid folder
+(``bayes-cf ablate`` / ``demo``) are written by one process at a time:
+
+- :func:`locked` takes ``.bayes_cf.lock`` in the folder (created with ``O_EXCL``, holding the writer's pid,
+  host and start time) for the time a command writes there. A second writer gets
+  :class:`FolderBusyError` naming the holder's pid. A lock whose process no longer runs (killed, the machine
+  rebooted) is detected and taken over: it is renamed away atomically, so two processes cannot both take
+  it over; a lock written on another host is only taken over once it is older than ``stale_after`` seconds.
+- :func:`check_identity` refuses to write into a folder that holds a finished result made with other specs,
+  seed or data (its ``fit.json`` or ``summary.json`` says so) unless the user asks for it with
+  ``overwrite=True``; :func:`clear` then removes the old outputs, so that stale files never sit beside new
+  ones.
+- :func:`read_json` and :func:`torch_load` read a run folder's files with ``torch.load(weights_only=True)``
+  and turn a truncated, damaged or foreign file into :class:`~bayes_cf.errors.DataError`, one line naming
+  the file and what to do (never advice to load it unsafely).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from bayes_cf.errors import BayesCFError, DataError
+
+__all__ = ["FolderBusyError", "LOCK", "OverwriteError", "check_identity", "clear", "ensure_folder", "locked",
+           "read_json", "torch_load"]
+
+LOCK = ".bayes_cf.lock"
+
+
+class FolderBusyError(BayesCFError):
+    """Another process is writing the folder."""
+
+
+class OverwriteError(BayesCFError):
+    """The folder holds a finished result of something else."""
+
+
+def ensure_folder(path) -> Path:
+    """Create ``path`` (and parents) as a folder; a file in the way or no permission is bad input."""
+    path = Path(path)
+    for p in [path, *path.parents]:
+        if p.exists() and not p.is_dir():
+            raise DataError(p, "is a file, not a folder: choose another output folder")
+        if p.exists():
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except PermissionError:
+        raise DataError(path, "cannot create this folder: permission denied") from None
+    except OSError as exc:
+        raise DataError(path, f"cannot create this folder: {exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise DataError(path, "this folder is not writable: permission denied")
+    return path
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
+def _holder(lock: Path) -> dict:
+    try:
+        return json.loads(lock.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+@contextmanager
+def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
+    """Hold the folder's lock while the block writes there (see the module's notes)."""
+    folder = ensure_folder(folder)
+    lock = folder / LOCK
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+          "time": time.time()}
+    for _ in range(5):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            held = _holder(lock)
+            pid, host = held.get("pid"), held.get("host")
+            same_host = host == me["host"]
+            if pid == me["pid"] and same_host:  # re-entrant within one process (e.g. a fit inside a cell)
+                yield folder
+                return
+            stale = (same_host and isinstance(pid, int) and not _alive(pid)) or (
+                not same_host and time.time() - float(held.get("time", 0)) > stale_after) or not held
+            if not stale:
+                raise FolderBusyError(f"{folder}: the {what} is being written by pid {pid}"
+                                      f"{'' if same_host else ' on ' + str(host)} since {held.get('since', '?')}; "
+                                      "wait for it to finish or use another output folder") from None
+            try:  # take a stale lock over: only one process wins the rename
+                os.replace(lock, folder / f"{LOCK}.stale-{os.getpid()}")
+                (folder / f"{LOCK}.stale-{os.getpid()}").unlink(missing_ok=True)
+            except FileNotFoundError:
+                pass
+            continue
+        except PermissionError:
+            raise DataError(folder, "this folder is not writable: permission denied") from None
+        with os.fdopen(fd, "w") as fh:
+            json.dump(me, fh)
+        try:
+            yield folder
+        finally:
+            if _holder(lock).get("pid") == me["pid"]:
+                lock.unlink(missing_ok=True)
+        return
+    raise FolderBusyError(f"{folder}: could not take the {what}'s lock (another process keeps taking it)")
+
+
+def read_json(path, what: str = "file") -> dict:
+    """A JSON object from a run folder's file; missing keys are the caller's business, a damaged or non-object
+    file is :class:`~bayes_cf.errors.DataError`."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(path, f"no {what} here") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise DataError(path, f"this {what} is damaged or not bayes_cf's ({type(exc).__name__}); refit into a "
+                              "new folder") from None
+    if not isinstance(obj, dict):
+        raise DataError(path, f"this {what} is not bayes_cf's (a JSON {type(obj).__name__}, not an object); "
+                              "refit into a new folder")
+    return obj
+
+
+def torch_load(path, what: str = "file", required: tuple = ()) -> dict:
+    """``torch.load(path, weights_only=True)`` of a bayes_cf checkpoint or model; a truncated, damaged or
+    foreign file (or one without the ``required`` keys) is :class:`~bayes_cf.errors.DataError`."""
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise DataError(path, f"no {what} here")
+    try:
+        blob = torch.load(path, weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError, ... for bad files
+        kind = type(exc).__name__
+        raise DataError(path, f"this {what} is damaged, truncated or not bayes_cf's ({kind}); it cannot be "
+                              "loaded safely: refit into a new folder (or remove the file)") from None
+    missing = [k for k in required if not isinstance(blob, dict) or k not in blob]
+    if missing:
+        raise DataError(path, f"this {what} is not bayes_cf's (no {', '.join(missing)}); refit into a new folder "
+                              "(or remove the file)")
+    return blob
+
+
+def check_identity(folder, record: str, want: dict, overwrite: bool, what: str) -> bool:
+    """Whether ``folder`` already holds a finished result in ``record`` (``fit.json``, ``summary.json``).
+
+    ``want`` maps keys of that file to the values this run will write; a finished result whose values
+    differ is refused (:class:`OverwriteError`) unless ``overwrite``. Returns True when a finished result
+    of something else is there (and ``overwrite`` allows replacing it).
+    """
+    path = Path(folder) / record
+    if not path.exists():
+        return False
+    old = read_json(path, record)
+    differ = [k for k, v in want.items() if old.get(k) != v]
+    if not differ:
+        return False
+    if not overwrite:
+        raise OverwriteError(f"{folder}: holds a finished {what} made with a different "
+                             f"{', '.join(k.replace('_', ' ') for k in differ)}; use another output folder, or "
+                             "--overwrite to replace it")
+    return True
+
+
+def clear(folder, names) -> None:
+    """Remove the named outputs (files or folders) of ``folder`` before it is written anew."""
+    folder = Path(folder)
+    for name in names:
+        p = folder / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()

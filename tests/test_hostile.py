@@ -1,0 +1,325 @@
+"""A hostile corpus, through the real command line in a subprocess: every probe expects exit status 2, one
+line on stderr and the key words of its message, or (for the run-folder probes) that nothing finished is
+lost. Classes: CLI values at and past their bounds, spec values at and past theirs, CSV and parquet quirks,
+output paths that are files, damaged run folders, two writers on one folder, an interrupted and a killed fit
+followed by a rerun, and a full disk (a stub at the write call)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from conftest import canonical_frame
+
+ROOT = Path(__file__).resolve().parents[1]
+IDM = str(ROOT / "models" / "idm-se.toml")
+
+
+def cli(*args, cwd=ROOT, timeout=600):
+    return subprocess.run([sys.executable, "-m", "bayes_cf", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def refused(proc, *words):
+    """Exit 2, exactly one line on stderr, no traceback, and the key words in it."""
+    err = proc.stderr.strip()
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w.lower() in err.lower(), (w, err)
+    return err
+
+
+@pytest.fixture(scope="module")
+def csv_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("hostile")
+    f = canonical_frame(n_pairs=3, steps=400, dt=0.2)
+    path = d / "pairs.csv"
+    f.to_csv(path, index=False)
+    return path, f
+
+
+# -- command-line values ------------------------------------------------------------------------------------
+CLI_PROBES = [
+    (["evaluate", "RUN", "--samples", "0"], ["--samples", "between 2"]),
+    (["evaluate", "RUN", "--samples", "-5"], ["--samples"]),
+    (["evaluate", "RUN", "--samples", "1"], ["--samples", "between 2"]),
+    (["evaluate", "RUN", "--horizon", "0"], ["--horizon", "greater than 0"]),
+    (["evaluate", "RUN", "--horizon", "-3"], ["--horizon"]),
+    (["evaluate", "RUN", "--horizon", "nan"], ["--horizon", "finite"]),
+    (["evaluate", "RUN", "--seed", "-1"], ["--seed", "between 0"]),
+    (["evaluate", "RUN", "--seed", str(2 ** 70)], ["--seed"]),
+    (["data-info", "--dt", "nan"], ["--dt", "finite"]),
+    (["data-info", "--dt", "inf"], ["--dt", "finite"]),
+    (["data-info", "--dt", "-0.2"], ["--dt", "greater than 0"]),
+    (["data-info", "--dt", "0.2", "--native"], ["--dt", "--native"]),
+    (["data-info", "--min-duration", "nan"], ["--min-duration", "finite"]),
+    (["data-info", "--min-duration", "-5"], ["--min-duration", "at least 0"]),
+    (["fit", "--max-epochs", "0"], ["--max-epochs", "between 1"]),
+    (["fit", "--max-epochs", "-1"], ["--max-epochs"]),
+    (["ablate", "--seeds", "-1"], ["--seeds", "between 0"]),
+    (["ablate", "--seeds", "0,0"], ["--seeds", "repeat"]),
+    (["ablate", "--workers", "0"], ["--workers", "between 1"]),
+    (["ablate", "--samples", "1"], ["--samples"]),
+]
+
+
+@pytest.mark.parametrize("args,words", CLI_PROBES, ids=[" ".join(a) for a, _ in CLI_PROBES])
+def test_cli_values_past_their_bounds(args, words, tmp_path):
+    head, rest = args[0], args[1:]
+    if head == "evaluate":
+        full = ["evaluate", tmp_path, "--data", "fhwa-hv", "--out", tmp_path / "e", *rest[1:]]
+    elif head == "data-info":
+        full = ["data", "info", "fhwa-hv", *rest]
+    elif head == "fit":
+        full = ["fit", IDM, "--data", "fhwa-hv", "--out", tmp_path / "r", *rest]
+    else:
+        full = ["ablate", "--models", IDM, "--inference", ROOT / "inference" / "map.toml", "--data", "fhwa-hv",
+                "--out", tmp_path / "g", *rest]
+    refused(cli(*full), *words)
+    assert not (tmp_path / "r" / "model.pt").exists() and not (tmp_path / "e").exists()
+
+
+# -- spec values ----------------------------------------------------------------------------------------------
+SPEC_PROBES = [
+    ('name="x"\nmean="mlp"\nresidual="se"\n[mean_options]\ndropout=1.5\n', ["mean_options.dropout", "[0, 1)"]),
+    ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\ndropout=1.0\n', ["mean_options.dropout"]),
+    ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\nhidden=0\n', ["mean_options.hidden", "between 1"]),
+    ('name="x"\nmean="mlp"\nresidual="se"\n[mean_options]\ndelay=0\n', ["mean_options.delay", "between 1"]),
+    ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\nhidden=99999999999999\n', ["hidden", "at most"]),
+    ('name="x"\nmean="idm"\nresidual="se"\n[noise]\nsigma_0=nan\n', ["noise.sigma_0", "finite"]),
+    ('name="x"\nmean="idm"\nresidual="se"\n[segments]\nlength=1\n', ["segments"]),
+]
+
+
+@pytest.mark.parametrize("text,words", SPEC_PROBES, ids=[f"spec{i}" for i in range(len(SPEC_PROBES))])
+def test_spec_values_past_their_bounds(text, words, tmp_path):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text)
+    refused(cli("fit", spec, "--data", "fhwa-hv", "--out", tmp_path / "r"), "bad.toml", *words)
+
+
+def test_inference_spec_bounds_and_a_spec_path_that_is_a_folder(tmp_path):
+    inf = tmp_path / "inf.toml"
+    inf.write_text('method="map"\n[map]\nmax_epochs=0\n')
+    refused(cli("fit", IDM, "--inference", inf, "--data", "fhwa-hv", "--out", tmp_path / "r"), "inf.toml", "map")
+    inf.write_text('method="map"\n[split]\ntest_selection="shortest"\n')
+    refused(cli("fit", IDM, "--inference", inf, "--data", "fhwa-hv", "--out", tmp_path / "r"), "test_selection")
+    refused(cli("fit", tmp_path, "--data", "fhwa-hv", "--out", tmp_path / "r"), str(tmp_path))
+
+
+# -- data quirks ----------------------------------------------------------------------------------------------
+def test_csv_with_a_repeated_column(csv_file, tmp_path):
+    path, f = csv_file
+    text = path.read_text().splitlines()
+    bad = tmp_path / "dup.csv"
+    bad.write_text("\n".join([text[0] + ",v"] + [r + ",1.0" for r in text[1:]]) + "\n")
+    refused(cli("data", "info", bad), "dup.csv", "'v'", "2 times")
+
+
+@pytest.mark.parametrize("value", ["", "NA"])
+def test_csv_with_a_missing_pair_id(csv_file, tmp_path, value):
+    _, f = csv_file
+    g = f.copy()
+    g["pair_id"] = g["pair_id"].astype(object)
+    g.loc[5, "pair_id"] = value
+    bad = tmp_path / "ids.csv"
+    g.to_csv(bad, index=False)
+    refused(cli("data", "info", bad), "ids.csv", "pair_id", "missing pair id")
+
+
+def test_a_gap_of_a_million_km_is_refused(csv_file, tmp_path):
+    _, f = csv_file
+    g = f.copy()
+    shift = 1e9
+    g["p_leader"] += shift
+    g["s"] += shift
+    bad = tmp_path / "far.csv"
+    g.to_csv(bad, index=False)
+    refused(cli("data", "info", bad, "--native"), "far.csv", "'s'", "exceeds")
+
+
+def test_parquet_with_boolean_or_datetime_columns(csv_file, tmp_path):
+    _, f = csv_file
+    g = f.copy()
+    g["a"] = g["a"] > 0
+    g.to_parquet(tmp_path / "bool.parquet", index=False)
+    refused(cli("data", "info", tmp_path / "bool.parquet"), "bool.parquet", "'a'", "true/false")
+    h = f.copy()
+    h["t"] = pd.to_datetime(h["t"], unit="s")
+    h.to_parquet(tmp_path / "time.parquet", index=False)
+    refused(cli("data", "info", tmp_path / "time.parquet"), "time.parquet", "'t'", "dates")
+
+
+# -- output paths ---------------------------------------------------------------------------------------------
+def test_out_that_is_a_file_or_under_one(tmp_path):
+    f = tmp_path / "a-file"
+    f.write_text("keep me")
+    refused(cli("fit", IDM, "--data", "fhwa-hv", "--out", f, "--max-epochs", "1"), "a-file", "is a file")
+    refused(cli("fit", IDM, "--data", "fhwa-hv", "--out", f / "sub", "--max-epochs", "1"), "a-file", "is a file")
+    assert f.read_text() == "keep me"
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(tmp_path, monkeypatch, capsys):
+    """ENOSPC at the write call (a stub: no small file system can be mounted here for the test)."""
+    import errno
+
+    from bayes_cf import provenance
+    from bayes_cf.cli import main
+
+    def full(fh_fd, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "r" / "fit.json"))
+
+    real = provenance._atomic
+
+    def atomic(path, write):
+        if Path(path).name == "fit.json":
+            return real(path, lambda fh: full(fh))
+        return real(path, write)
+
+    monkeypatch.setattr(provenance, "_atomic", atomic)
+    rc = main(["fit", IDM, "--data", "fhwa-hv", "--out", str(tmp_path / "r"), "--max-epochs", "1", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "No space left on device" in err
+    assert not (tmp_path / "r" / "fit.json").exists()
+    assert not [p for p in (tmp_path / "r").iterdir() if p.name.startswith(".fit.json.")]   # no temporary left
+
+
+# -- damaged run folders ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("finished") / "run"
+    proc = cli("fit", IDM, "--data", "fhwa-hv", "--out", run, "--max-epochs", "2", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    return run
+
+
+def _copy(run, dst):
+    import shutil
+
+    shutil.copytree(run, dst)
+    return dst
+
+
+@pytest.mark.parametrize("name,content,words", [
+    ("fit.json", "{}", ["fit.json", "no 'data'"]),
+    ("fit.json", "{broken", ["fit.json", "damaged"]),
+    ("fit.json", "[]", ["fit.json", "not bayes_cf's"]),
+    ("model.pt", b"\x00\x01garbage" * 50, ["model.pt", "damaged"]),
+    ("model.pt", "TRUNCATE", ["model.pt", "damaged"]),
+    ("model.pt", "FOREIGN", ["model.pt", "not bayes_cf's"]),
+    ("posterior.nc", b"\x89HDF not really" * 20, ["posterior.nc", "damaged"]),
+])
+def test_damaged_run_folder_files(finished_run, tmp_path, name, content, words):
+    run = _copy(finished_run, tmp_path / "run")
+    target = run / name
+    if content == "TRUNCATE":
+        target.write_bytes(target.read_bytes()[:200])
+    elif content == "FOREIGN":
+        torch.save({"weights": torch.zeros(3)}, target)
+    else:
+        target.write_bytes(content if isinstance(content, bytes) else content.encode())
+    err = refused(cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4"), *words)
+    assert "weights_only=False" not in err
+
+
+def test_damaged_checkpoint_on_resume_and_a_damaged_grid_record(finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path / "run")
+    (run / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    err = refused(cli("fit", IDM, "--data", "fhwa-hv", "--out", run, "--max-epochs", "2"), "checkpoint.pt", "damaged")
+    assert "weights_only=False" not in err
+    grid = tmp_path / "grid"
+    grid.mkdir()
+    (grid / "grid.json").write_text("[]")
+    refused(cli("report", grid), "grid.json", "not bayes_cf's")
+
+
+# -- one writer at a time, nothing finished lost ----------------------------------------------------------------
+def test_a_finished_fit_is_not_overwritten_without_asking(finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path / "run")
+    (run / "checkpoint.pt").unlink()                      # even without its checkpoint
+    before = (run / "model.pt").read_bytes()
+    assert cli("evaluate", run, "--data", "fhwa-hv", "--out", run / "eval", "--samples", "4").returncode == 0
+    refused(cli("fit", IDM, "--data", "fhwa-hv", "--out", run, "--seed", "1", "--max-epochs", "1"),
+            "different seed", "--overwrite")
+    assert (run / "model.pt").read_bytes() == before and (run / "eval" / "scores.parquet").exists()
+    ok = cli("fit", IDM, "--data", "fhwa-hv", "--out", run, "--seed", "1", "--max-epochs", "1", "--overwrite",
+             "--quiet")
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads((run / "fit.json").read_text())["seed"] == 1
+    assert not (run / "eval").exists()                     # no stale evaluation beside the new fit
+    # an evaluation folder of another protocol is not overwritten either
+    assert cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4").returncode == 0
+    refused(cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "6"),
+            "different protocol", "--overwrite")
+    assert cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "6",
+               "--overwrite").returncode == 0
+
+
+def _wait_for(pred, timeout, proc):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    raise AssertionError("timed out")
+
+
+def _popen(*args):
+    return subprocess.Popen([sys.executable, "-m", "bayes_cf", *map(str, args)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_two_writers_one_folder_and_a_killed_writers_lock(tmp_path):
+    run = tmp_path / "run"
+    args = ["fit", ROOT / "models" / "deepar-se.toml", "--data", "fhwa-hv", "--out", run, "--max-epochs", "40",
+            "--quiet"]
+    first = _popen(*args)
+    _wait_for(lambda: (run / "checkpoint.pt").exists(), 300, first)
+    second = cli(*args[:-1], "--seed", "3", "--quiet")
+    refused(second, "being written by pid", str(first.pid))
+    first.send_signal(signal.SIGKILL)                      # the holder dies; its lock stays behind
+    first.communicate()
+    assert (run / ".bayes_cf.lock").exists()
+    again = cli(*args[:6], "--max-epochs", "2", "--quiet")  # the same fit: takes the stale lock over, resumes
+    assert again.returncode == 0, again.stderr
+    assert not (run / ".bayes_cf.lock").exists()
+
+
+def test_an_interrupted_fit_resumes_to_the_uninterrupted_result(tmp_path):
+    args = ["fit", IDM, "--data", "fhwa-hv", "--max-epochs", "12", "--quiet"]
+    ref = cli(*args, "--out", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
+    run = tmp_path / "run"
+    proc = _popen(*args, "--out", run)
+    _wait_for(lambda: (run / "checkpoint.pt").exists(), 300, proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate()
+    if proc.returncode == 0:                               # it finished before the signal landed
+        pytest.skip("the fit finished before SIGINT arrived")
+    assert proc.returncode == 130 and "interrupted" in err and len(err.strip().splitlines()) == 1
+    assert cli(*args, "--out", run).returncode == 0
+    a = torch.load(tmp_path / "ref" / "model.pt", weights_only=True)["state"]
+    b = torch.load(run / "model.pt", weights_only=True)["state"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_second_grid_on_the_same_folder_is_refused(tmp_path):
+    from bayes_cf.runfolder import locked
+
+    out = tmp_path / "grid"
+    with locked(out, "grid folder"):                       # held by this (live) process
+        proc = cli("ablate", "--models", IDM, "--inference", ROOT / "inference" / "map.toml", "--data", "fhwa-hv",
+                   "--out", out, "--max-epochs", "1", "--samples", "4")
+        refused(proc, "grid folder", "being written by pid", str(os.getpid()))
+    assert not (out / ".bayes_cf.lock").exists()
