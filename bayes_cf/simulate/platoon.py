@@ -269,7 +269,7 @@ def _stop_behind_platoon(p: np.ndarray, v: np.ndarray, p_leader: float, v_leader
     n = p.shape[0]
     offs = np.arange(1, n + 1) * length
     chain = np.minimum.accumulate(np.concatenate([[p_leader], p + offs]))[1:] - offs
-    contact = chain < p - 1e-9 * max(1.0, abs(p_leader))   # (the offsets' round-off is not a contact)
+    contact = chain < p - 1e-9                 # (the offsets' round-off, ~1e-12 m, is not a contact)
     if contact.any():
         p[:] = np.where(contact, chain, p)
         ahead = v_leader
