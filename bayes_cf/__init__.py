@@ -14,3 +14,10 @@ imported by the modules that bridge to them.
 __version__ = "0.1.0"
 
 __all__ = ["__version__"]
+
+import warnings as _warnings
+
+# Third-party notices that are not the user's business, silenced by their exact text (nothing is imported
+# for it): ArviZ 0.23 announces its 1.0 refactor with a five-line FutureWarning on every fresh import.
+# Every other warning, the user's own included, still shows.
+_warnings.filterwarnings("ignore", message=r"\s*ArviZ is undergoing a major refactor", category=FutureWarning)

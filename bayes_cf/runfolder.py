@@ -106,7 +106,8 @@ def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
                 os.replace(lock, folder / f"{LOCK}.stale-{os.getpid()}")
                 (folder / f"{LOCK}.stale-{os.getpid()}").unlink(missing_ok=True)
             except FileNotFoundError:
-                pass
+                continue
+            _remove_partial_writes(folder)
             continue
         except PermissionError:
             raise DataError(folder, "this folder is not writable: permission denied") from None
@@ -119,6 +120,14 @@ def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
                 lock.unlink(missing_ok=True)
         return
     raise FolderBusyError(f"{folder}: could not take the {what}'s lock (another process keeps taking it)")
+
+
+def _remove_partial_writes(folder: Path) -> None:
+    """Temporary files a killed writer left behind (``.NAME.XXXXXXXX`` of the atomic writes), in ``folder`` and
+    one level below it; the finished files they were to replace are untouched."""
+    for p in [*folder.glob(".*.*"), *folder.glob("*/.*.*")]:
+        if p.is_file() and not p.name.startswith(LOCK):
+            p.unlink(missing_ok=True)
 
 
 def read_json(path, what: str = "file") -> dict:

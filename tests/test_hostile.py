@@ -323,3 +323,46 @@ def test_a_second_grid_on_the_same_folder_is_refused(tmp_path):
                    "--out", out, "--max-epochs", "1", "--samples", "4")
         refused(proc, "grid folder", "being written by pid", str(os.getpid()))
     assert not (out / ".bayes_cf.lock").exists()
+
+
+def test_third_party_notices_are_quiet_and_the_users_warnings_are_not(tmp_path):
+    code = ("import warnings, bayes_cf, arviz, pyro, gpytorch\n"
+            "warnings.warn('a warning of the user', FutureWarning)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "HOME": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")})
+    assert proc.returncode == 0 and "ArviZ is undergoing" not in proc.stderr
+    assert "a warning of the user" in proc.stderr
+
+
+@pytest.mark.parametrize("delay", [1.5, 4.0])
+def test_a_killed_evaluation_reruns_to_the_uninterrupted_result(finished_run, tmp_path, delay):
+    run = _copy(finished_run, tmp_path / "run")
+    args = ["evaluate", run, "--data", "fhwa-hv", "--samples", "60", "--decompose", "--quiet"]
+    ref = cli(*args, "--out", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
+    out = tmp_path / "e"
+    proc = _popen(*args, "--out", out)
+    time.sleep(delay)                                       # somewhere in the import, the rollouts or the writes
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    again = cli(*args, "--out", out)                        # takes a stale lock over, writes everything anew
+    assert again.returncode == 0, again.stderr
+    for name in ("scores.parquet", "calibration.parquet"):
+        assert pd.read_parquet(out / name).equals(pd.read_parquet(tmp_path / "ref" / name)), name
+    assert not [p for p in out.iterdir() if p.name.startswith(".") and p.name != ".bayes_cf.lock"]
+
+
+def test_a_stale_lock_takeover_removes_partial_writes(tmp_path):
+    from bayes_cf.runfolder import LOCK, locked
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "fit.json").write_text("{}")                   # finished: kept
+    (folder / ".fit.json.abc123xy").write_text("{half")     # a killed writer's temporary: removed
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (folder / LOCK).write_text(json.dumps({"pid": int(dead.stdout), "host": __import__("socket").gethostname(),
+                                           "since": "earlier", "time": 0}))
+    with locked(folder):
+        assert json.loads((folder / LOCK).read_text())["pid"] == os.getpid()
+    assert (folder / "fit.json").exists() and not (folder / ".fit.json.abc123xy").exists()
+    assert not (folder / LOCK).exists()
