@@ -64,7 +64,10 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=60)
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--save", metavar="JSON", help="also write the table (with its command and commit) here, e.g. "
+                                                    "../bayes_cf/report/likelihood_recovery.json for the report")
     args = ap.parse_args()
+    profiles = {}
     inf = load_inference_spec(ROOT / "inference" / "map.toml")
     inf = replace(inf, split=replace(inf.split, n_test=5))
     rows = []
@@ -72,8 +75,9 @@ def main() -> None:
         table = simulate_truth(n_pairs=args.pairs, duration=args.duration,
                                residual=Residual("se", TRUE["lengthscale"], TRUE["sigma"]), nugget=nugget, seed=1)
         if args.profile:
+            profiles[nugget] = profile_a(table, nugget)
             emit(bench="likelihood_bias", what="profile of a (accel, others true)", nugget=nugget,
-                 best_a=profile_a(table, nugget), true_a=TRUE["a"])
+                 best_a=profiles[nugget], true_a=TRUE["a"])
         for lik in ("accel", "multistate"):
             spec = replace(load_model_spec(ROOT / "models" / "idm-se.toml"), likelihood=lik)
             t0 = time.perf_counter()
@@ -84,6 +88,13 @@ def main() -> None:
                    "seconds": round(time.perf_counter() - t0, 1)}
             rows.append(row)
             emit(bench="likelihood_bias", pairs=args.pairs, duration_s=args.duration, **row)
+    if args.save:
+        from bayes_cf.provenance import atomic_write_json, git_commit
+
+        atomic_write_json(args.save, {
+            "command": "cd benchmarks && ../.venv/bin/python likelihood_bias.py " + " ".join(sys.argv[1:]),
+            "git_commit": git_commit(), "date": time.strftime("%Y-%m-%d"), "truth": TRUE, "pairs": args.pairs,
+            "duration_s": args.duration, "rows": rows, "profile_best_a": {str(k): v for k, v in profiles.items()}})
     names = list(TRUE) + ["sigma_0"]
     print("\n| nugget | likelihood | " + " | ".join(names) + " |")
     print("|---|---|" + "---|" * len(names))

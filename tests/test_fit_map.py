@@ -68,7 +68,9 @@ def test_resume_ends_with_the_same_parameters(fhwa, tmp_path):
     assert [h["train_nll"] for h in resumed.history] == [h["train_nll"] for h in straight.history]
     _states_equal(straight.model.state_dict(), resumed.model.state_dict())
     # a different seed in the same folder is refused, not silently mixed
-    with pytest.raises(SpecError, match="different seed"):
+    from bayes_cf.runfolder import OverwriteError
+
+    with pytest.raises(OverwriteError, match="different seed"):
         fit_map(spec, inf, fhwa, out_dir=tmp_path / "b", seed=4, quiet=True)
 
 

@@ -188,3 +188,12 @@ def test_killed_ablate_run_resumes_without_losing_finished_cells(tmp_path):
     assert f"{len(before)} finished before" in (out / "grid.log").read_text()
     scores = pd.read_parquet(out / "scores.parquet")
     assert scores.groupby(["model", "seed"]).ngroups == 6
+    # the same numbers as a run that was never killed
+    ref = tmp_path / "ref"
+    proc = _bayes_cf(*[str(ref) if a == str(out) else a for a in args])
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    key = ["model", "seed", "mode", "pair", "start", "state", "metric"]
+    a = scores.drop(columns="cell").sort_values(key).reset_index(drop=True)
+    b = pd.read_parquet(ref / "scores.parquet").drop(columns="cell").sort_values(key).reset_index(drop=True)
+    pd.testing.assert_frame_equal(a, b)

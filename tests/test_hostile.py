@@ -366,3 +366,20 @@ def test_a_stale_lock_takeover_removes_partial_writes(tmp_path):
         assert json.loads((folder / LOCK).read_text())["pid"] == os.getpid()
     assert (folder / "fit.json").exists() and not (folder / ".fit.json.abc123xy").exists()
     assert not (folder / LOCK).exists()
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0 or not __import__("shutil").which("setpriv"),
+                    reason="needs root and setpriv to run the probe as an ordinary user")
+def test_an_output_folder_without_write_permission(tmp_path):
+    """As an ordinary user (nobody), for whom the folder is read-only: one line, exit 2, nothing written."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    tmp_path.chmod(0o755)
+    cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "env", f"HOME={tmp_path}",
+           sys.executable, "-m", "bayes_cf"]
+    for args in (["fit", IDM, "--data", "fhwa-hv", "--out", ro / "run", "--max-epochs", "1"],
+                 ["fit", IDM, "--data", "fhwa-hv", "--out", ro, "--max-epochs", "1"]):
+        proc = subprocess.run(cmd + [str(a) for a in args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        refused(proc, str(ro), "permission denied")
+    assert list(ro.iterdir()) == []

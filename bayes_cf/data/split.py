@@ -62,9 +62,10 @@ def split_pairs(table: PairTable, n_test: int = 30, min_test_duration: float = 5
     order = sorted(dur.index, key=lambda p: (-dur[p], str(p)))
     long = [p for p in order if dur[p] > min_test_duration]
     rng = np.random.default_rng(seed)
-    if test_selection == "random":  # a draw that depends on the seed and the set of pairs only
-        pool = sorted(long, key=str)
-        long = [pool[i] for i in rng.permutation(len(pool))]
+    if test_selection == "random":  # a draw that depends on the seed and the set of pairs only, from a stream
+        pool = sorted(long, key=str)  # of its own, so that the train/validation shuffle below is not moved by it
+        draw = np.random.default_rng([int(seed), 0x7E57])
+        long = [pool[i] for i in draw.permutation(len(pool))]
     chosen = set(long[: max(int(n_test), 0)])
     test = [p for p in order if p in chosen]  # longest first, whichever way they were chosen
     rest = sorted(set(dur.index) - set(test), key=str)

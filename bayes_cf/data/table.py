@@ -45,8 +45,8 @@ NUMERIC = COLUMNS[1:]
 MAX_SPEED = 70.0
 #: Accelerations above this in magnitude (m/s^2) are taken as a unit error.
 MAX_ACCEL = 30.0
-#: Gaps above this (m) are no car-following interaction (sensor ranges end near 250 m).
-MAX_GAP = 500.0
+#: Gaps above this (m) are no car-following interaction (drone and radar ranges end near 400 m).
+MAX_GAP = 1000.0
 #: Relative tolerance on the step inside and across pairs.
 DT_RTOL = 0.01
 

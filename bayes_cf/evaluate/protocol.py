@@ -196,6 +196,11 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
                 "limits": None if limits is None else limits.to_dict()}
     want = {"run": str(Path(run_dir).resolve()), "protocol": protocol}
 
+    from bayes_cf.errors import DataError
+
+    if not (Path(run_dir) / "fit.json").exists():
+        raise DataError(run_dir, "not a run folder (no fit.json): fit a model there first")
+
     def work():
         if check_identity(out_dir, "summary.json", want, overwrite, "evaluation"):
             clear(out_dir, EVAL_OUTPUTS)

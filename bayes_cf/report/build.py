@@ -177,6 +177,27 @@ def _decomposition_section(rep: Report, scores: pd.DataFrame):
     rep.table(decomposition_table(scores).map(_fmt), "CRPS by residual mode (mean over starts and seeds)")
 
 
+def _likelihood_section(rep: Report, model_specs: list):
+    """The measured recovery of the IDM under both likelihoods (shipped with the package, with its command)."""
+    path = Path(__file__).with_name("likelihood_recovery.json")
+    if not path.exists() or not any(ms.get("mean") == "idm" for ms in model_specs if ms):
+        return
+    rec = json.loads(path.read_text())
+    used = sorted({ms.get("likelihood", "accel") for ms in model_specs if ms and ms.get("mean") == "idm"})
+    rep.h("Which likelihood for the IDM: recovery on synthetic truth")
+    rep.p(f"This run's IDM models use the {' and '.join(used)} likelihood. On synthetic truth (the IDM with an SE "
+          "residual that moves the follower, and a nugget that is measurement noise only), the acceleration-only "
+          "likelihood treats the context as independent of the residual and estimates `a` and `b` too low; the "
+          "multi-state (a, v, p) likelihood sees the residual through the speed and position increments and "
+          "recovers them. Use `likelihood = \"multistate\"` when speeds and positions are recorded. Measured by "
+          f"`{rec['command']}` (commit `{str(rec.get('git_commit'))[:12]}`, {rec.get('date')}); with every other "
+          f"parameter true, the acceleration-only profile's best `a` is {rec.get('profile_best_a')} per nugget.")
+    cols = ["nugget", "likelihood", "v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0"]
+    truth = {"nugget": "truth", "likelihood": "", **rec["truth"], "sigma_0": "= nugget"}
+    table = pd.DataFrame([truth] + [{k: r.get(k) for k in cols} for r in rec["rows"]])[cols].set_index("nugget")
+    rep.table(table.map(_fmt), "MAP estimates of the IDM and the residual under each likelihood")
+
+
 def _calibration_section(rep: Report, cal: pd.DataFrame):
     from bayes_cf.evaluate import calibration_summary
     from bayes_cf.report.figures import coverage_figure, pit_figure
@@ -439,6 +460,7 @@ def _grid_report(root: Path, title: str | None) -> Report:
         md = r.get("mean_diagnostics") or {}
         md_rows.append((r["name"], md.get("test") or md.get("validation") or md.get("train")))
     _means_section(rep, md_rows)
+    _likelihood_section(rep, [r.get("model_spec") for r in done])
     _cell_figures(rep, root, records)
     _bayes_section(rep, [(r, root / r["folder"] / "run") for r in records if "folder" in r])
     _cells_section(rep, records, grid.get("skipped", []))

@@ -311,5 +311,5 @@ def response_figure(responses: dict) -> Figure:
         ax.axhline(0.0, color="k", lw=0.6)
         ax.grid(alpha=0.3)
     fig.legend(loc="outside right upper", fontsize=7)
-    fig.suptitle("What the mean models learned: response to the gap and the closing speed (flat = degenerate)")
+    fig.suptitle("Response of the mean to the gap and the closing speed (flat: degenerate)", x=0.4)
     return fig
