@@ -30,7 +30,7 @@ def oracle(table, kind: str) -> CarFollowingModel:
         m.kernel.lengthscale = ELL
         m.kernel.sigma = SIG
         m.raw_sigma_0.copy_(m.positive.inverse_transform(torch.tensor(NUGGET, dtype=torch.float64)))
-    m.mean.scaler.fit(torch.as_tensor(table.frame[["s", "dv", "v"]].to_numpy()))
+    m.mean.scaler.fit(torch.tensor(table.frame[["s", "dv", "v"]].to_numpy()))
     return m.eval()
 
 

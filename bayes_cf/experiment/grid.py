@@ -82,12 +82,14 @@ class Protocol:
         if self.conditioning not in CONDITIONING_RULES:
             raise SpecError("protocol", f"must be one of {', '.join(CONDITIONING_RULES)}, got {self.conditioning!r}",
                             key="conditioning")
-        for key, low in (("samples", 2), ("platoon_vehicles", 1), ("examples", 0), ("example_rollouts", 2)):
-            if int(getattr(self, key)) < low:
-                raise SpecError("protocol", f"{key} must be at least {low}, got {getattr(self, key)}", key=key)
-        for key in ("horizon", "platoon_duration"):
-            if not float(getattr(self, key)) > 0:
-                raise SpecError("protocol", f"{key} must be positive, got {getattr(self, key)}", key=key)
+        from bayes_cf.arguments import RULES
+
+        for key, rule in (("samples", "samples"), ("example_rollouts", "samples"), ("platoon_vehicles", "vehicles"),
+                          ("examples", "count"), ("horizon", "horizon"), ("platoon_duration", "duration")):
+            try:
+                RULES[rule](getattr(self, key))
+            except ValueError as exc:
+                raise SpecError("protocol", str(exc), key=key) from None
         if not (float(self.a_min) < 0 < float(self.a_max)):
             raise SpecError("protocol", f"need a_min < 0 < a_max, got {self.a_min} and {self.a_max}", key="a_min")
 

@@ -118,7 +118,8 @@ class Rollouts:
                 "collision_closing_speed_max": float(speeds.max()) if speeds.size else None,
                 "speed_clipped_steps": int(self.speed_clipped.sum()),
                 "bound_hits": int(ev["bound_hits"].sum()) if ev else 0,
-                "outside_training_share": float(ev["outside"].sum() / (self.n_rollouts * steps)) if ev else None,
+                "outside_training_share": (float(ev["outside"].sum() / (self.n_rollouts * steps))
+                                           if ev and self.info.get("training_range_known", True) else None),
                 "seed": self.seed, "limits": self.info.get("limits"),
                 "conditioning": self.info.get("conditioning", "exact"),
                 "residual": self.info.get("residual", "conditioned")}
@@ -309,7 +310,8 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
                     speed_clipped=clipped, history=H, dt=dt, seed=int(seed), events=events,
                     info={"model": spec.name, "samples": M, "conditioning": conditioning, "residual": residual,
-                          "limits": limits.to_dict()})
+                          "limits": limits.to_dict(),
+                          "training_range_known": bool(torch.isfinite(mean.scaler.quantiles).all())})
 
 
 def advance(model, cond: SlidingConditioner | None, state, x: torch.Tensor, t_now: float, z: torch.Tensor,
