@@ -115,7 +115,7 @@ def _check_resume(ck: dict, model_spec, inference_spec, seed, data_hash, path):
                       ("seed", seed), ("data_hash", data_hash)):
         if ck.get(key) != want:
             raise SpecError(path, f"this checkpoint was made with a different {key.replace('_', ' ')}; "
-                            "use another output folder or remove it", key=key)
+                            "use another output folder, or --overwrite to replace it", key=key)
 
 
 #: What a run folder holds: removed together when ``overwrite`` replaces another fit's result.

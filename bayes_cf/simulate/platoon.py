@@ -204,7 +204,7 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
                 kp = {"lengthscale": out_h.l[:, -1].to(gp), "sigma": out_h.sigma[:, -1].to(gp)}
         hist_var = None
         if conditioning == "exact":  # no recorded history: the window's initial slots carry no information
-            hist_var = unobserved_variance(kernel.forward(X, X, diag=True, **kp)).expand(N, H)
+            hist_var = unobserved_variance(kernel.forward(X, X, diag=True, **kp))
         cond = SlidingConditioner(kernel, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp),
                                   conditioning=conditioning, history_var=hist_var, **kp)
         gen = torch.Generator().manual_seed(int(seed))

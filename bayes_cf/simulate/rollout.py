@@ -390,7 +390,7 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
         hist_var = None
         if residual == "unconditioned":  # the window's recorded slots carry no information
             prior = kernel.forward(X, X, diag=True, **kp)
-            hist_var = unobserved_variance(prior).expand(R, H)
+            hist_var = unobserved_variance(prior)  # broadcastable: a shared window stays shared
         cond = SlidingConditioner(kernel, X, r_hist, s0, conditioning=conditioning, history_var=hist_var, **kp)
 
     rep = lambda x: torch.as_tensor(x, dtype=gp).repeat_interleave(M, 0)  # noqa: E731
