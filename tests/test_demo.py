@@ -25,6 +25,7 @@ def test_quick_demo_writes_the_study(quick_demo):
     manifest = json.loads((out / "report.json").read_text())
     assert {"calibration_coverage", "calibration_pit", "mean_response"} <= set(manifest["figures"])
     assert "What the mean models learned" in report and "Closed loop: every model's platoon" in report
+    assert "Which likelihood for the IDM" in report
     grid = json.loads((out / "grid.json").read_text())
     for rec in grid["cells"]:
         assert {"train", "test"} <= set(rec["mean_diagnostics"]) and "min_gap" in rec["platoon"]
