@@ -174,6 +174,27 @@ def _line(frame: pd.DataFrame, pos: int) -> int:
     return int(pos) + 1
 
 
+def check_pair_ids(frame: pd.DataFrame, origin: str) -> None:
+    """Every row names its pair: an empty or NA ``pair_id`` is bad input (before ids are made strings)."""
+    pair = frame["pair_id"]
+    blank = pair.isna() | (pair.astype(str).str.strip() == "")
+    if blank.any():
+        pos = int(np.flatnonzero(blank.to_numpy())[0])
+        raise DataError(origin, "a missing pair id (empty or NA): every row needs the id of its pair",
+                        column="pair_id", row=_line(frame, pos))
+
+
+def check_number_kind(frame: pd.DataFrame, c: str, origin: str) -> None:
+    """A numeric column must not hold booleans, dates or durations (which would convert silently)."""
+    col = frame[c]
+    if pd.api.types.is_bool_dtype(col):
+        raise DataError(origin, "holds true/false values where numbers belong", column=c, row=_line(frame, 0))
+    if pd.api.types.is_datetime64_any_dtype(col) or pd.api.types.is_timedelta64_dtype(col):
+        raise DataError(origin, f"holds dates or durations ({col.dtype}) where "
+                                f"{'seconds' if c == 't' else 'numbers'} belong: convert it to seconds first",
+                        column=c, row=_line(frame, 0))
+
+
 def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = True) -> float:
     """Check a frame in the canonical schema and return its time step.
 
@@ -197,19 +218,10 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
     if frame.columns.duplicated().any():
         dup = frame.columns[frame.columns.duplicated()][0]
         raise DataError(origin, "the column appears more than once: keep one", column=str(dup))
-    pair = frame["pair_id"]
-    blank = pair.isna() | (pair.astype(str).str.strip() == "")
-    if blank.any():
-        pos = int(np.flatnonzero(blank.to_numpy())[0])
-        raise DataError(origin, "a missing pair id (empty or NA): every row needs the id of its pair",
-                        column="pair_id", row=_line(frame, pos))
+    check_pair_ids(frame, origin)
     for c in NUMERIC:
         col = frame[c]
-        if pd.api.types.is_bool_dtype(col):
-            raise DataError(origin, "holds true/false values where numbers belong", column=c, row=_line(frame, 0))
-        if pd.api.types.is_datetime64_any_dtype(col) or pd.api.types.is_timedelta64_dtype(col):
-            raise DataError(origin, f"holds dates or durations ({col.dtype}) where {'seconds' if c == 't' else 'numbers'}"
-                                    " belong: convert it to seconds first", column=c, row=_line(frame, 0))
+        check_number_kind(frame, c, origin)
         if not pd.api.types.is_numeric_dtype(col):
             bad = pd.to_numeric(col, errors="coerce").isna() & col.notna()
             pos = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bayes_cf.data.table import COLUMNS, PairTable, validate_frame
+from bayes_cf.data.table import COLUMNS, PairTable, check_number_kind, check_pair_ids, validate_frame
 from bayes_cf.errors import DataError
 
 __all__ = ["REQUIRED", "FT", "load_table", "read_frame"]
@@ -102,11 +102,7 @@ def load_table(path, fmt: str | None = None, units: str = "si", columns: dict | 
     frame = raw.copy()
     first_line = 1 if (fmt or "") == "parquet" or path.suffix.lower() in (".parquet", ".pq") else 2
     frame["_line"] = np.arange(len(frame)) + first_line
-    missing_id = frame["pair_id"].isna() | (frame["pair_id"].astype(str).str.strip() == "")
-    if missing_id.any():
-        pos = int(np.flatnonzero(missing_id.to_numpy())[0])
-        raise DataError(origin, "a missing pair id (empty or NA): every row needs the id of its pair",
-                        column="pair_id", row=int(frame["_line"].iloc[pos]))
+    check_pair_ids(frame, origin)
     frame["pair_id"] = frame["pair_id"].astype(str)
     for c in REQUIRED[1:] + OPTIONAL:
         if c in frame.columns:
@@ -124,15 +120,8 @@ def load_table(path, fmt: str | None = None, units: str = "si", columns: dict | 
 
 def _check_finite(frame: pd.DataFrame, c: str, origin: str) -> None:
     """A column must hold finite numbers (the row of the first that is not is named)."""
-    col = frame[c]
-    if pd.api.types.is_bool_dtype(col):
-        raise DataError(origin, "holds true/false values where numbers belong", column=c,
-                        row=int(frame["_line"].iloc[0]))
-    if pd.api.types.is_datetime64_any_dtype(col) or pd.api.types.is_timedelta64_dtype(col):
-        raise DataError(origin, f"holds dates or durations ({col.dtype}) where "
-                                f"{'seconds' if c == 't' else 'numbers'} belong: convert it to seconds first",
-                        column=c, row=int(frame["_line"].iloc[0]))
-    vals = pd.to_numeric(col, errors="coerce").to_numpy(np.float64)
+    check_number_kind(frame, c, origin)
+    vals = pd.to_numeric(frame[c], errors="coerce").to_numpy(np.float64)
     bad = ~np.isfinite(vals)
     if bad.any():
         pos = int(np.flatnonzero(bad)[0])
