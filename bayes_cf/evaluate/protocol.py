@@ -235,7 +235,7 @@ def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, cond
         from bayes_cf.fitting.bayes import posterior_draws
 
         draws = posterior_draws(load_posterior(run / "posterior.nc"), samples, seed)
-    if table.content_hash() == fit["data"].get("hash"):
+    if protocol["data_hash"] == fit["data"].get("hash"):
         test = table.subset(fit["split"].get("test", []), name=f"{table.name}[test]")
         which = "the fit's test pairs"
     else:

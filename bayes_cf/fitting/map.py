@@ -187,20 +187,23 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
     lock : bool
         Hold ``out_dir``'s lock while writing.
     """
+    data_hash = data.content_hash()  # once: it reads the whole table
+    args = (model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback, data_hash)
     if out_dir is None:
-        return _fit_map(model_spec, inference_spec, data, None, seed, max_epochs, quiet, resume, callback)
+        return _fit_map(*args)
     from bayes_cf.runfolder import ensure_folder, locked
 
     if not lock:
         ensure_folder(out_dir)
-        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
-        return _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback)
+        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite, data_hash)
+        return _fit_map(*args)
     with locked(out_dir, "run folder"):
-        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
-        return _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback)
+        guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite, data_hash)
+        return _fit_map(*args)
 
 
-def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback) -> FitResult:
+def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback,
+             data_hash) -> FitResult:
     if inference_spec.method != "map":
         raise SpecError("inference spec", f"fit_map needs method = 'map', got {inference_spec.method!r}",
                         key="method")
@@ -209,7 +212,6 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
     if max_epochs < 1:
         raise SpecError("--max-epochs", f"must be at least 1, got {max_epochs}")
     out_dir = Path(out_dir) if out_dir is not None else None
-    data_hash = data.content_hash()
     sp = inference_spec.split
     split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
                         val_fraction=sp.val_fraction, seed=seed, test_selection=sp.test_selection)
