@@ -44,9 +44,8 @@ MEAN_LABEL = {"deepar": "DeepAR", "mlp": "MLP (delay embedding)", "idm": "IDM"}
 
 
 #: Per-start calibration metrics in the tidy scores: the share of the horizon's steps whose record lies in
-#: the rollouts' central 50 % / 90 % interval.
-CALIBRATION_METRICS = {"COV50": lambda X, y: interval_coverage(X, y, 0.5).mean(-1),
-                       "COV90": lambda X, y: interval_coverage(X, y, 0.9).mean(-1)}
+#: the rollouts' central 50 % / 90 % interval (metric name -> level).
+CALIBRATION_METRICS = {"COV50": 0.5, "COV90": 0.9}
 PIT_BINS = 10
 
 
@@ -60,11 +59,15 @@ def score_rollouts(ro: Rollouts, model_name: str, mean: str, residual: str, meth
     lab = _labels(ro)
     for state in STATES:
         X, y = ro.sim[state], ro.truth[state]
-        for metric, fn in {**METRICS, **CALIBRATION_METRICS}.items():
+        u = pit(X, y, rng=0)  # one PIT for both coverages
+        values = {**{metric: fn(X, y) for metric, fn in METRICS.items()},
+                  **{metric: interval_coverage(X, y, level, pit_values=u).mean(-1)
+                     for metric, level in CALIBRATION_METRICS.items()}}
+        for metric, value in values.items():
             frames.append(pd.DataFrame({
                 "model": model_name, "mean": mean, "residual": residual, "method": method, **lab,
                 "pair": ro.starts["pair_id"].to_numpy(), "start": ro.starts["k0"].to_numpy(),
-                "t0": ro.starts["t0"].to_numpy(), "state": state, "metric": metric, "value": fn(X, y)}))
+                "t0": ro.starts["t0"].to_numpy(), "state": state, "metric": metric, "value": value}))
     return pd.concat(frames, ignore_index=True)
 
 
