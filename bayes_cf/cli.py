@@ -92,6 +92,14 @@ def _cmd_fit(args) -> int:
     model_spec = load_model_spec(args.model_spec)
     inference_spec = load_inference_spec(args.inference) if args.inference else InferenceSpec()
     table = _load_source(args)
+    if inference_spec.method == "oracle":
+        from bayes_cf.fitting import fit_oracle
+
+        res = fit_oracle(inference_spec, table, out_dir=args.out, seed=args.seed, overwrite=args.overwrite)
+        md = res.mean_diagnostics.get("validation", res.mean_diagnostics.get("train", {}))
+        print(json.dumps({"model": res.model.spec.name, "method": "oracle", "out": str(args.out),
+                          "explained_variance": md.get("explained_variance")}))
+        return 0
     if inference_spec.method != "map":
         res = fit_bayes(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed, quiet=args.quiet,
                         overwrite=args.overwrite)

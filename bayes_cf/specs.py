@@ -19,9 +19,9 @@ Model spec (``models/<mean>-<residual>.toml``)::
 
 Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
 
-    method = "map"               # map | nuts | svi
+    method = "map"               # map | nuts | svi | oracle (the truth of a synthetic source)
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
-                                 # min_steps
+                                 # min_steps, objective (likelihood | closed_loop), rollout_* (closed_loop)
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest)
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
     [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
@@ -47,12 +47,14 @@ MAX_INT = 10 ** 7
 SIZE_KEYS = ("hidden", "layers", "head_hidden", "delay", "depth", "context_hidden")
 RESIDUALS = ("gibbs", "matern52", "se", "white")
 LIKELIHOODS = ("accel", "multistate")
+#: ``oracle``: no fit, the truth of a synthetic source (:func:`bayes_cf.fitting.fit_oracle`).
+METHODS = ("map", "nuts", "svi", "oracle")
 
 #: Hyperparameters each mean accepts, with defaults (the paper's where it gives them).
 MEAN_KEYS = {
     "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "head_hidden": 32},
     "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.1, "head_hidden": 32},
-    "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "context_hidden": 16},
+    "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "context_hidden": 16, "scales": "network"},
 }
 
 
@@ -109,6 +111,12 @@ class MapSpec:
     patience: int = 20
     batch_size: int = 1      # spans per optimiser step: 1, the paper's unit (one span of consecutive steps)
     min_steps: int = 2000    # optimiser steps before early stopping may end a fit
+    objective: str = "likelihood"  # likelihood (the paper: teacher-forced one-step) | closed_loop (plus free-running)
+    rollout_weight: float = 1.0    # closed_loop: weight of the free-running term against the NLL per step
+    rollout_horizon: float = 5.0   # closed_loop: seconds each free-running rollout drives
+    rollout_every: float = 5.0     # closed_loop: seconds between rollout starts in a span
+    rollout_v_scale: float = 1.0   # closed_loop: speed error (m/s) that counts one unit
+    rollout_s_scale: float = 2.0   # closed_loop: gap error (m) that counts one unit
 
 
 @dataclass(frozen=True)
@@ -260,6 +268,12 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
     for k in SIZE_KEYS:
         if k in opts and not 1 <= opts[k] <= 100_000:
             raise SpecError(origin, f"must be between 1 and 100,000, got {opts[k]}", key=f"mean_options.{k}")
+    if opts.get("scales", "network") != "network":
+        from bayes_cf.dynamics.sources import GIBBS_FUNCTIONS
+
+        if opts["scales"] not in GIBBS_FUNCTIONS or residual != "gibbs":
+            raise SpecError(origin, f"must be 'network' or, with the Gibbs residual, a Gibbs truth "
+                            f"({', '.join(GIBBS_FUNCTIONS)}), got {opts['scales']!r}", key="mean_options.scales")
     seg = _section(SegmentSpec, t.get("segments"), origin, "segments")
     if seg.length < 2 or seg.min_span < 2 or seg.min_span > seg.length:
         raise SpecError(origin, "need 2 <= min_span <= length", key="segments")
@@ -298,7 +312,7 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
     for k in t:
         if k not in known:
             raise SpecError(origin, f"unknown key (known: {', '.join(known)})", key=k)
-    method = _choice(t, "method", ("map", "nuts", "svi"), origin)
+    method = _choice(t, "method", METHODS, origin)
     spec = InferenceSpec(method=method, map=_section(MapSpec, t.get("map"), origin, "map"),
                          split=_section(SplitSpec, t.get("split"), origin, "split"),
                          nuts=_section(NutsSpec, t.get("nuts"), origin, "nuts"),
@@ -315,6 +329,11 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be one of random, longest", key="split.test_selection")
     if not 0 <= spec.split.val_fraction < 1:
         raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
+    if spec.map.objective not in ("likelihood", "closed_loop"):
+        raise SpecError(origin, "must be one of likelihood, closed_loop", key="map.objective")
+    for k in ("rollout_horizon", "rollout_every", "rollout_v_scale", "rollout_s_scale"):
+        if not getattr(spec.map, k) > 0:
+            raise SpecError(origin, f"must be positive, got {getattr(spec.map, k)}", key=f"map.{k}")
     if spec.map.batch_size < 1 or spec.map.max_epochs < 1 or spec.map.patience < 1:
         raise SpecError(origin, "batch_size, max_epochs and patience must be at least 1", key="map")
     return spec

@@ -11,11 +11,30 @@ from bayes_cf.data.table import PairTable
 from bayes_cf.data.tabular import load_table
 from bayes_cf.errors import DataError
 
-__all__ = ["BUNDLED", "load", "filter_duration"]
+__all__ = ["BUNDLED", "load", "filter_duration", "register_source"]
 
 #: The bundled sets that :func:`load` finds by name.
 BUNDLED = tuple(SETS)
 FORMATS = ("highd", "csv", "parquet")
+#: Named sources of other layers, by scheme (``"synthetic"`` -> ``load("synthetic:idm-se")``): a provider
+#: registers its loader here, so the data layer names every source without importing what makes them.
+SOURCES: dict = {}
+#: Where the provider of a scheme lives, imported on the first use of its name.
+PROVIDERS = {"synthetic": "bayes_cf.dynamics.sources"}
+
+
+def register_source(scheme: str, loader, options=()) -> None:
+    """Make ``load("<scheme>:...")`` call ``loader(source, **options)`` (``options``: the keys it accepts)."""
+    SOURCES[scheme] = (loader, tuple(options))
+
+
+def _named(name: str):
+    scheme = name.partition(":")[0] if ":" in name else None
+    if scheme in PROVIDERS and scheme not in SOURCES:
+        import importlib
+
+        importlib.import_module(PROVIDERS[scheme])
+    return SOURCES.get(scheme)
 
 
 def filter_duration(table: PairTable, min_duration: float) -> PairTable:
@@ -39,7 +58,9 @@ def load(source, *, format: str | None = None, units: str = "si", columns: dict 
     Parameters
     ----------
     source : str or Path
-        ``"fhwa-hv"`` or ``"fhwa-acc"`` (bundled), a HighD folder, or a CSV or parquet file.
+        ``"fhwa-hv"`` or ``"fhwa-acc"`` (bundled), a named synthetic truth (``"synthetic:idm-se"``,
+        ``"synthetic:idm-gibbs?hours=2&seed=1"``; see :mod:`bayes_cf.dynamics.sources`), a HighD folder, or a
+        CSV or parquet file.
     format : {"highd", "csv", "parquet"}, optional
         Inferred from the path when not given (a folder is HighD).
     units : {"si", "ft"}
@@ -54,8 +75,9 @@ def load(source, *, format: str | None = None, units: str = "si", columns: dict 
         Drop pairs shorter than this, in seconds (counted in ``dropped``). HighD applies its own
         ``min_duration`` (default 30 s) while extracting pairs.
     **loader_options
-        Passed to the loader: ``leader_length`` for the bundled sets; ``recordings``, ``acceleration``,
-        ``cache``, ``cache_dir`` and ``min_duration`` for HighD.
+        Passed to the loader: ``leader_length`` for the bundled sets; ``hours``, ``seed``, ``cache`` and
+        ``cache_dir`` for a synthetic source; ``recordings``, ``acceleration``, ``cache``, ``cache_dir`` and
+        ``min_duration`` for HighD.
 
     Returns
     -------
@@ -64,12 +86,17 @@ def load(source, *, format: str | None = None, units: str = "si", columns: dict 
     name = str(source)
     if format is not None and format not in FORMATS:
         raise DataError(name, f"unknown format {format!r} (one of {', '.join(FORMATS)})")
+    named = _named(name) if format is None else None
     if name in SETS and format is None:
         table = load_fhwa(name, **_only(loader_options, ("leader_length",), name))
+    elif named is not None:
+        loader, allowed = named
+        table = loader(name, **_only(loader_options, allowed, name))
     else:
         path = Path(source)
         if not path.exists():
-            raise DataError(name, f"no such file or folder, and not a bundled set ({', '.join(BUNDLED)})")
+            raise DataError(name, f"no such file or folder, and not a bundled set ({', '.join(BUNDLED)}) "
+                                  "or a synthetic source (synthetic:idm-se, synthetic:idm-gibbs)")
         fmt = format or ("highd" if path.is_dir() else
                          "parquet" if path.suffix.lower() in (".parquet", ".pq") else "csv")
         if fmt == "highd":

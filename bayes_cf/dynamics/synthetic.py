@@ -99,8 +99,12 @@ def truth_covariance(kind: str, t1, t2, l1, l2, s1, s2):
     raise ValueError(kind)
 
 
-def _generated_leaders(n, steps, dt, rng):
-    """Smooth random leader speed profiles with slow-downs, starting between 8 and 25 m/s."""
+def _generated_leaders(n, steps, dt, rng, stop_and_go: float = 0.0):
+    """Smooth random leader speed profiles with slow-downs, starting between 8 and 25 m/s.
+
+    ``stop_and_go`` episodes per minute (Poisson) bring a leader down to 0-3 m/s at 1-2.5 m/s^2, hold it
+    there for 2-10 s, and let it return at 0.7-1.5 m/s^2.
+    """
     width = max(int(round(3.0 / dt)), 1)
     kern = np.exp(-0.5 * (np.arange(-3 * width, 3 * width + 1) / width) ** 2)
     kern /= np.sqrt((kern ** 2).sum())
@@ -111,11 +115,24 @@ def _generated_leaders(n, steps, dt, rng):
         for _ in range(rng.poisson(steps * dt / 60.0)):
             k0 = rng.integers(0, max(steps - int(3 / dt), 1))
             acc[i, k0:k0 + int(3 / dt)] -= rng.uniform(0.5, 2.0)
+    v_base = rng.uniform(8.0, 25.0, n)
+    cap = np.full((n, steps), np.inf)   # stop-and-go: the speed a leader may not exceed at each step
+    t = np.arange(steps) * dt
+    for i in range(n if stop_and_go > 0 else 0):
+        for _ in range(rng.poisson(stop_and_go * steps * dt / 60.0)):
+            t0, low = rng.uniform(0, steps * dt), rng.uniform(0.0, 3.0)
+            down, up, hold = rng.uniform(1.0, 2.5), rng.uniform(0.7, 1.5), rng.uniform(2.0, 10.0)
+            t_low = t0 + (v_base[i] + 8.0 - low) / down
+            profile = np.where(t < t_low, v_base[i] + 8.0 - down * (t - t0),
+                               np.where(t < t_low + hold, low, low + up * (t - t_low - hold)))
+            cap[i] = np.minimum(cap[i], np.where(t < t0, np.inf, np.maximum(profile, low)))
     v = np.empty((n, steps))
-    v[:, 0] = rng.uniform(8.0, 25.0, n)
+    v[:, 0] = np.minimum(v_base, cap[:, 0])
     for k in range(1, steps):  # mean-reverting towards the initial speed over about 30 s
-        pull = -(v[:, k - 1] - v[:, 0]) / 30.0
-        v[:, k] = np.clip(v[:, k - 1] + (acc[:, k - 1] + pull) * dt, 0.0, 33.0)
+        pull = -(v[:, k - 1] - v_base) / 30.0
+        v_free = v[:, k - 1] + (acc[:, k - 1] + pull) * dt
+        # under a stop-and-go cap the leader follows it (within -3 m/s^2)
+        v[:, k] = np.clip(np.minimum(v_free, np.maximum(cap[:, k], v[:, k - 1] - 3.0 * dt)), 0.0, 33.0)
     a = np.diff(v, axis=1, append=v[:, -1:]) / dt
     p = np.zeros((n, steps))
     p[:, 1:] = np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt, axis=1)
@@ -125,7 +142,8 @@ def _generated_leaders(n, steps, dt, rng):
 
 def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
                    idm: IDMParams | None = None, residual: Residual | None = None, nugget: float = 0.05,
-                   leaders: PairTable | None = None, history: int = 50, seed: int = 0) -> PairTable:
+                   leaders: PairTable | None = None, history: int = 50, seed: int = 0,
+                   stop_and_go: float = 0.0) -> PairTable:
     """Simulate followers with a known IDM and residual; return them as a pair table with the truth.
 
     Parameters
@@ -147,6 +165,8 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
     history : int
         Steps of residual history each draw is conditioned on.
     seed : int
+    stop_and_go : float
+        Stop-and-go episodes per minute of each generated leader (none by default).
 
     Returns
     -------
@@ -173,7 +193,7 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
     else:
         steps = int(round(duration / dt)) + 1
         n = int(n_pairs)
-        pl, vl, al, L = _generated_leaders(n, steps, dt, rng)
+        pl, vl, al, L = _generated_leaders(n, steps, dt, rng, stop_and_go)
         lengths = np.full(n, steps)
         leader_ids = [f"gen-{i}" for i in range(n)]
 

@@ -272,12 +272,14 @@ def load_posterior(path):
                               "a new folder") from None
 
 
-METHOD_ORDER = ("map", "nuts", "svi")
+METHOD_ORDER = ("oracle", "map", "nuts", "svi")
 
 
 def column_label(mean: str, method: str | None = None) -> str:
     """The summary table's column of a mean model fitted by ``method`` (MAP columns carry no suffix)."""
     label = MEAN_LABEL.get(mean, mean)
+    if method == "oracle":
+        return "Oracle (the truth)"
     return label if method in (None, "map") else f"{label} ({method.upper()})"
 
 
@@ -285,7 +287,9 @@ def summary_numbers(scores: pd.DataFrame) -> pd.DataFrame:
     """Means over starts, then mean, standard deviation and count across seeds, per table cell.
 
     One row per ``metric, state, mean, method, residual`` with ``value`` (the mean across seeds of the
-    per-seed mean over starts), ``sd`` (across seeds; NaN with one seed) and ``seeds``.
+    per-seed mean over starts), ``sd`` (across seeds; NaN with one seed) and ``seeds``. Where a grid ran one
+    method under several inference specs (an ``inference`` column of labels, e.g. ``map`` and
+    ``map-closed-loop``), ``method`` is the label, so that each spec keeps a column of its own.
     """
     df = scores
     if "mode" in df:  # the protocol's numbers: the residual conditioned on the record
@@ -293,6 +297,8 @@ def summary_numbers(scores: pd.DataFrame) -> pd.DataFrame:
     df = df[df["metric"].isin(list(METRICS))]
     if "method" not in df:
         df = df.assign(method="map")
+    if "inference" in df and df["inference"].notna().all():
+        df = df.assign(method=df["inference"].where(df["inference"] != df["method"], df["method"]))
     if "seed" not in df:
         df = df.assign(seed=0)
     keys = ["metric", "state", "mean", "method", "residual"]

@@ -42,7 +42,7 @@ from bayes_cf.provenance import atomic_write_json, atomic_write_npz, atomic_writ
 from bayes_cf.runfolder import ensure_folder, locked, read_json
 from bayes_cf.specs import InferenceSpec, ModelSpec, load_inference_spec, load_model_spec
 
-__all__ = ["Cell", "GridResult", "Protocol", "collect", "grid_cells", "run_cell", "run_grid"]
+__all__ = ["Cell", "GridResult", "Protocol", "collect", "grid_cells", "oracle_cells", "run_cell", "run_grid"]
 
 CELL_FORMAT = 1
 
@@ -239,7 +239,7 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
 
     from bayes_cf.evaluate import evaluate_run
     from bayes_cf.experiment.figdata import context_scales, example_rollouts, platoon_arrays
-    from bayes_cf.fitting import fit_bayes, fit_map, load_fitted
+    from bayes_cf.fitting import fit_bayes, fit_map, fit_oracle, load_fitted
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -272,6 +272,8 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
             # the grid's lock covers its cells (a retried cell may run on another host than its first attempt)
             if cell.inference.method == "map":
                 fit_map(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True, lock=False)
+            elif cell.inference.method == "oracle":
+                fit_oracle(cell.inference, table, out_dir=run, seed=cell.seed, lock=False)
             else:
                 fit_bayes(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True, lock=False)
         record["wall_seconds"]["fit"] = round(time.perf_counter() - t0, 3)
@@ -369,8 +371,31 @@ def _client(scheduler: str | None, workers: int | None, quiet: bool):
     return Client(cluster), cluster
 
 
+def oracle_cells(cells: list[Cell], data: PairTable) -> list[Cell]:
+    """One oracle cell per split spec and seed of ``cells`` when ``data`` has a synthetic truth with an oracle
+    (:func:`~bayes_cf.fitting.fit_oracle`), so the truth is a row of the summary beside the fitted models."""
+    from bayes_cf.errors import DataError
+    from bayes_cf.fitting import oracle_spec
+
+    truth = data.info.get("truth")
+    if not truth or any(c.inference.method == "oracle" for c in cells):
+        return []
+    try:
+        spec = oracle_spec(truth, data.name)
+    except DataError:
+        return []
+    splits = []
+    for c in cells:
+        if (c.inference.split, c.seed) not in splits:
+            splits.append((c.inference.split, c.seed))
+    n_splits = len({sp for sp, _ in splits})
+    labels = {sp: "oracle" if n_splits == 1 else f"oracle{i + 1}" for i, sp in enumerate(dict.fromkeys(sp for sp, _ in splits))}
+    return [Cell(spec, InferenceSpec(method="oracle", split=sp), seed, labels[sp]) for sp, seed in splits]
+
+
 def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Protocol(), scheduler: str | None = None,
-             workers: int | None = None, quiet: bool = False, skipped: list | None = None) -> GridResult:
+             workers: int | None = None, quiet: bool = False, skipped: list | None = None,
+             oracle: bool = True) -> GridResult:
     """Run the cells that are not finished on Dask and collect every cell's results in ``out``.
 
     Parameters
@@ -387,10 +412,14 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
         (default one per core) with one thread each.
     quiet : bool
         No progress output (``grid.log`` is always written).
+    oracle : bool
+        When ``data`` is a synthetic truth, add its oracle (:func:`oracle_cells`) as cells of the grid.
 
     The grid's folder is locked while the grid runs (a second grid on it gets
     :class:`~bayes_cf.runfolder.FolderBusyError`; a lock left by a killed run is taken over).
     """
+    if oracle:
+        cells = oracle_cells(cells, data) + list(cells)
     with locked(ensure_folder(out), "grid folder"):
         return _run_grid(cells, data, Path(out), protocol, scheduler, workers, quiet, skipped)
 

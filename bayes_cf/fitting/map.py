@@ -35,6 +35,7 @@ from bayes_cf.data.segments import Segments, segment
 from bayes_cf.data.split import split_pairs
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, NumericalError, SpecError
+from bayes_cf.fitting.closed_loop import closed_loop_loss
 from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.model.car_following import nugget_treatment
 from bayes_cf.model.diagnostics import mean_diagnostics
@@ -104,6 +105,34 @@ def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> flo
                 steps += n
     model.train(was)
     return total / max(steps, 1)
+
+
+def _rollout_term(model: CarFollowingModel, batch, ms, dt: float):
+    """The closed-loop objective's free-running term of a batch (``None`` if off or no span is long enough)."""
+    if ms.objective != "closed_loop":
+        return None
+    return closed_loop_loss(model, batch, horizon=max(1, round(ms.rollout_horizon / dt)),
+                            every=max(1, round(ms.rollout_every / dt)), v_scale=ms.rollout_v_scale,
+                            s_scale=ms.rollout_s_scale)
+
+
+def evaluate_rollout(model: CarFollowingModel, groups, ms, dt: float, batch_size: int = 256) -> float | None:
+    """The free-running term averaged over the segments long enough for a rollout (eval mode)."""
+    if ms.objective != "closed_loop":
+        return None
+    was = model.training
+    model.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for g in groups:
+            for i in range(0, g.n_segments, batch_size):
+                b = g[i:i + batch_size]
+                term = _rollout_term(model, b, ms, dt)
+                if term is not None:
+                    total += float(term) * b.n_segments
+                    count += b.n_segments
+    model.train(was)
+    return total / count if count else None
 
 
 def _normalisation_rows(groups) -> torch.Tensor:
@@ -257,12 +286,17 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
         while epoch < max_epochs and stopped != "early stopping":
             t0 = time.perf_counter()
             model.train()
-            total, steps, n_opt = 0.0, 0, 0
+            total, steps, n_opt, roll_total, roll_n = 0.0, 0, 0, 0.0, 0
             for gi, idx in _plan(train, ms.batch_size, gen):
                 batch = train[gi][idx]
                 opt.zero_grad(set_to_none=True)
                 nll, n = _score(model, batch)
                 loss = nll / n
+                term = _rollout_term(model, batch, ms, data.dt)
+                if term is not None:
+                    loss = loss + ms.rollout_weight * term
+                    roll_total += term.detach().item()
+                    roll_n += 1
                 if not torch.isfinite(loss):
                     raise NumericalError(f"{model_spec.name}: the loss became {loss.item()} in epoch {epoch + 1}")
                 loss.backward()
@@ -275,14 +309,19 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
             opt_steps += n_opt
             train_nll = total / steps
             val_nll = evaluate_nll(model, val)
-            if val_nll < best_val:
-                best_val, best_epoch, bad = val_nll, epoch, 0
+            val_roll = evaluate_rollout(model, val, ms, data.dt)
+            criterion = val_nll + (ms.rollout_weight * val_roll if val_roll is not None else 0.0)
+            if criterion < best_val:
+                best_val, best_epoch, bad = criterion, epoch, 0
                 best_state = copy.deepcopy(model.state_dict())
             else:
                 bad += 1
             record = {"epoch": epoch, "train_nll": train_nll, "val_nll": val_nll,
                       "seconds": time.perf_counter() - t0, "steps": steps, "optimizer_steps": n_opt,
                       "optimizer_steps_total": opt_steps}
+            if ms.objective == "closed_loop":
+                record.update(train_rollout=roll_total / roll_n if roll_n else None, val_rollout=val_roll,
+                              val_objective=criterion)
             history.append(record)
             if bad >= ms.patience and opt_steps >= ms.min_steps:
                 stopped = "early stopping"

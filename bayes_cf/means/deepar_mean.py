@@ -52,6 +52,18 @@ class DeepARMean(nn.Module):
         a, l, s = self.heads(self.drop(h))
         return MeanOutput(a, l, s), state
 
+    def states_at(self, context: torch.Tensor, ends) -> tuple:
+        """The LSTM state after reading ``context[:, :e]`` for each ``e`` of increasing ``ends``, stacked along
+        the batch (end-major: all segments at ``ends[0]``, then at ``ends[1]``, ...), for :meth:`step`."""
+        x = self.scaler(context)
+        state, prev, hs, cs = None, 0, [], []
+        for e in ends:
+            _, state = self.lstm(x[:, prev:e], state) if e > prev else (None, state)
+            hs.append(state[0])
+            cs.append(state[1])
+            prev = e
+        return torch.cat(hs, 1), torch.cat(cs, 1)
+
     def step(self, x: torch.Tensor, state=None):
         """One step: ``x`` ``(n, 3)``; returns ``(a, l, sigma)`` each ``(n,)`` and the new state.
 

@@ -30,13 +30,23 @@ class IDMMean(nn.Module):
     context_net : bool
     context_hidden : int
     init_lengthscale, init_sigma : float
+    scales : str
+        With ``context_net``: ``"network"`` (learned), or the name of a Gibbs truth of
+        :data:`bayes_cf.dynamics.sources.GIBBS_FUNCTIONS`, whose fixed lengthscale and scale functions of the
+        context are used instead (the oracle of a synthetic source; nothing is learned).
     """
 
     def __init__(self, v0=30.0, T=1.2, s0=2.0, a=1.0, b=1.5, context_net: bool = False, context_hidden: int = 16,
-                 init_lengthscale: float = 1.0, init_sigma: float = 0.3):
+                 init_lengthscale: float = 1.0, init_sigma: float = 0.3, scales: str = "network"):
         super().__init__()
         self.uses_scales = bool(context_net)
         self.scaler = ContextScaler()
+        self.truth = None
+        if context_net and scales != "network":
+            from bayes_cf.dynamics.sources import truth_scales
+
+            self.truth = truth_scales(scales)
+            context_net = False
         for name, value in zip(IDM_PARAMS, (v0, T, s0, a, b)):
             self.register_parameter(f"raw_{name}", nn.Parameter(torch.zeros((), dtype=torch.float64)))
             self.register_constraint(f"raw_{name}", Positive())
@@ -69,12 +79,19 @@ class IDMMean(nn.Module):
         a = idm_acceleration(x[..., 0], x[..., 1], x[..., 2], *(p[n] for n in IDM_PARAMS))
         if not self.uses_scales:
             return MeanOutput(a, None, None)
+        if self.truth is not None:
+            l_fn, s_fn = self.truth
+            return MeanOutput(a, l_fn(x[..., 0], x[..., 1], x[..., 2]), s_fn(x[..., 0], x[..., 1], x[..., 2]))
         _, l, s = self.heads(self.context(self.scaler(context[:, warmup:])))
         return MeanOutput(a, l, s)
 
     def prime(self, context: torch.Tensor, params: dict | None = None):
         """Outputs at every step of ``context`` ``(n, W, 3)``; the IDM has no state."""
         return self.forward(context, 0, params), None
+
+    def states_at(self, context: torch.Tensor, ends):
+        """The IDM has no state (``None`` for every end)."""
+        return None
 
     def step(self, x: torch.Tensor, state=None, params: dict | None = None):
         """One step from the current context ``(n, 3)``; stateless."""

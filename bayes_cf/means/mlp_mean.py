@@ -56,6 +56,12 @@ class MLPMean(nn.Module):
         out = self.forward(context, self.delay - 1)
         return out, context[:, context.shape[1] - self.delay + 1:]
 
+    def states_at(self, context: torch.Tensor, ends) -> torch.Tensor:
+        """The state for :meth:`step` after ``context[:, :e]`` for each ``e`` of ``ends`` (each at least
+        ``delay - 1``), stacked along the batch end-major: the ``delay - 1`` raw rows before ``e``."""
+        d = self.delay - 1
+        return torch.cat([context[:, e - d:e] for e in ends], 0)
+
     def step(self, x: torch.Tensor, state):
         """One step from the current context ``x`` ``(n, 3)`` and the previous ``delay - 1`` rows."""
         window = torch.cat([state, x.unsqueeze(1)], 1)

@@ -12,6 +12,7 @@ of the context). :func:`mean_diagnostics` measures, on recorded pairs:
   for the mean's warm-up so that a recurrent or delay-embedded mean sees it as steady; the slopes of a
   least-squares line through each curve (``da/ds`` in 1/s^2, ``da/d(dv)`` in 1/s) summarise them (the IDM
   brakes harder when closer and when closing faster: ``da/ds > 0``, ``da/d(dv) < 0``);
+- on a synthetic table (``info["truth"]``), **agreement with the true IDM** (:func:`truth_agreement`);
 - a **degenerate** flag, raised when the explained variance is below :data:`MIN_EXPLAINED` or the mean's
   spread is below :data:`MIN_SPREAD` of the data's, with the reason in words.
 """
@@ -23,7 +24,7 @@ import torch
 
 from bayes_cf.model.batch import to_batch
 
-__all__ = ["MIN_EXPLAINED", "MIN_SPREAD", "mean_diagnostics", "response_curves"]
+__all__ = ["MIN_EXPLAINED", "MIN_SPREAD", "mean_diagnostics", "response_curves", "truth_agreement"]
 
 #: A mean explaining less than this share of the acceleration variance is flagged as degenerate.
 MIN_EXPLAINED = 0.05
@@ -31,21 +32,45 @@ MIN_EXPLAINED = 0.05
 MIN_SPREAD = 0.1
 
 
-def _teacher_forced(model, table) -> tuple[np.ndarray, np.ndarray]:
+def _teacher_forced(model, table, with_context: bool = False):
     from bayes_cf.data.segments import segment
 
     s = model.spec.segments
     segs = segment(table, length=s.length, warmup=max(s.warmup, getattr(model.mean, "delay", 1) - 1),
                    min_span=min(s.min_span, s.length), lengths="pow2")
-    pred, obs = [], []
+    pred, obs, ctx = [], [], []
     with torch.no_grad():
         for sb in segs.batches:
             b = to_batch(sb, table.dt)
             pred.append(model.mean_outputs(b).a.double().reshape(-1).numpy())
             obs.append(b.a.reshape(-1).numpy())
+            ctx.append(sb.context[:, sb.warmup:].reshape(-1, 3))
     if not pred:
-        return np.array([]), np.array([])
-    return np.concatenate(pred), np.concatenate(obs)
+        out = np.array([]), np.array([])
+        return (*out, np.zeros((0, 3))) if with_context else out
+    out = np.concatenate(pred), np.concatenate(obs)
+    return (*out, np.concatenate(ctx)) if with_context else out
+
+
+def truth_agreement(f: np.ndarray, ctx: np.ndarray, resp: dict, truth: dict) -> dict:
+    """How close a mean is to a synthetic truth's IDM: the teacher-forced mean ``f`` at contexts ``ctx``
+    against the true IDM acceleration there (RMSE, and the share of the true mean's variance explained),
+    and the response curves ``resp`` against the true IDM's at the same points (RMS differences, m/s^2)."""
+    from bayes_cf.dynamics.idm import idm_acceleration
+
+    prm = truth["idm"]
+    true = idm_acceleration(ctx[:, 0], ctx[:, 1], ctx[:, 2], **prm)
+    var_t = float(true.var())
+    out = {"rmse_to_true_mean": float(np.sqrt(np.mean((f - true) ** 2))),
+           "explained_true_mean": 1.0 - float((f - true).var()) / var_t if var_t > 0 else float("nan")}
+    at = resp["at"]
+    for name in ("gap", "closing_speed"):
+        x = np.asarray(resp[name]["x"])
+        s, dv = (x, np.zeros_like(x)) if name == "gap" else (np.full_like(x, at["s"]), x)
+        a_true = idm_acceleration(s, dv, np.full_like(x, at["v"]), **prm)
+        out[f"{name}_response_rmse"] = float(np.sqrt(np.mean((np.asarray(resp[name]["a"]) - a_true) ** 2)))
+        out[f"{name}_true_a"] = a_true.tolist()
+    return out
 
 
 def response_curves(model, table, points: int = 25) -> dict:
@@ -72,7 +97,7 @@ def response_curves(model, table, points: int = 25) -> dict:
 def mean_diagnostics(model, table) -> dict:
     """Teacher-forced fit, response curves and a degenerate flag of ``model``'s mean on ``table``'s pairs."""
     model.eval()
-    f, a = _teacher_forced(model, table)
+    f, a, ctx = _teacher_forced(model, table, with_context=True)
     if f.size < 2:
         return {"steps": int(f.size), "degenerate": None, "reason": "too few steps to judge the mean"}
     var_a = float(a.var())
@@ -85,7 +110,9 @@ def mean_diagnostics(model, table) -> dict:
     if spread < MIN_SPREAD:
         reasons.append(f"its output varies {spread:.1%} as much as the data (< {MIN_SPREAD:.0%}): nearly constant")
     resp = response_curves(model, table)
-    return {"steps": int(f.size), "rmse": float(np.sqrt(np.mean((a - f) ** 2))), "data_sd": float(a.std()),
+    truth = (table.info or {}).get("truth")
+    extra = {"truth": truth_agreement(f, ctx, resp, truth)} if truth and truth.get("idm") else {}
+    return {**extra, "steps": int(f.size), "rmse": float(np.sqrt(np.mean((a - f) ** 2))), "data_sd": float(a.std()),
             "mean_sd": float(f.std()), "explained_variance": explained, "spread_ratio": spread,
             "correlation": corr, "slope_gap": resp["gap"]["slope"],
             "slope_closing_speed": resp["closing_speed"]["slope"], "response": resp,

@@ -1,0 +1,92 @@
+"""Fitted models against the oracle on a named synthetic truth (10 hours by default).
+
+Runs an ablation grid (:func:`bayes_cf.experiment.run_grid`, a Dask ``LocalCluster``) on
+``synthetic:<truth>?hours=H``: the IDM with the truth's kernel, DeepAR + Gibbs and MLP + Gibbs, each by MAP
+under the paper's objective (``likelihood``) and, with ``--objectives likelihood closed_loop``, under the
+closed-loop one; the oracle (the true process) is added by the grid. The protocol is the paper's (200
+rollouts per start over 10 s on the 30 held-out pairs; a 100-vehicle, 1,000 s platoon per model).
+
+Prints one JSON line per cell: CRPS(v) and CRPS(s) and their ratios to the oracle's, the mean's agreement
+with the true IDM on the test pairs (share of the true mean's variance explained, RMS difference of the
+gap and closing-speed response curves from the true IDM's), and the platoon's collisions and speed
+amplification beside the oracle's. A measurement, not a timing (the wall time of each cell is printed).
+
+    cd benchmarks && ../.venv/bin/python synthetic_truth.py [--truth idm-se] [--hours 10] \\
+        [--objectives likelihood closed_loop] [--out ../reports/synthetic-idm-se]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from common import emit
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bayes_cf.data import load  # noqa: E402
+from bayes_cf.experiment.grid import Cell, Protocol, run_grid  # noqa: E402
+from bayes_cf.specs import load_inference_spec, load_model_spec  # noqa: E402
+
+KERNEL = {"idm-se": "se", "idm-gibbs": "gibbs"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--truth", default="idm-se", choices=sorted(KERNEL))
+    ap.add_argument("--hours", type=float, default=10.0)
+    ap.add_argument("--objectives", nargs="+", default=["likelihood"], choices=["likelihood", "closed_loop"])
+    ap.add_argument("--models", nargs="+", default=None, help="model spec stems (default: the IDM with the "
+                    "truth's kernel, deepar-gibbs, mlp-gibbs)")
+    ap.add_argument("--max-epochs", type=int, default=None)
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--vehicles", type=int, default=100)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    table = load(f"synthetic:{args.truth}?hours={args.hours:g}")
+    models = args.models or [f"idm-{KERNEL[args.truth]}", "deepar-gibbs", "mlp-gibbs"]
+    base = load_inference_spec(ROOT / "inference" / "map.toml")
+    cells = []
+    for obj in args.objectives:
+        inf = replace(base, map=replace(base.map, objective=obj,
+                                        **({"max_epochs": args.max_epochs} if args.max_epochs else {})))
+        label = "map" if obj == "likelihood" else "map-closed-loop"
+        cells += [Cell(load_model_spec(ROOT / "models" / f"{m}.toml"), inf, 0, label) for m in models]
+    protocol = Protocol(samples=200, platoon_vehicles=args.vehicles, platoon_duration=1000.0, decompose=False)
+    out = Path(args.out or ROOT / "reports" / f"synthetic-{args.truth}")
+    res = run_grid(cells, table, out, protocol, workers=args.workers, quiet=True)
+    crps = res.scores[(res.scores["metric"] == "CRPS") & (res.scores.get("mode", "conditioned") == "conditioned")]
+    by_cell = crps.groupby(["cell", "state"])["value"].mean()
+    recs = {r["key"]: r for r in res.records if r.get("status") == "done"}
+    oracle = next((k for k, r in recs.items() if r.get("method") == "oracle"), None)
+    for key, r in recs.items():
+        test = (r.get("mean_diagnostics") or {}).get("test", {})
+        truth = test.get("truth", {})
+        plat = r.get("platoon") or {}
+        row = {"bench": "synthetic_truth", "truth": args.truth, "hours": args.hours, "cell": r["name"],
+               "crps_v": round(by_cell.get((key, "v"), float("nan")), 4),
+               "crps_s": round(by_cell.get((key, "s"), float("nan")), 4)}
+        if oracle:
+            row["crps_v_ratio"] = round(row["crps_v"] / by_cell[(oracle, "v")], 3)
+            row["crps_s_ratio"] = round(row["crps_s"] / by_cell[(oracle, "s")], 3)
+        row.update(explained_variance=_r(test.get("explained_variance")),
+                   explained_true_mean=_r(truth.get("explained_true_mean")),
+                   gap_response_rmse=_r(truth.get("gap_response_rmse")),
+                   closing_speed_response_rmse=_r(truth.get("closing_speed_response_rmse")),
+                   collisions=plat.get("collisions"), vehicles_collided=plat.get("vehicles_collided"),
+                   amplification=_r(plat.get("last_vehicle_amplification")),
+                   wall_seconds=(r.get("wall_seconds") or {}).get("total"))
+        emit(**row)
+    for r in res.failed:
+        emit(bench="synthetic_truth", cell=r.get("name"), status=r.get("status"), error=r.get("error"))
+
+
+def _r(x, digits=3):
+    return None if x is None else round(float(x), digits)
+
+
+if __name__ == "__main__":
+    main()

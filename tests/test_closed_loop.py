@@ -1,0 +1,136 @@
+"""The closed-loop training objective: a free-running rollout of the mean, against a per-start reference and
+against a truth it contains."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from bayes_cf.data.segments import segment
+from bayes_cf.dynamics import simulate_truth
+from bayes_cf.dynamics.synthetic import Residual
+from bayes_cf.errors import SpecError
+from bayes_cf.fitting.closed_loop import closed_loop_loss, rollout_starts
+from bayes_cf.fitting.map import fit_map
+from bayes_cf.model import CarFollowingModel, to_batch
+from bayes_cf.specs import InferenceSpec, SplitSpec, load_inference_spec, load_model_spec
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+@pytest.fixture(scope="module")
+def truth_table():
+    # a residual of 1e-6 m/s^2: the followers drive the IDM itself
+    return simulate_truth(n_pairs=6, duration=80.0, residual=Residual("se", lengthscale=1.0, sigma=1e-6),
+                          nugget=0.1, seed=4)
+
+
+def _batch(table, warmup=10, length=128):
+    segs = segment(table, length=length, warmup=warmup, min_span=length)
+    return to_batch(segs.batches[0], table.dt)
+
+
+def _reference(model, batch, horizon, every, v_scale, s_scale):
+    """One start at a time: the mean primed on the recorded prefix, then stepped on its own context."""
+    W, dt = batch.warmup, batch.dt
+    ctx = batch.context
+    ev, es = [], []
+    for k in rollout_starts(batch.length, horizon, every):
+        if model.spec.mean == "mlp":
+            d = model.mean.delay - 1
+            state = ctx[:, W + k - d:W + k]
+        elif model.spec.mean == "deepar":
+            _, state = model.mean.prime(ctx[:, :W + k])
+        else:
+            state = None
+        p, v = batch.p[:, k].clone(), batch.v[:, k].clone()
+        s, dv = ctx[:, W + k, 0].double(), ctx[:, W + k, 1].double()
+        for j in range(1, horizon + 1):
+            out, state = model.mean.step(torch.stack([s.clamp_min(0.1), dv, v], -1).float(), state)
+            v_new = v + out.a.double() * dt
+            p = p + 0.5 * (v + v_new) * dt
+            v = v_new
+            rear = batch.p[:, k + j] + ctx[:, W + k + j, 0].double()
+            s = rear - p
+            dv = v - (batch.v[:, k + j] - ctx[:, W + k + j, 1].double())
+            ev.append(v - batch.v[:, k + j])
+            es.append(s - ctx[:, W + k + j, 0].double())
+    ev, es = torch.stack(ev), torch.stack(es)
+    return (ev / v_scale).pow(2).mean() + (es / s_scale).pow(2).mean()
+
+
+@pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-se", "idm-se"])
+def test_loss_equals_the_per_start_reference(truth_table, name):
+    torch.manual_seed(0)
+    model = CarFollowingModel(load_model_spec(MODELS / f"{name}.toml"), truth_table.dt).eval()
+    batch = _batch(truth_table)
+    model.mean.scaler.fit(batch.context)
+    with torch.no_grad():
+        got = closed_loop_loss(model, batch, horizon=25, every=20, v_scale=1.0, s_scale=2.0)
+        want = _reference(model, batch, 25, 20, 1.0, 2.0)
+    assert float(got) > 0
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+
+
+def test_the_true_idm_drives_its_own_record(truth_table):
+    """With the true IDM as the mean and no residual, the free-running rollout is the record (the nugget is
+    on the recorded acceleration only); a wrong IDM is far from it."""
+    spec = load_model_spec(MODELS / "idm-se.toml")
+    model = CarFollowingModel(spec, truth_table.dt)
+    for k, v in truth_table.info["truth"]["idm"].items():
+        model.mean.set_param(k, v)
+    batch = _batch(truth_table)
+    with torch.no_grad():
+        exact = float(closed_loop_loss(model, batch, horizon=50, every=25))
+        model.mean.set_param("T", 2.0)
+        wrong = float(closed_loop_loss(model, batch, horizon=50, every=25))
+    assert exact < 1e-8 and wrong > 0.1
+
+
+def test_the_term_trains_the_mean_not_the_residual(truth_table):
+    model = CarFollowingModel(load_model_spec(MODELS / "mlp-gibbs.toml"), truth_table.dt)
+    batch = _batch(truth_table)
+    model.mean.scaler.fit(batch.context)
+    closed_loop_loss(model, batch, horizon=10, every=10).backward()
+    grads = {n: p.grad for n, p in model.named_parameters()}
+    assert grads["mean.body.0.weight"] is not None and grads["mean.body.0.weight"].abs().sum() > 0
+    assert grads["raw_sigma_0"] is None                     # the nugget is the likelihood's alone
+    # the lengthscale and scale heads do not drive the mean: zero gradient into their output rows
+    assert grads["mean.heads.out"][1:].abs().sum() == 0
+
+
+def test_too_short_spans_give_no_term(truth_table):
+    model = CarFollowingModel(load_model_spec(MODELS / "idm-se.toml"), truth_table.dt)
+    batch = _batch(truth_table, length=20)
+    assert closed_loop_loss(model, batch, horizon=25, every=25) is None
+    assert rollout_starts(20, 25, 25) == [] and rollout_starts(100, 25, 25) == [0, 25, 50]
+
+
+def test_closed_loop_fit_records_its_objective(truth_table, tmp_path):
+    inf = InferenceSpec(split=SplitSpec(n_test=1, min_test_duration=50.0, val_fraction=0.3))
+    inf = replace(inf, map=replace(inf.map, objective="closed_loop", max_epochs=2, min_steps=1, batch_size=4))
+    res = fit_map(load_model_spec(MODELS / "mlp-se.toml"), inf, truth_table, out_dir=tmp_path, seed=0, quiet=True)
+    rec = res.history[-1]
+    assert rec["train_rollout"] > 0 and rec["val_rollout"] > 0
+    assert rec["val_objective"] == pytest.approx(rec["val_nll"] + inf.map.rollout_weight * rec["val_rollout"])
+    import json
+
+    saved = json.loads((tmp_path / "fit.json").read_text())
+    assert saved["inference_spec"]["map"]["objective"] == "closed_loop"
+    # the paper's objective has no such term
+    plain = fit_map(load_model_spec(MODELS / "mlp-se.toml"), replace(inf, map=replace(inf.map, objective="likelihood")),
+                    truth_table, seed=0, quiet=True)
+    assert "train_rollout" not in plain.history[-1]
+
+
+def test_objective_keys_are_checked(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('method = "map"\n[map]\nobjective = "rollout"\n')
+    with pytest.raises(SpecError, match="map.objective"):
+        load_inference_spec(f)
+    f.write_text('method = "map"\n[map]\nobjective = "closed_loop"\nrollout_horizon = 0.0\n')
+    with pytest.raises(SpecError, match="rollout_horizon"):
+        load_inference_spec(f)
