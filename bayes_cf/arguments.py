@@ -60,6 +60,7 @@ RULES = {
     "workers": lambda v: _int(v, "workers", 1, 1024),
     "vehicles": lambda v: _int(v, "vehicles", 1, 100_000),
     "count": lambda v: _int(v, "count", 0),
+    "fraction": lambda v: _float(v, "train fraction", 0.0, strict=True, high=1.0),
 }
 
 

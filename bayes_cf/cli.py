@@ -151,7 +151,8 @@ def _seeds(text: str) -> list[int]:
 def _cmd_ablate(args) -> int:
     from bayes_cf.experiment import Protocol, grid_cells, run_grid
 
-    cells, skipped = grid_cells(args.models, args.inference, seeds=args.seeds, max_epochs=args.max_epochs)
+    cells, skipped = grid_cells(args.models, args.inference, seeds=args.seeds, max_epochs=args.max_epochs,
+                                train_fractions=args.train_fractions)
     table = _load_source(args)
     protocol = Protocol(samples=args.samples, horizon=args.horizon, platoon_vehicles=args.platoon_vehicles,
                         platoon_duration=args.platoon_duration, conditioning=args.conditioning,
@@ -273,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--workers", type=_rule("workers"), metavar="N",
                     help="LocalCluster worker processes (default: one per core)")
     ab.add_argument("--max-epochs", type=_rule("epochs"), metavar="N", help="cap every MAP fit at N epochs")
+    ab.add_argument("--train-fractions", type=_rule("fraction"), nargs="+", metavar="F",
+                    help="a learning curve: run every cell once per share of the training pairs' driving time, "
+                         "e.g. 0.25 0.5 1 (validation and test pairs unchanged; the report plots CRPS against "
+                         "hours of training data)")
     _add_protocol_options(ab)
     ab.add_argument("--platoon-vehicles", type=_rule("vehicles"), default=20, metavar="N",
                     help="followers in each cell's platoon (default 20)")

@@ -22,7 +22,8 @@ Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
     method = "map"               # map | nuts | svi | oracle (the truth of a synthetic source)
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
                                  # min_steps, objective (likelihood | closed_loop), rollout_* (closed_loop)
-    [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest)
+    [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest),
+                                 # train_fraction
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
     [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
     [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
@@ -125,6 +126,7 @@ class SplitSpec:
     min_test_duration: float = 50.0
     val_fraction: float = 0.3
     test_selection: str = "random"   # random (the paper: a seeded draw among the long pairs) | longest
+    train_fraction: float = 1.0      # share of the training pairs' driving time used (a learning curve's axis)
 
 
 @dataclass(frozen=True)
@@ -327,6 +329,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "chains and draws must be at least 1 and target_accept in (0, 1)", key="nuts")
     if spec.split.test_selection not in ("random", "longest"):
         raise SpecError(origin, "must be one of random, longest", key="split.test_selection")
+    if not 0 < spec.split.train_fraction <= 1:
+        raise SpecError(origin, "must be in (0, 1]", key="split.train_fraction")
     if not 0 <= spec.split.val_fraction < 1:
         raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
     if spec.map.objective not in ("likelihood", "closed_loop"):

@@ -30,7 +30,8 @@ TEST_SELECTIONS = ("random", "longest")
 
 
 def split_pairs(table: PairTable, n_test: int = 30, min_test_duration: float = 50.0,
-                val_fraction: float = 0.3, seed: int = 0, test_selection: str = "random") -> Split:
+                val_fraction: float = 0.3, seed: int = 0, test_selection: str = "random",
+                train_fraction: float = 1.0) -> Split:
     """Split by pair, following the paper's protocol.
 
     The test set is ``n_test`` pairs drawn at random (with ``seed``) among the pairs that last longer than
@@ -52,7 +53,13 @@ def split_pairs(table: PairTable, n_test: int = 30, min_test_duration: float = 5
         Seed of the test draw and of the train/validation shuffle.
     test_selection : {"random", "longest"}
         A seeded random draw among the long pairs (the paper's protocol, the default) or the longest.
+    train_fraction : float
+        Share of the training pairs' driving time to keep, in (0, 1] (a learning curve's axis): the first
+        pairs of the seeded shuffle until that much time is reached (at least one pair). Validation and test
+        pairs do not change, and a smaller fraction's pairs are a subset of a larger one's.
     """
+    if not 0.0 < train_fraction <= 1.0:
+        raise DataError(table.name, f"train_fraction must be in (0, 1], got {train_fraction}")
     if test_selection not in TEST_SELECTIONS:
         raise DataError(table.name, f"test_selection must be one of {', '.join(TEST_SELECTIONS)}, "
                                     f"got {test_selection!r}")
@@ -78,5 +85,13 @@ def split_pairs(table: PairTable, n_test: int = 30, min_test_duration: float = 5
     else:
         n_val = 0
     val, train = perm[:n_val], perm[n_val:]
+    if train_fraction < 1.0:
+        need, acc, keep = train_fraction * float(dur[train].sum()), 0.0, []
+        for p in train:
+            if acc >= need - 1e-9 and keep:
+                break
+            keep.append(p)
+            acc += float(dur[p])
+        train = keep
     return Split(table.subset(train, f"{table.name}[train]"), table.subset(val, f"{table.name}[val]"),
                  table.subset(test, f"{table.name}[test]"))

@@ -141,18 +141,28 @@ def _specs_from(items, loader, kind: str):
     return out
 
 
-def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None) -> tuple[list[Cell], list[dict]]:
+def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
+               train_fractions=None) -> tuple[list[Cell], list[dict]]:
     """Every model spec x inference spec x seed; returns ``(cells, skipped)``.
 
     ``models`` and ``inferences`` are spec files, folders of them, or spec objects. A Bayesian inference
     spec (NUTS, SVI) is paired only with IDM models; the other pairs are listed in ``skipped`` with the
     reason. ``max_epochs`` caps every MAP fit (and the MAP pre-fit of a Bayesian Gibbs model).
+    ``train_fractions`` (values in (0, 1]) is a learning curve's axis: each inference spec runs once per share
+    of the training pairs' driving time (``[split] train_fraction``), labelled ``<label>-f<fraction>``;
+    validation and test pairs stay the same.
     """
     model_specs = _specs_from(models, load_model_spec, "model")
     inf_specs = _specs_from(inferences, load_inference_spec, "inference")
     labels = [lab for _, lab in inf_specs]
     if len(set(labels)) != len(labels):
         raise SpecError("inference specs", f"two inference specs share a name: {labels}")
+    if train_fractions:
+        fractions = sorted({float(f) for f in train_fractions})
+        if not all(0 < f <= 1 for f in fractions):
+            raise SpecError("--train-fractions", f"each must be in (0, 1], got {fractions}")
+        inf_specs = [(replace(inf, split=replace(inf.split, train_fraction=f)), f"{label}-f{f:g}")
+                     for inf, label in inf_specs for f in fractions]
     cells, skipped = [], []
     for inf, label in inf_specs:
         if max_epochs is not None:
@@ -280,6 +290,9 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         note(f"fit done in {record['wall_seconds']['fit']} s")
         fit = read_json(run / "fit.json", "fit record")
         record["parameters"] = fit.get("parameters")
+        train_ids = (fit.get("split") or {}).get("train", [])
+        record["train_hours"] = round(float(table.subset(train_ids).durations().sum()) / 3600.0, 4)
+        record["train_fraction"] = cell.inference.split.train_fraction
         record["mean_diagnostics"] = {k: {kk: vv for kk, vv in v.items() if kk != "response"}
                                       for k, v in (fit.get("mean_diagnostics") or {}).items()}
         if "diagnostics" in fit:
@@ -366,7 +379,7 @@ def _client(scheduler: str | None, workers: int | None, quiet: bool):
     if scheduler:
         return Client(scheduler, timeout="30s"), None
     n = int(workers or os.cpu_count() or 1)
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
@@ -385,9 +398,10 @@ def oracle_cells(cells: list[Cell], data: PairTable) -> list[Cell]:
     except DataError:
         return []
     splits = []
-    for c in cells:
-        if (c.inference.split, c.seed) not in splits:
-            splits.append((c.inference.split, c.seed))
+    for c in cells:  # the test pairs do not depend on the share of the training pairs used
+        key = (replace(c.inference.split, train_fraction=1.0), c.seed)
+        if key not in splits:
+            splits.append(key)
     n_splits = len({sp for sp, _ in splits})
     labels = {sp: "oracle" if n_splits == 1 else f"oracle{i + 1}" for i, sp in enumerate(dict.fromkeys(sp for sp, _ in splits))}
     return [Cell(spec, InferenceSpec(method="oracle", split=sp), seed, labels[sp]) for sp, seed in splits]
@@ -452,13 +466,26 @@ def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped) ->
             say(f"scheduler {client.scheduler.address}, {len(client.scheduler_info()['workers'])} workers")
             _share_cores(client)
             [data_f] = client.scatter([data], broadcast=True)
-            futs = {client.submit(run_cell, c, data_f, str(folders[c.name]), protocol, priority=_cost(c),
-                                  key=f"cell-{c.name}-{c.key(data_hash, protocol)}", pure=False): c for c in todo}
+            # at most one cell per worker thread in flight: a cell is given to a worker only when one is free
+            # (cells submitted all at once were assigned eagerly, and a worker that finished its share idled)
+            slots = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
+            pending = sorted(todo, key=_cost, reverse=True)
+            futs = {}
+
+            def submit(c):
+                fut = client.submit(run_cell, c, data_f, str(folders[c.name]), protocol, priority=_cost(c),
+                                    key=f"cell-{c.name}-{c.key(data_hash, protocol)}", pure=False)
+                futs[fut] = c
+                return fut
+
+            ac = as_completed([submit(pending.pop(0)) for _ in range(min(slots, len(pending)))])
             if not quiet and _tty():
                 from tqdm.auto import tqdm
 
-                bar = tqdm(total=len(futs), desc="grid", unit="cell")
-            for fut in as_completed(futs):
+                bar = tqdm(total=len(todo), desc="grid", unit="cell")
+            for fut in ac:
+                if pending:
+                    ac.add(submit(pending.pop(0)))
                 cell = futs[fut]
                 try:
                     rec = fut.result()
@@ -487,7 +514,12 @@ def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped) ->
 
 def _cost(cell: Cell) -> int:
     """A rough rank of a cell's run time, so that the long cells start first (a shorter makespan)."""
-    return 2 if cell.inference.method != "map" else (1 if cell.model.mean != "idm" else 0)
+    method = cell.inference.method
+    if method == "oracle":
+        return -1
+    if method != "map":
+        return 2
+    return (1 if cell.model.mean != "idm" else 0) + (cell.inference.map.objective == "closed_loop")
 
 
 def _tty() -> bool:

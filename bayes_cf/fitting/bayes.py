@@ -42,7 +42,6 @@ from pyro.infer import MCMC, NUTS
 
 from bayes_cf import settings
 from bayes_cf.data.segments import segment
-from bayes_cf.data.split import split_pairs
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, SpecError
 from bayes_cf.linalg import JitterWarning
@@ -510,7 +509,7 @@ def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTa
 
 
 def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesResult:
-    from bayes_cf.fitting.map import fit_map, fitted_parameters
+    from bayes_cf.fitting.map import fit_map, fitted_parameters, split_for
 
     method = inference_spec.method
     if method not in ("nuts", "svi"):
@@ -519,9 +518,7 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesR
         raise SpecError(model_spec.name, "the Bayesian methods take the IDM mean (models/idm-*.toml)", key="mean")
     t0 = time.perf_counter()
     bs = inference_spec.bayes
-    sp = inference_spec.split
-    split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
-                        val_fraction=sp.val_fraction, seed=seed, test_selection=sp.test_selection)
+    split = split_for(inference_spec, data, seed)
     if model_spec.residual == "gibbs":
         pre = fit_map(model_spec, replace(inference_spec, method="map"), data, seed=seed, quiet=quiet)
         model = pre.model

@@ -66,6 +66,13 @@ class FitResult:
     mean_diagnostics: dict = field(default_factory=dict)
 
 
+def split_for(inference_spec: InferenceSpec, data: PairTable, seed: int):
+    """The train/validation/test split an inference spec's ``[split]`` makes of ``data`` with ``seed``."""
+    sp = inference_spec.split
+    return split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration, val_fraction=sp.val_fraction,
+                       seed=seed, test_selection=sp.test_selection, train_fraction=sp.train_fraction)
+
+
 def segment_for(spec: ModelSpec, table: PairTable) -> Segments:
     """The training segments a model spec asks for (power-of-two tails, so short pairs batch well)."""
     s = spec.segments
@@ -241,9 +248,7 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
     if max_epochs < 1:
         raise SpecError("--max-epochs", f"must be at least 1, got {max_epochs}")
     out_dir = Path(out_dir) if out_dir is not None else None
-    sp = inference_spec.split
-    split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
-                        val_fraction=sp.val_fraction, seed=seed, test_selection=sp.test_selection)
+    split = split_for(inference_spec, data, seed)
     train_segs = segment_for(model_spec, split.train)
     train = _batches_of(train_segs, data.dt)
     val = _batches_of(segment_for(model_spec, split.val), data.dt) if len(split.val) else []

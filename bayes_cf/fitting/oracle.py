@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bayes_cf.data.split import split_pairs
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError
 from bayes_cf.model import CarFollowingModel
@@ -56,16 +55,14 @@ def fit_oracle(inference_spec: InferenceSpec, data: PairTable, out_dir=None, see
     The split is ``inference_spec.split`` with ``seed``, as :func:`~bayes_cf.fitting.fit_map` makes it, so
     the oracle's test pairs are the fitted models' test pairs.
     """
-    from bayes_cf.fitting.map import FitResult, guard_run_folder, save_fitted
+    from bayes_cf.fitting.map import FitResult, guard_run_folder, save_fitted, split_for
 
     truth = data.info.get("truth")
     if not truth:
         raise DataError(data.name, "this table has no synthetic truth (info['truth']); the oracle needs one")
     spec = oracle_spec(truth, data.name)
     data_hash = data.content_hash()
-    sp = inference_spec.split
-    split = split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration,
-                        val_fraction=sp.val_fraction, seed=seed, test_selection=sp.test_selection)
+    split = split_for(inference_spec, data, seed)
     model = CarFollowingModel(spec, data.dt)
     import torch
 

@@ -253,7 +253,11 @@ def _means_section(rep: Report, rows: list):
     table = pd.DataFrame([{"model": n, "RMSE": d.get("rmse"), "explained variance": d.get("explained_variance"),
                            "spread ratio": d.get("spread_ratio"), "correlation": d.get("correlation"),
                            "da/ds": d.get("slope_gap"), "da/d(dv)": d.get("slope_closing_speed"),
-                           "degenerate": "**yes**" if d.get("degenerate") else "no"} for n, d in rows]).set_index("model")
+                           "degenerate": "**yes**" if d.get("degenerate") else "no",
+                           **({"explained true mean": d["truth"].get("explained_true_mean"),
+                               "gap response RMSE": d["truth"].get("gap_response_rmse"),
+                               "dv response RMSE": d["truth"].get("closing_speed_response_rmse")}
+                              if d.get("truth") else {})} for n, d in rows]).set_index("model")
     rep.table(table.map(_fmt), "teacher-forced mean diagnostics")
     curves = {n: d["response"] for n, d in rows if d.get("response")}
     if curves:
@@ -399,12 +403,88 @@ def _bayes_section(rep: Report, runs: list):
         rep.p("No two Bayesian fits share their segments (same seed, data and `bayes` settings): nothing to compare.")
 
 
+def _objective(record: dict) -> str:
+    """What a cell optimised: the MAP objective (``likelihood``, the paper's, or ``closed_loop``), or the method."""
+    inf = record.get("inference_spec") or {}
+    if inf.get("method", record.get("method")) != "map":
+        return str(inf.get("method", record.get("method", "")))
+    return str((inf.get("map") or {}).get("objective", "likelihood"))
+
+
+def _oracle_section(rep: Report, scores: pd.DataFrame, records: list):
+    """Each model's CRPS of speed and gap over the oracle's (the true process, same starts and protocol)."""
+    done = {r["key"]: r for r in records if r.get("status") == "done" and "key" in r}
+    oracles = [k for k, r in done.items() if r.get("method") == "oracle"]
+    if not oracles or "cell" not in scores:
+        return
+    sub = scores[(scores["metric"] == "CRPS") & scores["state"].isin(["v", "s"])]
+    if "mode" in sub:
+        sub = sub[sub["mode"] == "conditioned"]
+    crps = sub.groupby(["cell", "state"])["value"].mean().unstack("state")
+    rows = []
+    for key, r in done.items():
+        if key not in crps.index or r.get("method") == "oracle":
+            continue
+        ref = next((o for o in oracles if done[o].get("seed") == r.get("seed")), oracles[0])
+        truth = ((r.get("mean_diagnostics") or {}).get("test") or {}).get("truth") or {}
+        rows.append({"cell": r["name"], "objective": _objective(r), "training data (h)": r.get("train_hours"),
+                     "CRPS(v) / oracle": crps.loc[key, "v"] / crps.loc[ref, "v"],
+                     "CRPS(s) / oracle": crps.loc[key, "s"] / crps.loc[ref, "s"],
+                     "explained true mean": truth.get("explained_true_mean"),
+                     "gap response RMSE": truth.get("gap_response_rmse"),
+                     "dv response RMSE": truth.get("closing_speed_response_rmse")})
+    if not rows:
+        return
+    rep.h("Against the oracle (synthetic truth)")
+    rep.p("The data are a synthetic truth, so the true process itself was rolled out from the same starts by the "
+          "same protocol (the *oracle* row of the summary table). Below, each model's CRPS of speed and gap over "
+          "the oracle's (1 is as good as the truth), and on the test pairs how close its mean is to the true IDM: "
+          "the share of the true mean's variance its teacher-forced output explains, and the RMS difference "
+          "(m/s²) of its gap and closing-speed response curves from the true IDM's.")
+    rep.table(pd.DataFrame(rows).set_index("cell").map(_fmt), "CRPS relative to the oracle and agreement with the "
+                                                                "true mean")
+
+
+def _learning_section(rep: Report, scores: pd.DataFrame, records: list):
+    """CRPS(v) and CRPS(s) against hours of training data, when the grid ran several training fractions."""
+    from bayes_cf.report.figures import learning_curve_figure
+
+    done = [r for r in records if r.get("status") == "done" and "key" in r]
+    if len({r.get("train_fraction") for r in done if r.get("method") != "oracle"}) < 2 or "cell" not in scores:
+        return
+    sub = scores[(scores["metric"] == "CRPS") & scores["state"].isin(["v", "s"])]
+    if "mode" in sub:
+        sub = sub[sub["mode"] == "conditioned"]
+    crps = sub.groupby(["cell", "state"])["value"].mean().unstack("state")
+    rows = []
+    for r in done:
+        if r["key"] not in crps.index:
+            continue
+        label = r.get("inference", "")
+        base = label.rsplit("-f", 1)[0] if "-f" in label else label
+        rows.append({"series": r["model"] if base in ("map", "oracle") else f"{r['model']} ({base})",
+                     "oracle": r.get("method") == "oracle", "hours": r.get("train_hours"), "seed": r.get("seed"),
+                     "crps_v": crps.loc[r["key"], "v"], "crps_s": crps.loc[r["key"], "s"]})
+    curve = pd.DataFrame(rows)
+    rep.h("Learning curves")
+    rep.p("CRPS of speed and gap on the same test pairs against the hours of training data each fit saw (a share of "
+          "the training pairs' driving time, `[split] train_fraction`; validation and test pairs unchanged). Lower "
+          "is better; the dashed line is the oracle where the data are a synthetic truth.")
+    rep.figure("learning_curve", learning_curve_figure(curve), "CRPS(v) and CRPS(s) against hours of training data, "
+               "per model (mean over seeds).")
+    table = (curve[~curve["oracle"]].groupby(["series", "hours"])[["crps_v", "crps_s"]].mean().reset_index()
+             .set_index("series"))
+    rep.table(table.map(_fmt), "CRPS against hours of training data")
+
+
 def _cells_section(rep: Report, records: list, skipped: list):
     rep.h("Cells")
     rows = []
     for r in records:
         w = r.get("wall_seconds", {})
         rows.append({"cell": r.get("name"), "status": r.get("status"), "attempts": r.get("attempts"),
+                     "objective": _objective(r),
+                     "training data (h)": _fmt(r.get("train_hours")),
                      "fit (s)": _fmt(w.get("fit")), "evaluate (s)": _fmt(w.get("evaluate")),
                      "figures + platoon (s)": _fmt(w.get("figures_and_platoon")), "total (s)": _fmt(w.get("total")),
                      "error": r.get("error", "")})
@@ -453,6 +533,8 @@ def _grid_report(root: Path, title: str | None) -> Report:
                                                        for r in failed) + ".")
     if len(scores):
         _scores_section(rep, scores, "")
+        _oracle_section(rep, scores, records)
+        _learning_section(rep, scores, records)
     if (root / "calibration.parquet").exists():
         _calibration_section(rep, pd.read_parquet(root / "calibration.parquet"))
     md_rows = []

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-__all__ = ["context_scales_figure", "coverage_figure", "response_figure", "error_distributions", "example_pairs", "pit_figure",
+__all__ = ["context_scales_figure", "coverage_figure", "learning_curve_figure", "response_figure", "error_distributions", "example_pairs", "pit_figure",
            "platoon_figure", "png", "ppc_figure", "rank_figure", "trace_figure", "training_curve"]
 
 RESIDUAL_COLOURS = {"gibbs": "#1b9e77", "matern52": "#d95f02", "se": "#7570b3", "white": "#888888"}
@@ -312,4 +312,28 @@ def response_figure(responses: dict) -> Figure:
         ax.grid(alpha=0.3)
     fig.legend(loc="outside right upper", fontsize=7)
     fig.suptitle("Response of the mean to the gap and the closing speed (flat: degenerate)", x=0.4)
+    return fig
+
+
+def learning_curve_figure(curve: pd.DataFrame) -> Figure:
+    """CRPS(v) and CRPS(s) against hours of training data, one line per series (``curve``: columns ``series,
+    oracle, hours, seed, crps_v, crps_s``); the oracle, which trains on nothing, as a dashed line."""
+    fig = Figure(figsize=(11.0, 4.0), layout="constrained")
+    axes = fig.subplots(1, 2)
+    cmap = __import__("matplotlib").colormaps["tab10"]
+    fitted = curve[~curve["oracle"]]
+    for c, (name, g) in enumerate(fitted.groupby("series", sort=True)):
+        g = g.groupby("hours")[["crps_v", "crps_s"]].mean()
+        for ax, col in zip(axes, ("crps_v", "crps_s")):
+            ax.plot(g.index, g[col], "o-", color=cmap(c % 10), lw=1.3, ms=4, label=name if ax is axes[0] else None)
+    for ax, col, state in zip(axes, ("crps_v", "crps_s"), ("speed (m/s)", "gap (m)")):
+        if curve["oracle"].any():
+            ax.axhline(curve.loc[curve["oracle"], col].mean(), color="k", ls="--", lw=0.9,
+                       label="oracle" if ax is axes[0] else None)
+        ax.set_xscale("log")
+        ax.set_xlabel("hours of training data")
+        ax.set_ylabel(f"CRPS, {state}")
+        ax.grid(alpha=0.3, which="both")
+    fig.legend(loc="outside right upper", fontsize=7)
+    fig.suptitle("Learning curves: CRPS on the test pairs against the training data", x=0.4)
     return fig
