@@ -41,6 +41,7 @@ def main() -> None:
     ap.add_argument("--objectives", nargs="+", default=["likelihood"], choices=["likelihood", "closed_loop"])
     ap.add_argument("--models", nargs="+", default=None, help="model spec stems (default: the IDM with the "
                     "truth's kernel, deepar-gibbs, mlp-gibbs)")
+    ap.add_argument("--multistate", action="store_true", help="fit the IDM under the multi-state likelihood too")
     ap.add_argument("--max-epochs", type=int, default=None)
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--vehicles", type=int, default=100)
@@ -54,7 +55,11 @@ def main() -> None:
         inf = replace(base, map=replace(base.map, objective=obj,
                                         **({"max_epochs": args.max_epochs} if args.max_epochs else {})))
         label = "map" if obj == "likelihood" else "map-closed-loop"
-        cells += [Cell(load_model_spec(ROOT / "models" / f"{m}.toml"), inf, 0, label) for m in models]
+        specs = [load_model_spec(ROOT / "models" / f"{m}.toml") for m in models]
+        if args.multistate:
+            specs += [replace(ms, name=f"{ms.name}-multistate", likelihood="multistate") for ms in specs
+                      if ms.mean == "idm"]
+        cells += [Cell(ms, inf, 0, label) for ms in specs]
     protocol = Protocol(samples=200, platoon_vehicles=args.vehicles, platoon_duration=1000.0, decompose=False)
     out = Path(args.out or ROOT / "reports" / f"synthetic-{args.truth}")
     res = run_grid(cells, table, out, protocol, workers=args.workers, quiet=True)
@@ -75,6 +80,7 @@ def main() -> None:
         row.update(explained_variance=_r(test.get("explained_variance")),
                    explained_true_mean=_r(truth.get("explained_true_mean")),
                    gap_response_rmse=_r(truth.get("gap_response_rmse")),
+                   gap_response_median_abs=_r(truth.get("gap_response_median_abs")),
                    closing_speed_response_rmse=_r(truth.get("closing_speed_response_rmse")),
                    collisions=plat.get("collisions"), vehicles_collided=plat.get("vehicles_collided"),
                    amplification=_r(plat.get("last_vehicle_amplification")),

@@ -110,10 +110,19 @@ def _pit_pvalue(counts: np.ndarray) -> float:
     return float(chisquare(counts).pvalue) if counts.sum() > 0 else float("nan")
 
 
+def method_by_label(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with ``method`` replaced by the inference spec's label where a grid recorded one (``inference``),
+    so that one method run under several specs (``map`` and ``map-closed-loop``) keeps its rows apart."""
+    if "inference" in df and "method" in df and len(df) and df["inference"].notna().all():
+        return df.assign(method=df["inference"].astype(str))
+    return df
+
+
 def calibration_summary(cal: pd.DataFrame) -> pd.DataFrame:
     """Per model (and conditioning, mode) and state: 50 % / 90 % coverage over all steps, the spread-skill
     ratio, and the PIT's uniformity p-value (chi-square, ten bins) at the horizon's last step and at its
     middle step, over the starts (steps of one start are correlated; starts are nearly independent)."""
+    cal = method_by_label(cal)
     keys = [k for k in ("model", "mean", "residual", "method", "conditioning", "mode", "state") if k in cal]
     pit_cols = [f"pit_{b}" for b in range(PIT_BINS)]
     rows = []
@@ -297,8 +306,7 @@ def summary_numbers(scores: pd.DataFrame) -> pd.DataFrame:
     df = df[df["metric"].isin(list(METRICS))]
     if "method" not in df:
         df = df.assign(method="map")
-    if "inference" in df and df["inference"].notna().all():
-        df = df.assign(method=df["inference"].where(df["inference"] != df["method"], df["method"]))
+    df = method_by_label(df)
     if "seed" not in df:
         df = df.assign(seed=0)
     keys = ["metric", "state", "mean", "method", "residual"]

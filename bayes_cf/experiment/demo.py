@@ -1,9 +1,11 @@
 """The demo study on the bundled data: the main job of ``python3 tasks.py demo`` / ``bayes-cf demo``.
 
 On ``fhwa-hv`` (split by pair with the paper's protocol): the twelve MAP fits (DeepAR, MLP, IDM x Gibbs,
-Matérn-5/2, SE, white), the pooled Bayesian IDM by NUTS with the SE and the Gibbs residual, the
-evaluation protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a platoon per model, and the
-report (``report.html``, self-contained, and ``report.md``). It is an ablation grid of fourteen cells run
+Matérn-5/2, SE, white) under the paper's objective, DeepAR + Gibbs, MLP + Gibbs and IDM + SE again under the
+closed-loop objective (``inference/map-closed-loop.toml``), the pooled Bayesian IDM by NUTS with the SE and
+the Gibbs residual, the evaluation protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a
+platoon per model, and the report (``report.html``, self-contained, and ``report.md``). It is an ablation
+grid of seventeen cells run
 on a Dask ``LocalCluster`` (:func:`~bayes_cf.experiment.run_grid`), so an interrupted demo resumes:
 finished cells are skipped, an interrupted MAP fit continues from its checkpoint.
 
@@ -36,12 +38,16 @@ def _spec_dirs():
 
 
 def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
-    """The demo's fourteen cells: twelve MAP fits and the pooled Bayesian IDM by NUTS (SE, Gibbs)."""
+    """The demo's seventeen cells: twelve MAP fits, three closed-loop MAP fits (DeepAR + Gibbs, MLP + Gibbs,
+    IDM + SE) and the pooled Bayesian IDM by NUTS (SE, Gibbs)."""
     models_dir, inf_dir = _spec_dirs()
     map_spec = load_inference_spec(inf_dir / "map.toml")
     map_spec = replace(map_spec, split=replace(map_spec.split, **SPLIT))
+    closed = load_inference_spec(inf_dir / "map-closed-loop.toml")
+    closed = replace(closed, split=replace(closed.split, **SPLIT))
     if quick:  # eight spans per optimiser step only here, to keep the small version fast (recorded in its specs)
         map_spec = replace(map_spec, map=replace(map_spec.map, max_epochs=3, patience=3, batch_size=8))
+        closed = replace(closed, map=replace(closed.map, max_epochs=3, patience=3, batch_size=8))
     nuts_spec = load_inference_spec(inf_dir / "nuts.toml")
     nuts_spec = replace(nuts_spec, split=replace(nuts_spec.split, **SPLIT))
     # the spec's own four chains of 500 + 500: the lean sampler takes seconds for the pooled models
@@ -51,6 +57,8 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
                                           posterior_predictive_draws=10),
                             map=replace(nuts_spec.map, max_epochs=3, patience=3, batch_size=8))
     cells = [Cell(load_model_spec(models_dir / f"{m}-{r}.toml"), map_spec, seed, "map") for m in MEANS for r in RESIDUALS]
+    cells += [Cell(load_model_spec(models_dir / f"{m}.toml"), closed, seed, "map-closed-loop")
+              for m in ("deepar-gibbs", "mlp-gibbs", "idm-se")]
     cells += [Cell(load_model_spec(models_dir / f"idm-{r}.toml"), nuts_spec, seed, "nuts") for r in ("se", "gibbs")]
     return cells
 

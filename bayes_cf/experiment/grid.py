@@ -303,9 +303,11 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
                                      horizon=protocol.horizon, seed=cell.seed, workers=1,
                                      conditioning=protocol.conditioning, decompose=protocol.decompose,
                                      limits=protocol.limits, overwrite=True, lock=False)
-        scores = scores.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
+        # one model under several inference specs of one method (map, map-closed-loop): its rows named apart
+        shown = cell.model.name if cell.label == cell.inference.method else f"{cell.model.name} ({cell.label})"
+        scores = scores.assign(seed=cell.seed, inference=cell.label, cell=record["key"], model=shown)
         cal = pd.read_parquet(folder / "eval" / "calibration.parquet")
-        cal = cal.assign(seed=cell.seed, inference=cell.label, cell=record["key"])
+        cal = cal.assign(seed=cell.seed, inference=cell.label, cell=record["key"], model=shown)
         record["rollouts"] = ro.summary()
         test_md = _read_json(folder / "eval" / "summary.json").get("mean_diagnostics")
         if test_md:

@@ -55,7 +55,9 @@ def _teacher_forced(model, table, with_context: bool = False):
 def truth_agreement(f: np.ndarray, ctx: np.ndarray, resp: dict, truth: dict) -> dict:
     """How close a mean is to a synthetic truth's IDM: the teacher-forced mean ``f`` at contexts ``ctx``
     against the true IDM acceleration there (RMSE, and the share of the true mean's variance explained),
-    and the response curves ``resp`` against the true IDM's at the same points (RMS differences, m/s^2)."""
+    and the response curves ``resp`` against the true IDM's at the same points (RMS and median absolute
+    differences, m/s^2: the RMS is dominated by the smallest gaps, where the IDM brakes hardest and data are
+    fewest; the median by the typical context)."""
     from bayes_cf.dynamics.idm import idm_acceleration
 
     prm = truth["idm"]
@@ -68,7 +70,9 @@ def truth_agreement(f: np.ndarray, ctx: np.ndarray, resp: dict, truth: dict) -> 
         x = np.asarray(resp[name]["x"])
         s, dv = (x, np.zeros_like(x)) if name == "gap" else (np.full_like(x, at["s"]), x)
         a_true = idm_acceleration(s, dv, np.full_like(x, at["v"]), **prm)
-        out[f"{name}_response_rmse"] = float(np.sqrt(np.mean((np.asarray(resp[name]["a"]) - a_true) ** 2)))
+        diff = np.asarray(resp[name]["a"]) - a_true
+        out[f"{name}_response_rmse"] = float(np.sqrt(np.mean(diff ** 2)))
+        out[f"{name}_response_median_abs"] = float(np.median(np.abs(diff)))
         out[f"{name}_true_a"] = a_true.tolist()
     return out
 

@@ -432,6 +432,7 @@ def _oracle_section(rep: Report, scores: pd.DataFrame, records: list):
                      "CRPS(s) / oracle": crps.loc[key, "s"] / crps.loc[ref, "s"],
                      "explained true mean": truth.get("explained_true_mean"),
                      "gap response RMSE": truth.get("gap_response_rmse"),
+                     "gap response median |diff|": truth.get("gap_response_median_abs"),
                      "dv response RMSE": truth.get("closing_speed_response_rmse")})
     if not rows:
         return
