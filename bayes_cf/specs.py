@@ -151,7 +151,7 @@ class SviSpec:
 
 @dataclass(frozen=True)
 class BayesSpec:
-    n_segments: int = 20
+    n_segments: int = 0        # 0: every training segment of segment_length steps; N > 0: a seeded subsample
     segment_length: int = 50
     hierarchical: bool = False
     prior_predictive: bool = True

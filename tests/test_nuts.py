@@ -94,3 +94,28 @@ def test_warmup_schedule_is_stans():
     assert warmup_windows(150) == (75, 50, [100])
     assert warmup_windows(100) == (15, 10, [90])  # too short for the defaults: 15 % / 10 % buffers
     assert warmup_windows(10) == (10, 0, [])
+
+
+@pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])
+def test_pointwise_log_likelihood_equals_the_pyro_models(residual):
+    """The per-segment log-likelihood LOO uses (closed form, no trace per draw) is the Pyro model's, exactly."""
+    import pyro
+
+    data = simulate_truth(n_pairs=10, duration=40, residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=2)
+    batch, _ = select_segments(data, 0, 30, seed=0)
+    torch.manual_seed(0)
+    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt)
+    model.mean.scaler.fit(torch.tensor(data.frame[["s", "dv", "v"]].to_numpy()))
+    model.eval()
+    bm = BayesianIDM(model, DEFAULT_PRIORS)
+    pot = potential_for(bm, batch)
+    rng = np.random.default_rng(1)
+    obs = model.observations(batch, "accel")
+    for _ in range(3):
+        z = rng.uniform(-1.0, 1.0, pot.dim)
+        cond = {n: torch.tensor(z[i], dtype=torch.float64) for i, n in enumerate(pot.names)}
+        with torch.no_grad():
+            tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=cond)).get_trace(batch, obs=True)
+            want = tr.nodes["obs"]["fn"].log_prob(obs).numpy()
+        np.testing.assert_allclose(pot.segment_ll(z), want, rtol=1e-9, atol=1e-8)
+    assert batch.n_segments == len(want) and batch.n_segments > 8   # every segment: n_segments = 0 takes all

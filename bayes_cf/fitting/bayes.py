@@ -20,8 +20,10 @@ Hierarchical (``bayes.hierarchical = true``): per-driver ``z`` around a populati
 ``z_d = mu + diag(tau) L_corr e_d`` with ``e_d ~ N(0, I)``, ``tau ~ HalfNormal(0.3)`` and an
 ``LKJCholesky(5, 2)`` correlation prior between the five IDM parameters.
 
-The likelihood is the model spec's (acceleration-only or multi-state) over ``bayes.n_segments``
-segments of ``bayes.segment_length`` consecutive steps from the training pairs.
+The likelihood is the model spec's (acceleration-only or multi-state) over every segment of
+``bayes.segment_length`` consecutive steps of the training pairs (``bayes.n_segments = 0``, the default),
+or over a seeded subsample of ``bayes.n_segments`` of them, an explicit option that ``fit.json``
+(``segments.selection``) and the report state.
 """
 
 from __future__ import annotations
@@ -58,8 +60,15 @@ __all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "com
 POSTERIOR_FILE = "posterior.nc"
 
 
+def available_segments(table: PairTable, length: int) -> int:
+    """How many non-overlapping segments of ``length`` consecutive steps ``table``'s pairs hold."""
+    segs = segment(table, length=length, warmup=0, min_span=length, lengths="exact")
+    return sum(len(b) for b in segs.batches if b.length == length)
+
+
 def select_segments(table: PairTable, n_segments: int, length: int, seed: int = 0) -> tuple[ModelBatch, np.ndarray]:
-    """``n_segments`` segments of ``length`` consecutive steps, spread over the pairs (seeded).
+    """Segments of ``length`` consecutive steps: all of them (``n_segments = 0``, the default of the specs), or
+    a subsample of ``n_segments`` spread over the pairs (seeded).
 
     Returns the batch and each segment's driver index (pairs of one follower share a driver).
     """
@@ -68,6 +77,10 @@ def select_segments(table: PairTable, n_segments: int, length: int, seed: int = 
     if not full:
         raise DataError(table.name, f"no pair has {length} consecutive steps for the Bayesian fit")
     b = full[0]
+    if n_segments <= 0 or n_segments >= len(b):
+        drivers = table.meta.loc[list(b.pair_id), "follower_id"].astype(str).to_numpy()
+        _, driver_idx = np.unique(drivers, return_inverse=True)
+        return to_batch(b, table.dt), driver_idx
     rng = np.random.default_rng(seed)
     # round-robin over pairs so that many drivers are represented
     order = []
@@ -245,7 +258,16 @@ def _lean(bm: BayesianIDM, ns) -> bool:
 
 
 def _run_lean_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
-    """The lean sampler (:mod:`bayes_cf.fitting.nuts`): chains one after another, each seeded."""
+    """The lean sampler (:mod:`bayes_cf.fitting.nuts`): chains one after another, each seeded, with BLAS on
+    one thread (its matrices are one segment long, T x T: a second thread only adds synchronisation, and on a
+    busy machine several times the work)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _lean_chains(bm, batch, ns, seed, quiet)
+
+
+def _lean_chains(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
     from bayes_cf.fitting.nuts import nuts_chain, potential_for
 
     pot = potential_for(bm, batch)
@@ -351,17 +373,38 @@ def _pointwise(bm: BayesianIDM, batch, post: dict, n_pred: int, seed: int):
     pred_idx = np.linspace(0, draws - 1, min(n_pred, draws)).astype(int)
     pred = np.empty((chains, len(pred_idx)) + tuple(obs.shape))
     torch.manual_seed(seed)
+    closed = _closed_form_ll(bm, batch, post)   # the pooled acceleration-only models: no trace per draw
     with torch.no_grad():
         for c in range(chains):
             for d in range(draws):
+                j = np.searchsorted(pred_idx, d)
+                wanted = j < len(pred_idx) and pred_idx[j] == d
+                if closed is not None:
+                    ll[c, d] = closed(c, d)
+                    if not wanted:
+                        continue
                 cond = {k: torch.as_tensor(v[c, d]) for k, v in post.items()}
                 tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=cond)).get_trace(batch, obs=True)
                 node = tr.nodes["obs"]
-                ll[c, d] = node["fn"].log_prob(obs).numpy()
-                j = np.searchsorted(pred_idx, d)
-                if j < len(pred_idx) and pred_idx[j] == d:
+                if closed is None:
+                    ll[c, d] = node["fn"].log_prob(obs).numpy()
+                if wanted:
                     pred[c, j] = node["fn"].sample().numpy()
     return ll, pred, obs.numpy()
+
+
+def _closed_form_ll(bm: BayesianIDM, batch, post: dict):
+    """``(chain, draw) -> (n,)`` per-segment log-likelihoods from the lean sampler's closed form (the same
+    density as the Pyro model's, tested equal), or ``None`` where it does not apply (multi-state,
+    hierarchical)."""
+    from bayes_cf.fitting.nuts import PooledIDMPotential, supports
+
+    if bm.hierarchical or not supports(bm):
+        return None
+    pot = PooledIDMPotential(bm, batch)
+    if not all(name in post for name in pot.names):
+        return None
+    return lambda c, d: pot.segment_ll(np.array([post[name][c, d] for name in pot.names], dtype=float))
 
 
 def _prior_draws(bm: BayesianIDM, batch, n: int, seed: int):
@@ -574,7 +617,10 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesR
         atomic_write_json(out_dir / "fit.json", {
             "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed,
             "data": {"name": data.name, "hash": data.content_hash(), "dt": data.dt, "pairs": len(data)},
-            "split": split.ids(), "segments": {"n_segments": batch.n_segments, "segment_length": batch.length},
+            "split": split.ids(), "segments": {"n_segments": batch.n_segments, "segment_length": batch.length,
+                                               "steps": batch.n_segments * batch.length,
+                                               "available": available_segments(split.train, batch.length),
+                                               "selection": "all" if bs.n_segments <= 0 else "subsample"},
             "parameters": fitted_parameters(model), "nugget": nugget_treatment(model_spec),
             "mean_diagnostics": {"train": mean_diagnostics(model, split.train),
                                  **({"validation": mean_diagnostics(model, split.val)} if len(split.val) else {})},

@@ -112,6 +112,31 @@ class _Likelihood:
             dk_dell = sig * sig * u * u * (1.0 + u) / (3.0 * ell) * e
         return k, dk_dell, 2.0 * k / sig
 
+    def segment_ll(self, idm, kern) -> np.ndarray:
+        """``(n,)`` log-likelihood of each segment (no gradient); ``-inf`` everywhere outside the support."""
+        with np.errstate(all="ignore"):
+            mean, _ = self._idm(*idm)
+            res = self.y - mean
+            const = 0.5 * self.T * math.log(2.0 * math.pi)
+            if self.residual == "white":
+                var = kern[0] ** 2 + self.white_nugget2
+                ll = -0.5 * np.sum(res * res, -1) / var - 0.5 * self.T * math.log(var) - const
+            elif self.residual == "gibbs":
+                d = self.lam + kern[0] ** 2
+                proj = np.einsum("nij,ni->nj", self.Q, res)
+                ll = -0.5 * np.sum(proj * proj / d, -1) - 0.5 * np.sum(np.log(d), -1) - const
+            else:
+                ell, sig, s0n = kern
+                k, _, _ = self._stationary(ell, sig)
+                try:
+                    L = np.linalg.cholesky(k + s0n * s0n * np.eye(self.T))
+                except np.linalg.LinAlgError:
+                    return np.full(self.n, -math.inf)
+                Linv = _tri_inv(L)
+                w = res @ Linv.T                                               # rows L^-1 r
+                ll = -0.5 * np.sum(w * w, -1) - np.sum(np.log(np.diag(L))) - const
+        return np.where(np.isfinite(ll), ll, -math.inf)
+
     def __call__(self, idm, kern, per_segment: bool = False):
         """``(ll, d ll / d idm, d ll / d kern)`` for IDM parameters ``idm`` (5 scalars, or ``(5, n, 1)`` per
         segment) and kernel parameters ``kern`` (in the order of ``kernel_sites``); the IDM gradient is
@@ -201,6 +226,11 @@ class PooledIDMPotential:
         """Flat draws ``(..., dim)`` to ``{z_name: (...)}``."""
         return {name: q[..., i] for i, name in enumerate(self.names)}
 
+    def segment_ll(self, z: np.ndarray) -> np.ndarray:
+        """``(n,)`` log-likelihood of each segment at the flat draw ``z`` (the pointwise values for LOO)."""
+        theta, _ = _lognormal(self.priors, self.sites, np.asarray(z, dtype=float))
+        return self.lik.segment_ll(theta[:5], theta[5:])
+
 
 class HierarchicalIDMPotential:
     """``U`` and its gradient for the hierarchical Bayesian IDM, over the unconstrained sites.
@@ -277,9 +307,14 @@ class HierarchicalIDMPotential:
 
 
 def _tri_inv(L: np.ndarray) -> np.ndarray:
-    from scipy.linalg import solve_triangular
+    """``L^-1`` of a lower-triangular ``L`` (LAPACK's ``trtri``: several times faster than a triangular solve
+    against the identity at the T = 50 of a segment)."""
+    from scipy.linalg import lapack
 
-    return solve_triangular(L, np.eye(L.shape[0]), lower=True)
+    inv, info = lapack.dtrtri(L, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"trtri failed (info {info})")
+    return np.tril(inv)
 
 
 # -- the sampler ------------------------------------------------------------------------------------------
