@@ -43,6 +43,9 @@ def main() -> None:
                     "truth's kernel, deepar-gibbs, mlp-gibbs)")
     ap.add_argument("--multistate", action="store_true", help="fit the IDM under the multi-state likelihood too")
     ap.add_argument("--max-epochs", type=int, default=None)
+    ap.add_argument("--rollout-horizon", type=float, default=None, help="closed_loop: seconds per rollout")
+    ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
+                    help="a learning curve: shares of the training pairs' driving time")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--vehicles", type=int, default=100)
     ap.add_argument("--out", default=None)
@@ -52,14 +55,19 @@ def main() -> None:
     base = load_inference_spec(ROOT / "inference" / "map.toml")
     cells = []
     for obj in args.objectives:
-        inf = replace(base, map=replace(base.map, objective=obj,
-                                        **({"max_epochs": args.max_epochs} if args.max_epochs else {})))
+        extra = {"max_epochs": args.max_epochs} if args.max_epochs else {}
+        if args.rollout_horizon:
+            extra["rollout_horizon"] = args.rollout_horizon
+        inf = replace(base, map=replace(base.map, objective=obj, **extra))
         label = "map" if obj == "likelihood" else "map-closed-loop"
         specs = [load_model_spec(ROOT / "models" / f"{m}.toml") for m in models]
         if args.multistate:
             specs += [replace(ms, name=f"{ms.name}-multistate", likelihood="multistate") for ms in specs
                       if ms.mean == "idm"]
-        cells += [Cell(ms, inf, 0, label) for ms in specs]
+        for f in args.train_fractions or [1.0]:
+            lab = label if not args.train_fractions else f"{label}-f{f:g}"
+            sp = replace(inf, split=replace(inf.split, train_fraction=f))
+            cells += [Cell(ms, sp, 0, lab) for ms in specs]
     protocol = Protocol(samples=200, platoon_vehicles=args.vehicles, platoon_duration=1000.0, decompose=False)
     out = Path(args.out or ROOT / "reports" / f"synthetic-{args.truth}")
     res = run_grid(cells, table, out, protocol, workers=args.workers, quiet=True)
@@ -72,6 +80,7 @@ def main() -> None:
         truth = test.get("truth", {})
         plat = r.get("platoon") or {}
         row = {"bench": "synthetic_truth", "truth": args.truth, "hours": args.hours, "cell": r["name"],
+               "train_hours": r.get("train_hours"),
                "crps_v": round(by_cell.get((key, "v"), float("nan")), 4),
                "crps_s": round(by_cell.get((key, "s"), float("nan")), 4)}
         if oracle:

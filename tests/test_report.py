@@ -137,8 +137,19 @@ def test_report_of_a_single_nuts_fit(tmp_path):
     run = tmp_path / "nuts"
     fit_bayes(ModelSpec.from_dict(dict(name="idm-se", mean="idm", residual="se")), inf, data, out_dir=run, quiet=True)
     res = build_report(run)
-    assert res["figures"] == ["mean_response", "trace_idm-se", "rank_idm-se", "ppc_idm-se"]
+    assert res["figures"] == ["mean_response", "trace_idm-se", "rank_idm-se", "ppc_idm-se", "prior_posterior_idm-se",
+                              "pairs_idm-se", "energy_idm-se", "khat_idm-se"]
     assert any("ArviZ summary" in t for t in res["tables"]) and "Bayesian fits: diagnostics" in res["sections"]
+    assert any("PSIS-LOO leaving out one segment and one pair" in t for t in res["tables"])
+    md = (run / "report.md").read_text()
+    assert "4 segments of 20 steps (80 steps), a seeded subsample" in md
+    from bayes_cf.evaluate import load_posterior
+    from bayes_cf.fitting.bayes import loo_by_group
+
+    idata = load_posterior(run / "posterior.nc")       # each segment's pair survives the netCDF round trip
+    pairs = idata.log_likelihood["obs"].coords["pair"].values
+    (_, k_seg), (loo_pair, k_pair) = loo_by_group(idata, "segment"), loo_by_group(idata, "pair")
+    assert len(k_seg) == 4 and len(k_pair) == len(set(pairs)) and list(k_pair.index) == sorted(set(pairs))
 
 
 def test_report_command_errors_are_one_line(tmp_path):

@@ -55,7 +55,7 @@ from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
 __all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "compare_fits", "diagnostics", "fit_bayes",
-           "posterior_draws", "prior_predictive_check", "select_segments", "white_nugget"]
+           "posterior_draws", "prior_predictive_check", "loo_by_group", "select_segments", "white_nugget"]
 
 POSTERIOR_FILE = "posterior.nc"
 
@@ -70,7 +70,8 @@ def select_segments(table: PairTable, n_segments: int, length: int, seed: int = 
     """Segments of ``length`` consecutive steps: all of them (``n_segments = 0``, the default of the specs), or
     a subsample of ``n_segments`` spread over the pairs (seeded).
 
-    Returns the batch and each segment's driver index (pairs of one follower share a driver).
+    Returns the batch and each segment's driver index (pairs of one follower share a driver); the batch's
+    ``pairs`` attribute holds each segment's pair id (for leave-one-pair-out checks).
     """
     segs = segment(table, length=length, warmup=0, min_span=length, lengths="exact")
     full = [b for b in segs.batches if b.length == length]
@@ -80,7 +81,9 @@ def select_segments(table: PairTable, n_segments: int, length: int, seed: int = 
     if n_segments <= 0 or n_segments >= len(b):
         drivers = table.meta.loc[list(b.pair_id), "follower_id"].astype(str).to_numpy()
         _, driver_idx = np.unique(drivers, return_inverse=True)
-        return to_batch(b, table.dt), driver_idx
+        out = to_batch(b, table.dt)
+        out.pairs = np.asarray(b.pair_id, dtype=str)
+        return out, driver_idx
     rng = np.random.default_rng(seed)
     # round-robin over pairs so that many drivers are represented
     order = []
@@ -98,7 +101,9 @@ def select_segments(table: PairTable, n_segments: int, length: int, seed: int = 
                   columns={k: v[idx] for k, v in b.columns.items()})
     drivers = table.meta.loc[list(sub.pair_id), "follower_id"].astype(str).to_numpy()
     _, driver_idx = np.unique(drivers, return_inverse=True)
-    return to_batch(sub, table.dt), driver_idx
+    out = to_batch(sub, table.dt)
+    out.pairs = np.asarray(sub.pair_id, dtype=str)
+    return out, driver_idx
 
 
 def _nc(name: str, prior, shape=()):
@@ -448,6 +453,9 @@ def _to_idata(bm, post, sstats, ll, pred, obs, prior, method, batch):
         kw["prior"] = {**z, **bm.constrain(z)}
         kw["prior_predictive"] = {"obs": pp}
     idata = az.from_dict(**kw)
+    pairs = getattr(batch, "pairs", None)
+    if pairs is not None:  # each segment's pair: PSIS-LOO by pair sums a pair's segments
+        idata.log_likelihood = idata.log_likelihood.assign_coords(pair=("segment", [str(p) for p in pairs]))
     if method != "nuts":
         elbo = -sstats["elbo"]
         idata.add_groups({"sample_stats": {"elbo": elbo[None, None]}},
@@ -488,6 +496,22 @@ def compare_fits(fits: dict, ic: str = "loo"):
     if len(set(sizes.values())) > 1:
         raise SpecError("compare", f"the fits score different numbers of segments: {sizes}", key="bayes.n_segments")
     return az.compare(data, ic=ic)
+
+
+def loo_by_group(idata, by: str = "segment"):
+    """PSIS-LOO leaving out one segment (``by="segment"``) or one pair (``by="pair"``: a pair's segments summed,
+    since segments of one pair are not independent); returns ``(az.ELPDData, Pareto k per left-out unit)``."""
+    import arviz as az
+
+    ll = idata.log_likelihood["obs"]
+    if by == "pair":
+        if "pair" not in ll.coords:
+            raise DataError("posterior", "this posterior does not record each segment's pair (refit to get LOO by pair)")
+        ll = ll.groupby("pair").sum("segment")
+    elif by != "segment":
+        raise ValueError(f"by must be segment or pair, got {by!r}")
+    loo = az.loo(az.InferenceData(posterior=idata.posterior, log_likelihood=ll.to_dataset(name="obs")), pointwise=True)
+    return loo, loo.pareto_k.to_series()
 
 
 def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: dict, n_draws: int = 100,

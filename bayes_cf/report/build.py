@@ -332,6 +332,47 @@ def _speeds(info: dict) -> str:
     return " and ".join(str(x) for x in sp)
 
 
+def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
+    """What a statistician checks beyond R-hat: the data set by prior against posterior, the IDM parameters'
+    correlations, the energy plot, and PSIS-LOO leaving out a segment and a pair, with Pareto k."""
+    from bayes_cf.fitting.bayes import loo_by_group
+    from bayes_cf.report.figures import energy_figure, khat_figure, pair_figure, prior_posterior_figure
+
+    name = r["name"]
+    seg = (_read_json(Path(r.get("_run", ".")) / "fit.json").get("segments") if r.get("_run") else None) or {}
+    if seg:
+        rep.p(f"Data: {seg.get('n_segments')} segments of {seg.get('segment_length')} steps "
+              f"({seg.get('steps', '?')} steps), {'every training segment' if seg.get('selection') == 'all' else 'a seeded subsample of the ' + str(seg.get('available', '?')) + ' training segments'}.")
+    if "prior" in idata.groups():
+        rep.figure(f"prior_posterior_{name}", prior_posterior_figure(idata, names, name),
+                   f"{name}: prior (grey) and posterior (green) of each parameter.")
+    idm = [n for n in ("v0", "T", "s0", "a", "b") if n in idata.posterior and idata.posterior[n].ndim == 2]
+    if len(idm) >= 2:
+        rep.figure(f"pairs_{name}", pair_figure(idata, idm, name),
+                   f"{name}: pairwise posterior draws of the IDM parameters, with their correlations.")
+    if r.get("method") == "nuts" and "energy" in idata.sample_stats:
+        rep.figure(f"energy_{name}", energy_figure(idata, name),
+                   f"{name}: marginal energy against energy transitions (BFMI per chain "
+                   + ", ".join(f"{b:.2f}" for b in (diag.get("bfmi") or [])) + ").")
+    rows, khats = [], {}
+    for by in ("segment", "pair"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                loo, k = loo_by_group(idata, by)
+        except Exception as exc:  # e.g. a posterior saved before pairs were recorded
+            rep.p(f"PSIS-LOO by {by}: not available ({type(exc).__name__}: {exc}).")
+            continue
+        khats[by] = k
+        rows.append({"left out": f"one {by}", "units": len(k), "elpd_loo": float(loo.elpd_loo), "se": float(loo.se),
+                     "p_loo": float(loo.p_loo), "k <= 0.5": int((k <= 0.5).sum()),
+                     "0.5 < k <= 0.7": int(((k > 0.5) & (k <= 0.7)).sum()), "k > 0.7": int((k > 0.7).sum())})
+    if rows:
+        rep.table(pd.DataFrame(rows).set_index("left out").map(_fmt), f"{name}: PSIS-LOO leaving out one segment and "
+                  "one pair (segments of one pair are not independent); Pareto k counts")
+        rep.figure(f"khat_{name}", khat_figure(khats, name), f"{name}: Pareto k per segment and per pair.")
+
+
 def _bayes_section(rep: Report, runs: list):
     """Diagnostics of every Bayesian fit in ``runs``, a list of ``(record, run folder)``."""
     import arviz as az
@@ -346,6 +387,7 @@ def _bayes_section(rep: Report, runs: list):
     rep.h("Bayesian fits: diagnostics")
     loaded = {}
     for r, run in bayes:
+        r = {**r, "_run": str(run)}
         idata = load_posterior(run / "posterior.nc")
         loaded[r["name"]] = (r, idata)
         diag = _read_json(run / "diagnostics.json")
@@ -374,6 +416,7 @@ def _bayes_section(rep: Report, runs: list):
         if "posterior_predictive" in idata.groups():
             rep.figure(f"ppc_{r['name']}", ppc_figure(idata, r["name"]),
                        f"{r['name']}: posterior predictive densities of the observed accelerations against the data.")
+        _posterior_shape(rep, r, idata, names, diag)
         pp = diag.get("prior_predictive_check")
         if pp:
             rep.p("Prior predictive check: " + ", ".join(f"{k} {_fmt(v)}" for k, v in pp.items()) + ".")

@@ -11,7 +11,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-__all__ = ["context_scales_figure", "coverage_figure", "learning_curve_figure", "response_figure", "error_distributions", "example_pairs", "pit_figure",
+__all__ = ["context_scales_figure", "coverage_figure", "energy_figure", "khat_figure", "learning_curve_figure",
+           "pair_figure", "prior_posterior_figure", "learning_curve_figure", "response_figure", "error_distributions", "example_pairs", "pit_figure",
            "platoon_figure", "png", "ppc_figure", "rank_figure", "trace_figure", "training_curve"]
 
 RESIDUAL_COLOURS = {"gibbs": "#1b9e77", "matern52": "#d95f02", "se": "#7570b3", "white": "#888888"}
@@ -336,4 +337,88 @@ def learning_curve_figure(curve: pd.DataFrame) -> Figure:
         ax.grid(alpha=0.3, which="both")
     fig.legend(loc="outside right upper", fontsize=7)
     fig.suptitle("Learning curves: CRPS on the test pairs against the training data", x=0.4)
+    return fig
+
+
+def pair_figure(idata, names: list, title: str, max_points: int = 1000) -> Figure:
+    """Pairwise posterior scatter of the named parameters (the a-b and v0-T correlations show here)."""
+    post = idata.posterior
+    flat = {n: post[n].values.reshape(-1) for n in names if n in post and post[n].ndim == 2}
+    names = list(flat)
+    k = len(names)
+    fig = Figure(figsize=(2.1 * k, 2.1 * k), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(k, k, squeeze=False))
+    idx = np.random.default_rng(0).permutation(len(next(iter(flat.values()))))[:max_points]
+    for i, ni in enumerate(names):
+        for j, nj in enumerate(names):
+            ax = axes[i, j]
+            if j > i:
+                ax.set_axis_off()
+                continue
+            if i == j:
+                ax.hist(flat[ni], bins=30, color="#1b9e77", alpha=0.8)
+                ax.set_yticks([])
+            else:
+                r = float(np.corrcoef(flat[nj], flat[ni])[0, 1])
+                ax.scatter(flat[nj][idx], flat[ni][idx], s=2, alpha=0.4, color="#1b9e77")
+                ax.set_title(f"r = {r:+.2f}", fontsize=7)
+            if i == k - 1:
+                ax.set_xlabel(nj, fontsize=8)
+            if j == 0 and i > 0:
+                ax.set_ylabel(ni, fontsize=8)
+            ax.tick_params(labelsize=6)
+    fig.suptitle(f"{title}: pairwise posterior (correlation r)", fontsize=10)
+    return fig
+
+
+def energy_figure(idata, title: str) -> Figure:
+    """ArviZ energy plot: the marginal energy and its transitions (similar widths: the sampler explores)."""
+    import arviz as az
+
+    fig = Figure(figsize=(5.5, 3.5), layout="constrained")
+    ax = fig.subplots()
+    az.plot_energy(idata, ax=ax, show=False)
+    ax.set_title(f"{title}: energy", fontsize=10)
+    return fig
+
+
+def prior_posterior_figure(idata, names: list, title: str) -> Figure:
+    """Prior (grey) against posterior (green) density per parameter, the prior shown over its 1st-99th
+    percentile: how much the data moved each parameter."""
+    names = [n for n in names if n in idata.posterior and "prior" in idata.groups() and n in idata.prior]
+    k = max(len(names), 1)
+    cols = min(k, 4)
+    rows = -(-k // cols)
+    fig = Figure(figsize=(3.0 * cols, 2.3 * rows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax, n in zip(axes, names):
+        pr = np.asarray(idata.prior[n].values, float).reshape(-1)
+        po = np.asarray(idata.posterior[n].values, float).reshape(-1)
+        lo, hi = np.quantile(np.r_[np.quantile(pr, [0.01, 0.99]), po], [0.0, 1.0])
+        bins = np.linspace(lo, hi, 60)
+        ax.hist(np.clip(pr, lo, hi), bins=bins, density=True, color="0.6", alpha=0.6, label="prior")
+        ax.hist(po, bins=bins, density=True, color="#1b9e77", alpha=0.8, label="posterior")
+        ax.set_title(n, fontsize=9)
+        ax.set_yticks([])
+        ax.tick_params(labelsize=7)
+    for ax in axes[len(names):]:
+        ax.set_axis_off()
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"{title}: prior against posterior", fontsize=10)
+    return fig
+
+
+def khat_figure(khats: dict, title: str) -> Figure:
+    """Pareto k of PSIS-LOO per left-out unit (``khats``: label -> series), with the 0.7 reliability line."""
+    fig = Figure(figsize=(9.0, 3.0), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(khats)))
+    for ax, (label, k) in zip(axes, khats.items()):
+        v = np.asarray(k, float)
+        ax.scatter(np.arange(len(v)), v, s=8, color=np.where(v > 0.7, "#d95f02", "#1b9e77"))
+        ax.axhline(0.7, color="k", ls="--", lw=0.8)
+        ax.axhline(0.5, color="0.5", ls=":", lw=0.8)
+        ax.set_title(f"leave one {label} out ({len(v)})", fontsize=9)
+        ax.set_xlabel(label)
+        ax.set_ylabel("Pareto k")
+    fig.suptitle(f"{title}: PSIS-LOO Pareto k (above 0.7: the estimate is unreliable)", fontsize=10)
     return fig
