@@ -510,7 +510,10 @@ def loo_by_group(idata, by: str = "segment"):
         ll = ll.groupby("pair").sum("segment")
     elif by != "segment":
         raise ValueError(f"by must be segment or pair, got {by!r}")
-    loo = az.loo(az.InferenceData(posterior=idata.posterior, log_likelihood=ll.to_dataset(name="obs")), pointwise=True)
+    with warnings.catch_warnings():  # a large Pareto k is reported with the values returned, not as a warning
+        warnings.filterwarnings("ignore", message="Estimated shape parameter of Pareto", category=UserWarning)
+        loo = az.loo(az.InferenceData(posterior=idata.posterior, log_likelihood=ll.to_dataset(name="obs")),
+                     pointwise=True)
     return loo, loo.pareto_k.to_series()
 
 

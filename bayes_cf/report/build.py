@@ -357,9 +357,7 @@ def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
     rows, khats = [], {}
     for by in ("segment", "pair"):
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                loo, k = loo_by_group(idata, by)
+            loo, k = loo_by_group(idata, by)
         except Exception as exc:  # e.g. a posterior saved before pairs were recorded
             rep.p(f"PSIS-LOO by {by}: not available ({type(exc).__name__}: {exc}).")
             continue
