@@ -25,7 +25,7 @@ Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest),
                                  # train_fraction
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
-    [svi]                        # guide (normal | multivariate_normal | delta), steps, lr, draws
+    [svi]                        # guide (normal | lowrank | multivariate_normal | delta), steps, lr, draws
     [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
     [priors]                     # name = [median, log_sd] for v0, T, s0, a, b, lengthscale, sigma, sigma_0
 """
@@ -48,6 +48,8 @@ MAX_INT = 10 ** 7
 SIZE_KEYS = ("hidden", "layers", "head_hidden", "delay", "depth", "context_hidden")
 RESIDUALS = ("gibbs", "matern52", "se", "white")
 LIKELIHOODS = ("accel", "multistate")
+#: SVI guides: Pyro's mean-field, low-rank plus diagonal, full-rank Gaussian, and point-mass autoguides.
+GUIDES = ("normal", "lowrank", "multivariate_normal", "delta")
 #: ``oracle``: no fit, the truth of a synthetic source (:func:`bayes_cf.fitting.fit_oracle`).
 METHODS = ("map", "nuts", "svi", "oracle")
 
@@ -143,7 +145,7 @@ class NutsSpec:
 
 @dataclass(frozen=True)
 class SviSpec:
-    guide: str = "multivariate_normal"   # normal | multivariate_normal | delta
+    guide: str = "multivariate_normal"   # normal (mean-field) | lowrank | multivariate_normal (full rank) | delta
     steps: int = 3000
     lr: float = 0.01
     draws: int = 1000
@@ -321,8 +323,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
                          svi=_section(SviSpec, t.get("svi"), origin, "svi"),
                          bayes=_section(BayesSpec, t.get("bayes"), origin, "bayes"),
                          priors=_priors(t.get("priors"), origin))
-    if spec.svi.guide not in ("normal", "multivariate_normal", "delta"):
-        raise SpecError(origin, "must be one of normal, multivariate_normal, delta", key="svi.guide")
+    if spec.svi.guide not in GUIDES:
+        raise SpecError(origin, f"must be one of {', '.join(GUIDES)}", key="svi.guide")
     if spec.nuts.sampler not in ("lean", "pyro"):
         raise SpecError(origin, "must be one of lean, pyro", key="nuts.sampler")
     if spec.nuts.chains < 1 or spec.nuts.draws < 1 or not 0 < spec.nuts.target_accept < 1:

@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -156,3 +157,29 @@ def test_report_command_errors_are_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "bayes_cf", "report", str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "nothing to report" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_report_puts_svi_guides_beside_nuts(tmp_path):
+    """A grid with NUTS and SVI fits of one model on the same segments: the report's SVI-against-NUTS table."""
+    from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
+    from bayes_cf.experiment import Cell, Protocol, run_grid
+    from bayes_cf.specs import InferenceSpec, ModelSpec
+
+    data = simulate_truth(n_pairs=10, duration=60, idm=IDMParams(), residual=Residual("se", 1.0, 0.2), seed=3)
+    base = {"split": {"n_test": 2, "min_test_duration": 30.0},
+            "bayes": {"n_segments": 0, "segment_length": 25, "posterior_predictive_draws": 5, "prior_predictive": False}}
+    nuts = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 2, "warmup": 40, "draws": 40}, **base})
+    spec = ModelSpec.from_dict(dict(name="idm-se", mean="idm", residual="se"))
+    cells = [Cell(spec, nuts, 0, "nuts")]
+    for guide in ("normal", "lowrank"):
+        svi = InferenceSpec.from_dict({"method": "svi", "svi": {"guide": guide, "steps": 300, "draws": 200}, **base})
+        cells.append(Cell(spec, svi, 0, f"svi-{guide}"))
+    out = tmp_path / "grid"
+    res = run_grid(cells, data, out, Protocol(samples=4, platoon_vehicles=2, platoon_duration=50.0, example_rollouts=2),
+                   workers=2, quiet=True)
+    assert not res.failed, res.failed
+    rep = build_report(out)
+    assert "SVI against NUTS" in rep["sections"]
+    md = Path(rep["markdown"]).read_text()
+    assert "mean shift (NUTS sd)" in md and "lowrank (idm-se-svi-lowrank-s0)" in md and "normal (idm-se-svi-normal-s0)" in md

@@ -382,7 +382,8 @@ def _client(scheduler: str | None, workers: int | None, quiet: bool):
         return Client(scheduler, timeout="30s"), None
     n = int(workers or os.cpu_count() or 1)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                           silence_logs=logging.ERROR)
+                           silence_logs=logging.CRITICAL)  # a cell's errors go to its record; Dask's own
+    # shutdown chatter (a worker's last heartbeat to a closed scheduler) is not the user's business
     return Client(cluster), cluster
 
 

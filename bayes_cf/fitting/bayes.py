@@ -55,7 +55,7 @@ from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
 __all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "compare_fits", "diagnostics", "fit_bayes",
-           "posterior_draws", "prior_predictive_check", "loo_by_group", "select_segments", "white_nugget"]
+           "posterior_draws", "prior_predictive_check", "loo_by_group", "svi_against_nuts", "select_segments", "white_nugget"]
 
 POSTERIOR_FILE = "posterior.nc"
 
@@ -336,12 +336,12 @@ def _run_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
 
 def _run_svi(bm: BayesianIDM, batch, ss, seed: int, quiet: bool):
     from pyro.infer import SVI, Trace_ELBO
-    from pyro.infer.autoguide import AutoDelta, AutoMultivariateNormal, AutoNormal
+    from pyro.infer.autoguide import AutoDelta, AutoLowRankMultivariateNormal, AutoMultivariateNormal, AutoNormal
 
     pyro.clear_param_store()
     pyro.set_rng_seed(seed)
-    guide = {"normal": AutoNormal, "multivariate_normal": AutoMultivariateNormal, "delta": AutoDelta}[ss.guide](
-        pyro.poutine.block(bm, hide=["obs"]))
+    guide = {"normal": AutoNormal, "lowrank": AutoLowRankMultivariateNormal, "multivariate_normal": AutoMultivariateNormal,
+             "delta": AutoDelta}[ss.guide](pyro.poutine.block(bm, hide=["obs"]))
     svi = SVI(bm, guide, pyro.optim.ClippedAdam({"lr": ss.lr}), Trace_ELBO())
     losses = []
     bar = None
@@ -496,6 +496,29 @@ def compare_fits(fits: dict, ic: str = "loo"):
     if len(set(sizes.values())) > 1:
         raise SpecError("compare", f"the fits score different numbers of segments: {sizes}", key="bayes.n_segments")
     return az.compare(data, ic=ic)
+
+
+def svi_against_nuts(svi: dict, nuts, names=None):
+    """Each SVI posterior (``label -> InferenceData``) against the NUTS one, per parameter: NUTS mean and sd,
+    the SVI mean's distance from the NUTS mean in NUTS standard deviations, and the ratio of the sds."""
+    import pandas as pd
+
+    ref = nuts.posterior
+    names = names or [n for n in ("v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0")
+                      if n in ref and ref[n].ndim == 2]
+    rows = []
+    for label, idata in svi.items():
+        post = idata.posterior
+        for n in names:
+            if n not in post:
+                continue
+            a, b = np.asarray(ref[n]).reshape(-1), np.asarray(post[n]).reshape(-1)
+            sd = float(a.std())
+            rows.append({"guide": label, "parameter": n, "NUTS mean": float(a.mean()), "NUTS sd": sd,
+                         "SVI mean": float(b.mean()), "SVI sd": float(b.std()),
+                         "mean shift (NUTS sd)": (float(b.mean()) - float(a.mean())) / sd if sd > 0 else float("nan"),
+                         "sd ratio": float(b.std()) / sd if sd > 0 else float("nan")})
+    return pd.DataFrame(rows)
 
 
 def loo_by_group(idata, by: str = "segment"):

@@ -371,6 +371,38 @@ def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
         rep.figure(f"khat_{name}", khat_figure(khats, name), f"{name}: Pareto k per segment and per pair.")
 
 
+def _svi_section(rep: Report, loaded: dict):
+    """SVI posteriors against the NUTS posterior of the same model, data, seed and segments."""
+    from bayes_cf.fitting.bayes import svi_against_nuts
+
+    def key(r):
+        inf = r.get("inference_spec") or {}
+        return (r.get("model"), r.get("seed"), (r.get("data") or {}).get("hash"),
+                json.dumps(inf.get("bayes"), sort_keys=True), json.dumps(inf.get("split"), sort_keys=True))
+
+    nuts = {key(r): (r, idata) for r, idata in loaded.values() if r.get("method") == "nuts"}
+    by_ref = {}
+    for r, idata in loaded.values():
+        if r.get("method") == "svi" and key(r) in nuts:
+            guide = (r.get("inference_spec") or {}).get("svi", {}).get("guide", "?")
+            by_ref.setdefault(key(r), {})[f"{guide} ({r['name']})"] = (r, idata)
+    if not by_ref:
+        return
+    rep.h("SVI against NUTS", 3)
+    rep.p("Each variational posterior beside the NUTS posterior of the same model on the same segments: how far "
+          "its mean lies from NUTS's in NUTS standard deviations, and the ratio of its standard deviation to "
+          "NUTS's (1 is right; mean-field guides are known to come out too narrow where parameters correlate). "
+          "Wall times are each cell's fit.")
+    for k, fits in by_ref.items():
+        r_nuts, id_nuts = nuts[k]
+        table = svi_against_nuts({g: idata for g, (_, idata) in fits.items()}, id_nuts)
+        secs = {g: (r.get("wall_seconds") or {}).get("fit") for g, (r, _) in fits.items()}
+        table["fit (s)"] = table["guide"].map(secs)
+        table = table.set_index(["guide", "parameter"])
+        rep.table(table.map(_fmt), f"{k[0]} (seed {k[1]}): SVI guides against NUTS "
+                  f"(NUTS fit {_fmt((r_nuts.get('wall_seconds') or {}).get('fit'))} s)")
+
+
 def _bayes_section(rep: Report, runs: list):
     """Diagnostics of every Bayesian fit in ``runs``, a list of ``(record, run folder)``."""
     import arviz as az
@@ -418,6 +450,7 @@ def _bayes_section(rep: Report, runs: list):
         pp = diag.get("prior_predictive_check")
         if pp:
             rep.p("Prior predictive check: " + ", ".join(f"{k} {_fmt(v)}" for k, v in pp.items()) + ".")
+    _svi_section(rep, loaded)
     groups = {}
     for name, (r, idata) in loaded.items():
         key = (r.get("seed"), json.dumps(r.get("inference_spec", {}).get("bayes"), sort_keys=True),
