@@ -3,11 +3,11 @@
 On ``fhwa-hv`` (split by pair with the paper's protocol): the twelve MAP fits (DeepAR, MLP, IDM x Gibbs,
 Matérn-5/2, SE, white) under the paper's objective, DeepAR + Gibbs, MLP + Gibbs and IDM + SE again under the
 closed-loop objective (``inference/map-closed-loop.toml``), the pooled Bayesian IDM by NUTS with the SE and
-the Gibbs residual, the evaluation protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a
-platoon per model, and the report (``report.html``, self-contained, and ``report.md``). It is an ablation
-grid of seventeen cells run
-on a Dask ``LocalCluster`` (:func:`~bayes_cf.experiment.run_grid`), so an interrupted demo resumes:
-finished cells are skipped, an interrupted MAP fit continues from its checkpoint.
+the Gibbs residual, IDM + SE by SVI with the mean-field, low-rank and full-rank guides, the evaluation
+protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a platoon per model, and the report
+(``report.html``, self-contained, and ``report.md``). It is an ablation grid of twenty cells run on a Dask
+``LocalCluster`` (:func:`~bayes_cf.experiment.run_grid`), so an interrupted demo resumes: finished cells
+are skipped, an interrupted MAP fit continues from its checkpoint.
 
 ``quick=True`` is the small version tests and CI run (few epochs, few samples, tiny NUTS).
 """
@@ -38,8 +38,8 @@ def _spec_dirs():
 
 
 def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
-    """The demo's seventeen cells: twelve MAP fits, three closed-loop MAP fits (DeepAR + Gibbs, MLP + Gibbs,
-    IDM + SE) and the pooled Bayesian IDM by NUTS (SE, Gibbs)."""
+    """The demo's twenty cells: twelve MAP fits, three closed-loop MAP fits (DeepAR + Gibbs, MLP + Gibbs,
+    IDM + SE), the pooled Bayesian IDM by NUTS (SE, Gibbs) and IDM + SE by SVI with three guides."""
     models_dir, inf_dir = _spec_dirs()
     map_spec = load_inference_spec(inf_dir / "map.toml")
     map_spec = replace(map_spec, split=replace(map_spec.split, **SPLIT))
@@ -60,6 +60,13 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
     cells += [Cell(load_model_spec(models_dir / f"{m}.toml"), closed, seed, "map-closed-loop")
               for m in ("deepar-gibbs", "mlp-gibbs", "idm-se")]
     cells += [Cell(load_model_spec(models_dir / f"idm-{r}.toml"), nuts_spec, seed, "nuts") for r in ("se", "gibbs")]
+    # SVI beside NUTS on the same segments: the report's table says how far each guide lands from NUTS
+    svi_spec = load_inference_spec(inf_dir / "svi.toml")
+    svi_spec = replace(svi_spec, split=replace(svi_spec.split, **SPLIT), bayes=nuts_spec.bayes)
+    if quick:
+        svi_spec = replace(svi_spec, svi=replace(svi_spec.svi, steps=200, draws=100))
+    cells += [Cell(load_model_spec(models_dir / "idm-se.toml"), replace(svi_spec, svi=replace(svi_spec.svi, guide=g)),
+                   seed, f"svi-{g}") for g in ("normal", "lowrank", "multivariate_normal")]
     return cells
 
 
