@@ -1,0 +1,94 @@
+"""An independent check of the pooled Bayesian IDM's posterior: the same model written again in NumPyro (JAX),
+sampled by NumPyro's NUTS on the same segments, against the project's lean sampler.
+
+Nothing is shared but the data and the numbers of the priors: the IDM, the kernels, the Gaussian likelihood
+and the sampler are NumPyro's and JAX's own. Posterior means must agree within 0.2 posterior standard
+deviations and the standard deviations within 15 %, for the white, SE and Matérn-5/2 residuals.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+numpyro = pytest.importorskip("numpyro")
+jax = pytest.importorskip("jax")
+
+from bayes_cf.dynamics import IDMParams, Residual, simulate_truth  # noqa: E402
+from bayes_cf.fitting.bayes import BayesianIDM, select_segments  # noqa: E402
+from bayes_cf.fitting.nuts import nuts_chain, potential_for  # noqa: E402
+from bayes_cf.model import CarFollowingModel  # noqa: E402
+from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec  # noqa: E402
+
+IDM = ("v0", "T", "s0", "a", "b")
+KERNEL_SITES = {"white": ("sigma",), "se": ("lengthscale", "sigma", "sigma_0"),
+                "matern52": ("lengthscale", "sigma", "sigma_0")}
+
+
+def _numpyro_model(s, dv, v, t, y, residual, white_nugget):
+    import jax.numpy as jnp
+    import numpyro.distributions as nd
+
+    def lognormal(name):
+        median, log_sd = DEFAULT_PRIORS[name]
+        z = numpyro.sample(f"z_{name}", nd.Normal(0.0, 1.0))
+        return numpyro.deterministic(name, median * jnp.exp(log_sd * z))
+
+    v0, T, s0, a, b = (lognormal(n) for n in IDM)
+    s_star = s0 + jnp.maximum(0.0, v * T + v * dv / (2.0 * jnp.sqrt(a * b)))
+    mean = a * (1.0 - (v / v0) ** 4 - (s_star / s) ** 2)
+    if residual == "white":
+        sigma = lognormal("sigma")
+        numpyro.sample("obs", nd.Normal(mean, jnp.sqrt(sigma ** 2 + white_nugget ** 2)).to_event(2), obs=y)
+        return
+    ell, sigma, sigma_0 = (lognormal(n) for n in ("lengthscale", "sigma", "sigma_0"))
+    r = jnp.abs(t[:, None] - t[None, :])
+    if residual == "se":
+        K = sigma ** 2 * jnp.exp(-0.5 * (r / ell) ** 2)
+    else:
+        u = jnp.sqrt(5.0) * r / ell
+        K = sigma ** 2 * (1.0 + u + u ** 2 / 3.0) * jnp.exp(-u)
+    cov = K + sigma_0 ** 2 * jnp.eye(t.shape[0])
+    numpyro.sample("obs", nd.MultivariateNormal(mean, covariance_matrix=cov).to_event(1), obs=y)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("residual", ["white", "se", "matern52"])
+def test_posterior_agrees_with_numpyro(residual):
+    from numpyro.infer import MCMC, NUTS
+
+    jax.config.update("jax_enable_x64", True)
+    data = simulate_truth(n_pairs=16, duration=60, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
+                          residual=Residual("se", 1.0, 0.25), nugget=0.1, seed=11)
+    batch, _ = select_segments(data, 0, 30, seed=0)
+    torch.manual_seed(0)
+    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt).eval()
+    bm = BayesianIDM(model, DEFAULT_PRIORS)
+    pot = potential_for(bm, batch)
+    ours = []
+    for c in range(2):
+        rng = np.random.default_rng(c)
+        q0 = rng.uniform(-0.5, 0.5, pot.dim)
+        draws, _, _ = nuts_chain(pot, q0, 500, 1500, seed=c)
+        ours.append(draws)
+    z = np.concatenate(ours)
+    sites = list(IDM) + list(KERNEL_SITES[residual])
+    theta_ours = {n: DEFAULT_PRIORS[n][0] * np.exp(DEFAULT_PRIORS[n][1] * z[:, i]) for i, n in enumerate(sites)}
+
+    x = batch.context[:, batch.warmup:].double().numpy()
+    args = dict(s=x[..., 0], dv=x[..., 1], v=x[..., 2], t=batch.t[0].double().numpy(),
+                y=batch.a.double().numpy(), residual=residual, white_nugget=float(model.spec.noise.sigma_0))
+    mcmc = MCMC(NUTS(_numpyro_model), num_warmup=500, num_samples=1500, num_chains=2, chain_method="sequential",
+                progress_bar=False)
+    mcmc.run(jax.random.PRNGKey(0), **args)
+    theirs = {n: np.asarray(v) for n, v in mcmc.get_samples().items() if n in sites}
+    assert batch.n_segments * batch.length > 1000
+    for n in sites:
+        m1, m2 = theta_ours[n].mean(), theirs[n].mean()
+        s1, s2 = theta_ours[n].std(), theirs[n].std()
+        assert abs(m1 - m2) < 0.2 * s2, (n, m1, m2, s2)
+        assert abs(s1 / s2 - 1.0) < 0.15, (n, s1, s2)
+    assert math.isfinite(pot(z[-1])[0])
