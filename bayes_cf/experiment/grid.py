@@ -405,8 +405,8 @@ def oracle_cells(cells: list[Cell], data: PairTable) -> list[Cell]:
         key = (replace(c.inference.split, train_fraction=1.0), c.seed)
         if key not in splits:
             splits.append(key)
-    n_splits = len({sp for sp, _ in splits})
-    labels = {sp: "oracle" if n_splits == 1 else f"oracle{i + 1}" for i, sp in enumerate(dict.fromkeys(sp for sp, _ in splits))}
+    distinct = list(dict.fromkeys(sp for sp, _ in splits))
+    labels = {sp: "oracle" if len(distinct) == 1 else f"oracle{i + 1}" for i, sp in enumerate(distinct)}
     return [Cell(spec, InferenceSpec(method="oracle", split=sp), seed, labels[sp]) for sp, seed in splits]
 
 

@@ -61,7 +61,7 @@ def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale
     starts = rollout_starts(batch.length, horizon, every)
     if not starts:
         return None
-    W, dt, n = batch.warmup, batch.dt, batch.n_segments
+    W, dt = batch.warmup, batch.dt
     if W < 1:
         raise ValueError("the closed-loop objective needs a warm-up of at least one step")
     mean = model.mean

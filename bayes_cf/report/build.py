@@ -341,8 +341,10 @@ def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
     name = r["name"]
     seg = (_read_json(Path(r.get("_run", ".")) / "fit.json").get("segments") if r.get("_run") else None) or {}
     if seg:
+        which = ("every training segment" if seg.get("selection") == "all"
+                 else f"a seeded subsample of the {seg.get('available', '?')} training segments")
         rep.p(f"Data: {seg.get('n_segments')} segments of {seg.get('segment_length')} steps "
-              f"({seg.get('steps', '?')} steps), {'every training segment' if seg.get('selection') == 'all' else 'a seeded subsample of the ' + str(seg.get('available', '?')) + ' training segments'}.")
+              f"({seg.get('steps', '?')} steps), {which}.")
     if "prior" in idata.groups():
         rep.figure(f"prior_posterior_{name}", prior_posterior_figure(idata, names, name),
                    f"{name}: prior (grey) and posterior (green) of each parameter.")
