@@ -400,7 +400,7 @@ def _svi_section(rep: Report, loaded: dict):
         table = svi_against_nuts({g: idata for g, (_, idata) in fits.items()}, id_nuts)
         secs = {g: (r.get("wall_seconds") or {}).get("fit") for g, (r, _) in fits.items()}
         table["fit (s)"] = table["guide"].map(secs)
-        table = table.set_index(["guide", "parameter"])
+        table = table.set_index("guide")
         rep.table(table.map(_fmt), f"{k[0]} (seed {k[1]}): SVI guides against NUTS "
                   f"(NUTS fit {_fmt((r_nuts.get('wall_seconds') or {}).get('fit'))} s)")
 
@@ -437,7 +437,9 @@ def _bayes_section(rep: Report, runs: list):
             bits.append(f"**{len(diag['chain_errors'])} chains failed**: {diag['chain_errors']}")
         rep.p("; ".join(bits) + "." if bits else "Variational fit (no chain diagnostics).")
         names = diag.get("parameters") or [k for k in idata.posterior.data_vars if not k.startswith("z_")][:8]
-        summ = az.summary(idata, var_names=names, kind="all", round_to="none")
+        # an SVI posterior is one set of independent draws: chain diagnostics (R-hat, ESS) do not apply
+        summ = az.summary(idata, var_names=names, kind="all" if r.get("method") == "nuts" else "stats",
+                          round_to="none")
         cols = [c for c in ("mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat") if c in summ]
         rep.table(summ[cols].map(_fmt), f"{r['name']}: ArviZ summary (R-hat, bulk and tail ESS, MCSE)")
         if r.get("method") == "nuts":
