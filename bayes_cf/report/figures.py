@@ -358,6 +358,7 @@ def pair_figure(idata, names: list, title: str, max_points: int = 1000) -> Figur
             if i == j:
                 ax.hist(flat[ni], bins=30, color="#1b9e77", alpha=0.8)
                 ax.set_yticks([])
+                ax.set_title(ni, fontsize=8)
             else:
                 r = float(np.corrcoef(flat[nj], flat[ni])[0, 1])
                 ax.scatter(flat[nj][idx], flat[ni][idx], s=2, alpha=0.4, color="#1b9e77")
