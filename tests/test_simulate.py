@@ -33,7 +33,7 @@ def reference_rollout(model, g, k0, H, S, z, W, conditioning="exact"):
     from bayes_cf import settings
 
     dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
-    ctx = torch.as_tensor(g[["s", "dv", "v"]].to_numpy()[k0 - W:k0], dtype=torch.float32)[None]
+    ctx = torch.as_tensor(g[["s", "dv", "v"]].to_numpy()[k0 - W:k0].copy(), dtype=torch.float32)[None]
     out_h, state = mean.prime(ctx)
     n = out_h.a.shape[1]
     a_obs = torch.as_tensor(g["a"].to_numpy()[k0 - H:k0], dtype=D)
@@ -133,7 +133,7 @@ def test_chunks_and_threads_do_not_change_the_rollouts(fhwa):
 def test_posterior_draws_per_rollout(fhwa):
     r = _fit("idm-se", fhwa)
     test = fhwa.subset(r.split["test"][:1])
-    own = {k: float(v) for k, v in r.model.mean.params().items()}
+    own = {k: float(v.detach()) for k, v in r.model.mean.params().items()}
     same = {k: np.full(4, v) for k, v in own.items()}
     a = simulate_rollouts(r.model, test, samples=4, seed=0)
     b = simulate_rollouts(r.model, test, samples=4, seed=0, draws=same)
