@@ -36,7 +36,7 @@ def reference_rollout(model, g, k0, H, S, z, W, conditioning="exact"):
     ctx = torch.as_tensor(g[["s", "dv", "v"]].to_numpy()[k0 - W:k0].copy(), dtype=torch.float32)[None]
     out_h, state = mean.prime(ctx)
     n = out_h.a.shape[1]
-    a_obs = torch.as_tensor(g["a"].to_numpy()[k0 - H:k0], dtype=D)
+    a_obs = torch.as_tensor(g["a"].to_numpy()[k0 - H:k0].copy(), dtype=D)
     r = list((a_obs - out_h.a[0, n - H:].double()).numpy())
     noise = [float(model.sigma_0) ** 2] * H
     t = list(np.arange(-H, 0) * dt)
