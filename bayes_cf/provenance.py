@@ -100,6 +100,27 @@ def atomic_write_npz(path, arrays: dict) -> Path:
     return _atomic(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
+def publish_cache_folder(entry, write) -> bool:
+    """Fill a cache folder atomically: ``write(tmp)`` fills a temporary folder beside ``entry``, which is then
+    renamed into place. A process that filled ``entry`` first wins (the temporary folder is removed); an
+    unwritable cache is not an error. Returns whether this call published ``entry``."""
+    import shutil
+
+    entry = Path(entry)
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{entry.name[:12]}-", dir=entry.parent))
+        write(tmp)
+        try:
+            os.replace(tmp, entry)
+        except OSError:  # another process filled the entry first
+            shutil.rmtree(tmp, ignore_errors=True)
+            return False
+    except OSError:
+        return False
+    return True
+
+
 def atomic_torch_save(path, obj) -> Path:
     import torch
 

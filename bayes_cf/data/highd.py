@@ -26,14 +26,13 @@ import hashlib
 import json
 import os
 import re
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from bayes_cf.data.table import COLUMNS, META_COLUMNS, PairTable, validate_frame
+from bayes_cf.provenance import publish_cache_folder
 from bayes_cf.errors import DataError
 
 __all__ = ["load_highd", "find_recordings", "default_cache_dir"]
@@ -234,20 +233,15 @@ def _load_cached(files, rid, options, cache_dir):
         meta = pd.read_parquet(entry / "meta.parquet") if info["pairs"] else None
         return frame, meta, info["dropped"], {**info["info"], "highd_cache": "hit"}
     frame, meta, dropped, info = _extract(files, rid, **options)
-    try:  # write to a temporary folder, then rename it into place
-        (cache_dir / "highd").mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{key[:12]}-", dir=cache_dir / "highd"))
+
+    def write(tmp: Path) -> None:
         if frame is not None:
             frame.to_parquet(tmp / "frame.parquet", index=False)
             meta.to_parquet(tmp / "meta.parquet")
         (tmp / "done.json").write_text(json.dumps({"pairs": 0 if frame is None else len(meta),
                                                    "dropped": dropped, "info": info}))
-        try:
-            os.replace(tmp, entry)
-        except OSError:  # another process filled the entry first
-            shutil.rmtree(tmp, ignore_errors=True)
-    except OSError:
-        pass  # an unwritable cache is not an error; the next load parses again
+
+    publish_cache_folder(entry, write)  # an unwritable cache is not an error; the next load parses again
     return frame, meta, dropped, {**info, "highd_cache": "miss"}
 
 

@@ -25,9 +25,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +35,7 @@ from bayes_cf.data.table import PairTable
 from bayes_cf.dynamics.idm import IDMParams
 from bayes_cf.dynamics.synthetic import Residual, simulate_truth
 from bayes_cf.errors import DataError
+from bayes_cf.provenance import publish_cache_folder
 
 __all__ = ["GIBBS_FUNCTIONS", "TRUTHS", "load_synthetic", "parse_source", "truth_scales"]
 
@@ -180,18 +178,12 @@ def _simulate(name: str, opts: dict, label: str) -> PairTable:
 
 
 def _store(entry: Path, table: PairTable) -> None:
-    try:
-        entry.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{entry.name}-", dir=entry.parent))
+    def write(tmp: Path) -> None:
         table.frame.to_parquet(tmp / "frame.parquet", index=False)
         table.meta.to_parquet(tmp / "meta.parquet")
         (tmp / "done.json").write_text(json.dumps({"dt": table.dt, "info": table.info}))
-        try:
-            os.replace(tmp, entry)
-        except OSError:  # another process filled the entry first
-            shutil.rmtree(tmp, ignore_errors=True)
-    except OSError:
-        pass  # an unwritable cache is not an error; the next load simulates again
+
+    publish_cache_folder(entry, write)  # an unwritable cache is not an error; the next load simulates again
 
 
 register_source("synthetic", load_synthetic, ("hours", "seed", "cache", "cache_dir"))

@@ -99,18 +99,27 @@ def _score(model: CarFollowingModel, batch) -> tuple[torch.Tensor, int]:
     return -tr.log_prob_sum(), model.n_observed_steps(batch)
 
 
-def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> float:
-    """NLL per observed step over all segments (eval mode, no gradients)."""
+def _eval_batches(model: CarFollowingModel, groups, batch_size: int):
+    """Every segment of ``groups`` in batches of ``batch_size``, in eval mode without gradients (the model's
+    mode is restored afterwards)."""
     was = model.training
     model.eval()
+    try:
+        with torch.no_grad():
+            for g in groups:
+                for i in range(0, g.n_segments, batch_size):
+                    yield g[i:i + batch_size]
+    finally:
+        model.train(was)
+
+
+def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> float:
+    """NLL per observed step over all segments (eval mode, no gradients)."""
     total, steps = 0.0, 0
-    with torch.no_grad():
-        for g in groups:
-            for i in range(0, g.n_segments, batch_size):
-                nll, n = _score(model, g[i:i + batch_size])
-                total += float(nll)
-                steps += n
-    model.train(was)
+    for b in _eval_batches(model, groups, batch_size):
+        nll, n = _score(model, b)
+        total += float(nll)
+        steps += n
     return total / max(steps, 1)
 
 
@@ -127,18 +136,12 @@ def evaluate_rollout(model: CarFollowingModel, groups, ms, dt: float, batch_size
     """The free-running term averaged over the segments long enough for a rollout (eval mode)."""
     if ms.objective != "closed_loop":
         return None
-    was = model.training
-    model.eval()
     total, count = 0.0, 0
-    with torch.no_grad():
-        for g in groups:
-            for i in range(0, g.n_segments, batch_size):
-                b = g[i:i + batch_size]
-                term = _rollout_term(model, b, ms, dt)
-                if term is not None:
-                    total += float(term) * b.n_segments
-                    count += b.n_segments
-    model.train(was)
+    for b in _eval_batches(model, groups, batch_size):
+        term = _rollout_term(model, b, ms, dt)
+        if term is not None:
+            total += float(term) * b.n_segments
+            count += b.n_segments
     return total / count if count else None
 
 

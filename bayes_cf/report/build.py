@@ -489,16 +489,22 @@ def _objective(record: dict) -> str:
     return str((inf.get("map") or {}).get("objective", "likelihood"))
 
 
+def _crps_by_cell(scores: pd.DataFrame) -> pd.DataFrame:
+    """Mean CRPS of speed and gap over starts per grid cell (rows: cell keys; columns ``v``, ``s``), from the
+    conditioned rollouts (the protocol's numbers)."""
+    sub = scores[(scores["metric"] == "CRPS") & scores["state"].isin(["v", "s"])]
+    if "mode" in sub:
+        sub = sub[sub["mode"] == "conditioned"]
+    return sub.groupby(["cell", "state"])["value"].mean().unstack("state")
+
+
 def _oracle_section(rep: Report, scores: pd.DataFrame, records: list):
     """Each model's CRPS of speed and gap over the oracle's (the true process, same starts and protocol)."""
     done = {r["key"]: r for r in records if r.get("status") == "done" and "key" in r}
     oracles = [k for k, r in done.items() if r.get("method") == "oracle"]
     if not oracles or "cell" not in scores:
         return
-    sub = scores[(scores["metric"] == "CRPS") & scores["state"].isin(["v", "s"])]
-    if "mode" in sub:
-        sub = sub[sub["mode"] == "conditioned"]
-    crps = sub.groupby(["cell", "state"])["value"].mean().unstack("state")
+    crps = _crps_by_cell(scores)
     rows = []
     for key, r in done.items():
         if key not in crps.index or r.get("method") == "oracle":
@@ -531,10 +537,7 @@ def _learning_section(rep: Report, scores: pd.DataFrame, records: list):
     done = [r for r in records if r.get("status") == "done" and "key" in r]
     if len({r.get("train_fraction") for r in done if r.get("method") != "oracle"}) < 2 or "cell" not in scores:
         return
-    sub = scores[(scores["metric"] == "CRPS") & scores["state"].isin(["v", "s"])]
-    if "mode" in sub:
-        sub = sub[sub["mode"] == "conditioned"]
-    crps = sub.groupby(["cell", "state"])["value"].mean().unstack("state")
+    crps = _crps_by_cell(scores)
     rows = []
     for r in done:
         if r["key"] not in crps.index:
