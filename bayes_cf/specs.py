@@ -46,6 +46,8 @@ MEANS = ("deepar", "mlp", "idm")
 MAX_INT = 10 ** 7
 #: Network sizes that must be at least 1 (a zero-size network fits nothing).
 SIZE_KEYS = ("hidden", "layers", "head_hidden", "delay", "depth", "context_hidden")
+#: The paper's residual kernels (the demo's grid); a spec may name any registered one
+#: (:func:`bayes_cf.kernels.register_residual`).
 RESIDUALS = ("gibbs", "matern52", "se", "white")
 LIKELIHOODS = ("accel", "multistate")
 #: SVI guides: Pyro's mean-field, low-rank plus diagonal, full-rank Gaussian, and point-mass autoguides.
@@ -255,7 +257,9 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
     if not isinstance(t["name"], str) or not t["name"]:
         raise SpecError(origin, "must be a non-empty string", key="name")
     mean = _choice(t, "mean", MEANS, origin)
-    residual = _choice(t, "residual", RESIDUALS, origin)
+    from bayes_cf.kernels import RESIDUALS as registered
+
+    residual = _choice(t, "residual", tuple(sorted(registered)), origin)
     likelihood = _choice(t, "likelihood", LIKELIHOODS, origin, required=False, default="accel")
     opts_in = t.get("mean_options", {}) or {}
     if not isinstance(opts_in, dict):

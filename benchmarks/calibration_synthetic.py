@@ -43,7 +43,7 @@ def oracle(table, spec):
     for k, v in table.info["truth"]["idm"].items():
         m.mean.set_param(k, v)
     with torch.no_grad():
-        m.kernel.lengthscale, m.kernel.sigma = ELL, SIG
+        m.residual.lengthscale, m.residual.sigma = ELL, SIG
         m.raw_sigma_0.copy_(m.positive.inverse_transform(torch.tensor(NUGGET, dtype=torch.float64)))
     return m.eval()
 

@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from bayes_cf.kernels import GibbsKernel, SEKernel
+from bayes_cf.kernels import GibbsKernel, make_residual
 from bayes_cf.likelihoods import SlidingConditioner, predict_next
 from common import best_time, emit
 
@@ -51,7 +51,7 @@ def main() -> None:
             err = max(err, float((mean - m2).abs().max()), float((var - v2).abs().max()))
         ti = min(times)
         # stationary kernel with its own parameters on a shared grid: one P for all rollouts
-        se = SEKernel(lengthscale=1.2, sigma=0.3)
+        se = make_residual("se", lengthscale=1.2, sigma=0.3)
         ts_se = best_time(lambda: predict_next(se, x[:, :H, :1], r[:, :H], x[:, H:H + 1, :1], 0.05), repeat=2)
         cse = SlidingConditioner(se, x[:1, :H, :1], r[:, :H], 0.05)
         xs = x[:1, H:H + 1, :1]

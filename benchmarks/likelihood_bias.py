@@ -40,8 +40,8 @@ def _set_truth(model: CarFollowingModel, nugget: float) -> None:
     for k in ("v0", "T", "s0", "a", "b"):
         model.mean.set_param(k, TRUE[k])
     with torch.no_grad():
-        model.kernel.lengthscale = TRUE["lengthscale"]
-        model.kernel.sigma = TRUE["sigma"]
+        model.residual.lengthscale = TRUE["lengthscale"]
+        model.residual.sigma = TRUE["sigma"]
         model.raw_sigma_0.copy_(model.positive.inverse_transform(torch.tensor(nugget, dtype=torch.float64)))
 
 

@@ -27,8 +27,8 @@ def oracle(table, kind: str) -> CarFollowingModel:
     for k, v in table.info["truth"]["idm"].items():
         m.mean.set_param(k, v)
     with torch.no_grad():
-        m.kernel.lengthscale = ELL
-        m.kernel.sigma = SIG
+        m.residual.lengthscale = ELL
+        m.residual.sigma = SIG
         m.raw_sigma_0.copy_(m.positive.inverse_transform(torch.tensor(NUGGET, dtype=torch.float64)))
     m.mean.scaler.fit(torch.tensor(table.frame[["s", "dv", "v"]].to_numpy()))
     return m.eval()

@@ -115,7 +115,7 @@ def test_map_recovers_idm_and_se_parameters():
     m = r.model
     for k, v in TRUE_IDM.as_dict().items():
         m.mean.set_param(k, v)
-    m.kernel.lengthscale, m.kernel.sigma = 1.2, 0.3
+    m.residual.lengthscale, m.residual.sigma = 1.2, 0.3
     with torch.no_grad():
         m.raw_sigma_0.copy_(m.positive.inverse_transform(torch.tensor(0.05, dtype=torch.float64)))
     assert fitted_nll <= evaluate_nll(m, groups) + 1e-3

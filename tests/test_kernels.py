@@ -1,15 +1,21 @@
-"""Every residual kernel gets the same checks (a shared mixin, as GPyTorch's BaseKernelTestCase)."""
+"""Every residual gets the same checks (a shared mixin), and every stationary kernel the project exposes
+passes GPyTorch's own ``BaseKernelTestCase``."""
 
 import math
 import pickle
+import unittest
 
 import gpytorch
 import numpy as np
 import pytest
 import torch
+from gpytorch.kernels import ScaleKernel
+from gpytorch.test.base_kernel_test_case import BaseKernelTestCase
 
 from bayes_cf.dynamics.synthetic import truth_covariance
-from bayes_cf.kernels import GibbsKernel, Matern52Kernel, SEKernel, WhiteNoiseKernel, gibbs_matrix, make_kernel
+from bayes_cf.kernels import (RESIDUALS, GibbsKernel, Matern52Residual, SEResidual, StationaryResidual,
+                              WhiteResidual, gibbs_matrix, make_residual)
+from bayes_cf.means import MeanOutput
 
 
 def _times(batch=(), n=7, dtype=torch.float64, seed=0):
@@ -32,11 +38,10 @@ class KernelChecks:
     kind = None
 
     def make(self, dtype=torch.float64):
-        k = make_kernel(self.kind) if self.kind == "gibbs" else make_kernel(self.kind, lengthscale=1.3, sigma=0.4)
-        return k.to(dtype)
+        return make_residual(self.kind, lengthscale=1.3, sigma=0.4).to(dtype)
 
     def dense(self, k, x1, x2=None, **kw):
-        return k(x1, x1 if x2 is None else x2, **kw).to_dense()
+        return k.forward(x1, x1 if x2 is None else x2, **kw)
 
     def test_symmetric_and_positive_definite(self):
         k = self.make()
@@ -50,7 +55,7 @@ class KernelChecks:
         k = self.make()
         x = _inputs(self.kind, (2, 3), n=9)
         K = self.dense(k, x).detach()
-        d = k(x, x, diag=True).detach()
+        d = k.forward(x, x, diag=True).detach()
         assert d.shape == K.shape[:-1]
         assert torch.allclose(d, K.diagonal(dim1=-2, dim2=-1), atol=1e-14)
 
@@ -110,30 +115,36 @@ class StationaryChecks(KernelChecks):
         k = self.make()
         x = _inputs(self.kind, n=6)
         self.dense(k, x).sum().backward()
-        assert k.raw_sigma.grad is not None and torch.isfinite(k.raw_sigma.grad).all()
+        g = k.kernel.raw_outputscale.grad
+        assert g is not None and torch.isfinite(g).all()
 
-    def test_network_inputs_use_batch_means(self):
-        """The paper's rule: l and sigma from a network, as the means over the batch's points."""
+    def test_given_scales_equal_own_parameters(self):
+        """The path for sampled or network scales gives the kernel's own matrix at the same values."""
+        k = self.make()
+        x = _inputs(self.kind, (2,), n=9)
+        own = self.dense(k, x).detach()
+        given = self.dense(k, x, lengthscale=torch.tensor([1.3, 1.3], dtype=torch.float64),
+                           sigma=torch.tensor([0.4, 0.4], dtype=torch.float64))
+        assert torch.allclose(own, given, rtol=1e-12, atol=1e-14)
+
+    def test_network_scales_use_batch_means(self):
+        """The paper's rule: l and sigma from a network enter as their means over the segment's steps."""
         g = torch.Generator().manual_seed(3)
         t = _times((2,), 9)
         l = 0.5 + torch.rand(2, 9, generator=g, dtype=torch.float64)
         s = 0.2 + torch.rand(2, 9, generator=g, dtype=torch.float64)
-        x3 = torch.stack([t, l, s], -1)
         k = self.make()
-        K = self.dense(k, x3)
+        out = MeanOutput(torch.zeros_like(t), l, s)
+        K = k.covariance(t, out)
+        K = K.to_dense() if k.diagonal else K
         ref = k.forward(t[..., None], t[..., None], lengthscale=l.mean(-1), sigma=s.mean(-1))
         assert torch.allclose(K, ref, atol=1e-14)
-        # gradients flow to the network's outputs
-        l.requires_grad_(True)
-        self.dense(k, torch.stack([t, l, s], -1)).sum().backward()
-        assert l.grad is not None
-
-    def test_priors_register(self):
-        k = make_kernel(self.kind, lengthscale=1.0, sigma=0.3,
-                        lengthscale_prior=gpytorch.priors.LogNormalPrior(0.0, 0.5),
-                        sigma_prior=gpytorch.priors.LogNormalPrior(-1.0, 0.5))
-        names = [n for n, *_ in k.named_priors()]
-        assert set(names) == {"lengthscale_prior", "sigma_prior"}
+        # sampled scales win over the network's; gradients flow to the network's outputs
+        assert k.hyper(out, {"sigma": 0.1}) == {"sigma": 0.1}
+        s.requires_grad_(True)
+        Kg = k.covariance(t, MeanOutput(torch.zeros_like(t), l, s))
+        (Kg.to_dense() if k.diagonal else Kg).sum().backward()
+        assert s.grad is not None and (s.grad != 0).any()
 
 
 class TestSE(StationaryChecks):
@@ -143,19 +154,10 @@ class TestSE(StationaryChecks):
 class TestMatern52(StationaryChecks):
     kind = "matern52"
 
-    def test_against_gpytorch_matern(self):
-        t = _times((2,), 10)[..., None]
-        ours = SEKernel  # noqa: F841 - keep the import used
-        k = Matern52Kernel(lengthscale=0.8, sigma=0.6).double()
-        ref = gpytorch.kernels.ScaleKernel(gpytorch.kernels.MaternKernel(nu=2.5)).double()
-        ref.base_kernel.lengthscale = 0.8
-        ref.outputscale = 0.36
-        assert torch.allclose(k(t).to_dense(), ref(t).to_dense(), atol=1e-12)
-
     def test_closed_form(self):
-        k = Matern52Kernel(lengthscale=0.8, sigma=0.6).double()
+        k = Matern52Residual(lengthscale=0.8, sigma=0.6)
         d = 0.37
-        K = k(torch.tensor([[0.0], [d]], dtype=torch.float64)).to_dense()
+        K = k.forward(torch.tensor([[0.0], [d]], dtype=torch.float64))
         r = math.sqrt(5) * d / 0.8
         assert K[0, 1].item() == pytest.approx(0.36 * (1 + r + r * r / 3) * math.exp(-r), rel=1e-14)
 
@@ -164,9 +166,24 @@ class TestWhite(StationaryChecks):
     kind = "white"
 
     def test_is_scaled_identity(self):
-        k = WhiteNoiseKernel(sigma=0.4).double()
-        K = k(_times(n=6)[..., None]).to_dense()
+        k = WhiteResidual(sigma=0.4)
+        K = k.forward(_times(n=6)[..., None])
         assert torch.allclose(K, 0.16 * torch.eye(6, dtype=torch.float64))
+        assert k.diagonal and k.lengthscale is None and k.typical_lengthscale() is None
+
+    def test_likelihood_takes_the_diagonal_path(self):
+        from linear_operator.operators import DiagLinearOperator
+
+        from bayes_cf.likelihoods import BatchGaussian
+
+        k = WhiteResidual(sigma=0.4)
+        t = _times((3,), 6)
+        K = k.covariance(t)
+        assert isinstance(K, DiagLinearOperator)
+        a = torch.randn(3, 6, dtype=torch.float64)
+        ref = torch.distributions.Normal(torch.zeros(3, 6, dtype=torch.float64), math.sqrt(0.16 + 0.01))
+        assert torch.allclose(BatchGaussian(torch.zeros_like(a), K, 0.1).log_prob(a), ref.log_prob(a).sum(-1),
+                              atol=1e-13)
 
 
 class TestGibbs(KernelChecks):
@@ -176,7 +193,7 @@ class TestGibbs(KernelChecks):
         t = _times((3,), 11)
         x = torch.stack([t, torch.full_like(t, 1.7), torch.full_like(t, 0.35)], -1)
         K = GibbsKernel()(x).to_dense()
-        ref = SEKernel(lengthscale=1.7, sigma=0.35).double()(t[..., None]).to_dense()
+        ref = SEResidual(lengthscale=1.7, sigma=0.35).forward(t[..., None])
         assert torch.allclose(K, ref, rtol=0, atol=1e-12)
 
     def test_gradcheck_through_l_and_sigma(self):
@@ -222,6 +239,33 @@ class TestGibbs(KernelChecks):
             GibbsKernel()(_times(n=4)[..., None]).to_dense()
 
 
-def test_make_kernel_rejects_unknown_names():
-    with pytest.raises(ValueError, match="unknown kernel 'rbf'"):
-        make_kernel("rbf")
+def test_make_residual_rejects_unknown_names():
+    with pytest.raises(ValueError, match="unknown residual 'rbf'"):
+        make_residual("rbf")
+
+
+def test_gibbs_needs_the_means_scales():
+    with pytest.raises(ValueError, match="lengthscale and scale the mean model predicts"):
+        make_residual("gibbs").inputs(_times(n=4))
+
+
+# ---------------------------------------------------------------- GPyTorch's own kernel test case
+
+def _gpytorch_case(cls, ard: bool):
+    def no_ard(self, **kwargs):
+        active = {k: kwargs.pop(k) for k in ("active_dims",) if k in kwargs}
+        return ScaleKernel(cls.base_kernel(**kwargs), **active, **kwargs)
+
+    def with_ard(self, num_dims, **kwargs):
+        if not ard:
+            raise NotImplementedError
+        return ScaleKernel(cls.base_kernel(ard_num_dims=num_dims, **kwargs), **kwargs)
+
+    return type(f"TestGPyTorchCase_{cls.name}", (BaseKernelTestCase, unittest.TestCase),
+                {"create_kernel_no_ard": no_ard, "create_kernel_ard": with_ard, "__test__": True})
+
+
+TestGPyTorchCaseSE = _gpytorch_case(SEResidual, ard=True)
+TestGPyTorchCaseMatern52 = _gpytorch_case(Matern52Residual, ard=True)
+TestGPyTorchCaseWhite = _gpytorch_case(WhiteResidual, ard=False)
+

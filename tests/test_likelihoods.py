@@ -8,7 +8,7 @@ from torch.distributions import MultivariateNormal
 
 from bayes_cf import settings
 from bayes_cf.errors import NumericalError
-from bayes_cf.kernels import GibbsKernel, Matern52Kernel, SEKernel, WhiteNoiseKernel
+from bayes_cf.kernels import GibbsKernel, make_residual
 from bayes_cf.likelihoods import BatchGaussian, MultiStateGaussian, SlidingConditioner, predict_next
 from bayes_cf.likelihoods.multi_state_gaussian import state_coefficients
 from bayes_cf.linalg import JitterWarning, psd_cholesky
@@ -37,7 +37,7 @@ def test_batch_gaussian_matches_dense_mvn():
 
 
 def test_batch_gaussian_rsample_moments_and_pyro_site():
-    K = SEKernel(lengthscale=1.0, sigma=0.3)(torch.arange(6, dtype=D)[:, None] * 0.2).to_dense()
+    K = make_residual("se", 1.0, 0.3).forward(torch.arange(6, dtype=D)[:, None] * 0.2)
     d = BatchGaussian(torch.zeros(6, dtype=D), K, 0.05)
     torch.manual_seed(0)
     x = d.rsample((20000,))
@@ -63,11 +63,10 @@ def test_multi_state_matches_dense_3t_gaussian(T, dt, noise, kernel):
         K = GibbsKernel()(torch.stack([x[..., 0], l, s], -1)).to_dense()
         params = (l, s)
     else:
-        cls = SEKernel if kernel == "se" else WhiteNoiseKernel
         l = torch.tensor([0.9, 1.2, 0.5], dtype=D, requires_grad=True)
         s = torch.tensor([0.3, 0.2, 0.4], dtype=D, requires_grad=True)
         t = (torch.arange(T, dtype=D) * dt)[:, None]
-        K = cls().forward(t, t, lengthscale=l, sigma=s)
+        K = make_residual(kernel).forward(t, t, lengthscale=l, sigma=s)
         params = (l, s)
     sd = torch.tensor(noise, dtype=D, requires_grad=True)
     loc = torch.randn(3, 3, T, dtype=D, requires_grad=True)
@@ -91,7 +90,7 @@ def test_multi_state_matches_dense_3t_gaussian(T, dt, noise, kernel):
 
 def test_multi_state_rsample_covariance():
     T, dt = 5, 0.2
-    K = SEKernel(lengthscale=1.0, sigma=0.4)(torch.arange(T, dtype=D)[:, None] * dt).to_dense()
+    K = make_residual("se", 1.0, 0.4).forward(torch.arange(T, dtype=D)[:, None] * dt)
     sd = torch.tensor([0.05, 0.03, 0.02], dtype=D)
     d = MultiStateGaussian(torch.zeros(3, T, dtype=D), K, sd, dt)
     torch.manual_seed(1)
@@ -103,7 +102,7 @@ def test_multi_state_rsample_covariance():
 
 def test_jitter_escalates_with_a_warning_and_then_fails_clearly():
     t = torch.arange(60, dtype=D)[:, None] * 0.2
-    K = SEKernel(lengthscale=3.0, sigma=1.0)(t).to_dense()       # numerically singular
+    K = make_residual("se", 3.0, 1.0).forward(t)       # numerically singular
     with pytest.warns(JitterWarning, match="added jitter"):
         psd_cholesky(K.expand(3, 60, 60).clone(), "test")
     bad = torch.eye(4, dtype=D).expand(3, 4, 4).clone()
@@ -135,16 +134,18 @@ def _textbook(K_joint, r, s0):
 def test_predict_next_matches_textbook(name):
     N, H = 6, 12
     x = _gibbs_K((N,), H + 1, seed=3)
+    kp = {}
     if name == "gibbs":
-        k, xx = GibbsKernel(), x
-    elif name == "se-network":
-        k, xx = SEKernel(), x                 # batch means of the l, sigma columns
+        k, xx = make_residual("gibbs"), x
+    elif name == "se-network":              # the batch means of a network's l, sigma over the window
+        k, xx = make_residual("se"), x[..., :1]
+        kp = {"lengthscale": x[..., 1].mean(-1), "sigma": x[..., 2].mean(-1)}
     else:
-        k = {"se": SEKernel, "matern52": Matern52Kernel, "white": WhiteNoiseKernel}[name](lengthscale=0.9, sigma=0.3)
+        k = make_residual(name, lengthscale=0.9, sigma=0.3)
         xx = x[..., :1]
     r = torch.randn(N, H, dtype=D) * 0.2
-    mean, var = predict_next(k, xx[:, :H], r, xx[:, H:], 0.05)
-    m2, v2 = _textbook(k(xx).to_dense().detach(), r, 0.05)
+    mean, var = predict_next(k, xx[:, :H], r, xx[:, H:], 0.05, **kp)
+    m2, v2 = _textbook(k.forward(xx, **kp).detach(), r, 0.05)
     assert torch.allclose(mean, m2, atol=1e-12) and torch.allclose(var, v2, atol=1e-12)
     if name == "white":
         assert torch.allclose(mean, torch.zeros_like(mean)) and torch.allclose(var, torch.full_like(var, 0.09))
@@ -159,9 +160,9 @@ def test_sliding_conditioner_agrees_with_scratch(name, rule):
     N, H, steps = 5, 15, 40
     x = _gibbs_K((N,), H + steps, seed=4)
     if name == "gibbs":
-        k, xx = GibbsKernel(), x
+        k, xx = make_residual("gibbs"), x
     else:
-        k = {"se": SEKernel, "matern52": Matern52Kernel, "white": WhiteNoiseKernel}[name](lengthscale=0.9, sigma=0.3)
+        k = make_residual(name, lengthscale=0.9, sigma=0.3)
         xx = x[:1, :, :1]                      # one shared time grid for all rollouts
     r = torch.randn(N, H + steps, dtype=D) * 0.2
     z = torch.randn(N, steps, dtype=D)
@@ -186,7 +187,7 @@ def test_sliding_conditioner_agrees_with_scratch(name, rule):
 def test_paper_rule_is_the_nugget_on_every_slot():
     """conditioning="paper" is exactly the old rule: scratch conditioning with sigma_0 on every slot."""
     N, H, steps = 3, 10, 25
-    k = SEKernel(lengthscale=0.8, sigma=0.3)
+    k = make_residual("se", lengthscale=0.8, sigma=0.3)
     t = (torch.arange(H + steps, dtype=D) * 0.2)[None, :, None]
     r = torch.randn(N, H + steps, dtype=D, generator=torch.Generator().manual_seed(1)) * 0.2
     cond = SlidingConditioner(k, t[:, :H], r[:, :H], 0.1, conditioning="paper")
@@ -208,12 +209,12 @@ def test_simulated_residuals_have_the_kernels_sd_and_autocorrelation(kind):
     g = torch.Generator().manual_seed(11)
     t = (torch.arange(-H, steps, dtype=D) * dt)[None, :, None]
     if kind == "gibbs":                      # constant l, sigma: the process is stationary and equals SE
-        k = GibbsKernel()
+        k = make_residual("gibbs")
         x = torch.cat([t.expand(N, -1, -1), torch.full((N, H + steps, 1), ell, dtype=D),
                        torch.full((N, H + steps, 1), sig, dtype=D)], -1)
-        ref = SEKernel(lengthscale=ell, sigma=sig)
+        ref = make_residual("se", lengthscale=ell, sigma=sig)
     else:
-        k = {"se": SEKernel, "matern52": Matern52Kernel}[kind](lengthscale=ell, sigma=sig)
+        k = make_residual(kind, lengthscale=ell, sigma=sig)
         x, ref = t, k
     out = {}
     for rule in ("exact", "paper"):
@@ -240,12 +241,6 @@ def test_simulated_residuals_have_the_kernels_sd_and_autocorrelation(kind):
         per = (X[:, :-L] * X[:, L:]).mean(1) / sig ** 2
         assert abs(float(per.mean()) - rho) < 4 * float(per.std()) / N ** 0.5 + 0.01, (L, float(per.mean()), rho)
     assert float(out["paper"].std()) < 0.85 * sig          # the literal rule is under-dispersed
-
-
-def test_sliding_conditioner_refuses_batch_mean_kernels():
-    x = _gibbs_K((2,), 5)
-    with pytest.raises(ValueError, match="predict_next"):
-        SlidingConditioner(SEKernel(), x, torch.zeros(2, 5, dtype=D), 0.05)
 
 
 def test_gaussian_core_gradients():

@@ -84,7 +84,7 @@ def test_limits_are_validated():
 def test_platoon_followers_stop_behind_each_other_and_events_are_recorded():
     m = _idm(T=0.6, s0=1.0, a=3.0, b=6.0, residual="white")
     with torch.no_grad():
-        m.kernel.sigma = 0.05
+        m.residual.sigma = 0.05
     # a leader that brakes from 20 m/s to 0 in 2 s (10 m/s^2: beyond the -9 m/s^2 limit)
     leader = TrapezoidLeader(v_high=20.0, v_low=0.0, t_start=30.0, ramp_down=2.0, hold=20.0, ramp_up=20.0)
     pl = simulate_platoon(m, n_vehicles=12, duration=90.0, leader=leader, seed=0)

@@ -32,7 +32,7 @@ def reference_rollout(model, g, k0, H, S, z, W, conditioning="exact"):
     the nugget on the recorded slots and (``exact``) the jitter or (``paper``) the nugget on simulated ones."""
     from bayes_cf import settings
 
-    dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
+    dt, mean, kernel, spec = model.dt, model.mean, model.residual, model.spec
     ctx = torch.as_tensor(g[["s", "dv", "v"]].to_numpy()[k0 - W:k0].copy(), dtype=torch.float32)[None]
     out_h, state = mean.prime(ctx)
     n = out_h.a.shape[1]

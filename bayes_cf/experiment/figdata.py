@@ -18,6 +18,7 @@ import torch
 
 from bayes_cf import settings
 from bayes_cf.data.table import PairTable
+from bayes_cf.means import MeanOutput
 from bayes_cf.simulate import simulate_platoon, simulate_rollouts
 from bayes_cf.simulate.rollout import FIRST_START
 
@@ -30,7 +31,7 @@ def context_scales(model, table: PairTable) -> pd.DataFrame | None:
     ``None`` when the model's residual scales do not depend on the context (a stationary kernel with its
     own parameters, or white noise).
     """
-    if not model.mean.uses_scales or model.spec.residual == "white":
+    if not model.mean.uses_scales or model.residual.diagonal:
         return None
     frames = []
     model.eval()
@@ -51,18 +52,15 @@ def _kernel_matrix(model, l: np.ndarray, sigma: np.ndarray, dt: float) -> np.nda
     """The residual covariance over the horizon's steps, at one rollout's simulated scales."""
     gp = settings.gp_dtype.value()
     S = len(l)
-    t = torch.arange(S, dtype=gp) * dt
-    kernel = model.kernel
+    t = (torch.arange(S, dtype=gp) * dt)[None]
+    residual = model.residual
     with torch.no_grad():
-        if model.spec.residual == "gibbs":
-            X = torch.stack([t, torch.as_tensor(l, dtype=gp), torch.as_tensor(sigma, dtype=gp)], -1)
-            K = kernel.forward(X, X)
-        elif model.mean.uses_scales and model.spec.residual != "white":
-            kp = {"lengthscale": torch.tensor([float(np.mean(l))], dtype=gp),
-                  "sigma": torch.tensor([float(np.mean(sigma))], dtype=gp)}
-            K = kernel.forward(t[None, :, None], t[None, :, None], **kp)[0]
-        else:
-            K = kernel.forward(t[:, None], t[:, None])
+        out = None
+        if model.mean.uses_scales:  # the network's scales along the rollout
+            out = MeanOutput(torch.zeros_like(t), torch.as_tensor(l, dtype=gp)[None],
+                             torch.as_tensor(sigma, dtype=gp)[None])
+        X = residual.inputs(t, out)
+        K = residual.forward(X, X, **residual.hyper(out))[0]
     return K.double().numpy()  # the kernels' forward gives dense tensors
 
 
@@ -107,8 +105,8 @@ def example_rollouts(model, table: PairTable, n_pairs: int = 3, samples: int = 1
         out["l"], out["sigma"] = ro.scales["l"], ro.scales["sigma"]
         l0, s0 = ro.scales["l"][:, 0], ro.scales["sigma"][:, 0]
     else:
-        ell = float(model.kernel.lengthscale.detach().mean()) if hasattr(model.kernel, "raw_lengthscale") else 0.0
-        sig = float(model.kernel.sigma.detach().mean()) if hasattr(model.kernel, "raw_sigma") else 0.0
+        own = model.residual.own_scales()
+        ell, sig = own.get("lengthscale", 0.0), own.get("sigma", 0.0)
         l0, s0 = np.full((len(rows), S), ell), np.full((len(rows), S), sig)
     out["K"] = np.stack([_kernel_matrix(model, l0[i], s0[i], dt) for i in range(len(rows))])
     return out

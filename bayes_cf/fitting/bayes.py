@@ -46,6 +46,7 @@ from bayes_cf import settings
 from bayes_cf.data.segments import segment
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, SpecError
+from bayes_cf.kernels import residual_class
 from bayes_cf.linalg import JitterWarning
 from bayes_cf.means import IDM_PARAMS
 from bayes_cf.model import CarFollowingModel, ModelBatch, to_batch
@@ -137,7 +138,6 @@ class BayesianIDM:
         self.driver = None if driver is None else torch.as_tensor(driver, dtype=torch.long)
         self.n_drivers = 0 if driver is None else int(self.driver.max()) + 1
         self.learn_network = learn_network
-        self.residual = model.spec.residual
 
     def idm_params(self):
         if not self.hierarchical:
@@ -158,12 +158,8 @@ class BayesianIDM:
             pyro.module("context", self.model.mean.context)
             pyro.module("heads", self.model.mean.heads)
         theta = self.idm_params()
-        kp = None
-        if self.residual in ("se", "matern52"):
-            kp = {"lengthscale": _nc("lengthscale", self.priors["lengthscale"]),
-                  "sigma": _nc("sigma", self.priors["sigma"])}
-        elif self.residual == "white":
-            kp = {"sigma": _nc("sigma", self.priors["sigma"])}
+        sampled = self.model.residual.sampled_scales  # the residual's own scales are sampled; Gibbs has none
+        kp = {k: _nc(k, self.priors[k]) for k in sampled} or None
         fixed = white_nugget(self.model.spec)
         s0 = (torch.tensor(fixed, dtype=torch.float64) if fixed is not None
               else _nc("sigma_0", self.priors["sigma_0"]))
@@ -551,7 +547,7 @@ def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: d
 
     rng = np.random.default_rng(seed)
     names = list(IDM_PARAMS) + [k for k in ("lengthscale", "sigma", "sigma_0")
-                                if k != "lengthscale" or model.spec.residual in ("se", "matern52")]
+                                if k != "lengthscale" or k in model.residual.sampled_scales]
     draws = {k: priors[k][0] * np.exp(priors[k][1] * rng.standard_normal(n_draws)) for k in names}
     if white_nugget(model.spec) is not None:
         draws["sigma_0"] = np.full(n_draws, white_nugget(model.spec))
@@ -612,7 +608,7 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesR
     t0 = time.perf_counter()
     bs = inference_spec.bayes
     split = split_for(inference_spec, data, seed)
-    if model_spec.residual == "gibbs":
+    if residual_class(model_spec.residual).context_scales:  # the context network by MAP first
         pre = fit_map(model_spec, replace(inference_spec, method="map"), data, seed=seed, quiet=quiet)
         model = pre.model
     else:
@@ -650,9 +646,9 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesR
             if k in named:
                 model.mean.set_param(k, float(np.mean(named[k])))
         if "lengthscale" in named:
-            model.kernel.lengthscale = float(np.mean(named["lengthscale"]))
+            model.residual.lengthscale = float(np.mean(named["lengthscale"]))
         if "sigma" in named:
-            model.kernel.sigma = float(np.mean(named["sigma"]))
+            model.residual.sigma = float(np.mean(named["sigma"]))
         if "sigma_0" in named and white_nugget(model_spec) is None:
             model.raw_sigma_0.copy_(model.positive.inverse_transform(
                 torch.tensor(float(np.mean(named["sigma_0"])), dtype=settings.gp_dtype.value())))

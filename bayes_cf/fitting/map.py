@@ -427,9 +427,8 @@ def _fitted_parameters(model: CarFollowingModel) -> dict:
         out["sigma_v"], out["sigma_p"] = (float(x) for x in model.noise_std[1:])
     if model.spec.mean == "idm":
         out.update({k: float(v) for k, v in model.mean.params().items()})
-    if hasattr(model.kernel, "raw_lengthscale") and not model.mean.uses_scales:
-        out["lengthscale"] = float(model.kernel.lengthscale.reshape(-1)[0])
-        out["sigma"] = float(model.kernel.sigma.reshape(-1)[0])
+    if not model.mean.uses_scales:
+        out.update(model.residual.own_scales())
     return out
 
 

@@ -33,9 +33,14 @@ IDM = ("v0", "T", "s0", "a", "b")
 DIVERGENCE = 1000.0
 
 
+#: Residuals whose likelihood the lean sampler has in closed form; others run on Pyro's NUTS.
+CLOSED_FORMS = ("gibbs", "matern52", "se", "white")
+
+
 def supports(bm) -> bool:
-    """Whether the lean sampler takes this Bayesian model (the acceleration-only likelihood)."""
-    return bm.model.spec.likelihood == "accel"
+    """Whether the lean sampler takes this Bayesian model (the acceleration-only likelihood, a residual of
+    :data:`CLOSED_FORMS`)."""
+    return bm.model.spec.likelihood == "accel" and bm.model.spec.residual in CLOSED_FORMS
 
 
 def potential_for(bm, batch):
@@ -56,10 +61,11 @@ class _Likelihood:
     """
 
     def __init__(self, bm, batch):
-        from bayes_cf.fitting.bayes import white_nugget
+        from bayes_cf.model.car_following import white_nugget
 
         if not supports(bm):
-            raise ValueError("the lean potential takes the acceleration-only likelihood")
+            raise ValueError("the lean potential takes the acceleration-only likelihood and the residuals "
+                             f"{', '.join(CLOSED_FORMS)}")
         model = bm.model
         self.residual = model.spec.residual
         x = batch.context[:, batch.warmup:].double().numpy()

@@ -1,30 +1,21 @@
-"""Residual kernels over time, as GPyTorch kernels (one per file).
+"""Residuals over time (one per file), each around a GPyTorch kernel.
 
-- :class:`SEKernel`: squared exponential;
-- :class:`Matern52Kernel`: Matérn with smoothness 5/2;
-- :class:`WhiteNoiseKernel`: ``sigma^2 I``, the i.i.d. ablation;
-- :class:`GibbsKernel`: nonstationary, rows ``[t, l(t), sigma(t)]``.
+- :class:`SEResidual` (``"se"``): squared exponential, GPyTorch's ``ScaleKernel(RBFKernel())``;
+- :class:`Matern52Residual` (``"matern52"``): ``ScaleKernel(MaternKernel(nu=2.5))``;
+- :class:`WhiteResidual` (``"white"``): ``sigma^2 I``, the i.i.d. ablation (:class:`WhiteNoiseKernel`);
+- :class:`GibbsResidual` (``"gibbs"``): nonstationary, :class:`GibbsKernel` over rows ``[t, l(t), sigma(t)]``.
 
-:func:`make_kernel` builds one by name (``"se"``, ``"matern52"``, ``"white"``, ``"gibbs"``).
+:func:`make_residual` builds one by the name a model spec gives; :func:`register_residual` adds a kind
+(see :mod:`bayes_cf.kernels.residual`).
 """
 
-from bayes_cf.kernels.base import StationaryResidualKernel, time_distance
-from bayes_cf.kernels.gibbs_kernel import GibbsKernel, gibbs_matrix
-from bayes_cf.kernels.matern52_kernel import Matern52Kernel
-from bayes_cf.kernels.se_kernel import SEKernel
-from bayes_cf.kernels.white_noise_kernel import WhiteNoiseKernel
+from bayes_cf.kernels.residual import (RESIDUALS, GPResidual, StationaryResidual, make_residual, register_residual,
+                                       residual_class)
+from bayes_cf.kernels.gibbs_kernel import GibbsKernel, GibbsResidual, gibbs_matrix  # noqa: E402 - registers
+from bayes_cf.kernels.matern52_kernel import Matern52Residual  # noqa: E402
+from bayes_cf.kernels.se_kernel import SEResidual  # noqa: E402
+from bayes_cf.kernels.white_noise_kernel import WhiteNoiseKernel, WhiteResidual  # noqa: E402
 
-__all__ = ["GibbsKernel", "KERNELS", "Matern52Kernel", "SEKernel", "StationaryResidualKernel", "WhiteNoiseKernel",
-           "gibbs_matrix", "make_kernel", "time_distance"]
-
-#: Kernel classes by the names specs use.
-KERNELS = {"se": SEKernel, "matern52": Matern52Kernel, "white": WhiteNoiseKernel, "gibbs": GibbsKernel}
-
-
-def make_kernel(name: str, **kwargs):
-    """A residual kernel by name; keyword arguments go to its constructor."""
-    try:
-        cls = KERNELS[name]
-    except KeyError:
-        raise ValueError(f"unknown kernel {name!r} (one of {', '.join(KERNELS)})") from None
-    return cls(**kwargs)
+__all__ = ["GPResidual", "GibbsKernel", "GibbsResidual", "Matern52Residual", "RESIDUALS", "SEResidual",
+           "StationaryResidual", "WhiteNoiseKernel", "WhiteResidual", "gibbs_matrix", "make_residual",
+           "register_residual", "residual_class"]

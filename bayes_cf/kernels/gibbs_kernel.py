@@ -5,7 +5,9 @@ from __future__ import annotations
 import torch
 from gpytorch.kernels import Kernel
 
-__all__ = ["GibbsKernel", "gibbs_matrix"]
+from bayes_cf.kernels.residual import GPResidual, register_residual
+
+__all__ = ["GibbsKernel", "GibbsResidual", "gibbs_matrix"]
 
 
 class _GibbsMatrix(torch.autograd.Function):
@@ -116,7 +118,8 @@ class GibbsKernel(Kernel):
 
     Each input row is ``[t, l(t), sigma(t)]``: time in seconds, lengthscale in seconds and scale in
     m/s^2, predicted by a network outside the kernel (the kernel only computes covariance). It has no
-    parameters of its own. With constant ``l`` and ``sigma`` it equals :class:`SEKernel`.
+    parameters of its own. With constant ``l`` and ``sigma`` it equals the squared exponential
+    (:class:`~bayes_cf.kernels.SEResidual`).
 
     Examples
     --------
@@ -141,3 +144,24 @@ class GibbsKernel(Kernel):
         if x1 is x2:
             return _GibbsMatrixSym.apply(t1, l1, s1)
         return gibbs_matrix(t1, l1, s1, t2, l2, s2)
+
+
+@register_residual("gibbs")
+class GibbsResidual(GPResidual):
+    """The nonstationary residual: :class:`GibbsKernel` at the lengthscale and scale the mean model predicts
+    from the driving context at every step (:attr:`context_scales`). It has no parameters of its own."""
+
+    context_scales = True
+
+    def __init__(self, lengthscale: float = 1.0, sigma: float = 0.3):
+        super().__init__()  # the starting scales are the mean model's heads' (``residual_init``)
+        self.kernel = GibbsKernel()
+
+    def inputs(self, t: torch.Tensor, out=None) -> torch.Tensor:
+        if out is None or out.l is None:
+            raise ValueError("the Gibbs residual needs the lengthscale and scale the mean model predicts")
+        gp = t.dtype
+        return torch.stack(torch.broadcast_tensors(t, out.l.to(gp), out.sigma.to(gp)), -1)
+
+    def forward(self, x1, x2=None, diag: bool = False, **hyper) -> torch.Tensor:
+        return self.kernel.forward(x1, x1 if x2 is None else x2, diag=diag)

@@ -1,19 +1,16 @@
-"""The Matérn-5/2 residual kernel."""
+"""The Matérn-5/2 residual: GPyTorch's ``ScaleKernel(MaternKernel(nu=2.5))`` over time."""
 
 from __future__ import annotations
 
-import math
+from gpytorch.kernels import MaternKernel
 
-import torch
+from bayes_cf.kernels.residual import StationaryResidual, register_residual
 
-from bayes_cf.kernels.base import StationaryResidualKernel
-
-__all__ = ["Matern52Kernel"]
-
-_SQRT5 = math.sqrt(5.0)
+__all__ = ["Matern52Residual"]
 
 
-class Matern52Kernel(StationaryResidualKernel):
+@register_residual("matern52")
+class Matern52Residual(StationaryResidual):
     r"""Matérn with smoothness 5/2 over time:
 
     .. math::
@@ -24,6 +21,6 @@ class Matern52Kernel(StationaryResidualKernel):
     with ``l`` in seconds and ``sigma`` in m/s^2.
     """
 
-    def profile(self, r: torch.Tensor) -> torch.Tensor:
-        z = _SQRT5 * r
-        return (1.0 + z + z ** 2 / 3.0) * torch.exp(-z)
+    @staticmethod
+    def base_kernel(**kwargs):
+        return MaternKernel(nu=2.5, **kwargs)

@@ -1,31 +1,33 @@
-"""The squared-exponential residual kernel."""
+"""The squared-exponential residual: GPyTorch's ``ScaleKernel(RBFKernel())`` over time."""
 
 from __future__ import annotations
 
-import torch
+from gpytorch.kernels import RBFKernel
 
-from bayes_cf.kernels.base import StationaryResidualKernel
+from bayes_cf.kernels.residual import StationaryResidual, register_residual
 
-__all__ = ["SEKernel"]
+__all__ = ["SEResidual"]
 
 
-class SEKernel(StationaryResidualKernel):
+@register_residual("se")
+class SEResidual(StationaryResidual):
     r"""Squared exponential over time:
 
     .. math::
 
         k(t, t') = \sigma^2 \exp\left(-\frac{(t - t')^2}{2 \ell^2}\right)
 
-    with ``l`` in seconds and ``sigma`` in m/s^2 (see :class:`StationaryResidualKernel` for where they
-    come from).
+    with ``l`` in seconds and ``sigma`` in m/s^2 (see :class:`~bayes_cf.kernels.StationaryResidual` for
+    where they come from).
 
     Examples
     --------
     >>> import torch
-    >>> k = SEKernel(lengthscale=1.5, sigma=0.3).double()
-    >>> t = torch.arange(5, dtype=torch.float64)[:, None] * 0.2
-    >>> K = k(t).to_dense()                                    # (5, 5)
+    >>> r = SEResidual(lengthscale=1.5, sigma=0.3)
+    >>> t = torch.arange(5, dtype=torch.float64)[None] * 0.2  # one span of 5 steps
+    >>> K = r.covariance(t)                                   # (1, 5, 5)
     """
 
-    def profile(self, r: torch.Tensor) -> torch.Tensor:
-        return torch.exp(-0.5 * r ** 2)
+    @staticmethod
+    def base_kernel(**kwargs):
+        return RBFKernel(**kwargs)

@@ -40,7 +40,6 @@ from __future__ import annotations
 import torch
 
 from bayes_cf import settings
-from bayes_cf.kernels.base import StationaryResidualKernel
 from bayes_cf.linalg import check_finite, psd_cholesky
 
 __all__ = ["CONDITIONING_RULES", "predict_next", "SlidingConditioner", "unobserved_variance"]
@@ -148,9 +147,6 @@ class SlidingConditioner:
 
     def __init__(self, kernel, x_hist, r_hist, sigma_0, refresh: int | None = None, conditioning: str = "exact",
                  history_var=None, **kernel_params):
-        if isinstance(kernel, StationaryResidualKernel) and x_hist.shape[-1] == 3 and not kernel_params:
-            raise ValueError("a stationary kernel fed by network batch means changes every entry when the "
-                             "window moves; use predict_next for it")
         check_finite("SlidingConditioner", x_hist, r_hist)
         self.kernel, self.kernel_params, self.refresh = kernel, kernel_params, refresh
         self.conditioning = _check_rule(conditioning)

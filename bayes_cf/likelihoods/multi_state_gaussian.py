@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
+from linear_operator import LinearOperator
 from pyro.distributions import TorchDistribution
 from torch.distributions import constraints
 
@@ -62,6 +63,8 @@ class MultiStateGaussian(TorchDistribution):
         if loc.shape[-2] != 3 or noise_std.shape[-1] != 3:
             raise ValueError("loc must be (..., 3, T) and noise_std (..., 3), in the order (a, v, p)")
         T = loc.shape[-1]
+        if isinstance(K, LinearOperator):  # a DiagLinearOperator (white noise): the T x T form serves here
+            K = K.to_dense()
         batch_shape = torch.broadcast_shapes(loc.shape[:-2], K.shape[:-2], noise_std.shape[:-1])
         self.loc = loc.expand(*batch_shape, 3, T)
         self.K = K.expand(*batch_shape, T, T)

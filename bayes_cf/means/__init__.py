@@ -21,4 +21,6 @@ def make_mean(spec):
         return DeepARMean(**o, **init)
     if spec.mean == "mlp":
         return MLPMean(**o, **init)
-    return IDMMean(**o, context_net=spec.residual == "gibbs", **init)
+    from bayes_cf.kernels import residual_class
+
+    return IDMMean(**o, context_net=residual_class(spec.residual).context_scales, **init)

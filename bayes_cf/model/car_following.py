@@ -17,13 +17,12 @@ samples (the predictive); with observations it scores them.
 from __future__ import annotations
 
 import pyro
-import pyro.distributions as dist
 import torch
 from gpytorch.constraints import Positive
 from torch import nn
 
 from bayes_cf import settings
-from bayes_cf.kernels import GibbsKernel, make_kernel
+from bayes_cf.kernels import make_residual
 from bayes_cf.likelihoods import BatchGaussian, MultiStateGaussian
 from bayes_cf.means import MeanOutput, make_mean
 from bayes_cf.model.batch import ModelBatch
@@ -42,7 +41,10 @@ def white_nugget(spec: ModelSpec) -> float | None:
     There ``sigma^2 + sigma_0^2`` is all the data identify; every method (MAP, NUTS, SVI) fixes
     ``sigma_0`` at the spec's ``noise.sigma_0``, and learns ``sigma``, which the simulation draws.
     """
-    return float(spec.noise.sigma_0) if spec.residual == "white" and spec.likelihood == "accel" else None
+    from bayes_cf.kernels import residual_class
+
+    diagonal = residual_class(spec.residual).diagonal
+    return float(spec.noise.sigma_0) if diagonal and spec.likelihood == "accel" else None
 
 
 def nugget_treatment(spec: ModelSpec) -> str:
@@ -67,8 +69,8 @@ class CarFollowingModel(nn.Module):
     ----------
     mean : nn.Module
         The mean model (:mod:`bayes_cf.means`).
-    kernel : gpytorch.kernels.Kernel
-        The residual kernel (:mod:`bayes_cf.kernels`).
+    residual : bayes_cf.kernels.GPResidual
+        The GP residual (:mod:`bayes_cf.kernels`): its kernel, inputs and scales.
     sigma_0 : torch.Tensor
         The nugget standard deviation (m/s^2), stored raw with a ``Positive`` constraint.
     noise_std : torch.Tensor
@@ -81,8 +83,7 @@ class CarFollowingModel(nn.Module):
         gp = settings.gp_dtype.value()
         self.mean = make_mean(spec)
         init = spec.residual_init
-        self.kernel = GibbsKernel() if spec.residual == "gibbs" else make_kernel(
-            spec.residual, lengthscale=init.lengthscale, sigma=init.sigma)
+        self.residual = make_residual(spec.residual, lengthscale=init.lengthscale, sigma=init.sigma)
         self.positive = Positive()
         self.raw_sigma_0 = nn.Parameter(self.positive.inverse_transform(torch.tensor(spec.noise.sigma_0, dtype=gp)),
                                         requires_grad=white_nugget(spec) is None)  # white + accel: fixed
@@ -111,14 +112,9 @@ class CarFollowingModel(nn.Module):
     def mean_outputs(self, batch: ModelBatch, **mean_kwargs) -> MeanOutput:
         return self.mean(batch.context, batch.warmup, **mean_kwargs)
 
-    def covariance(self, t: torch.Tensor, out: MeanOutput, **kernel_params) -> torch.Tensor:
-        """The residual covariance ``(n, L, L)`` over span times ``t`` ``(n, L)`` (GP dtype)."""
-        gp = t.dtype
-        if out.l is not None and not kernel_params:
-            x = torch.stack([t, out.l.to(gp), out.sigma.to(gp)], -1)     # Gibbs, or batch means
-        else:
-            x = t.unsqueeze(-1)
-        return self.kernel.forward(x, x, **kernel_params)
+    def covariance(self, t: torch.Tensor, out: MeanOutput, kernel_params=None):
+        """The residual covariance over span times ``t`` ``(n, L)`` (GP dtype; diagonal for white noise)."""
+        return self.residual.covariance(t, out, kernel_params)
 
     def distribution(self, batch: ModelBatch, mean_kwargs=None, kernel_params=None, sigma_0=None):
         """The likelihood's distribution for a batch (batch shape ``(n,)``)."""
@@ -126,33 +122,18 @@ class CarFollowingModel(nn.Module):
         a_mean = out.a.to(batch.t.dtype)
         s0 = self.sigma_0 if sigma_0 is None else sigma_0
         if self.spec.likelihood == "accel":
-            if self.spec.residual == "white":  # K = sigma^2 I: the same Gaussian, without a T x T matrix
-                sig = self.white_sigma(out, kernel_params, a_mean)
-                scale = (sig ** 2 + s0 ** 2).sqrt()
-                return dist.Normal(a_mean, scale.unsqueeze(-1).expand_as(a_mean)).to_event(1)
-            K = self.covariance(batch.t, out, **(kernel_params or {}))
-            return BatchGaussian(a_mean, K, s0)
+            return BatchGaussian(a_mean, self.covariance(batch.t, out, kernel_params), s0)
         # multi-state: one-step predictions of v and p from the observed state
         t = batch.t[:, :-1]
         if out.l is not None:
             out = MeanOutput(out.a[:, :-1], out.l[:, :-1], out.sigma[:, :-1])
-        K = self.covariance(t, out, **(kernel_params or {}))
+        K = self.covariance(t, out, kernel_params)
         dt = batch.dt
         a0 = a_mean[:, :-1]
         loc = torch.stack([a0, batch.v[:, :-1] + a0 * dt,
                            batch.p[:, :-1] + batch.v[:, :-1] * dt + 0.5 * a0 * dt * dt], -2)
         noise = self.noise_std if sigma_0 is None else torch.cat([s0.reshape(1), self.noise_std[1:]])
         return MultiStateGaussian(loc, K, noise, dt)
-
-    def white_sigma(self, out: MeanOutput, kernel_params, like: torch.Tensor) -> torch.Tensor:
-        """The white-noise scale per segment ``(n,)``: given, the batch mean of the network's, or own."""
-        if kernel_params and "sigma" in kernel_params:
-            sig = torch.as_tensor(kernel_params["sigma"], dtype=like.dtype)
-        elif out.sigma is not None:
-            sig = out.sigma.to(like.dtype).mean(-1)
-        else:
-            sig = self.kernel.sigma.to(like.dtype).reshape(())
-        return sig.expand(like.shape[:-1])
 
     @staticmethod
     def observations(batch: ModelBatch, likelihood: str) -> torch.Tensor:
@@ -176,8 +157,3 @@ class CarFollowingModel(nn.Module):
         d = self.distribution(batch, mean_kwargs, kernel_params, sigma_0)
         with pyro.plate(PLATE, batch.n_segments):
             return pyro.sample(site, d, obs=obs)
-
-    def log_likelihood(self, batch: ModelBatch) -> torch.Tensor:
-        """``(n,)`` log-likelihood of each segment of the batch under the current parameters."""
-        d = self.distribution(batch)
-        return d.log_prob(self.observations(batch, self.spec.likelihood))

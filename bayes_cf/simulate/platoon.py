@@ -21,6 +21,7 @@ import torch
 
 from bayes_cf import settings
 from bayes_cf.likelihoods import SlidingConditioner, unobserved_variance
+from bayes_cf.means import MeanOutput
 from bayes_cf.simulate.physics import PhysicalLimits, outside_training
 from bayes_cf.simulate.rollout import GAP_FLOOR, advance, default_history
 
@@ -181,7 +182,7 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
     dt, N = model.dt, int(n_vehicles)
     K = int(round(duration / dt))
     t = np.arange(K + 1) * dt
-    mean, kernel, spec = model.mean, model.kernel, model.spec
+    mean, residual, spec = model.mean, model.residual, model.spec
     warm = max(spec.segments.warmup, getattr(mean, "delay", 1) - 1, 1)
     with torch.no_grad():
         v_start = float(leader.speed(0.0))
@@ -189,23 +190,20 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
         ctx = torch.tensor([s_eq, 0.0, v_start], dtype=torch.float32).expand(N, warm, 3).contiguous()
         out_h, state = mean.prime(ctx)
         if history is None:
-            ell = float(out_h.l.mean()) if out_h.l is not None else (
-                float(kernel.lengthscale.mean()) if spec.residual != "white" else 0.0)
-            history = default_history(ell, dt) if spec.residual != "white" else 5
+            ell = residual.typical_lengthscale(out_h)
+            history = 5 if ell is None else default_history(ell, dt)
         H = int(history)
-        t_hist = torch.arange(-H, 0, dtype=gp) * dt
-        kp = {}
-        if spec.residual == "gibbs":
-            X = torch.stack([t_hist.expand(N, H), out_h.l[:, -1:].to(gp).expand(N, H),
-                             out_h.sigma[:, -1:].to(gp).expand(N, H)], -1)
-        else:
-            X = t_hist.reshape(1, H, 1)
-            if mean.uses_scales:
-                kp = {"lengthscale": out_h.l[:, -1].to(gp), "sigma": out_h.sigma[:, -1].to(gp)}
+        t_hist = (torch.arange(-H, 0, dtype=gp) * dt)[None]
+        window = None
+        if out_h.l is not None:  # the scales at the equilibrium the platoon starts from, over the window
+            window = MeanOutput(out_h.a[:, -1:].expand(N, H), out_h.l[:, -1:].to(gp).expand(N, H),
+                                out_h.sigma[:, -1:].to(gp).expand(N, H))
+        X = residual.inputs(t_hist, window)
+        kp = residual.hyper(window)
         hist_var = None
         if conditioning == "exact":  # no recorded history: the window's initial slots carry no information
-            hist_var = unobserved_variance(kernel.forward(X, X, diag=True, **kp))
-        cond = SlidingConditioner(kernel, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp),
+            hist_var = unobserved_variance(residual.forward(X, X, diag=True, **kp))
+        cond = SlidingConditioner(residual, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp),
                                   conditioning=conditioning, history_var=hist_var, **kp)
         gen = torch.Generator().manual_seed(int(seed))
         z = torch.randn(K, N, generator=gen, dtype=gp)

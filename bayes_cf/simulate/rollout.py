@@ -47,6 +47,7 @@ from bayes_cf import settings
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError
 from bayes_cf.likelihoods import CONDITIONING_RULES, SlidingConditioner, unobserved_variance
+from bayes_cf.means import MeanOutput
 from bayes_cf.simulate.physics import PhysicalLimits, bound_acceleration, outside_training, stop_behind
 
 __all__ = ["FIRST_START", "RESIDUAL_MODES", "Rollouts", "default_history", "forecast_starts", "simulate_rollouts",
@@ -236,15 +237,14 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     gp = settings.gp_dtype.value()
     dt, M = model.dt, int(samples)
     S = int(round(horizon / dt))
-    mean, kernel, spec = model.mean, model.kernel, model.spec
+    mean, gp_residual, spec = model.mean, model.residual, model.spec
     draws = {k: np.asarray(v, dtype=float).reshape(M) for k, v in (draws or {}).items()}
     with torch.no_grad():
         if history is None:
-            if spec.residual == "white":
+            if gp_residual.diagonal:
                 history = 5
             elif not mean.uses_scales:
-                ell = draws["lengthscale"].mean() if "lengthscale" in draws else float(kernel.lengthscale.mean())
-                history = default_history(ell, dt)
+                history = default_history(gp_residual.typical_lengthscale(given=draws), dt)
             # else: from the network's lengthscale over the conditioning windows, below
         warm = max(spec.segments.warmup, getattr(mean, "delay", 1) - 1)
         W = warm + (history or 50)
@@ -314,6 +314,11 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                           "training_range_known": bool(torch.isfinite(mean.scaler.quantiles).all())})
 
 
+def _column(out: MeanOutput) -> MeanOutput:
+    """One step's mean output ``(n,)`` as a window of one step ``(n, 1)``."""
+    return MeanOutput(out.a[:, None], out.l[:, None], out.sigma[:, None])
+
+
 def advance(model, cond: SlidingConditioner | None, state, x: torch.Tensor, t_now: float, z: torch.Tensor,
             p: torch.Tensor, v: torch.Tensor, mean_kw: dict | None = None, limits: PhysicalLimits | None = None):
     """One step of Algorithm 1 for a batch of vehicles.
@@ -332,10 +337,7 @@ def advance(model, cond: SlidingConditioner | None, state, x: torch.Tensor, t_no
     a = out.a.to(gp)
     if cond is not None:
         tk = torch.full((1, 1), t_now, dtype=gp)
-        if model.spec.residual == "gibbs":
-            xn = torch.stack([tk.expand(x.shape[0], 1), out.l.to(gp)[:, None], out.sigma.to(gp)[:, None]], -1)
-        else:
-            xn = tk.reshape(1, 1, 1)
+        xn = model.residual.inputs(tk, _column(out) if model.residual.context_scales else None)  # (n or 1, 1, d)
         mu, var = cond.predict(xn)
         delta = mu + var.sqrt() * z
         cond.push(xn, delta)
@@ -353,7 +355,7 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
                     limits=None):
     """Advance the rollouts of some starts (``M`` each) over ``S`` steps; arrays of ``(n * M, S)``."""
     gp = settings.gp_dtype.value()
-    dt, mean, kernel, spec = model.dt, model.mean, model.kernel, model.spec
+    dt, mean, gp_residual = model.dt, model.mean, model.residual
     n0 = ctx.shape[0]
     R = n0 * M
     mean_kw = {}
@@ -369,29 +371,24 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
     else:
         r_hist = a_hist - out_h.a[:, n_out - H:].to(gp).repeat_interleave(M, 0)
     state = _expand_state(state, M)
-    t_hist = torch.arange(-H, 0, dtype=gp) * dt
-    kp = {}
-    if spec.residual == "gibbs":
-        l_h = out_h.l[:, n_out - H:].to(gp).repeat_interleave(M, 0)
-        s_h = out_h.sigma[:, n_out - H:].to(gp).repeat_interleave(M, 0)
-        X = torch.stack([t_hist.expand(R, H), l_h, s_h], -1)
-    else:
-        X = t_hist.reshape(1, H, 1)
-        if mean.uses_scales:
-            kp = {"lengthscale": out_h.l[:, n_out - H:].to(gp).mean(-1).repeat_interleave(M, 0),
-                  "sigma": out_h.sigma[:, n_out - H:].to(gp).mean(-1).repeat_interleave(M, 0)}
-        elif "lengthscale" in draws or "sigma" in draws:
-            kp = {"lengthscale": _per_rollout(draws.get("lengthscale", np.full(M, float(kernel.lengthscale.mean()))),
-                                              n0, M, gp),
-                  "sigma": _per_rollout(draws.get("sigma", np.full(M, float(kernel.sigma.mean()))), n0, M, gp)}
+    t_hist = (torch.arange(-H, 0, dtype=gp) * dt)[None]  # (1, H): one grid for every rollout
+    window = None
+    if out_h.l is not None:  # the network's scales over the window, one row per rollout
+        window = MeanOutput(out_h.a[:, n_out - H:], out_h.l[:, n_out - H:].to(gp).repeat_interleave(M, 0),
+                            out_h.sigma[:, n_out - H:].to(gp).repeat_interleave(M, 0))
+    X = gp_residual.inputs(t_hist, window)
+    given = {k: _per_rollout(draws[k], n0, M, gp) for k in ("lengthscale", "sigma") if k in draws}
+    if window is None and given:  # posterior draws of the scales; a scale not drawn stays at the fit's value
+        given = {k: given.get(k, torch.full((R,), v, dtype=gp)) for k, v in gp_residual.own_scales().items()}
+    kp = gp_residual.hyper(window, None if window is not None else given)
     s0 = _per_rollout(draws["sigma_0"], n0, M, gp) if "sigma_0" in draws else model.sigma_0.to(gp)
     cond = None
     if residual != "off":
         hist_var = None
         if residual == "unconditioned":  # the window's recorded slots carry no information
-            prior = kernel.forward(X, X, diag=True, **kp)
+            prior = gp_residual.forward(X, X, diag=True, **kp)
             hist_var = unobserved_variance(prior)  # broadcastable: a shared window stays shared
-        cond = SlidingConditioner(kernel, X, r_hist, s0, conditioning=conditioning, history_var=hist_var, **kp)
+        cond = SlidingConditioner(gp_residual, X, r_hist, s0, conditioning=conditioning, history_var=hist_var, **kp)
 
     rep = lambda x: torch.as_tensor(x, dtype=gp).repeat_interleave(M, 0)  # noqa: E731
     p, v = rep(arr["p0"]), rep(arr["v0"])
