@@ -176,7 +176,7 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from bayes_cf.experiment import run_demo
+    from bayes_cf.demo import run_demo
 
     summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, quiet=args.quiet, workers=args.workers,
                        scheduler=args.scheduler)
@@ -224,12 +224,12 @@ def build_parser() -> argparse.ArgumentParser:
     info.set_defaults(func=_cmd_data_info)
 
     fit = sub.add_parser("fit", help="fit a model spec to data",
-                         description="Fit MODEL_SPEC (a TOML file in models/) to SOURCE by the method of the "
+                         description="Fit MODEL_SPEC (a spec file, or a shipped spec's name such as idm-se) to SOURCE by the method of the "
                                      "inference spec (default: MAP with the paper's settings). Writes the fitted "
                                      "model (model.pt), fit.json, fit.log and a checkpoint per epoch to --out; a "
                                      "rerun with the same specs, seed and data resumes from the checkpoint.")
-    fit.add_argument("model_spec", metavar="MODEL_SPEC", help="a model spec, e.g. models/deepar-gibbs.toml")
-    fit.add_argument("--inference", metavar="SPEC", help="an inference spec, e.g. inference/map.toml")
+    fit.add_argument("model_spec", metavar="MODEL_SPEC", help="a model spec file, or a shipped spec's name, e.g. deepar-gibbs")
+    fit.add_argument("--inference", metavar="SPEC", help="an inference spec file or a shipped name, e.g. map, nuts")
     _add_source_options(fit, positional=False)
     fit.add_argument("--out", required=True, metavar="DIR", help="run folder")
     fit.add_argument("--seed", type=_rule("seed"), default=0, help="seed (default 0)")
@@ -262,9 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "scores.parquet, summary.md (mean and spread across seeds), grid.json and "
                                     "grid.log to --out; `bayes-cf report DIR` turns them into a report.")
     ab.add_argument("--models", nargs="+", required=True, metavar="SPEC",
-                    help="model spec files or folders of them (e.g. models/)")
+                    help="model spec files, shipped names, or folders of spec files")
     ab.add_argument("--inference", action="append", required=True, metavar="SPEC",
-                    help="an inference spec (repeat for several), e.g. inference/map.toml; NUTS and SVI specs are "
+                    help="an inference spec file or shipped name (repeat for several), e.g. map; NUTS and SVI specs are "
                          "paired with the IDM models only")
     _add_source_options(ab, positional=False)
     ab.add_argument("--seeds", type=_seeds, default=[0], metavar="LIST", help="comma-separated seeds (default 0)")

@@ -33,7 +33,7 @@ from bayes_cf.fitting.bayes import posterior_draws  # noqa: E402
 from bayes_cf.fitting.map import fitted_parameters  # noqa: E402
 from bayes_cf.model import CarFollowingModel  # noqa: E402
 from bayes_cf.simulate import simulate_rollouts  # noqa: E402
-from bayes_cf.specs import load_inference_spec, load_model_spec  # noqa: E402
+from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR, load_inference_spec, load_model_spec  # noqa: E402
 
 ELL, SIG, NUGGET = 1.0, 0.3, 0.1
 
@@ -68,13 +68,13 @@ def main() -> None:
     args = ap.parse_args()
     table = simulate_truth(n_pairs=args.pairs, duration=args.duration, residual=Residual("se", ELL, SIG),
                            nugget=NUGGET, seed=3)
-    spec = load_model_spec(ROOT / "models" / "idm-se.toml")
+    spec = load_model_spec(MODELS_DIR / "idm-se.toml")
     split = None
     for what in args.fits:
         t0 = time.perf_counter()
         draws = None
         if what == "nuts":
-            inf = load_inference_spec(ROOT / "inference" / "nuts.toml")
+            inf = load_inference_spec(INFERENCE_DIR / "nuts.toml")
             inf = replace(inf, split=replace(inf.split, n_test=15))
             res = fit_bayes(spec, inf, table, seed=0, quiet=True)
             model, draws = res.model, posterior_draws(res.idata, 200, 0)
@@ -82,7 +82,7 @@ def main() -> None:
 
             split = split_pairs(table, n_test=15, seed=0).ids()
         else:
-            inf = load_inference_spec(ROOT / "inference" / "map.toml")
+            inf = load_inference_spec(INFERENCE_DIR / "map.toml")
             inf = replace(inf, split=replace(inf.split, n_test=15))
             res = fit_map(replace(spec, likelihood=what), inf, table, seed=0, quiet=True)
             model, split = res.model, res.split

@@ -31,7 +31,7 @@ from bayes_cf.dynamics.synthetic import Residual  # noqa: E402
 from bayes_cf.fitting import fit_map  # noqa: E402
 from bayes_cf.fitting.map import evaluate_nll, fitted_parameters, segment_for, _batches_of  # noqa: E402
 from bayes_cf.model import CarFollowingModel  # noqa: E402
-from bayes_cf.specs import load_inference_spec, load_model_spec  # noqa: E402
+from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR, load_inference_spec, load_model_spec  # noqa: E402
 
 TRUE = {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "lengthscale": 1.5, "sigma": 0.3}
 
@@ -47,7 +47,7 @@ def _set_truth(model: CarFollowingModel, nugget: float) -> None:
 
 def profile_a(table, nugget: float) -> float:
     """The acceleration-only likelihood's best ``a`` on a grid, every other parameter at the truth."""
-    spec = load_model_spec(ROOT / "models" / "idm-se.toml")
+    spec = load_model_spec(MODELS_DIR / "idm-se.toml")
     model = CarFollowingModel(spec, table.dt)
     _set_truth(model, nugget)
     groups = _batches_of(segment_for(spec, table), table.dt)
@@ -68,7 +68,7 @@ def main() -> None:
                                                     "../bayes_cf/report/likelihood_recovery.json for the report")
     args = ap.parse_args()
     profiles = {}
-    inf = load_inference_spec(ROOT / "inference" / "map.toml")
+    inf = load_inference_spec(INFERENCE_DIR / "map.toml")
     inf = replace(inf, split=replace(inf.split, n_test=5))
     rows = []
     for nugget in (0.1, 0.02):
@@ -79,7 +79,7 @@ def main() -> None:
             emit(bench="likelihood_bias", what="profile of a (accel, others true)", nugget=nugget,
                  best_a=profiles[nugget], true_a=TRUE["a"])
         for lik in ("accel", "multistate"):
-            spec = replace(load_model_spec(ROOT / "models" / "idm-se.toml"), likelihood=lik)
+            spec = replace(load_model_spec(MODELS_DIR / "idm-se.toml"), likelihood=lik)
             t0 = time.perf_counter()
             fit = fit_map(spec, inf, table, seed=0, quiet=True)
             est = fitted_parameters(fit.model)

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from bayes_cf.data import load  # noqa: E402
 from bayes_cf.experiment.grid import Cell, Protocol, run_grid  # noqa: E402
-from bayes_cf.specs import load_inference_spec, load_model_spec  # noqa: E402
+from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR, load_inference_spec, load_model_spec  # noqa: E402
 
 KERNEL = {"idm-se": "se", "idm-gibbs": "gibbs"}
 
@@ -52,7 +52,7 @@ def main() -> None:
     args = ap.parse_args()
     table = load(f"synthetic:{args.truth}?hours={args.hours:g}")
     models = args.models or [f"idm-{KERNEL[args.truth]}", "deepar-gibbs", "mlp-gibbs"]
-    base = load_inference_spec(ROOT / "inference" / "map.toml")
+    base = load_inference_spec(INFERENCE_DIR / "map.toml")
     cells = []
     for obj in args.objectives:
         extra = {"max_epochs": args.max_epochs} if args.max_epochs else {}
@@ -60,7 +60,7 @@ def main() -> None:
             extra["rollout_horizon"] = args.rollout_horizon
         inf = replace(base, map=replace(base.map, objective=obj, **extra))
         label = "map" if obj == "likelihood" else "map-closed-loop"
-        specs = [load_model_spec(ROOT / "models" / f"{m}.toml") for m in models]
+        specs = [load_model_spec(MODELS_DIR / f"{m}.toml") for m in models]
         if args.multistate:
             specs += [replace(ms, name=f"{ms.name}-multistate", likelihood="multistate") for ms in specs
                       if ms.mean == "idm"]

@@ -46,7 +46,7 @@ def cache_dir(tmp_path, monkeypatch):
 @pytest.fixture(scope="session")
 def quick_demo(tmp_path_factory):
     """The quick demo study, run once per session: ``(out_dir, summary)``."""
-    from bayes_cf.experiment import run_demo
+    from bayes_cf.demo import run_demo
 
     out = tmp_path_factory.mktemp("quick-demo") / "demo"
     return out, run_demo(out=out, quick=True, seed=0, quiet=True)

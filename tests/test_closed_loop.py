@@ -16,9 +16,9 @@ from bayes_cf.errors import SpecError
 from bayes_cf.fitting.closed_loop import closed_loop_loss, rollout_starts
 from bayes_cf.fitting.map import fit_map
 from bayes_cf.model import CarFollowingModel, to_batch
-from bayes_cf.specs import InferenceSpec, SplitSpec, load_inference_spec, load_model_spec
+from bayes_cf.specs import InferenceSpec, MODELS_DIR, SplitSpec, load_inference_spec, load_model_spec
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = MODELS_DIR
 
 
 @pytest.fixture(scope="module")

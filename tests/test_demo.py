@@ -7,7 +7,7 @@ import sys
 
 import pandas as pd
 
-from bayes_cf.experiment import run_demo
+from bayes_cf.demo import run_demo
 
 
 def test_quick_demo_writes_the_study(quick_demo):

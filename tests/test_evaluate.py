@@ -12,7 +12,7 @@ from bayes_cf.data import load
 from bayes_cf.evaluate import evaluate_model, summary_table
 from bayes_cf.fitting import fit_map
 from bayes_cf.simulate import TrapezoidLeader, simulate_platoon
-from bayes_cf.specs import InferenceSpec, load_model_spec
+from bayes_cf.specs import InferenceSpec, MODELS_DIR, load_model_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 INF = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 2}, "split": {"n_test": 4}})
@@ -25,7 +25,7 @@ def fhwa():
 
 @pytest.fixture(scope="module")
 def fitted(fhwa):
-    return {n: fit_map(load_model_spec(ROOT / "models" / f"{n}.toml"), INF, fhwa, quiet=True)
+    return {n: fit_map(load_model_spec(MODELS_DIR / f"{n}.toml"), INF, fhwa, quiet=True)
             for n in ("idm-se", "idm-white", "deepar-gibbs")}
 
 
@@ -68,7 +68,7 @@ def test_summary_table_spread_across_seeds_and_the_best_marked():
 
 def test_cli_evaluate_writes_tables(fhwa, tmp_path, capsys):
     run = tmp_path / "run"
-    assert main(["fit", str(ROOT / "models" / "idm-se.toml"), "--data", "fhwa-hv", "--out", str(run),
+    assert main(["fit", str(MODELS_DIR / "idm-se.toml"), "--data", "fhwa-hv", "--out", str(run),
                  "--max-epochs", "2", "--quiet"]) == 0
     out = tmp_path / "eval"
     assert main(["evaluate", str(run), "--data", "fhwa-hv", "--out", str(out), "--samples", "8"]) == 0

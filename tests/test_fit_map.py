@@ -14,7 +14,7 @@ from bayes_cf.errors import SpecError
 from bayes_cf.fitting import evaluate_nll, fit_map, fitted_parameters, load_fitted, segment_for
 from bayes_cf.fitting.map import _batches_of
 from bayes_cf.model import to_batch
-from bayes_cf.specs import InferenceSpec, ModelSpec, load_model_spec
+from bayes_cf.specs import InferenceSpec, MODELS_DIR, ModelSpec, load_model_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 # 16 spans per optimiser step here: the per-epoch loss of single-span steps is too noisy to fall in 3 epochs
@@ -27,9 +27,9 @@ def fhwa():
     return load("fhwa-hv")
 
 
-@pytest.mark.parametrize("spec_file", sorted(p.name for p in (ROOT / "models").glob("*.toml")))
+@pytest.mark.parametrize("spec_file", sorted(p.name for p in (MODELS_DIR).glob("*.toml")))
 def test_every_spec_trains_with_a_finite_falling_loss(spec_file, fhwa):
-    spec = load_model_spec(ROOT / "models" / spec_file)
+    spec = load_model_spec(MODELS_DIR / spec_file)
     r = fit_map(spec, QUICK, fhwa, seed=0, quiet=True)
     nll = [h["train_nll"] for h in r.history]
     assert len(nll) == 3 and np.isfinite(nll).all()
@@ -37,7 +37,7 @@ def test_every_spec_trains_with_a_finite_falling_loss(spec_file, fhwa):
 
 
 def test_multistate_likelihood_trains(fhwa):
-    spec = replace(load_model_spec(ROOT / "models" / "deepar-gibbs.toml"), likelihood="multistate")
+    spec = replace(load_model_spec(MODELS_DIR / "deepar-gibbs.toml"), likelihood="multistate")
     r = fit_map(spec, QUICK, fhwa, seed=0, quiet=True)
     assert r.history[-1]["train_nll"] < r.history[0]["train_nll"]
     assert set(fitted_parameters(r.model)) == {"sigma_0", "sigma_v", "sigma_p"}
@@ -50,7 +50,7 @@ def _states_equal(a, b):
 
 
 def test_resume_ends_with_the_same_parameters(fhwa, tmp_path):
-    spec = load_model_spec(ROOT / "models" / "deepar-gibbs.toml")
+    spec = load_model_spec(MODELS_DIR / "deepar-gibbs.toml")
     inf = replace(QUICK, map=replace(QUICK.map, max_epochs=4))
     straight = fit_map(spec, inf, fhwa, out_dir=tmp_path / "a", seed=3, quiet=True)
 
@@ -75,7 +75,7 @@ def test_resume_ends_with_the_same_parameters(fhwa, tmp_path):
 
 
 def test_fitted_model_saves_and_loads(fhwa, tmp_path):
-    spec = load_model_spec(ROOT / "models" / "mlp-se.toml")
+    spec = load_model_spec(MODELS_DIR / "mlp-se.toml")
     r = fit_map(spec, QUICK, fhwa, out_dir=tmp_path, seed=0, quiet=True)
     blob = torch.load(tmp_path / "model.pt", weights_only=True)
     assert blob["model_spec"]["name"] == "mlp-se"
@@ -83,7 +83,7 @@ def test_fitted_model_saves_and_loads(fhwa, tmp_path):
     groups = _batches_of(segment_for(spec, fhwa), fhwa.dt)
     assert evaluate_nll(m, groups) == evaluate_nll(r.model, groups)
     with pytest.raises(SpecError, match="different spec"):
-        load_fitted(tmp_path, load_model_spec(ROOT / "models" / "mlp-gibbs.toml"))
+        load_fitted(tmp_path, load_model_spec(MODELS_DIR / "mlp-gibbs.toml"))
     fit = (tmp_path / "fit.json").read_text()
     assert '"git_commit"' in fit and '"data"' in fit
 
@@ -155,7 +155,7 @@ def test_gibbs_model_recovers_a_context_dependent_lengthscale():
 
 def test_training_unit_min_steps_and_step_counts(fhwa, tmp_path):
     """One span per optimiser step by default; early stopping waits for min_steps; the log counts steps."""
-    spec = load_model_spec(ROOT / "models" / "idm-white.toml")
+    spec = load_model_spec(MODELS_DIR / "idm-white.toml")
     inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 6, "patience": 1, "min_steps": 10 ** 6},
                                    "split": {"n_test": 10}})
     r = fit_map(spec, inf, fhwa, out_dir=tmp_path / "run", seed=0, quiet=True)
@@ -174,7 +174,7 @@ def test_training_unit_min_steps_and_step_counts(fhwa, tmp_path):
 def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):
     """An untrained DeepAR (one tiny epoch) outputs nearly a constant: fit.json, fit.log and the console say so;
     the IDM's mean responds to the gap and the closing speed with the IDM's signs."""
-    spec = load_model_spec(ROOT / "models" / "deepar-gibbs.toml")
+    spec = load_model_spec(MODELS_DIR / "deepar-gibbs.toml")
     inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 1, "batch_size": 64},
                                    "split": {"n_test": 10}})
     r = fit_map(spec, inf, fhwa, out_dir=tmp_path / "run", seed=0, quiet=False)
@@ -187,7 +187,7 @@ def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):
     from bayes_cf.model import CarFollowingModel
     from bayes_cf.model.diagnostics import mean_diagnostics
 
-    idm = CarFollowingModel(load_model_spec(ROOT / "models" / "idm-se.toml"), fhwa.dt)
+    idm = CarFollowingModel(load_model_spec(MODELS_DIR / "idm-se.toml"), fhwa.dt)
     md = mean_diagnostics(idm, fhwa.subset(r.split["val"]))
     assert md["slope_gap"] > 0 and md["slope_closing_speed"] < 0 and md["spread_ratio"] > 0.1
     assert len(md["response"]["gap"]["x"]) == len(md["response"]["gap"]["a"]) == 25

@@ -16,7 +16,7 @@ import pytest
 from bayes_cf.data import load
 from bayes_cf.errors import SpecError
 from bayes_cf.experiment import Cell, Protocol, grid_cells, run_grid
-from bayes_cf.specs import load_inference_spec, load_model_spec
+from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR, load_inference_spec, load_model_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = Protocol(samples=8, platoon_vehicles=3, platoon_duration=200.0, example_rollouts=4)
@@ -43,7 +43,7 @@ def _bayes_cf(*args, **kw):
 
 
 def test_grid_cells_pair_bayesian_specs_with_the_idm_only():
-    cells, skipped = grid_cells(ROOT / "models", [ROOT / "inference" / "map.toml", ROOT / "inference" / "nuts.toml"],
+    cells, skipped = grid_cells(MODELS_DIR, [INFERENCE_DIR / "map.toml", INFERENCE_DIR / "nuts.toml"],
                                 seeds=[0, 1])
     maps = [c for c in cells if c.label == "map"]
     nuts = [c for c in cells if c.label == "nuts"]
@@ -54,8 +54,8 @@ def test_grid_cells_pair_bayesian_specs_with_the_idm_only():
 
 
 def test_cell_key_depends_on_spec_seed_data_and_protocol():
-    ms = load_model_spec(ROOT / "models" / "idm-se.toml")
-    inf = load_inference_spec(ROOT / "inference" / "map.toml")
+    ms = load_model_spec(MODELS_DIR / "idm-se.toml")
+    inf = load_inference_spec(INFERENCE_DIR / "map.toml")
     base = Cell(ms, inf, 0, "map").key("abc", TINY)
     assert Cell(ms, inf, 0, "map").key("abc", TINY) == base
     others = [Cell(ms, inf, 1, "map").key("abc", TINY), Cell(ms, inf, 0, "map").key("abd", TINY),
@@ -68,8 +68,8 @@ def test_cell_key_depends_on_spec_seed_data_and_protocol():
 
 
 def test_local_cluster_grid_records_a_failing_cell_and_skips_finished_ones(table, tmp_path):
-    ms = load_model_spec(ROOT / "models" / "idm-se.toml")
-    cells, _ = grid_cells([ms], [ROOT / "inference" / "map.toml"], seeds=[0, 1], max_epochs=2)
+    ms = load_model_spec(MODELS_DIR / "idm-se.toml")
+    cells, _ = grid_cells([ms], [INFERENCE_DIR / "map.toml"], seeds=[0, 1], max_epochs=2)
     broken = replace(ms, name="idm-se-too-long", segments=replace(ms.segments, length=100000, min_span=100000))
     cells.append(Cell(broken, cells[0].inference, 0, "map"))
     out = tmp_path / "grid"
@@ -141,8 +141,8 @@ def scheduler(tmp_path):
 
 def test_ablate_on_a_scheduler_with_two_workers_retries_a_killed_workers_cell(scheduler, tmp_path):
     out = tmp_path / "grid"
-    proc = _bayes_cf("ablate", "--models", "models/deepar-gibbs.toml", "models/idm-se.toml", "--inference",
-                     "inference/map.toml", "--data", "fhwa-hv", "--seeds", "0,1", "--max-epochs", "12",
+    proc = _bayes_cf("ablate", "--models", "deepar-gibbs", "idm-se", "--inference",
+                     "map", "--data", "fhwa-hv", "--seeds", "0,1", "--max-epochs", "12",
                      "--out", str(out), "--scheduler", scheduler, "--quiet", *TINY_ARGS)
 
     def both_deepar_cells_started():  # the two long cells start first, one on each worker
@@ -169,8 +169,8 @@ def test_ablate_on_a_scheduler_with_two_workers_retries_a_killed_workers_cell(sc
 
 def test_killed_ablate_run_resumes_without_losing_finished_cells(tmp_path):
     out = tmp_path / "grid"
-    args = ["ablate", "--models", "models/idm-se.toml", "models/idm-white.toml", "models/mlp-se.toml", "--inference",
-            "inference/map.toml", "--data", "fhwa-hv", "--seeds", "0,1", "--max-epochs", "3", "--out", str(out),
+    args = ["ablate", "--models", "idm-se", "idm-white", "mlp-se", "--inference",
+            "map", "--data", "fhwa-hv", "--seeds", "0,1", "--max-epochs", "3", "--out", str(out),
             "--workers", "2", "--quiet", *TINY_ARGS]
     proc = _bayes_cf(*args, start_new_session=True)
     _wait(lambda: any(r.get("status") == "done" for r in _records(out).values()), 300, proc, "a finished cell")

@@ -20,8 +20,10 @@ import torch
 
 from conftest import canonical_frame
 
+from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR
+
 ROOT = Path(__file__).resolve().parents[1]
-IDM = str(ROOT / "models" / "idm-se.toml")
+IDM = str(MODELS_DIR / "idm-se.toml")
 
 
 def cli(*args, cwd=ROOT, timeout=600):
@@ -83,7 +85,7 @@ def test_cli_values_past_their_bounds(args, words, tmp_path):
     elif head == "fit":
         full = ["fit", IDM, "--data", "fhwa-hv", "--out", tmp_path / "r", *rest]
     else:
-        full = ["ablate", "--models", IDM, "--inference", ROOT / "inference" / "map.toml", "--data", "fhwa-hv",
+        full = ["ablate", "--models", IDM, "--inference", INFERENCE_DIR / "map.toml", "--data", "fhwa-hv",
                 "--out", tmp_path / "g", *rest]
     refused(cli(*full), *words)
     assert not (tmp_path / "r" / "model.pt").exists() and not (tmp_path / "e").exists()
@@ -282,7 +284,7 @@ def _popen(*args):
 
 def test_two_writers_one_folder_and_a_killed_writers_lock(tmp_path):
     run = tmp_path / "run"
-    args = ["fit", ROOT / "models" / "deepar-se.toml", "--data", "fhwa-hv", "--out", run, "--max-epochs", "40",
+    args = ["fit", MODELS_DIR / "deepar-se.toml", "--data", "fhwa-hv", "--out", run, "--max-epochs", "40",
             "--quiet"]
     first = _popen(*args)
     _wait_for(lambda: (run / "checkpoint.pt").exists(), 300, first)
@@ -319,7 +321,7 @@ def test_a_second_grid_on_the_same_folder_is_refused(tmp_path):
 
     out = tmp_path / "grid"
     with locked(out, "grid folder"):                       # held by this (live) process
-        proc = cli("ablate", "--models", IDM, "--inference", ROOT / "inference" / "map.toml", "--data", "fhwa-hv",
+        proc = cli("ablate", "--models", IDM, "--inference", INFERENCE_DIR / "map.toml", "--data", "fhwa-hv",
                    "--out", out, "--max-epochs", "1", "--samples", "4")
         refused(proc, "grid folder", "being written by pid", str(os.getpid()))
     assert not (out / ".bayes_cf.lock").exists()

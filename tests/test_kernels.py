@@ -9,7 +9,6 @@ import gpytorch
 import numpy as np
 import pytest
 import torch
-from gpytorch.kernels import ScaleKernel
 from gpytorch.test.base_kernel_test_case import BaseKernelTestCase
 
 from bayes_cf.dynamics.synthetic import truth_covariance
@@ -254,12 +253,12 @@ def test_gibbs_needs_the_means_scales():
 def _gpytorch_case(cls, ard: bool):
     def no_ard(self, **kwargs):
         active = {k: kwargs.pop(k) for k in ("active_dims",) if k in kwargs}
-        return ScaleKernel(cls.base_kernel(**kwargs), **active, **kwargs)
+        return cls.make_kernel(kwargs, **active, **kwargs)   # the very kernel the residual owns
 
     def with_ard(self, num_dims, **kwargs):
         if not ard:
             raise NotImplementedError
-        return ScaleKernel(cls.base_kernel(ard_num_dims=num_dims, **kwargs), **kwargs)
+        return cls.make_kernel(dict(ard_num_dims=num_dims, **kwargs), **kwargs)
 
     return type(f"TestGPyTorchCase_{cls.name}", (BaseKernelTestCase, unittest.TestCase),
                 {"create_kernel_no_ard": no_ard, "create_kernel_ard": with_ard, "__test__": True})

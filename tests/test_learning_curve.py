@@ -11,6 +11,7 @@ import pytest
 from bayes_cf.data import load, split_pairs
 from bayes_cf.errors import DataError, SpecError
 from bayes_cf.experiment import Protocol, grid_cells, run_grid
+from bayes_cf.specs import MODELS_DIR, INFERENCE_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = Protocol(samples=8, platoon_vehicles=3, platoon_duration=100.0, example_rollouts=4)
@@ -38,18 +39,18 @@ def test_train_fraction_keeps_nested_shares_of_the_driving_time(synthetic):
 
 
 def test_grid_cells_take_a_training_data_axis():
-    cells, _ = grid_cells([ROOT / "models" / "idm-se.toml"], [ROOT / "inference" / "map.toml"],
+    cells, _ = grid_cells([MODELS_DIR / "idm-se.toml"], [INFERENCE_DIR / "map.toml"],
                           train_fractions=[1, 0.25])
     assert [c.label for c in cells] == ["map-f0.25", "map-f1"]
     assert [c.inference.split.train_fraction for c in cells] == [0.25, 1.0]
     with pytest.raises(SpecError, match="train-fractions"):
-        grid_cells([ROOT / "models" / "idm-se.toml"], [ROOT / "inference" / "map.toml"], train_fractions=[1.5])
+        grid_cells([MODELS_DIR / "idm-se.toml"], [INFERENCE_DIR / "map.toml"], train_fractions=[1.5])
 
 
 def test_learning_curve_and_oracle_reach_the_report(synthetic, tmp_path):
     from bayes_cf.report import build_report
 
-    cells, _ = grid_cells([ROOT / "models" / "idm-se.toml"], [ROOT / "inference" / "map.toml"], max_epochs=1,
+    cells, _ = grid_cells([MODELS_DIR / "idm-se.toml"], [INFERENCE_DIR / "map.toml"], max_epochs=1,
                           train_fractions=[0.3, 1.0])
     cells = [replace(c, inference=replace(c.inference, split=replace(c.inference.split, n_test=4),
                                           map=replace(c.inference.map, min_steps=1, batch_size=8))) for c in cells]

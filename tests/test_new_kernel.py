@@ -7,7 +7,7 @@ import unittest
 import numpy as np
 import pytest
 import torch
-from gpytorch.kernels import MaternKernel, ScaleKernel
+from gpytorch.kernels import MaternKernel
 from gpytorch.test.base_kernel_test_case import BaseKernelTestCase
 
 from bayes_cf.data import load
@@ -79,7 +79,7 @@ def test_a_spec_names_it_and_every_method_of_the_pipeline_runs(matern32, tmp_pat
 class TestMatern32UnderGPyTorchsCase(BaseKernelTestCase, unittest.TestCase):
     def create_kernel_no_ard(self, **kwargs):
         active = {k: kwargs.pop(k) for k in ("active_dims",) if k in kwargs}
-        return ScaleKernel(Matern32Residual.base_kernel(**kwargs), **active, **kwargs)
+        return Matern32Residual.make_kernel(kwargs, **active, **kwargs)
 
     def create_kernel_ard(self, num_dims, **kwargs):
-        return ScaleKernel(Matern32Residual.base_kernel(ard_num_dims=num_dims, **kwargs), **kwargs)
+        return Matern32Residual.make_kernel(dict(ard_num_dims=num_dims, **kwargs), **kwargs)

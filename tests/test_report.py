@@ -112,9 +112,9 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
 
 def test_report_of_a_single_map_fit(tmp_path):
     table = load("fhwa-hv")
-    spec = load_model_spec("models/idm-gibbs.toml")
+    spec = load_model_spec("idm-gibbs")
     run = tmp_path / "run"
-    fit_map(spec, load_inference_spec("inference/map.toml"), table, out_dir=run, max_epochs=2, quiet=True)
+    fit_map(spec, load_inference_spec("map"), table, out_dir=run, max_epochs=2, quiet=True)
     evaluate_run(run, table, run / "eval", samples=10)
     res = build_report(run)
     assert res["figures"] == ["training_curve", "fig5_error_distributions", "calibration_coverage", "calibration_pit",

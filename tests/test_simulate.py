@@ -11,7 +11,7 @@ from bayes_cf.fitting import fit_map
 from bayes_cf.likelihoods import predict_next
 from bayes_cf.simulate import simulate_rollouts
 from bayes_cf.simulate.rollout import GAP_FLOOR
-from bayes_cf.specs import InferenceSpec, load_model_spec
+from bayes_cf.specs import InferenceSpec, MODELS_DIR, load_model_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 D = torch.float64
@@ -24,7 +24,7 @@ def fhwa():
 
 def _fit(name, data):
     inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 2}, "split": {"n_test": 5}})
-    return fit_map(load_model_spec(ROOT / "models" / f"{name}.toml"), inf, data, quiet=True)
+    return fit_map(load_model_spec(MODELS_DIR / f"{name}.toml"), inf, data, quiet=True)
 
 
 def reference_rollout(model, g, k0, H, S, z, W, conditioning="exact"):

@@ -17,9 +17,9 @@ from bayes_cf.errors import DataError
 from bayes_cf.fitting import fit_oracle, load_fitted, oracle_spec
 from bayes_cf.model.batch import to_batch
 from bayes_cf.data.segments import segment
-from bayes_cf.specs import InferenceSpec, SplitSpec, load_model_spec
+from bayes_cf.specs import InferenceSpec, MODELS_DIR, SplitSpec, load_model_spec
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = MODELS_DIR
 
 SMALL = "synthetic:idm-gibbs?hours=0.3&seed=2"
 

@@ -17,7 +17,7 @@ shared file system, since each cell writes its own folder). From Python::
     from bayes_cf.data import load
     from bayes_cf.experiment import grid_cells, run_grid
 
-    cells = grid_cells("models/", ["inference/map.toml"], seeds=[0, 1, 2])
+    cells = grid_cells("all", ["map"], seeds=[0, 1, 2])
     result = run_grid(cells, load("fhwa-hv"), out="runs/ablation")
     print(result.summary())
 """
@@ -130,6 +130,11 @@ def _specs_from(items, loader, kind: str):
         if isinstance(item, (ModelSpec, InferenceSpec)):
             out.append((item, getattr(item, "name", None) or item.method))
             continue
+        if isinstance(item, str) and item == "all":  # every shipped spec of this kind
+            from bayes_cf.specs import shipped_specs
+
+            out += [(loader(name), name) for name in shipped_specs(kind)]
+            continue
         path = Path(item)
         if path.is_dir():
             files = sorted(path.glob("*.toml"))
@@ -145,7 +150,8 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
                train_fractions=None) -> tuple[list[Cell], list[dict]]:
     """Every model spec x inference spec x seed; returns ``(cells, skipped)``.
 
-    ``models`` and ``inferences`` are spec files, folders of them, or spec objects. A Bayesian inference
+    ``models`` and ``inferences`` are spec files, shipped specs' names, folders of spec files, ``"all"`` (every
+    shipped spec of the kind), or spec objects. A Bayesian inference
     spec (NUTS, SVI) is paired only with IDM models; the other pairs are listed in ``skipped`` with the
     reason. ``max_epochs`` caps every MAP fit (and the MAP pre-fit of a Bayesian Gibbs model).
     ``train_fractions`` (values in (0, 1]) is a learning curve's axis: each inference spec runs once per share

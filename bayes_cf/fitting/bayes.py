@@ -461,12 +461,14 @@ def _to_idata(bm, post, sstats, ll, pred, obs, prior, method, batch):
 
 
 def diagnostics(idata, method: str) -> dict:
-    """R-hat, bulk and tail ESS, MCSE per parameter; divergences and BFMI per chain (NUTS)."""
+    """R-hat, bulk and tail ESS, MCSE per parameter; divergences and BFMI per chain (NUTS). SVI's draws are
+    independent draws of the fitted guide (one "chain"): mean, sd and HDI only, as R-hat and ESS say nothing
+    about them."""
     import arviz as az
 
     names = [k for k in (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0") if k in idata.posterior]
     out = {"method": method, "parameters": names}
-    summ = az.summary(idata, var_names=names, kind="all", round_to="none")
+    summ = az.summary(idata, var_names=names, kind="all" if method == "nuts" else "stats", round_to="none")
     out["summary"] = summ.reset_index().rename(columns={"index": "parameter"}).to_dict(orient="records")
     if method == "nuts":
         ss = idata.sample_stats

@@ -25,7 +25,9 @@ from __future__ import annotations
 from typing import ClassVar
 
 import torch
+from gpytorch.constraints import Positive
 from gpytorch.kernels import ScaleKernel
+from gpytorch.utils.transforms import inv_softplus
 from linear_operator import LinearOperator
 from linear_operator.operators import DiagLinearOperator
 from torch import nn
@@ -124,6 +126,20 @@ class GPResidual(nn.Module):
         return out
 
 
+def _softplus_squared(x: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.softplus(x) ** 2
+
+
+def _inv_softplus_sqrt(y: torch.Tensor) -> torch.Tensor:
+    return inv_softplus(y.sqrt())
+
+
+def sigma_outputscale_constraint() -> Positive:
+    """``outputscale = softplus(raw)^2``: the raw parameter is ``sigma``'s softplus pre-image, so an optimiser
+    moves ``sigma`` (m/s^2), the scale the specs, priors and reports speak of, as it moves the lengthscale."""
+    return Positive(transform=_softplus_squared, inv_transform=_inv_softplus_sqrt)
+
+
 class StationaryResidual(GPResidual):
     """``sigma^2 rho(|t - t'| / l)``: GPyTorch's ``ScaleKernel`` around a stationary correlation kernel.
 
@@ -142,7 +158,7 @@ class StationaryResidual(GPResidual):
     def __init__(self, lengthscale: float = 1.0, sigma: float = 0.3):
         super().__init__()
         gp = settings.gp_dtype.value()
-        self.kernel = ScaleKernel(self.base_kernel()).to(gp)   # GP parameters live in the GP's dtype
+        self.kernel = self.make_kernel().to(gp)               # GP parameters live in the GP's dtype
         unit = self.base_kernel().to(gp)                      # the same correlation at lengthscale 1
         if unit.has_lengthscale:
             unit.lengthscale = 1.0
@@ -156,6 +172,13 @@ class StationaryResidual(GPResidual):
     def base_kernel(**kwargs):  # pragma: no cover - abstract
         """A fresh GPyTorch correlation kernel (unit scale) of this residual."""
         raise NotImplementedError
+
+    @classmethod
+    def make_kernel(cls, base_kwargs: dict | None = None, **kwargs) -> ScaleKernel:
+        """The GPyTorch kernel this residual owns: ``ScaleKernel(base_kernel())`` with ``sigma`` as its raw
+        parameter (``kwargs`` go to the ``ScaleKernel``, ``base_kwargs`` to the correlation kernel)."""
+        return ScaleKernel(cls.base_kernel(**(base_kwargs or {})), outputscale_constraint=sigma_outputscale_constraint(),
+                           **kwargs)
 
     @property
     def lengthscale(self):

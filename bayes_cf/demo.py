@@ -2,7 +2,7 @@
 
 On ``fhwa-hv`` (split by pair with the paper's protocol): the twelve MAP fits (DeepAR, MLP, IDM x Gibbs,
 Matérn-5/2, SE, white) under the paper's objective, DeepAR + Gibbs, MLP + Gibbs and IDM + SE again under the
-closed-loop objective (``inference/map-closed-loop.toml``), the pooled Bayesian IDM by NUTS with the SE and
+closed-loop objective (the shipped ``map-closed-loop`` spec), the pooled Bayesian IDM by NUTS with the SE and
 the Gibbs residual, IDM + SE by SVI with the mean-field, low-rank and full-rank guides, the evaluation
 protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a platoon per model, and the report
 (``report.html``, self-contained, and ``report.md``). It is an ablation grid of twenty cells run on a Dask
@@ -10,6 +10,9 @@ protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a platoon per 
 are skipped, an interrupted MAP fit continues from its checkpoint.
 
 ``quick=True`` is the small version tests and CI run (few epochs, few samples, tiny NUTS).
+
+It reads the specs the package ships (:data:`~bayes_cf.specs.MODELS_DIR`), so it runs from any folder of an
+installed copy. It sits above the report (it builds one) and below the command line.
 """
 
 from __future__ import annotations
@@ -21,26 +24,19 @@ from pathlib import Path
 from bayes_cf.data import load
 from bayes_cf.experiment.grid import Cell, Protocol, run_grid
 from bayes_cf.provenance import atomic_write_json, provenance
-from bayes_cf.specs import MEANS, RESIDUALS, load_inference_spec, load_model_spec
+from bayes_cf.report import build_report
+from bayes_cf.specs import INFERENCE_DIR, MEANS, MODELS_DIR, RESIDUALS, load_inference_spec, load_model_spec
 
 __all__ = ["demo_cells", "run_demo"]
 
-ROOT = Path(__file__).resolve().parents[2]
 #: fhwa-hv has 15 pairs longer than 50 s: ten of them, drawn with the seed, are the test pairs
 SPLIT = {"n_test": 10, "min_test_duration": 50.0, "val_fraction": 0.3}
-
-
-def _spec_dirs():
-    models, inference = ROOT / "models", ROOT / "inference"
-    if not models.is_dir():
-        raise FileNotFoundError("the demo reads the specs in models/ and inference/ of a checkout")
-    return models, inference
 
 
 def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
     """The demo's twenty cells: twelve MAP fits, three closed-loop MAP fits (DeepAR + Gibbs, MLP + Gibbs,
     IDM + SE), the pooled Bayesian IDM by NUTS (SE, Gibbs) and IDM + SE by SVI with three guides."""
-    models_dir, inf_dir = _spec_dirs()
+    models_dir, inf_dir = MODELS_DIR, INFERENCE_DIR
     map_spec = load_inference_spec(inf_dir / "map.toml")
     map_spec = replace(map_spec, split=replace(map_spec.split, **SPLIT))
     closed = load_inference_spec(inf_dir / "map-closed-loop.toml")
@@ -79,8 +75,6 @@ def demo_protocol(quick: bool = False) -> Protocol:
 def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool = False,
              workers: int | None = None, scheduler: str | None = None) -> dict:
     """Run the demo study and write its report; returns its summary (also ``out/demo.json``)."""
-    from bayes_cf.report import build_report
-
     t_start = time.perf_counter()
     out = Path(out)
     table = load("fhwa-hv")

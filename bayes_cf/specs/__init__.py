@@ -5,9 +5,22 @@ declared here with its type and default, an unknown key, a wrong type or a missi
 a :class:`~bayes_cf.errors.SpecError` naming the file and the key, and a spec round-trips to a plain
 dict (stored in checkpoints and reports).
 
-Model spec (``models/<mean>-<residual>.toml``)::
+The specs the project ships (the paper's twelve models, the MAP, closed-loop, NUTS and SVI inference
+specs) are package data under ``bayes_cf/specs/models`` and ``bayes_cf/specs/inference``: wherever a spec
+file is asked for, its name (``"idm-se"``, ``"nuts"``) finds the shipped one, and a path finds a file.
+A spec composes: ``base = "<name or path>"`` starts from another spec (a relative path from the file's
+folder) and the file's own keys replace the base's, table by table, so a variant is a few lines::
 
-    name = "deepar-gibbs"        # required
+    base = "idm-se"              # the shipped IDM + SE
+    residual = "matern52"        # what changes (name defaults to the file's stem)
+    [residual_init]
+    lengthscale = 2.0
+
+A variant that changes ``mean`` starts its ``mean_options`` afresh (the base's belong to its own mean).
+
+Model spec (``<mean>-<residual>.toml``)::
+
+    name = "deepar-gibbs"        # required (a variant with a base: the file's stem by default)
     mean = "deepar"              # deepar | mlp | idm
     residual = "gibbs"           # gibbs | matern52 | se | white
     likelihood = "accel"         # accel | multistate
@@ -17,7 +30,7 @@ Model spec (``models/<mean>-<residual>.toml``)::
     [noise]                      # sigma_0 (m/s^2); for multistate also sigma_v (m/s), sigma_p (m)
     [segments]                   # length, warmup, min_span (steps)
 
-Inference spec (``inference/map.toml``, ``nuts.toml``, ``svi.toml``)::
+Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.toml``)::
 
     method = "map"               # map | nuts | svi | oracle (the truth of a synthetic source)
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
@@ -39,7 +52,8 @@ from pathlib import Path
 
 from bayes_cf.errors import SpecError
 
-__all__ = ["InferenceSpec", "ModelSpec", "load_inference_spec", "load_model_spec", "MEANS", "RESIDUALS"]
+__all__ = ["INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR", "ModelSpec", "RESIDUALS", "load_inference_spec",
+           "load_model_spec", "shipped_specs", "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm")
 #: Integers above this in a spec are taken as typing errors (and would overflow torch's sizes).
@@ -191,15 +205,69 @@ class InferenceSpec:
         return _inference_from_table(dict(d), origin)
 
 
-# ---------------------------------------------------------------------- parsing
-def _read(path) -> tuple[dict, str]:
+# ---------------------------------------------------------------------- finding and reading
+#: The shipped specs (package data).
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+INFERENCE_DIR = Path(__file__).resolve().parent / "inference"
+_DIRS = {"model": MODELS_DIR, "inference": INFERENCE_DIR}
+
+
+def shipped_specs(kind: str) -> list[str]:
+    """The names of the shipped ``"model"`` or ``"inference"`` specs."""
+    return sorted(p.stem for p in _DIRS[kind].glob("*.toml"))
+
+
+def spec_path(ref, kind: str, relative_to: Path | None = None) -> Path:
+    """The file a spec reference names: a path (relative to ``relative_to`` when given), else a shipped
+    spec's name (``"idm-se"``, ``"nuts"``)."""
+    path = Path(ref)
+    if relative_to is not None and not path.is_absolute():
+        path = relative_to / path
+    if path.is_file():
+        return path
+    name = str(ref)
+    if "/" not in name and "\\" not in name:
+        shipped = _DIRS[kind] / (name if name.endswith(".toml") else f"{name}.toml")
+        if shipped.is_file():
+            return shipped
+    if path.is_dir():
+        raise SpecError(path, f"is a folder, not a {kind} spec file")
+    raise SpecError(ref, f"no such spec file, and no shipped {kind} spec of that name "
+                         f"(shipped: {', '.join(shipped_specs(kind))})")
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """``over``'s keys replace ``base``'s; tables merge key by key."""
+    out = dict(base)
+    if "mean" in over and over["mean"] != base.get("mean"):
+        out.pop("mean_options", None)  # the base's options belong to its own mean
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read(path, kind: str = "model", _chain: tuple = ()) -> tuple[dict, str]:
     path = Path(path)
     if not path.exists():
         raise SpecError(path, "no such spec file")
     try:
-        return tomllib.loads(path.read_text()), str(path)
+        table = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(path, f"not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(path, f"cannot read this spec file: {exc}") from None
+    if "base" in table:
+        base = table.pop("base")
+        if not isinstance(base, str):
+            raise SpecError(path, f"must be a spec name or path (a string), got {base!r}", key="base")
+        base_path = spec_path(base, kind, relative_to=path.parent).resolve()
+        if base_path in _chain or base_path == path.resolve():
+            raise SpecError(path, f"the bases form a cycle through {base_path.name}", key="base")
+        base_table, _ = _read(base_path, kind, _chain + (path.resolve(),))
+        if kind == "model" and "name" not in table:
+            table["name"] = path.stem
+        table = _merge(base_table, table)
+    return table, str(path)
 
 
 def _typed(value, default, origin, key):
@@ -349,13 +417,13 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
     return spec
 
 
-def load_model_spec(path) -> ModelSpec:
-    """Parse a model spec file."""
-    table, origin = _read(path)
+def load_model_spec(ref) -> ModelSpec:
+    """Parse a model spec: a file, or a shipped spec's name (``"idm-se"``)."""
+    table, origin = _read(spec_path(ref, "model"), "model")
     return _model_from_table(table, origin)
 
 
-def load_inference_spec(path) -> InferenceSpec:
-    """Parse an inference spec file."""
-    table, origin = _read(path)
+def load_inference_spec(ref) -> InferenceSpec:
+    """Parse an inference spec: a file, or a shipped spec's name (``"map"``, ``"nuts"``)."""
+    table, origin = _read(spec_path(ref, "inference"), "inference")
     return _inference_from_table(table, origin)
