@@ -128,7 +128,9 @@ def _cmd_evaluate(args) -> int:
                                      seed=args.seed, conditioning=args.conditioning, decompose=args.decompose,
                                      overwrite=args.overwrite)
     print(summary_table(scores).to_string())
-    md = json.loads((Path(args.out) / "summary.json").read_text()).get("mean_diagnostics", {})
+    from bayes_cf.runfolder import EvalFolder
+
+    md = EvalFolder(args.out).read_summary().get("mean_diagnostics", {})
     if md.get("degenerate"):
         print(f"bayes-cf: warning: the fitted mean is degenerate on these pairs: {md['reason']}", file=sys.stderr)
     print(json.dumps({"out": str(args.out), "pairs": which, **ro.summary(),

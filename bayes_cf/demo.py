@@ -25,6 +25,7 @@ from bayes_cf.data import load
 from bayes_cf.experiment.grid import Cell, Protocol, run_grid
 from bayes_cf.provenance import atomic_write_json, provenance
 from bayes_cf.report import build_report
+from bayes_cf.runfolder import GridFolder
 from bayes_cf.specs import INFERENCE_DIR, MEANS, MODELS_DIR, RESIDUALS, load_inference_spec, load_model_spec
 
 __all__ = ["demo_cells", "run_demo"]
@@ -74,7 +75,7 @@ def demo_protocol(quick: bool = False) -> Protocol:
 
 def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool = False,
              workers: int | None = None, scheduler: str | None = None) -> dict:
-    """Run the demo study and write its report; returns its summary (also ``out/demo.json``)."""
+    """Run the demo study and write its report; returns its summary (also ``demo.json`` in ``out``)."""
     t_start = time.perf_counter()
     out = Path(out)
     table = load("fhwa-hv")
@@ -96,7 +97,7 @@ def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool
         "wall_seconds": {"report": report_s, "total": round(time.perf_counter() - t_start, 2)},
         "provenance": provenance(),
     }
-    atomic_write_json(out / "demo.json", summary)
+    atomic_write_json(GridFolder(out).demo, summary)
     if not quiet:
         print(f"[demo] report: {report['html']} (and {report['markdown']})", flush=True)
     summary["result"] = result

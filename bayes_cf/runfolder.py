@@ -29,7 +29,8 @@ from pathlib import Path
 
 from bayes_cf.errors import BayesCFError, DataError
 
-__all__ = ["FolderBusyError", "LOCK", "OverwriteError", "check_identity", "clear", "ensure_folder", "locked",
+__all__ = ["CellFolder", "EvalFolder", "FolderBusyError", "GridFolder", "LOCK", "OverwriteError", "ReportFolder",
+           "RunFolder", "check_identity", "clear", "ensure_folder", "locked",
            "read_json", "torch_load"]
 
 LOCK = ".bayes_cf.lock"
@@ -198,3 +199,253 @@ def clear(folder, names) -> None:
             shutil.rmtree(p)
         elif p.exists() or p.is_symlink():
             p.unlink()
+
+
+# ---------------------------------------------------------------------- the folders' schema
+class _Folder:
+    """A folder of a known kind: its files by name (class attributes), as paths under :attr:`path`."""
+
+    #: What the kind's writer produces (removed together when ``overwrite`` replaces a result).
+    OUTPUTS: tuple = ()
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def __truediv__(self, name) -> Path:
+        return self.path / name
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.path)!r})"
+
+
+class ReportFolder(_Folder):
+    """What ``bayes-cf report`` writes (into a run or a grid folder, or one of the user's choosing)."""
+
+    HTML = "report.html"
+    MD = "report.md"
+    JSON = "report.json"
+    FILES = "report_files"
+    OUTPUTS = (HTML, MD, JSON, FILES)
+
+    @property
+    def html(self) -> Path:
+        return self.path / self.HTML
+
+    @property
+    def md(self) -> Path:
+        return self.path / self.MD
+
+    @property
+    def json(self) -> Path:
+        return self.path / self.JSON
+
+    @property
+    def files(self) -> Path:
+        return self.path / self.FILES
+
+
+class EvalFolder(_Folder):
+    """What ``bayes-cf evaluate`` writes."""
+
+    SCORES = "scores.parquet"
+    SCORES_CSV = "scores.csv"
+    SUMMARY = "summary.json"
+    SUMMARY_MD = "summary.md"
+    CALIBRATION = "calibration.parquet"
+    CALIBRATION_CSV = "calibration.csv"
+    OUTPUTS = (SCORES_CSV, SCORES, SUMMARY_MD, SUMMARY, CALIBRATION_CSV, CALIBRATION)
+
+    @property
+    def scores(self) -> Path:
+        return self.path / self.SCORES
+
+    @property
+    def summary(self) -> Path:
+        return self.path / self.SUMMARY
+
+    @property
+    def calibration(self) -> Path:
+        return self.path / self.CALIBRATION
+
+    def read_summary(self) -> dict:
+        return read_json(self.summary, "evaluation summary")
+
+
+class RunFolder(_Folder):
+    """What ``bayes-cf fit`` writes (MAP, NUTS, SVI, the oracle), and its evaluation and report."""
+
+    FIT = "fit.json"
+    MODEL = "model.pt"
+    CHECKPOINT = "checkpoint.pt"
+    LOG = "fit.log"
+    POSTERIOR = "posterior.nc"
+    DIAGNOSTICS = "diagnostics.json"
+    EVAL = "eval"
+    OUTPUTS = (MODEL, FIT, CHECKPOINT, LOG, EVAL, POSTERIOR, DIAGNOSTICS, *ReportFolder.OUTPUTS)
+
+    @property
+    def fit(self) -> Path:
+        return self.path / self.FIT
+
+    @property
+    def model(self) -> Path:
+        return self.path / self.MODEL
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.path / self.CHECKPOINT
+
+    @property
+    def log(self) -> Path:
+        return self.path / self.LOG
+
+    @property
+    def posterior(self) -> Path:
+        return self.path / self.POSTERIOR
+
+    @property
+    def diagnostics(self) -> Path:
+        return self.path / self.DIAGNOSTICS
+
+    @property
+    def eval(self) -> EvalFolder:
+        return EvalFolder(self.path / self.EVAL)
+
+    def finished(self) -> bool:
+        """A fit finished here: its model and its record are written (the record last)."""
+        return self.model.exists() and self.fit.exists()
+
+    def has_posterior(self) -> bool:
+        return self.posterior.exists()
+
+    def read_fit(self, tables: tuple = ()) -> dict:
+        """The fit record; ``tables`` are keys that must hold tables (a record without them is damaged)."""
+        if not self.fit.exists():
+            raise DataError(self.path, f"not a run folder (no {self.FIT}): fit a model there first")
+        rec = read_json(self.fit, "fit record")
+        for key in tables:
+            if not isinstance(rec.get(key), dict):
+                raise DataError(self.fit, f"this fit record has no '{key}' table: it is damaged or not "
+                                          "bayes_cf's; refit into a new folder")
+        return rec
+
+
+class CellFolder(_Folder):
+    """One grid cell: its fit (``run/``), its evaluation (``eval/``), its record and figure data."""
+
+    RECORD = "cell.json"
+    LOG = "cell.log"
+    RUN = "run"
+    EVAL = "eval"
+    SCORES = "scores.parquet"
+    CALIBRATION = "calibration.parquet"
+    EXAMPLES = "examples.npz"
+    PLATOON = "platoon.npz"
+    STRING_STABILITY = "platoon_string_stability.csv"
+    CONTEXT_SCALES = "context_scales.parquet"
+
+    @property
+    def record(self) -> Path:
+        return self.path / self.RECORD
+
+    @property
+    def log(self) -> Path:
+        return self.path / self.LOG
+
+    @property
+    def run(self) -> RunFolder:
+        return RunFolder(self.path / self.RUN)
+
+    @property
+    def eval(self) -> EvalFolder:
+        return EvalFolder(self.path / self.EVAL)
+
+    @property
+    def scores(self) -> Path:
+        return self.path / self.SCORES
+
+    @property
+    def calibration(self) -> Path:
+        return self.path / self.CALIBRATION
+
+    @property
+    def examples(self) -> Path:
+        return self.path / self.EXAMPLES
+
+    @property
+    def platoon(self) -> Path:
+        return self.path / self.PLATOON
+
+    @property
+    def string_stability(self) -> Path:
+        return self.path / self.STRING_STABILITY
+
+    @property
+    def context_scales(self) -> Path:
+        return self.path / self.CONTEXT_SCALES
+
+    def read_record(self) -> dict:
+        """The cell's record, or ``{}`` where there is none yet or it cannot be read (the cell then reruns)."""
+        try:
+            return read_json(self.record, "cell record")
+        except DataError:
+            return {}
+
+    def done(self) -> bool:
+        return self.read_record().get("status") == "done" and self.scores.exists()
+
+
+class GridFolder(_Folder):
+    """An ablation grid (``bayes-cf ablate``, ``demo``): ``cells/<name>-<key>/`` and the collected tables."""
+
+    CELLS = "cells"
+    SCORES = "scores.parquet"
+    SCORES_CSV = "scores.csv"
+    CALIBRATION = "calibration.parquet"
+    CALIBRATION_CSV = "calibration.csv"
+    SUMMARY = "summary.json"
+    SUMMARY_MD = "summary.md"
+    GRID = "grid.json"
+    LOG = "grid.log"
+    DEMO = "demo.json"
+
+    @property
+    def cells(self) -> Path:
+        return self.path / self.CELLS
+
+    def cell(self, name: str) -> CellFolder:
+        return CellFolder(self.path / self.CELLS / name)
+
+    def cell_folders(self) -> list[CellFolder]:
+        return [CellFolder(p) for p in sorted(self.cells.glob("*")) if p.is_dir()] if self.cells.is_dir() else []
+
+    @property
+    def scores(self) -> Path:
+        return self.path / self.SCORES
+
+    @property
+    def calibration(self) -> Path:
+        return self.path / self.CALIBRATION
+
+    @property
+    def summary(self) -> Path:
+        return self.path / self.SUMMARY
+
+    @property
+    def summary_md(self) -> Path:
+        return self.path / self.SUMMARY_MD
+
+    @property
+    def grid(self) -> Path:
+        return self.path / self.GRID
+
+    @property
+    def demo(self) -> Path:
+        return self.path / self.DEMO
+
+    @property
+    def log(self) -> Path:
+        return self.path / self.LOG

@@ -219,6 +219,7 @@ def _copy(run, dst):
     ("model.pt", b"\x00\x01garbage" * 50, ["model.pt", "damaged"]),
     ("model.pt", "TRUNCATE", ["model.pt", "damaged"]),
     ("model.pt", "FOREIGN", ["model.pt", "not bayes_cf's"]),
+    ("model.pt", "OTHER_VERSION", ["model.pt", "another version of bayes_cf"]),
     ("posterior.nc", b"\x89HDF not really" * 20, ["posterior.nc", "damaged"]),
 ])
 def test_damaged_run_folder_files(finished_run, tmp_path, name, content, words):
@@ -228,6 +229,10 @@ def test_damaged_run_folder_files(finished_run, tmp_path, name, content, words):
         target.write_bytes(target.read_bytes()[:200])
     elif content == "FOREIGN":
         torch.save({"weights": torch.zeros(3)}, target)
+    elif content == "OTHER_VERSION":  # bayes_cf's layout, parameters named as another version names them
+        blob = torch.load(target, weights_only=True)
+        blob["state"] = {k.replace("residual.", "kernel."): v for k, v in blob["state"].items()}
+        torch.save(blob, target)
     else:
         target.write_bytes(content if isinstance(content, bytes) else content.encode())
     err = refused(cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4"), *words)
@@ -239,6 +244,9 @@ def test_damaged_checkpoint_on_resume_and_a_damaged_grid_record(finished_run, tm
     (run / "checkpoint.pt").write_bytes(b"not a checkpoint")
     err = refused(cli("fit", IDM, "--data", "fhwa-hv", "--out", run, "--max-epochs", "2"), "checkpoint.pt", "damaged")
     assert "weights_only=False" not in err
+    torch.save({"model": {}, "optimizer": {}, "epoch": 1, "history": [], "best_state": {}}, run / "checkpoint.pt")
+    (run / "model.pt").unlink()                        # not finished: the fit resumes from the foreign checkpoint
+    refused(cli("fit", IDM, "--data", "fhwa-hv", "--out", run, "--max-epochs", "2"), "checkpoint.pt")
     grid = tmp_path / "grid"
     grid.mkdir()
     (grid / "grid.json").write_text("[]")

@@ -30,7 +30,9 @@ import numpy as np
 
 from bayes_cf.evaluate.metrics import (crps, energy_score, interval_coverage, pit, rmse, spread_skill,
                                        spread_skill_ratio)
+from bayes_cf.fitting.run import load_posterior
 from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text
+from bayes_cf.runfolder import EvalFolder, RunFolder
 from bayes_cf.simulate.rollout import RESIDUAL_MODES, STATES, Rollouts, simulate_rollouts
 
 __all__ = ["EVAL_OUTPUTS", "METRICS", "PIT_BINS", "calibration_frame", "calibration_summary", "column_label",
@@ -186,20 +188,21 @@ def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 
     return scores, main
 
 
-EVAL_OUTPUTS = ("scores.csv", "scores.parquet", "summary.md", "summary.json", "calibration.csv",
-                "calibration.parquet")
+#: What an evaluation folder holds (see :class:`~bayes_cf.runfolder.EvalFolder`).
+EVAL_OUTPUTS = EvalFolder.OUTPUTS
 
 
 def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon: float = 10.0, seed: int = 0,
                  workers: int | None = None, conditioning: str = "exact", decompose: bool = False, limits=None,
-                 overwrite: bool = False, lock: bool = True):
+                 overwrite: bool = False, lock: bool = True, fitted=None):
     """Evaluate the model fitted in ``run_dir`` and write its scores and calibration to ``out_dir``.
 
     The test pairs are the run's own test split when ``table`` is the data it was fitted on (same hash),
     else every pair of ``table``. A Bayesian run (with ``posterior.nc``) gives each rollout its own
     posterior draw. Returns ``(scores, rollouts, which)`` with ``which`` saying which pairs were used.
     ``out_dir`` is locked while written (``lock=False`` when the caller holds a lock above it); one that
-    holds an evaluation of another run or protocol is refused unless ``overwrite``.
+    holds an evaluation of another run or protocol is refused unless ``overwrite``. ``fitted`` is the run
+    already loaded (:func:`~bayes_cf.fitting.load_run`), so a caller that needs the model too reads it once.
     """
     from bayes_cf.runfolder import check_identity, clear, ensure_folder, locked
 
@@ -207,17 +210,14 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
                 "decompose": bool(decompose), "data_hash": table.content_hash(),
                 "limits": None if limits is None else limits.to_dict()}
     want = {"run": str(Path(run_dir).resolve()), "protocol": protocol}
-
-    from bayes_cf.errors import DataError
-
-    if not (Path(run_dir) / "fit.json").exists():
-        raise DataError(run_dir, "not a run folder (no fit.json): fit a model there first")
+    run = RunFolder(run_dir)
+    run.read_fit()  # not a run folder, or a damaged record: bad input before anything is written
 
     def work():
-        if check_identity(out_dir, "summary.json", want, overwrite, "evaluation"):
+        if check_identity(out_dir, EvalFolder.SUMMARY, want, overwrite, "evaluation"):
             clear(out_dir, EVAL_OUTPUTS)
         return _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, conditioning, decompose,
-                             limits, protocol)
+                             limits, protocol, fitted)
 
     if not lock:
         ensure_folder(out_dir)
@@ -227,26 +227,17 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
 
 
 def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, conditioning, decompose, limits,
-                  protocol):
+                  protocol, fitted=None):
     from bayes_cf.errors import DataError
-    from bayes_cf.fitting import load_fitted
-    from bayes_cf.runfolder import read_json
+    from bayes_cf.fitting import load_run
 
-    run = Path(run_dir)
-    fit_json = run / "fit.json"
-    if not fit_json.exists():
-        raise DataError(run, "not a run folder (no fit.json): fit a model there first")
-    fit = read_json(fit_json, "fit record")
-    for key in ("data", "split"):
-        if not isinstance(fit.get(key), dict):
-            raise DataError(fit_json, f"this fit record has no '{key}' table: it is damaged or not bayes_cf's; "
-                                      "refit into a new folder")
-    model = load_fitted(run)
+    fitted = fitted or load_run(run_dir)
+    run, fit, model = fitted.folder.path, fitted.record, fitted.model
     draws = None
-    if (run / "posterior.nc").exists():
+    if fitted.posterior is not None:
         from bayes_cf.fitting.bayes import posterior_draws
 
-        draws = posterior_draws(load_posterior(run / "posterior.nc"), samples, seed)
+        draws = posterior_draws(fitted.posterior, samples, seed)
     if protocol["data_hash"] == fit["data"].get("hash"):
         test = table.subset(fit["split"].get("test", []), name=f"{table.name}[test]")
         which = "the fit's test pairs"
@@ -254,7 +245,7 @@ def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, cond
         test, which = table, "every pair of SOURCE (not the data the model was fitted on)"
     if len(test) == 0:
         raise DataError(table.name, "no test pairs to evaluate on")
-    method = fit.get("inference_spec", {}).get("method", "map")
+    method = fitted.method
     scores, ro, cal = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws,
                                      method=method, workers=workers, conditioning=conditioning, decompose=decompose,
                                      calibration=True, limits=limits)
@@ -266,19 +257,6 @@ def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, cond
                                    "protocol": protocol, "mean_diagnostics": md},
                  calibration=cal)
     return scores, ro, which
-
-
-def load_posterior(path):
-    """An ArviZ ``InferenceData`` from a run folder's ``posterior.nc``; a damaged file is bad input."""
-    import arviz as az
-
-    from bayes_cf.errors import DataError
-
-    try:
-        return az.from_netcdf(path)
-    except Exception as exc:  # netCDF/HDF5 raise OSError, ValueError, KeyError ... for damaged files
-        raise DataError(path, f"this posterior is damaged or not bayes_cf's ({type(exc).__name__}); refit into "
-                              "a new folder") from None
 
 
 METHOD_ORDER = ("oracle", "map", "nuts", "svi")
@@ -365,8 +343,9 @@ def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None,
     ``calibration`` also ``calibration.csv`` and ``calibration.parquet`` (and its summary in both)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out_dir / "scores.csv", scores.to_csv(index=False))
-    atomic_write_parquet(out_dir / "scores.parquet", scores)
+    ev = EvalFolder(out_dir)
+    atomic_write_text(ev / ev.SCORES_CSV, scores.to_csv(index=False))
+    atomic_write_parquet(ev.scores, scores)
     table = summary_table(scores)
     rule = ", ".join(sorted(scores["conditioning"].unique())) if "conditioning" in scores else "exact"
     note = ("Cells: Gibbs / Matérn-5/2 / SE / white noise; each the mean over forecast starts. "
@@ -374,8 +353,8 @@ def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None,
     parts = [markdown_table(table), note]
     summary = {**(extra or {})}
     if calibration is not None:
-        atomic_write_text(out_dir / "calibration.csv", calibration.to_csv(index=False))
-        atomic_write_parquet(out_dir / "calibration.parquet", calibration)
+        atomic_write_text(ev / ev.CALIBRATION_CSV, calibration.to_csv(index=False))
+        atomic_write_parquet(ev.calibration, calibration)
         cs = calibration_summary(calibration)
         summary["calibration"] = cs.to_dict(orient="records")
         shown = cs[cs["mode"] == "conditioned"] if "mode" in cs else cs
@@ -386,10 +365,10 @@ def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None,
     if "mode" in scores and scores["mode"].nunique() > 1:
         parts += ["Decomposition (CRPS with the residual off, unconditioned, conditioned):",
                   markdown_table(decomposition_table(scores).round(3))]
-    atomic_write_text(out_dir / "summary.md", "\n\n".join(parts) + "\n")
+    atomic_write_text(ev / ev.SUMMARY_MD, "\n\n".join(parts) + "\n")
     agg = scores.groupby(["model", "mode", "state", "metric"] if "mode" in scores else ["model", "state", "metric"])
     summary["by_model"] = agg["value"].agg(["mean", "std", "count"]).reset_index().to_dict(orient="records")
-    atomic_write_json(out_dir / "summary.json", summary)
+    atomic_write_json(ev.summary, summary)
     return summary
 
 

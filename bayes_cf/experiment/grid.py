@@ -39,7 +39,7 @@ import pandas as pd
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import SpecError
 from bayes_cf.provenance import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, provenance
-from bayes_cf.runfolder import ensure_folder, locked, read_json
+from bayes_cf.runfolder import CellFolder, GridFolder, RunFolder, ensure_folder, locked
 from bayes_cf.specs import InferenceSpec, ModelSpec, load_inference_spec, load_model_spec
 
 __all__ = ["Cell", "GridResult", "Protocol", "collect", "grid_cells", "oracle_cells", "run_cell", "run_grid"]
@@ -118,7 +118,7 @@ class Cell:
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def folder(self, out, data_hash: str, protocol: Protocol) -> Path:
-        return Path(out) / "cells" / f"{self.name}-{self.key(data_hash, protocol)[:10]}"
+        return GridFolder(out).cell(f"{self.name}-{self.key(data_hash, protocol)[:10]}").path
 
 
 def _specs_from(items, loader, kind: str):
@@ -186,16 +186,8 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
     return cells, skipped
 
 
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-
-
 def is_done(folder: Path) -> bool:
-    rec = _read_json(Path(folder) / "cell.json")
-    return rec.get("status") == "done" and (Path(folder) / "scores.parquet").exists()
+    return CellFolder(folder).done()
 
 
 THREADS_ENV = "BAYES_CF_TORCH_THREADS"
@@ -249,31 +241,18 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
     """Fit, evaluate and save one cell in ``folder``; returns its record (also ``folder/cell.json``).
 
     An exception inside the cell is caught and recorded (``status = "failed"``, ``error``, the traceback in
-    ``cell.log``); a fit interrupted earlier resumes from its checkpoint.
+    ``cell.log``); a fit interrupted earlier resumes from its checkpoint. The fitted model and its posterior
+    are read from the run folder once, for the evaluation and the figures both.
     """
     import torch
 
-    from bayes_cf.evaluate import evaluate_run
-    from bayes_cf.experiment.figdata import context_scales, example_rollouts, platoon_arrays
-    from bayes_cf.fitting import fit_bayes, fit_map, fit_oracle, load_fitted
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    prev = _read_json(folder / "cell.json")
-    data_hash = table.content_hash()
-    record = {"format": CELL_FORMAT, "name": cell.name, "key": cell.key(data_hash, protocol),
-              "model": cell.model.name, "mean": cell.model.mean, "residual": cell.model.residual,
-              "likelihood": cell.model.likelihood, "inference": cell.label, "method": cell.inference.method,
-              "seed": cell.seed, "data": {"name": table.name, "hash": data_hash},
-              "model_spec": cell.model.to_dict(), "inference_spec": cell.inference.to_dict(),
-              "protocol": protocol.to_dict(), "attempts": int(prev.get("attempts", 0)) + 1,
-              "status": "running", "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-              "host": socket.gethostname(), "pid": os.getpid(), "wall_seconds": {}}
-    atomic_write_json(folder / "cell.json", record)
-    log = folder / "cell.log"
+    cf = CellFolder(folder)
+    cf.path.mkdir(parents=True, exist_ok=True)
+    record = _cell_record(cell, table, protocol, cf.read_record())
+    atomic_write_json(cf.record, record)
 
     def note(line: str) -> None:
-        with open(log, "a") as fh:
+        with open(cf.log, "a") as fh:
             fh.write(f"{time.strftime('%H:%M:%S')} {line}\n")
 
     threads = threads or _worker_threads()
@@ -282,69 +261,13 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
     t_cell = time.perf_counter()
     try:
         note(f"attempt {record['attempts']} on {record['host']} (pid {os.getpid()}, {threads} torch threads)")
-        run = folder / "run"
-        t0 = time.perf_counter()
-        if not ((run / "model.pt").exists() and (run / "fit.json").exists()):
-            # the grid's lock covers its cells (a retried cell may run on another host than its first attempt)
-            if cell.inference.method == "map":
-                fit_map(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True, lock=False)
-            elif cell.inference.method == "oracle":
-                fit_oracle(cell.inference, table, out_dir=run, seed=cell.seed, lock=False)
-            else:
-                fit_bayes(cell.model, cell.inference, table, out_dir=run, seed=cell.seed, quiet=True, lock=False)
-        record["wall_seconds"]["fit"] = round(time.perf_counter() - t0, 3)
-        note(f"fit done in {record['wall_seconds']['fit']} s")
-        fit = read_json(run / "fit.json", "fit record")
-        record["parameters"] = fit.get("parameters")
-        train_ids = (fit.get("split") or {}).get("train", [])
-        record["train_hours"] = round(float(table.subset(train_ids).durations().sum()) / 3600.0, 4)
-        record["train_fraction"] = cell.inference.split.train_fraction
-        record["mean_diagnostics"] = {k: {kk: vv for kk, vv in v.items() if kk != "response"}
-                                      for k, v in (fit.get("mean_diagnostics") or {}).items()}
-        if "diagnostics" in fit:
-            record["diagnostics"] = fit["diagnostics"]
-
-        t0 = time.perf_counter()
-        scores, ro, _ = evaluate_run(run, table, folder / "eval", samples=protocol.samples,
-                                     horizon=protocol.horizon, seed=cell.seed, workers=1,
-                                     conditioning=protocol.conditioning, decompose=protocol.decompose,
-                                     limits=protocol.limits, overwrite=True, lock=False)
-        # one model under several inference specs of one method (map, map-closed-loop): its rows named apart
-        shown = cell.model.name if cell.label == cell.inference.method else f"{cell.model.name} ({cell.label})"
-        scores = scores.assign(seed=cell.seed, inference=cell.label, cell=record["key"], model=shown)
-        cal = pd.read_parquet(folder / "eval" / "calibration.parquet")
-        cal = cal.assign(seed=cell.seed, inference=cell.label, cell=record["key"], model=shown)
-        record["rollouts"] = ro.summary()
-        test_md = _read_json(folder / "eval" / "summary.json").get("mean_diagnostics")
-        if test_md:
-            record["mean_diagnostics"]["test"] = test_md
-        record["wall_seconds"]["evaluate"] = round(time.perf_counter() - t0, 3)
-        note(f"evaluation done in {record['wall_seconds']['evaluate']} s")
-
-        t0 = time.perf_counter()
-        model = load_fitted(run)
-        test = table.subset(fit["split"]["test"], name=f"{table.name}[test]")
-        draws = None
-        if (run / "posterior.nc").exists():
-            from bayes_cf.evaluate import load_posterior
-            from bayes_cf.fitting.bayes import posterior_draws
-
-            draws = posterior_draws(load_posterior(run / "posterior.nc"), protocol.example_rollouts, cell.seed)
-        figs = example_rollouts(model, test, n_pairs=protocol.examples, samples=protocol.example_rollouts,
-                                seed=cell.seed, draws=draws, conditioning=protocol.conditioning)
-        cs = context_scales(model, test)
-        if cs is not None:
-            atomic_write_parquet(folder / "context_scales.parquet", cs)
-        atomic_write_npz(folder / "examples.npz", figs)
-        plat, info, ss = platoon_arrays(model, protocol.platoon_vehicles, protocol.platoon_duration, cell.seed,
-                                        conditioning=protocol.conditioning, limits=protocol.limits)
-        atomic_write_npz(folder / "platoon.npz", plat)
-        atomic_write_text(folder / "platoon_string_stability.csv", ss.to_csv(index=False))
-        record["platoon"] = info
-        record["wall_seconds"]["figures_and_platoon"] = round(time.perf_counter() - t0, 3)
-
-        atomic_write_parquet(folder / "calibration.parquet", cal)
-        atomic_write_parquet(folder / "scores.parquet", scores)
+        fitted = _timed(record, "fit", note, lambda: _fit_cell(cell, table, cf.run))
+        _record_fit(record, fitted.record, cell, table)
+        scores, cal = _timed(record, "evaluate", note, lambda: _evaluate_cell(cell, table, cf, protocol, fitted,
+                                                                                record))
+        _timed(record, "figures_and_platoon", note, lambda: _figures_cell(cell, table, cf, protocol, fitted, record))
+        atomic_write_parquet(cf.calibration, cal)
+        atomic_write_parquet(cf.scores, scores)
         record["status"] = "done"
         note("done")
     except Exception as exc:  # the grid goes on; the record says what went wrong
@@ -355,8 +278,94 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         torch.set_num_threads(old_threads)
     record["wall_seconds"]["total"] = round(time.perf_counter() - t_cell, 3)
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    atomic_write_json(folder / "cell.json", record)
+    atomic_write_json(cf.record, record)
     return record
+
+
+def _cell_record(cell: Cell, table: PairTable, protocol: Protocol, prev: dict) -> dict:
+    data_hash = table.content_hash()
+    return {"format": CELL_FORMAT, "name": cell.name, "key": cell.key(data_hash, protocol),
+            "model": cell.model.name, "mean": cell.model.mean, "residual": cell.model.residual,
+            "likelihood": cell.model.likelihood, "inference": cell.label, "method": cell.inference.method,
+            "seed": cell.seed, "data": {"name": table.name, "hash": data_hash},
+            "model_spec": cell.model.to_dict(), "inference_spec": cell.inference.to_dict(),
+            "protocol": protocol.to_dict(), "attempts": int(prev.get("attempts", 0)) + 1,
+            "status": "running", "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "host": socket.gethostname(), "pid": os.getpid(), "wall_seconds": {}}
+
+
+def _timed(record: dict, step: str, note, work):
+    t0 = time.perf_counter()
+    out = work()
+    record["wall_seconds"][step] = round(time.perf_counter() - t0, 3)
+    note(f"{step} done in {record['wall_seconds'][step]} s")
+    return out
+
+
+def _fit_cell(cell: Cell, table: PairTable, run: RunFolder):
+    """The cell's fit (unless a finished one is there), read back once."""
+    from bayes_cf.fitting import fit_bayes, fit_map, fit_oracle, load_run
+
+    if not run.finished():
+        # the grid's lock covers its cells (a retried cell may run on another host than its first attempt)
+        if cell.inference.method == "map":
+            fit_map(cell.model, cell.inference, table, out_dir=run.path, seed=cell.seed, quiet=True, lock=False)
+        elif cell.inference.method == "oracle":
+            fit_oracle(cell.inference, table, out_dir=run.path, seed=cell.seed, lock=False)
+        else:
+            fit_bayes(cell.model, cell.inference, table, out_dir=run.path, seed=cell.seed, quiet=True, lock=False)
+    return load_run(run.path)
+
+
+def _record_fit(record: dict, fit: dict, cell: Cell, table: PairTable) -> None:
+    record["parameters"] = fit.get("parameters")
+    train_ids = (fit.get("split") or {}).get("train", [])
+    record["train_hours"] = round(float(table.subset(train_ids).durations().sum()) / 3600.0, 4)
+    record["train_fraction"] = cell.inference.split.train_fraction
+    record["mean_diagnostics"] = {k: {kk: vv for kk, vv in v.items() if kk != "response"}
+                                  for k, v in (fit.get("mean_diagnostics") or {}).items()}
+    if "diagnostics" in fit:
+        record["diagnostics"] = fit["diagnostics"]
+
+
+def _evaluate_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protocol, fitted, record: dict):
+    from bayes_cf.evaluate import evaluate_run
+
+    scores, ro, _ = evaluate_run(cf.run.path, table, cf.eval.path, samples=protocol.samples,
+                                 horizon=protocol.horizon, seed=cell.seed, workers=1,
+                                 conditioning=protocol.conditioning, decompose=protocol.decompose,
+                                 limits=protocol.limits, overwrite=True, lock=False, fitted=fitted)
+    # one model under several inference specs of one method (map, map-closed-loop): its rows named apart
+    shown = cell.model.name if cell.label == cell.inference.method else f"{cell.model.name} ({cell.label})"
+    tags = dict(seed=cell.seed, inference=cell.label, cell=record["key"], model=shown)
+    record["rollouts"] = ro.summary()
+    test_md = cf.eval.read_summary().get("mean_diagnostics")
+    if test_md:
+        record["mean_diagnostics"]["test"] = test_md
+    return scores.assign(**tags), pd.read_parquet(cf.eval.calibration).assign(**tags)
+
+
+def _figures_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protocol, fitted, record: dict) -> None:
+    from bayes_cf.experiment.figdata import context_scales, example_rollouts, platoon_arrays
+
+    model = fitted.model
+    test = table.subset(fitted.record["split"]["test"], name=f"{table.name}[test]")
+    draws = None
+    if fitted.posterior is not None:
+        from bayes_cf.fitting.bayes import posterior_draws
+
+        draws = posterior_draws(fitted.posterior, protocol.example_rollouts, cell.seed)
+    figs = example_rollouts(model, test, n_pairs=protocol.examples, samples=protocol.example_rollouts,
+                            seed=cell.seed, draws=draws, conditioning=protocol.conditioning)
+    cs = context_scales(model, test)
+    if cs is not None:
+        atomic_write_parquet(cf.context_scales, cs)
+    atomic_write_npz(cf.examples, figs)
+    plat, info, ss = platoon_arrays(model, protocol.platoon_vehicles, protocol.platoon_duration, cell.seed,
+                                    conditioning=protocol.conditioning, limits=protocol.limits)
+    atomic_write_npz(cf.platoon, plat)
+    atomic_write_text(cf.string_stability, ss.to_csv(index=False))
+    record["platoon"] = info
 
 
 @dataclass
@@ -451,7 +460,7 @@ def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped) ->
     data_hash = data.content_hash()
     folders = {c.name: c.folder(out, data_hash, protocol) for c in cells}
     todo = [c for c in cells if not is_done(folders[c.name])]
-    log = out / "grid.log"
+    log = GridFolder(out).log
     bar = None
 
     def say(line: str) -> None:
@@ -538,12 +547,13 @@ def _tty() -> bool:
 
 
 def _lost(cell: Cell, folder: Path, error: str) -> dict:
-    rec = _read_json(folder / "cell.json") or {"name": cell.name, "model": cell.model.name, "seed": cell.seed,
-                                                "inference": cell.label, "attempts": 1}
+    cf = CellFolder(folder)
+    rec = cf.read_record() or {"name": cell.name, "model": cell.model.name, "seed": cell.seed,
+                               "inference": cell.label, "attempts": 1}
     rec.update(status="failed", error=error)
     rec.setdefault("wall_seconds", {})
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(folder / "cell.json", rec)
+    cf.path.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(cf.record, rec)
     return rec
 
 
@@ -557,25 +567,27 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     from bayes_cf.evaluate import calibration_summary, decomposition_table, markdown_table, summary_table
 
     out = Path(out)
+    gf = GridFolder(out)
     data_hash = data.content_hash() if data is not None else None  # hashes the whole table: once
     if cells is not None:
-        folders = [c.folder(out, data_hash, protocol) for c in cells]
+        folders = [CellFolder(c.folder(out, data_hash, protocol)) for c in cells]
     else:
-        folders = sorted(p for p in (out / "cells").glob("*") if (p / "cell.json").exists())
+        folders = [cf for cf in gf.cell_folders() if cf.record.exists()]
     records, frames, cals = [], [], []
-    for f in folders:
-        rec = _read_json(f / "cell.json") or {"name": f.name, "status": "not run"}
+    for cf in folders:
+        f = cf.path
+        rec = cf.read_record() or {"name": f.name, "status": "not run"}
         rec["folder"] = str(f.relative_to(out)) if f.is_relative_to(out) else str(f)
         records.append(rec)
-        if rec.get("status") == "done" and (f / "scores.parquet").exists():
-            frames.append(pd.read_parquet(f / "scores.parquet"))
-            if (f / "calibration.parquet").exists():
-                cals.append(pd.read_parquet(f / "calibration.parquet"))
+        if rec.get("status") == "done" and cf.scores.exists():
+            frames.append(pd.read_parquet(cf.scores))
+            if cf.calibration.exists():
+                cals.append(pd.read_parquet(cf.calibration))
     scores = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
         columns=["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric", "value", "seed",
                  "inference", "cell"])
-    atomic_write_parquet(out / "scores.parquet", scores)
-    atomic_write_text(out / "scores.csv", scores.to_csv(index=False))
+    atomic_write_parquet(gf.scores, scores)
+    atomic_write_text(gf / gf.SCORES_CSV, scores.to_csv(index=False))
     if len(scores):
         md = markdown_table(summary_table(scores, mark=("**", "**")))
         seeds = sorted(set(scores["seed"]))
@@ -586,8 +598,8 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
         parts = [md, note]
         if cals:
             cal = pd.concat(cals, ignore_index=True)
-            atomic_write_parquet(out / "calibration.parquet", cal)
-            atomic_write_text(out / "calibration.csv", cal.to_csv(index=False))
+            atomic_write_parquet(gf.calibration, cal)
+            atomic_write_text(gf / gf.CALIBRATION_CSV, cal.to_csv(index=False))
             cs = calibration_summary(cal)
             cs = cs[cs["mode"] == "conditioned"] if "mode" in cs else cs
             parts += ["Calibration of the conditioned rollouts (nominal coverage 0.50 / 0.90, spread-skill ratio 1; "
@@ -597,12 +609,12 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
         if "mode" in scores and scores["mode"].nunique() > 1:
             parts += ["Decomposition: CRPS with the residual off (the mean alone), unconditioned (no history) and "
                       "conditioned (the protocol):", markdown_table(decomposition_table(scores).round(3))]
-        atomic_write_text(out / "summary.md", "\n\n".join(parts) + "\n")
+        atomic_write_text(gf.summary_md, "\n\n".join(parts) + "\n")
     grid = {"cells": records, "skipped": skipped or [], "data": {"name": data.name, "hash": data_hash,
                                                                  "pairs": len(data), "dt": data.dt} if data else None,
             "protocol": protocol.to_dict() if protocol else None, "provenance": provenance(),
             "machine": machine(), **extra}
-    atomic_write_json(out / "grid.json", grid)
+    atomic_write_json(gf.grid, grid)
     return GridResult(out, scores, records, skipped or [])
 
 

@@ -53,12 +53,12 @@ from bayes_cf.model import CarFollowingModel, ModelBatch, to_batch
 from bayes_cf.model.car_following import nugget_treatment, white_nugget
 from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
+from bayes_cf.runfolder import RunFolder
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
-__all__ = ["BayesianIDM", "BayesResult", "POSTERIOR_FILE", "RecordingNUTS", "compare_fits", "diagnostics", "fit_bayes",
+__all__ = ["BayesianIDM", "BayesResult", "RecordingNUTS", "compare_fits", "diagnostics", "fit_bayes",
            "posterior_draws", "prior_predictive_check", "loo_by_group", "svi_against_nuts", "select_segments", "white_nugget"]
 
-POSTERIOR_FILE = "posterior.nc"
 
 
 def available_segments(table: PairTable, length: int) -> int:
@@ -657,12 +657,13 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesR
     result = BayesResult(idata, diag, model, errors, out_dir)
     if out_dir is not None:
         out_dir = Path(out_dir)
-        _atomic_netcdf(idata, out_dir / POSTERIOR_FILE)
-        atomic_write_json(out_dir / "diagnostics.json", diag)
-        atomic_torch_save(out_dir / "model.pt", {
+        run = RunFolder(out_dir)
+        _atomic_netcdf(idata, run.posterior)
+        atomic_write_json(run.diagnostics, diag)
+        atomic_torch_save(run.model, {
             "format": 1, "model_spec": model_spec.to_dict(), "dt": model.dt, "state": model.state_dict(),
             "data_hash": data.content_hash(), "seed": seed, "best_epoch": 0})
-        atomic_write_json(out_dir / "fit.json", {
+        atomic_write_json(run.fit, {
             "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed,
             "data": {"name": data.name, "hash": data.content_hash(), "dt": data.dt, "pairs": len(data)},
             "split": split.ids(), "segments": {"n_segments": batch.n_segments, "segment_length": batch.length,

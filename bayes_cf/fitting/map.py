@@ -40,13 +40,10 @@ from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.model.car_following import nugget_treatment
 from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
+from bayes_cf.runfolder import RunFolder
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
-__all__ = ["FitResult", "RUN_OUTPUTS", "fit_map", "guard_run_folder", "load_fitted", "save_fitted", "segment_for",
-           "CHECKPOINT", "MODEL_FILE"]
-
-CHECKPOINT = "checkpoint.pt"
-MODEL_FILE = "model.pt"
+__all__ = ["FitResult", "fit_map", "guard_run_folder", "load_fitted", "save_fitted", "segment_for"]
 FORMAT = 1
 
 
@@ -157,11 +154,6 @@ def _check_resume(ck: dict, model_spec, inference_spec, seed, data_hash, path):
                             "use another output folder, or --overwrite to replace it", key=key)
 
 
-#: What a run folder holds: removed together when ``overwrite`` replaces another fit's result.
-RUN_OUTPUTS = ("model.pt", "fit.json", "checkpoint.pt", "fit.log", "eval", "posterior.nc", "diagnostics.json",
-               "report.html", "report.md", "report.json", "report_files")
-
-
 def guard_run_folder(out_dir, model_spec: ModelSpec, inference_spec: InferenceSpec, seed: int, data: PairTable,
                      overwrite: bool = False, data_hash: str | None = None) -> None:
     """Refuse to write a fit into a folder holding another fit's finished result (other specs, seed or data)
@@ -171,18 +163,19 @@ def guard_run_folder(out_dir, model_spec: ModelSpec, inference_spec: InferenceSp
     out_dir = Path(out_dir)
     data_hash = data_hash or data.content_hash()
     want = {"model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed}
-    other = check_identity(out_dir, "fit.json", want, overwrite, "fit")
-    if not other and (out_dir / "fit.json").exists():
+    run = RunFolder(out_dir)
+    other = check_identity(out_dir, RunFolder.FIT, want, overwrite, "fit")
+    if not other and run.fit.exists():
         from bayes_cf.runfolder import read_json
 
-        if (read_json(out_dir / "fit.json", "fit record").get("data") or {}).get("hash") != data_hash:
+        if (read_json(run.fit, "fit record").get("data") or {}).get("hash") != data_hash:
             if not overwrite:
                 from bayes_cf.runfolder import OverwriteError
 
                 raise OverwriteError(f"{out_dir}: holds a finished fit made with different data; use another "
                                      "output folder, or --overwrite to replace it")
             other = True
-    ck = out_dir / CHECKPOINT
+    ck = run.checkpoint
     if not other and ck.exists() and inference_spec.method == "map":
         blob = torch_load(ck, "checkpoint", required=("model_spec", "inference_spec", "seed", "data_hash"))
         try:
@@ -192,7 +185,7 @@ def guard_run_folder(out_dir, model_spec: ModelSpec, inference_spec: InferenceSp
                 raise
             other = True
     if other:
-        clear(out_dir, RUN_OUTPUTS)
+        clear(out_dir, RunFolder.OUTPUTS)
 
 
 def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0,
@@ -267,20 +260,25 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
 
     history, best_val, best_epoch, bad, epoch, opt_steps = [], float("inf"), 0, 0, 0, 0
     best_state = copy.deepcopy(model.state_dict())
-    ck_path = out_dir / CHECKPOINT if out_dir else None
+    ck_path = RunFolder(out_dir).checkpoint if out_dir else None
     log = None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
-        log = open(out_dir / "fit.log", "a")
+        log = open(RunFolder(out_dir).log, "a")
     if ck_path is not None and ck_path.exists() and resume:
         from bayes_cf.runfolder import torch_load
 
         ck = torch_load(ck_path, "checkpoint", required=("model", "optimizer", "epoch", "history", "best_state"))
         _check_resume(ck, model_spec, inference_spec, seed, data_hash, ck_path)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        torch.set_rng_state(ck["torch_rng"])
-        gen.set_state(ck["shuffle_rng"])
+        try:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            torch.set_rng_state(ck["torch_rng"])
+            gen.set_state(ck["shuffle_rng"])
+        except (RuntimeError, TypeError, ValueError, KeyError) as exc:
+            raise DataError(ck_path, "this checkpoint does not match the model (saved by another version of "
+                                     f"bayes_cf, or damaged: {str(exc).splitlines()[0][:100]}); remove it to "
+                                     "start the fit afresh, or use another output folder") from None
         best_state, best_val, best_epoch = ck["best_state"], ck["best_val"], ck["best_epoch"]
         bad, epoch, history = ck["bad_epochs"], ck["epoch"], list(ck["history"])
         opt_steps = int(ck.get("optimizer_steps", sum(r.get("optimizer_steps", 0) for r in history)))
@@ -359,7 +357,7 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
         line = (f"warning: {model_spec.name}: the fitted mean is degenerate on the "
                 f"{'validation' if 'validation' in diag else 'training'} pairs: {judged['reason']}")
         if out_dir:
-            with open(out_dir / "fit.log", "a") as fh:
+            with open(RunFolder(out_dir).log, "a") as fh:
                 _log(fh, line)
         if not quiet:
             print(f"[fit] {line}", file=sys.stderr, flush=True)
@@ -403,10 +401,10 @@ def save_fitted(result: FitResult, out_dir, inference_spec: InferenceSpec, data:
     """Write ``model.pt`` (loadable with ``weights_only=True``) and ``fit.json`` atomically."""
     out_dir = Path(out_dir)
     m = result.model
-    atomic_torch_save(out_dir / MODEL_FILE, {
+    atomic_torch_save(RunFolder(out_dir).model, {
         "format": FORMAT, "model_spec": m.spec.to_dict(), "dt": m.dt, "state": m.state_dict(),
         "data_hash": result.data_hash, "seed": result.seed, "best_epoch": result.best_epoch})
-    atomic_write_json(out_dir / "fit.json", {
+    atomic_write_json(RunFolder(out_dir).fit, {
         "model_spec": m.spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": result.seed,
         "data": {"name": data.name, "hash": result.data_hash, "dt": data.dt, "pairs": len(data)},
         "split": result.split, "segments": result.segments, "best_epoch": result.best_epoch,
@@ -439,7 +437,7 @@ def load_fitted(path, spec: ModelSpec | None = None) -> CarFollowingModel:
     """
     path = Path(path)
     if path.is_dir():
-        path = path / MODEL_FILE
+        path = RunFolder(path).model
     if not path.exists():
         raise DataError(path, "no fitted model here (model.pt)")
     from bayes_cf.runfolder import torch_load
@@ -455,7 +453,7 @@ def load_fitted(path, spec: ModelSpec | None = None) -> CarFollowingModel:
     try:
         model.load_state_dict(blob["state"])
     except (RuntimeError, TypeError, AttributeError) as exc:
-        raise DataError(path, f"this fitted model does not match its own spec ({str(exc).splitlines()[0][:120]}); "
-                              "refit into a new folder") from None
+        raise DataError(path, "this fitted model's parameters do not match its spec (saved by another version of "
+                              f"bayes_cf, or damaged: {str(exc).splitlines()[0][:100]}); refit into a new folder") from None
     model.eval()
     return model

@@ -20,6 +20,7 @@ import pandas as pd
 
 from bayes_cf.errors import DataError
 from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
+from bayes_cf.runfolder import CellFolder, GridFolder, ReportFolder, RunFolder
 
 __all__ = ["Report", "build_report"]
 
@@ -271,7 +272,7 @@ def _cell_figures(rep: Report, root: Path, records: list):
 
     done = [r for r in records if r.get("status") == "done"]
     with_scales = [r for r in done if r.get("residual") == "gibbs"
-                   and (root / r["folder"] / "context_scales.parquet").exists()]
+                   and CellFolder(root / r["folder"]).context_scales.exists()]
     if with_scales:
         rep.h("Learned lengthscale against the context (Figure 2)")
         seen = set()
@@ -279,7 +280,7 @@ def _cell_figures(rep: Report, root: Path, records: list):
             if r["model"] in seen or r.get("method") != "map":
                 continue
             seen.add(r["model"])
-            cs = pd.read_parquet(root / r["folder"] / "context_scales.parquet")
+            cs = pd.read_parquet(CellFolder(root / r["folder"]).context_scales)
             rep.figure(f"fig2_{r['model']}", context_scales_figure(cs, r["model"]),
                        f"{r['model']} (seed {r.get('seed')}): the lengthscale its network predicts along the test "
                        "pairs against gap, closing speed, speed and acceleration; histograms on the diagonal, "
@@ -287,9 +288,9 @@ def _cell_figures(rep: Report, root: Path, records: list):
     feat = _feature(records)
     if feat is None:
         return
-    folder = root / feat["folder"]
-    if (folder / "examples.npz").exists():
-        with np.load(folder / "examples.npz", allow_pickle=False) as z:
+    folder = CellFolder(root / feat["folder"])
+    if folder.examples.exists():
+        with np.load(folder.examples, allow_pickle=False) as z:
             ex = {k: z[k] for k in z.files}
         if ex:
             rep.h("Example rollouts (Figure 4)")
@@ -298,8 +299,8 @@ def _cell_figures(rep: Report, root: Path, records: list):
                        "and 95 %) against the record (black; before 0 the history it conditions on), the simulated "
                        "l(t) and σ(t), and the residual kernel matrix K over the 10 s horizon at the first rollout's "
                        "scales.")
-    if (folder / "platoon.npz").exists():
-        with np.load(folder / "platoon.npz", allow_pickle=False) as z:
+    if folder.platoon.exists():
+        with np.load(folder.platoon, allow_pickle=False) as z:
             pl = {k: z[k] for k in z.files}
         info = feat.get("platoon", {})
         rep.h("Platoon (Figure 3)")
@@ -339,7 +340,7 @@ def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
     from bayes_cf.report.figures import energy_figure, khat_figure, pair_figure, prior_posterior_figure
 
     name = r["name"]
-    seg = (_read_json(Path(r.get("_run", ".")) / "fit.json").get("segments") if r.get("_run") else None) or {}
+    seg = (_read_json(RunFolder(r["_run"]).fit).get("segments") if r.get("_run") else None) or {}
     if seg:
         which = ("every training segment" if seg.get("selection") == "all"
                  else f"a seeded subsample of the {seg.get('available', '?')} training segments")
@@ -409,20 +410,19 @@ def _bayes_section(rep: Report, runs: list):
     """Diagnostics of every Bayesian fit in ``runs``, a list of ``(record, run folder)``."""
     import arviz as az
 
-    from bayes_cf.evaluate import load_posterior
-    from bayes_cf.fitting import compare_fits
+    from bayes_cf.fitting import compare_fits, load_posterior
     from bayes_cf.report.figures import ppc_figure, rank_figure, trace_figure
 
-    bayes = [(r, run) for r, run in runs if r.get("status") == "done" and (run / "posterior.nc").exists()]
+    bayes = [(r, RunFolder(run)) for r, run in runs if r.get("status") == "done" and RunFolder(run).has_posterior()]
     if not bayes:
         return
     rep.h("Bayesian fits: diagnostics")
     loaded = {}
     for r, run in bayes:
-        r = {**r, "_run": str(run)}
-        idata = load_posterior(run / "posterior.nc")
+        r = {**r, "_run": str(run.path)}
+        idata = load_posterior(run.posterior)
         loaded[r["name"]] = (r, idata)
-        diag = _read_json(run / "diagnostics.json")
+        diag = _read_json(run.diagnostics)
         rep.h(f"{r['name']} ({r.get('method', '').upper()})", 3)
         bits = []
         if "divergences" in diag:
@@ -599,9 +599,10 @@ def _provenance_section(rep: Report, prov: dict, machine: dict, data: dict | Non
 # -- entry points ----------------------------------------------------------------------------------------
 
 def _grid_report(root: Path, title: str | None) -> Report:
-    grid = _read_json(root / "grid.json")
+    gf = GridFolder(root)
+    grid = _read_json(gf.grid)
     records = grid.get("cells", [])
-    scores = pd.read_parquet(root / "scores.parquet") if (root / "scores.parquet").exists() else pd.DataFrame()
+    scores = pd.read_parquet(gf.scores) if gf.scores.exists() else pd.DataFrame()
     data = grid.get("data") or {}
     rep = Report(title or f"bayes_cf report: {root.name}")
     done = [r for r in records if r.get("status") == "done"]
@@ -617,8 +618,8 @@ def _grid_report(root: Path, title: str | None) -> Report:
         _scores_section(rep, scores, "")
         _oracle_section(rep, scores, records)
         _learning_section(rep, scores, records)
-    if (root / "calibration.parquet").exists():
-        _calibration_section(rep, pd.read_parquet(root / "calibration.parquet"))
+    if gf.calibration.exists():
+        _calibration_section(rep, pd.read_parquet(gf.calibration))
     md_rows = []
     for r in sorted(done, key=lambda r: (r.get("seed", 0), r.get("name", ""))):
         md = r.get("mean_diagnostics") or {}
@@ -626,7 +627,7 @@ def _grid_report(root: Path, title: str | None) -> Report:
     _means_section(rep, md_rows)
     _likelihood_section(rep, [r.get("model_spec") for r in done])
     _cell_figures(rep, root, records)
-    _bayes_section(rep, [(r, root / r["folder"] / "run") for r in records if "folder" in r])
+    _bayes_section(rep, [(r, CellFolder(root / r["folder"]).run.path) for r in records if "folder" in r])
     _cells_section(rep, records, grid.get("skipped", []))
     extra = {k: grid[k] for k in ("wall_seconds", "scheduler", "demo") if k in grid}
     _provenance_section(rep, grid.get("provenance", {}), grid.get("machine", {}), data, records, extra)
@@ -636,7 +637,8 @@ def _grid_report(root: Path, title: str | None) -> Report:
 def _fit_report(root: Path, title: str | None) -> Report:
     from bayes_cf.report.figures import training_curve
 
-    fit = _read_json(root / "fit.json")
+    run = RunFolder(root)
+    fit = _read_json(run.fit)
     spec, inf = fit.get("model_spec", {}), fit.get("inference_spec", {})
     name = spec.get("name", root.name)
     rep = Report(title or f"bayes_cf report: {name} ({inf.get('method', 'map').upper()})")
@@ -651,12 +653,12 @@ def _fit_report(root: Path, title: str | None) -> Report:
         rep.h("Training")
         rep.figure("training_curve", training_curve(fit["history"], name),
                    f"{name}: NLL per step by epoch (best epoch {fit.get('best_epoch')}, stopped: {fit.get('stopped')}).")
-    ev = root / "eval" / "scores.parquet"
-    if ev.exists():
-        _scores_section(rep, pd.read_parquet(ev), "")
-    if (root / "eval" / "calibration.parquet").exists():
-        _calibration_section(rep, pd.read_parquet(root / "eval" / "calibration.parquet"))
-    md = _read_json(root / "eval" / "summary.json").get("mean_diagnostics") or (
+    ev = run.eval
+    if ev.scores.exists():
+        _scores_section(rep, pd.read_parquet(ev.scores), "")
+    if ev.calibration.exists():
+        _calibration_section(rep, pd.read_parquet(ev.calibration))
+    md = _read_json(ev.summary).get("mean_diagnostics") or (
         (fit.get("mean_diagnostics") or {}).get("validation") or (fit.get("mean_diagnostics") or {}).get("train"))
     _means_section(rep, [(name, md)])
     record = {"name": name, "folder": ".", "status": "done", "method": inf.get("method"), "seed": fit.get("seed"),
@@ -674,23 +676,23 @@ def build_report(directory, out=None, title: str | None = None) -> dict:
     paths written and the manifest.
     """
     root = Path(directory)
-    if (root / "grid.json").exists():
+    if GridFolder(root).grid.exists():
         rep = _grid_report(root, title)
-    elif (root / "fit.json").exists():
+    elif RunFolder(root).fit.exists():
         rep = _fit_report(root, title)
     else:
         raise DataError(root, "nothing to report here: no grid.json (bayes-cf ablate / demo) or fit.json "
                               "(bayes-cf fit)")
-    out = Path(out) if out is not None else root
-    out.mkdir(parents=True, exist_ok=True)
-    md, files = rep.markdown("report_files")
+    out = ReportFolder(out if out is not None else root)
+    out.path.mkdir(parents=True, exist_ok=True)
+    md, files = rep.markdown(ReportFolder.FILES)
     for fname, data in files.items():
-        atomic_write_bytes(out / "report_files" / fname, data)
-    for old in (out / "report_files").glob("*.png"):  # figures of an earlier report that this one has not
+        atomic_write_bytes(out.files / fname, data)
+    for old in out.files.glob("*.png"):  # figures of an earlier report that this one has not
         if old.name not in files:
             old.unlink()
-    atomic_write_text(out / "report.md", md)
-    atomic_write_text(out / "report.html", rep.html())
+    atomic_write_text(out.md, md)
+    atomic_write_text(out.html, rep.html())
     manifest = rep.manifest()
-    atomic_write_json(out / "report.json", manifest)
-    return {"html": str(out / "report.html"), "markdown": str(out / "report.md"), **manifest}
+    atomic_write_json(out.json, manifest)
+    return {"html": str(out.html), "markdown": str(out.md), **manifest}
