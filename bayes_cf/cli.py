@@ -101,8 +101,10 @@ def _cmd_fit(args) -> int:
                           "explained_variance": md.get("explained_variance")}))
         return 0
     if inference_spec.method != "map":
+        from bayes_cf.simulate import prior_predictive_check
+
         res = fit_bayes(model_spec, inference_spec, table, out_dir=args.out, seed=args.seed, quiet=args.quiet,
-                        overwrite=args.overwrite)
+                        overwrite=args.overwrite, prior_check=prior_predictive_check)
         d = res.diagnostics
         print(json.dumps({"model": model_spec.name, "method": inference_spec.method, "out": str(args.out),
                           **{k: d[k] for k in ("divergences", "max_r_hat", "min_ess_bulk", "bfmi") if k in d},

@@ -47,7 +47,7 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
         closed = replace(closed, map=replace(closed.map, max_epochs=3, patience=3, batch_size=8))
     nuts_spec = load_inference_spec(inf_dir / "nuts.toml")
     nuts_spec = replace(nuts_spec, split=replace(nuts_spec.split, **SPLIT))
-    # the spec's own four chains of 500 + 500: the lean sampler takes seconds for the pooled models
+    # the spec's own four chains of 500 + 500 on the closed-form potential
     if quick:
         nuts_spec = replace(nuts_spec, nuts=replace(nuts_spec.nuts, chains=2, warmup=30, draws=30, max_tree_depth=5),
                             bayes=replace(nuts_spec.bayes, n_segments=6, segment_length=30,

@@ -3,9 +3,10 @@
     python benchmarks/nuts_ess.py [--warmup 150] [--draws 200]
 
 Two cases on synthetic truth: the white-noise residual on 2,000 steps (40 segments of 50), and the SE
-residual on 20 segments of 50 steps. The project: the lean sampler of :mod:`bayes_cf.fitting.nuts` (what
-``bayes-cf fit --inference inference/nuts.toml`` runs for these models: the closed-form potential of
-:class:`bayes_cf.fitting.BayesianIDM`'s non-centred posterior and a NumPy NUTS). Beside it, in the same
+residual on 20 segments of 50 steps. The project: the lean path (Pyro's NUTS on the closed-form potential of
+:mod:`bayes_cf.fitting.potentials`, :func:`bayes_cf.fitting.nuts.nuts_chain`; what
+``bayes-cf fit --inference nuts`` runs for these models: the closed-form potential of
+:class:`bayes_cf.fitting.BayesianIDM`'s non-centred posterior). Beside it, in the same
 run: ``pyro_ours``, Pyro's NUTS on the project's Pyro model (``sampler = "pyro"``), and the reference,
 the same model written plainly in Pyro (log-normal priors on the parameters themselves, i.e. centred;
 ``MultivariateNormal``/``Normal`` likelihood; default NUTS, no JIT). One chain each, the same warm-up and
@@ -27,8 +28,9 @@ import torch
 from pyro.infer import MCMC, NUTS
 
 from bayes_cf.dynamics import IDMParams, Residual, idm_acceleration, simulate_truth
-from bayes_cf.fitting.bayes import BayesianIDM, RecordingNUTS, select_segments
-from bayes_cf.fitting.nuts import PooledIDMPotential, nuts_chain
+from bayes_cf.fitting.bayes import BayesianIDM, select_segments
+from bayes_cf.fitting.nuts import RecordingNUTS, nuts_chain
+from bayes_cf.fitting.potentials import PooledIDMPotential
 from bayes_cf.model import CarFollowingModel
 from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec
 from common import emit

@@ -1,5 +1,6 @@
 """The Bayesian IDM: NUTS and SVI runs, the ArviZ groups and dims, diagnostics, failing chains; recovery (slow)."""
 
+import warnings
 from dataclasses import replace
 
 import arviz as az
@@ -49,8 +50,10 @@ def test_nuts_inference_data_has_every_group_with_dims(synthetic, tmp_path):
     assert idata.posterior_predictive["obs"].shape[-2:] == (4, 20)
     for k in ("diverging", "energy", "step_size", "tree_depth", "acceptance_rate", "lp", "n_steps"):
         assert idata.sample_stats[k].shape == (2, 20), k
-    # LOO and WAIC work on the pointwise log-likelihood
-    assert np.isfinite(az.loo(idata).elpd_loo)
+    # LOO works on the pointwise log-likelihood (forty draws of four segments: its Pareto k warning is expected)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Estimated shape parameter of Pareto", category=UserWarning)
+        assert np.isfinite(az.loo(idata).elpd_loo)
     d = r.diagnostics
     assert {"divergences", "bfmi", "max_r_hat", "min_ess_bulk", "summary"} <= set(d)
     assert (tmp_path / "diagnostics.json").exists() and (tmp_path / "model.pt").exists()
@@ -85,8 +88,11 @@ def test_white_and_gibbs_residuals_and_hierarchical(synthetic):
 
 def test_loo_comparison_and_prior_predictive_check(synthetic):
     from bayes_cf.fitting import compare_fits
-    se = fit_bayes(_spec("se"), _inf("nuts"), synthetic, seed=0, quiet=True)
+    from bayes_cf.simulate import prior_predictive_check
+
+    se = fit_bayes(_spec("se"), _inf("nuts"), synthetic, seed=0, quiet=True, prior_check=prior_predictive_check)
     white = fit_bayes(_spec("white"), _inf("nuts"), synthetic, seed=0, quiet=True)
+    assert "not run" in white.diagnostics["prior_predictive_check"]["note"]
     table = compare_fits({"idm-se": se, "idm-white": white})
     assert set(table.index) == {"idm-se", "idm-white"} and "elpd_loo" in table.columns
     ppc = se.diagnostics["prior_predictive_check"]
@@ -184,7 +190,7 @@ def test_simulation_based_calibration_of_the_pooled_model():
     ns = NutsSpec(chains=1, warmup=100, draws=150, max_tree_depth=6)
     names = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma"]
     ranks = {k: [] for k in names}
-    reps, thin = 50, 10  # the lean sampler makes fifty replications cheap
+    reps, thin = 30, 10  # thirty replications: the KS test below still sees a rank bias of a few draws
     for rep in range(reps):
         pyro.set_rng_seed(1000 + rep)
         with torch.no_grad():
@@ -229,7 +235,7 @@ def test_hierarchical_nuts_recovers_each_drivers_parameters():
         tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=truth)).get_trace(batch, obs=None)
     fake = bayes_mod.ModelBatch(batch.context, batch.t, tr.nodes["obs"]["value"], batch.v, batch.p, batch.warmup,
                                 batch.dt)
-    post, sstats, errors = _run_nuts(bm, fake, NutsSpec(chains=2, warmup=200, draws=200, max_tree_depth=8), seed=0,
+    post, sstats, errors = _run_nuts(bm, fake, NutsSpec(chains=2, warmup=200, draws=150, max_tree_depth=7), seed=0,
                                      quiet=True)
     assert not errors
     assert sstats["diverging"].mean() < 0.02

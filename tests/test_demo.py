@@ -42,10 +42,13 @@ def test_quick_demo_writes_the_study(quick_demo):
 def test_quick_demo_rerun_resumes(quick_demo):
     out, summary = quick_demo
     scores = pd.read_parquet(out / "scores.parquet")
-    again = run_demo(out=out, quick=True, seed=0, quiet=True)
+    attempts = {p.parent.name: json.loads(p.read_text())["attempts"] for p in (out / "cells").glob("*/cell.json")}
+    run_demo(out=out, quick=True, seed=0, quiet=True)
     assert pd.read_parquet(out / "scores.parquet").equals(scores)
     assert "20 finished before, 0 to run" in (out / "grid.log").read_text()
-    assert again["wall_seconds"]["total"] < summary["wall_seconds"]["total"]
+    # no cell ran again (its record is the first attempt's)
+    assert attempts == {p.parent.name: json.loads(p.read_text())["attempts"]
+                        for p in (out / "cells").glob("*/cell.json")}
 
 
 def test_demo_command_line(quick_demo, tmp_path):

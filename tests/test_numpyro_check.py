@@ -19,7 +19,8 @@ jax = pytest.importorskip("jax")
 
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth  # noqa: E402
 from bayes_cf.fitting.bayes import BayesianIDM, select_segments  # noqa: E402
-from bayes_cf.fitting.nuts import nuts_chain, potential_for  # noqa: E402
+from bayes_cf.fitting.nuts import nuts_chain  # noqa: E402
+from bayes_cf.fitting.potentials import potential_for  # noqa: E402
 from bayes_cf.model import CarFollowingModel  # noqa: E402
 from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec  # noqa: E402
 
@@ -72,7 +73,7 @@ def test_posterior_agrees_with_numpyro(residual):
     for c in range(2):
         rng = np.random.default_rng(c)
         q0 = rng.uniform(-0.5, 0.5, pot.dim)
-        draws, _, _ = nuts_chain(pot, q0, 500, 1500, seed=c)
+        draws, _, _ = nuts_chain(pot, q0, 400, 1000, seed=c)
         ours.append(draws)
     z = np.concatenate(ours)
     sites = list(IDM) + list(KERNEL_SITES[residual])

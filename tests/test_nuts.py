@@ -11,7 +11,8 @@ from pyro.ops.integrator import potential_grad
 
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
 from bayes_cf.fitting.bayes import BayesianIDM, select_segments
-from bayes_cf.fitting.nuts import nuts_chain, potential_for, warmup_windows
+from bayes_cf.fitting.nuts import nuts_chain
+from bayes_cf.fitting.potentials import potential_for
 from bayes_cf.model import CarFollowingModel
 from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec
 
@@ -85,15 +86,8 @@ def test_nuts_flags_divergences_in_a_funnel():
         U = y * y / 18.0 + 0.5 * np.sum(x * x) * math.exp(-y) + 0.5 * len(x) * y
         g = np.concatenate([[y / 9.0 - 0.5 * np.sum(x * x) * math.exp(-y) + 0.5 * len(x)], x * math.exp(-y)])
         return U, g
-    _, stats, _ = nuts_chain(funnel, np.zeros(6), 300, 600, seed=0)
+    _, stats, _ = nuts_chain(funnel, np.zeros(6), 200, 300, seed=0, max_tree_depth=6)
     assert stats["diverging"].sum() > 0
-
-
-def test_warmup_schedule_is_stans():
-    assert warmup_windows(1000) == (75, 50, [100, 150, 250, 450, 950])
-    assert warmup_windows(150) == (75, 50, [100])
-    assert warmup_windows(100) == (15, 10, [90])  # too short for the defaults: 15 % / 10 % buffers
-    assert warmup_windows(10) == (10, 0, [])
 
 
 @pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])

@@ -313,7 +313,10 @@ def _fit_cell(cell: Cell, table: PairTable, run: RunFolder):
         elif cell.inference.method == "oracle":
             fit_oracle(cell.inference, table, out_dir=run.path, seed=cell.seed, lock=False)
         else:
-            fit_bayes(cell.model, cell.inference, table, out_dir=run.path, seed=cell.seed, quiet=True, lock=False)
+            from bayes_cf.simulate import prior_predictive_check
+
+            fit_bayes(cell.model, cell.inference, table, out_dir=run.path, seed=cell.seed, quiet=True, lock=False,
+                      prior_check=prior_predictive_check)
     return load_run(run.path)
 
 

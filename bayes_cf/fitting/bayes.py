@@ -40,12 +40,13 @@ import numpy as np
 import pyro
 import pyro.distributions as dist
 import torch
-from pyro.infer import MCMC, NUTS
+from pyro.infer import MCMC
 
 from bayes_cf import settings
 from bayes_cf.data.segments import segment
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, SpecError
+from bayes_cf.fitting.nuts import RecordingNUTS
 from bayes_cf.kernels import residual_class
 from bayes_cf.linalg import JitterWarning
 from bayes_cf.means import IDM_PARAMS
@@ -56,8 +57,8 @@ from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.runfolder import RunFolder
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
-__all__ = ["BayesianIDM", "BayesResult", "RecordingNUTS", "compare_fits", "diagnostics", "fit_bayes",
-           "posterior_draws", "prior_predictive_check", "loo_by_group", "svi_against_nuts", "select_segments", "white_nugget"]
+__all__ = ["BayesianIDM", "BayesResult", "compare_fits", "diagnostics", "fit_bayes",
+           "posterior_draws", "loo_by_group", "svi_against_nuts", "select_segments", "white_nugget"]
 
 
 
@@ -161,10 +162,10 @@ class BayesianIDM:
         sampled = self.model.residual.sampled_scales  # the residual's own scales are sampled; Gibbs has none
         kp = {k: _nc(k, self.priors[k]) for k in sampled} or None
         fixed = white_nugget(self.model.spec)
-        s0 = (torch.tensor(fixed, dtype=torch.float64) if fixed is not None
-              else _nc("sigma_0", self.priors["sigma_0"]))
+        nugget = (torch.tensor(fixed, dtype=torch.float64) if fixed is not None
+                  else _nc("sigma_0", self.priors["sigma_0"]))
         a_mean = self.model.mean(batch.context, batch.warmup, params=theta).a
-        scales = [s0] + list((kp or {}).values())
+        scales = [nugget] + list((kp or {}).values())
         if not (bool(torch.isfinite(a_mean).all())
                 and all(bool(((x > 1e-8) & (x < 1e6)).all()) for x in scales)):
             # outside the support the sampler can handle (a warm-up proposal with v0 near 0, or a scale
@@ -173,8 +174,8 @@ class BayesianIDM:
             pyro.factor("outside_support", torch.tensor(-math.inf, dtype=torch.float64))
             theta = {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in IDM_PARAMS}
             kp = None if kp is None else {k: torch.tensor(self.priors[k][0], dtype=torch.float64) for k in kp}
-            s0 = torch.tensor(fixed if fixed is not None else self.priors["sigma_0"][0], dtype=torch.float64)
-        d = self.model.distribution(batch, mean_kwargs={"params": theta}, kernel_params=kp, sigma_0=s0)
+            nugget = torch.tensor(fixed if fixed is not None else self.priors["sigma_0"][0], dtype=torch.float64)
+        d = self.model.distribution(batch, mean_kwargs={"params": theta}, kernel_params=kp, sigma_0=nugget)
         if obs is True:
             obs = self.model.observations(batch, self.model.spec.likelihood)
         with pyro.plate("segments", batch.n_segments):
@@ -192,41 +193,6 @@ class BayesianIDM:
         fixed = white_nugget(self.model.spec)
         if fixed is not None:
             out["sigma_0"] = np.full(np.shape(next(iter(z.values())))[:2] if z else (), fixed)
-        return out
-
-
-class RecordingNUTS(NUTS):
-    """Pyro's NUTS, recording per-iteration statistics: leapfrog steps, tree depth, mean acceptance,
-    divergence, step size and the Hamiltonian after the momentum refresh (for BFMI)."""
-
-    def setup(self, warmup_steps, *args, **kwargs):
-        self.stats = []
-        super().setup(warmup_steps, *args, **kwargs)
-
-    def _sample_r(self, name):
-        r, r_unscaled = super()._sample_r(name)
-        self._kinetic_now = float(self._kinetic_energy(r_unscaled))
-        return r, r_unscaled
-
-    def _build_basetree(self, *args, **kwargs):
-        tree = super()._build_basetree(*args, **kwargs)
-        self._steps_now += 1
-        self._acc_now += float(tree.sum_accept_probs)
-        return tree
-
-    def sample(self, params):
-        self._steps_now, self._acc_now, self._kinetic_now = 0, 0.0, float("nan")
-        _, pe, _ = self._fetch_from_cache()
-        n_div = len(self._divergences)
-        out = super().sample(params)
-        _, pe_new, _ = self._fetch_from_cache()
-        n = max(self._steps_now, 1)
-        self.stats.append({
-            "n_steps": self._steps_now, "tree_depth": int(math.ceil(math.log2(n + 1))) if self._steps_now else 0,
-            "acceptance_rate": self._acc_now / n, "diverging": len(self._divergences) > n_div,
-            "step_size": float(self.step_size),
-            "energy": (float(pe) if pe is not None else float("nan")) + self._kinetic_now,
-            "lp": -float(pe_new) if pe_new is not None else float("nan")})
         return out
 
 
@@ -253,13 +219,14 @@ def posterior_draws(idata, n: int, seed: int = 0) -> dict:
 
 
 def _lean(bm: BayesianIDM, ns) -> bool:
-    from bayes_cf.fitting.nuts import supports
+    from bayes_cf.fitting.potentials import supports
 
     return ns.sampler == "lean" and supports(bm)
 
 
 def _run_lean_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
-    """The lean sampler (:mod:`bayes_cf.fitting.nuts`): chains one after another, each seeded, with BLAS on
+    """The lean path: Pyro's NUTS on the closed-form potential (:mod:`bayes_cf.fitting.potentials`,
+    :mod:`bayes_cf.fitting.nuts`): chains one after another, each seeded, with BLAS on
     one thread (its matrices are one segment long, T x T: a second thread only adds synchronisation, and on a
     busy machine several times the work)."""
     from threadpoolctl import threadpool_limits
@@ -269,7 +236,8 @@ def _run_lean_nuts(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
 
 
 def _lean_chains(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
-    from bayes_cf.fitting.nuts import nuts_chain, potential_for
+    from bayes_cf.fitting.nuts import nuts_chain
+    from bayes_cf.fitting.potentials import potential_for
 
     pot = potential_for(bm, batch)
     chains, stats, errors = [], [], []
@@ -280,21 +248,13 @@ def _lean_chains(bm: BayesianIDM, batch, ns, seed: int, quiet: bool):
             if math.isfinite(pot(q0)[0]):
                 break
             q0 = rng.uniform(-2.0, 2.0, pot.dim)
-        bar = None
-        if not quiet and _tty():
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=ns.warmup + ns.draws, desc=f"NUTS chain {c + 1}/{ns.chains}", unit="it", leave=False)
         try:
             draws, st, _ = nuts_chain(pot, q0, ns.warmup, ns.draws, seed=seed * 1009 + c,
                                       target_accept=ns.target_accept, max_tree_depth=ns.max_tree_depth,
-                                      dense_mass=ns.dense_mass, progress=(lambda i: bar.update(1)) if bar is not None else None)
+                                      dense_mass=ns.dense_mass, progress=not quiet and _tty())
         except Exception as exc:  # one failing chain does not lose the others' draws
             errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
             continue
-        finally:
-            if bar is not None:
-                bar.close()
         chains.append(pot.draws_to_sites(draws))
         stats.append(st)
     if not chains:
@@ -395,10 +355,10 @@ def _pointwise(bm: BayesianIDM, batch, post: dict, n_pred: int, seed: int):
 
 
 def _closed_form_ll(bm: BayesianIDM, batch, post: dict):
-    """``(chain, draw) -> (n,)`` per-segment log-likelihoods from the lean sampler's closed form (the same
+    """``(chain, draw) -> (n,)`` per-segment log-likelihoods from the closed-form potential (the same
     density as the Pyro model's, tested equal), or ``None`` where it does not apply (multi-state,
     hierarchical)."""
-    from bayes_cf.fitting.nuts import PooledIDMPotential, supports
+    from bayes_cf.fitting.potentials import PooledIDMPotential, supports
 
     if bm.hierarchical or not supports(bm):
         return None
@@ -538,33 +498,6 @@ def loo_by_group(idata, by: str = "segment"):
     return loo, loo.pareto_k.to_series()
 
 
-def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: dict, n_draws: int = 100,
-                           horizon: float = 10.0, seed: int = 0, max_starts: int = 5) -> dict:
-    """Simulate rollouts with parameters drawn from the priors; report implausible outcomes.
-
-    Returns the share of rollouts with any ``|a| > 9 m/s^2``, the share that collide, and how many
-    rollouts and starts that covered.
-    """
-    from bayes_cf.simulate.rollout import simulate_rollouts, forecast_starts
-
-    rng = np.random.default_rng(seed)
-    names = list(IDM_PARAMS) + [k for k in ("lengthscale", "sigma", "sigma_0")
-                                if k != "lengthscale" or k in model.residual.sampled_scales]
-    draws = {k: priors[k][0] * np.exp(priors[k][1] * rng.standard_normal(n_draws)) for k in names}
-    if white_nugget(model.spec) is not None:
-        draws["sigma_0"] = np.full(n_draws, white_nugget(model.spec))
-    starts = forecast_starts(table, 60, every=10.0, horizon=horizon)
-    if len(starts) == 0:
-        return {"rollouts": 0, "note": "no pair long enough for a prior predictive check"}
-    starts = starts.iloc[np.linspace(0, len(starts) - 1, min(max_starts, len(starts))).astype(int)]
-    ro = simulate_rollouts(model, table, samples=n_draws, horizon=horizon, seed=seed, starts=starts,
-                           draws=draws, keep_scales=False)
-    big = (np.abs(ro.sim["a"]) > 9.0).any(-1)
-    return {"rollouts": ro.n_rollouts, "starts": len(starts), "share_abs_a_over_9": float(big.mean()),
-            "share_collisions": float(ro.collided.mean()),
-            "share_implausible": float((big | ro.collided).mean())}
-
-
 def _atomic_netcdf(idata, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".nc", dir=path.parent)
@@ -578,28 +511,33 @@ def _atomic_netcdf(idata, path: Path) -> None:
 
 
 def fit_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0,
-              quiet: bool = False, overwrite: bool = False, lock: bool = True) -> BayesResult:
+              quiet: bool = False, overwrite: bool = False, lock: bool = True, prior_check=None) -> BayesResult:
     """Fit the Bayesian IDM by NUTS or SVI; write ``posterior.nc``, ``diagnostics.json``, ``model.pt``.
 
     For the Gibbs residual the context network is first fitted by MAP (``inference_spec.map``) and, under
     NUTS, held fixed. ``out_dir`` is locked while written (``lock=False`` when the caller holds a lock above
     it); a folder holding another fit's finished result is refused unless ``overwrite``.
+
+    ``prior_check(model, train_table, priors, seed=)`` runs the prior predictive check when the spec asks for
+    one (``[bayes] prior_predictive``); it simulates, so it lives with the simulator
+    (:func:`bayes_cf.simulate.prior_predictive_check`, what ``bayes-cf fit`` and the grid pass). Without it the
+    diagnostics say the check was not run.
     """
     if out_dir is None:
-        return _fit_bayes(model_spec, inference_spec, data, None, seed, quiet)
+        return _fit_bayes(model_spec, inference_spec, data, None, seed, quiet, prior_check)
     from bayes_cf.fitting.map import guard_run_folder
     from bayes_cf.runfolder import ensure_folder, locked
 
     if not lock:
         ensure_folder(out_dir)
         guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
-        return _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet)
+        return _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_check)
     with locked(out_dir, "run folder"):
         guard_run_folder(out_dir, model_spec, inference_spec, seed, data, overwrite)
-        return _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet)
+        return _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_check)
 
 
-def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesResult:
+def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_check=None) -> BayesResult:
     from bayes_cf.fitting.map import fit_map, fitted_parameters, split_for
 
     method = inference_spec.method
@@ -639,7 +577,10 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet) -> BayesR
     if method == "nuts":
         diag["sampler"] = "lean" if _lean(bm, inference_spec.nuts) else "pyro"
     if bs.prior_predictive:
-        diag["prior_predictive_check"] = prior_predictive_check(model, split.train, inference_spec.priors, seed=seed)
+        diag["prior_predictive_check"] = (prior_check(model, split.train, inference_spec.priors, seed=seed)
+                                          if prior_check is not None else
+                                          {"note": "not run: fit_bayes was given no prior_check (pass "
+                                                   "bayes_cf.simulate.prior_predictive_check)"})
     diag["seconds"] = time.perf_counter() - t0
     # a model at the posterior mean (for single-model uses); simulation takes the draws
     named = bm.constrain(post)

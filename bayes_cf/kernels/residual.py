@@ -209,6 +209,10 @@ class StationaryResidual(GPResidual):
 
     def forward(self, x1, x2=None, diag: bool = False, lengthscale=None, sigma=None) -> torch.Tensor:
         x2 = x1 if x2 is None else x2
+        if diag and x2 is x1:  # k(x, x) = sigma^2 for a stationary kernel: no kernel call (a simulation step's)
+            s = self.sigma if sigma is None else torch.as_tensor(sigma, dtype=x1.dtype)
+            s2 = s.to(x1) ** 2
+            return s2[..., None].expand(*torch.broadcast_shapes(s2.shape + (1,), x1.shape[:-1]))
         if lengthscale is None and sigma is None:
             K = self.kernel.forward(x1, x2, diag=diag)
             return K.to_dense() if isinstance(K, LinearOperator) else K

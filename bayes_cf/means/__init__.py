@@ -4,13 +4,13 @@ Each maps a context ``(n, warmup + L, 3)`` of raw ``(s, dv, v)`` to :class:`Mean
 ``L`` steps, and has a ``step`` method for simulation. :func:`make_mean` builds one from a model spec.
 """
 
-from bayes_cf.means.base import L_MIN, SIGMA_MIN, ContextScaler, MeanOutput, PositiveHeads
+from bayes_cf.means.base import L_MIN, SIGMA_MIN, ContextScaler, MeanOutput, AccelScaleHeads
 from bayes_cf.means.deepar_mean import DeepARMean
 from bayes_cf.means.idm_mean import IDM_PARAMS, IDMMean
 from bayes_cf.means.mlp_mean import MLPMean
 
 __all__ = ["ContextScaler", "DeepARMean", "IDMMean", "IDM_PARAMS", "L_MIN", "MLPMean", "MeanOutput",
-           "PositiveHeads", "SIGMA_MIN", "make_mean"]
+           "AccelScaleHeads", "SIGMA_MIN", "make_mean"]
 
 
 def make_mean(spec):

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-__all__ = ["MeanOutput", "ContextScaler", "PositiveHeads", "QUANTILE_LEVELS", "inverse_softplus", "L_MIN", "SIGMA_MIN"]
+__all__ = ["MeanOutput", "ContextScaler", "AccelScaleHeads", "QUANTILE_LEVELS", "inverse_softplus", "L_MIN", "SIGMA_MIN"]
 
 #: Floors added after the softplus of the lengthscale (s) and scale (m/s^2) heads, so that a kernel
 #: matrix never degenerates numerically; both are far below the values the data support.
@@ -65,8 +65,9 @@ class ContextScaler(nn.Module):
         return (context - self.loc.to(context)) / self.scale.to(context)
 
 
-class PositiveHeads(nn.Module):
-    """Three feed-forward heads with SiLU: mean acceleration, and softplus lengthscale and scale.
+class AccelScaleHeads(nn.Module):
+    """The heads of a neural mean: the mean acceleration, and the residual's lengthscale and scale (positive,
+    by a softplus), three feed-forward heads with SiLU.
 
     .. math::
 

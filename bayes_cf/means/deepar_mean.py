@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from bayes_cf.means.base import ContextScaler, MeanOutput, PositiveHeads
+from bayes_cf.means.base import ContextScaler, MeanOutput, AccelScaleHeads
 
 __all__ = ["DeepARMean"]
 
@@ -38,7 +38,7 @@ class DeepARMean(nn.Module):
         self.scaler = ContextScaler()
         self.lstm = nn.LSTM(3, hidden, layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
         self.drop = nn.Dropout(dropout)
-        self.heads = PositiveHeads(hidden, head_hidden, init_lengthscale, init_sigma)
+        self.heads = AccelScaleHeads(hidden, head_hidden, init_lengthscale, init_sigma)
 
     def forward(self, context: torch.Tensor, warmup: int = 0) -> MeanOutput:
         """Outputs over the span: ``context`` is ``(n, warmup + L, 3)`` raw ``(s, dv, v)`` in SI units."""

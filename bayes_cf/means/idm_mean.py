@@ -7,7 +7,7 @@ from gpytorch.constraints import Positive
 from torch import nn
 
 from bayes_cf.dynamics.idm import idm_acceleration
-from bayes_cf.means.base import ContextScaler, MeanOutput, PositiveHeads
+from bayes_cf.means.base import ContextScaler, MeanOutput, AccelScaleHeads
 
 __all__ = ["IDMMean", "IDM_PARAMS"]
 
@@ -53,7 +53,7 @@ class IDMMean(nn.Module):
             self.set_param(name, value)
         if context_net:
             self.context = nn.Sequential(nn.Linear(3, context_hidden), nn.SiLU())
-            self.heads = PositiveHeads(context_hidden, context_hidden, init_lengthscale, init_sigma)
+            self.heads = AccelScaleHeads(context_hidden, context_hidden, init_lengthscale, init_sigma)
 
     def register_constraint(self, name: str, constraint) -> None:
         self._constraints = getattr(self, "_constraints", {})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from bayes_cf.means.base import ContextScaler, MeanOutput, PositiveHeads
+from bayes_cf.means.base import ContextScaler, MeanOutput, AccelScaleHeads
 
 __all__ = ["MLPMean"]
 
@@ -36,7 +36,7 @@ class MLPMean(nn.Module):
             layers += [nn.Linear(width, hidden), nn.SiLU(), nn.Dropout(dropout)]
             width = hidden
         self.body = nn.Sequential(*layers)
-        self.heads = PositiveHeads(width, head_hidden, init_lengthscale, init_sigma)
+        self.heads = AccelScaleHeads(width, head_hidden, init_lengthscale, init_sigma)
 
     def embed(self, context: torch.Tensor, warmup: int) -> torch.Tensor:
         """``(n, L, 3 * delay)``: for each span step, the flattened last ``delay`` context rows."""

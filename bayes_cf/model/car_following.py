@@ -120,9 +120,9 @@ class CarFollowingModel(nn.Module):
         """The likelihood's distribution for a batch (batch shape ``(n,)``)."""
         out = self.mean_outputs(batch, **(mean_kwargs or {}))
         a_mean = out.a.to(batch.t.dtype)
-        s0 = self.sigma_0 if sigma_0 is None else sigma_0
+        nugget = self.sigma_0 if sigma_0 is None else sigma_0
         if self.spec.likelihood == "accel":
-            return BatchGaussian(a_mean, self.covariance(batch.t, out, kernel_params), s0)
+            return BatchGaussian(a_mean, self.covariance(batch.t, out, kernel_params), nugget)
         # multi-state: one-step predictions of v and p from the observed state
         t = batch.t[:, :-1]
         if out.l is not None:
@@ -132,7 +132,7 @@ class CarFollowingModel(nn.Module):
         a0 = a_mean[:, :-1]
         loc = torch.stack([a0, batch.v[:, :-1] + a0 * dt,
                            batch.p[:, :-1] + batch.v[:, :-1] * dt + 0.5 * a0 * dt * dt], -2)
-        noise = self.noise_std if sigma_0 is None else torch.cat([s0.reshape(1), self.noise_std[1:]])
+        noise = self.noise_std if sigma_0 is None else torch.cat([nugget.reshape(1), self.noise_std[1:]])
         return MultiStateGaussian(loc, K, noise, dt)
 
     @staticmethod

@@ -9,8 +9,8 @@ step of the horizon
 2. conditions the residual GP on that rollout's last ``H`` residuals (observed ``a - a_mean`` before the
    start, simulated after) and draws the next residual from ``N(mu, sigma^2)`` with
    ``mu = k*^T (K + N)^-1 r`` and ``sigma^2 = k** - k*^T (K + N)^-1 k*`` (the nugget is not added to
-   the draw). ``N`` is diagonal per slot: ``s0^2`` for a residual computed from the record, a jitter for
-   one the simulation drew (``conditioning="exact"``, the default), or ``s0^2`` for every slot
+   the draw). ``N`` is diagonal per slot: ``sigma_0^2`` for a residual computed from the record, a jitter for
+   one the simulation drew (``conditioning="exact"``, the default), or ``sigma_0^2`` for every slot
    (``conditioning="paper"``, the paper's Algorithm 1 taken literally, which under-disperses the draws:
    see :mod:`bayes_cf.likelihoods.conditioning`);
 3. integrates ``v += a dt``, ``p += (v_old + v_new) dt / 2``.
@@ -291,27 +291,33 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
             for k in events:
                 events[k][i0:i1] = res[k].reshape(i1 - i0, M)
 
-        if workers is None:
-            workers = 2 if torch.get_num_threads() >= 2 else 1
-        n_workers = max(1, min(int(workers), len(spans)))
-        if n_workers == 1:
-            for span in spans:
-                work(span)
-        else:  # chunks are independent and their random numbers are drawn: the result is the same
-            from concurrent.futures import ThreadPoolExecutor
-
-            threads = torch.get_num_threads()
-            try:
-                with ThreadPoolExecutor(n_workers) as pool:
-                    list(pool.map(lambda span: work(span, one_thread=True), spans))
-            finally:
-                torch.set_num_threads(threads)
+        _run_chunks(work, spans, workers)
     truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
     return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
                     speed_clipped=clipped, history=H, dt=dt, seed=int(seed), events=events,
                     info={"model": spec.name, "samples": M, "conditioning": conditioning, "residual": residual,
                           "limits": limits.to_dict(),
                           "training_range_known": bool(torch.isfinite(mean.scaler.quantiles).all())})
+
+
+def _run_chunks(work, spans: list, workers: int | None) -> None:
+    """``work(span)`` for every chunk, on ``workers`` threads (default two where torch has two or more); chunks
+    are independent and their random numbers drawn up front, so the result does not depend on it."""
+    if workers is None:
+        workers = 2 if torch.get_num_threads() >= 2 else 1
+    n_workers = max(1, min(int(workers), len(spans)))
+    if n_workers == 1:
+        for span in spans:
+            work(span)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    threads = torch.get_num_threads()
+    try:
+        with ThreadPoolExecutor(n_workers) as pool:
+            list(pool.map(lambda span: work(span, one_thread=True), spans))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _column(out: MeanOutput) -> MeanOutput:
@@ -381,14 +387,14 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
     if window is None and given:  # posterior draws of the scales; a scale not drawn stays at the fit's value
         given = {k: given.get(k, torch.full((R,), v, dtype=gp)) for k, v in gp_residual.own_scales().items()}
     kp = gp_residual.hyper(window, None if window is not None else given)
-    s0 = _per_rollout(draws["sigma_0"], n0, M, gp) if "sigma_0" in draws else model.sigma_0.to(gp)
+    nugget = _per_rollout(draws["sigma_0"], n0, M, gp) if "sigma_0" in draws else model.sigma_0.to(gp)
     cond = None
     if residual != "off":
         hist_var = None
         if residual == "unconditioned":  # the window's recorded slots carry no information
             prior = gp_residual.forward(X, X, diag=True, **kp)
             hist_var = unobserved_variance(prior)  # broadcastable: a shared window stays shared
-        cond = SlidingConditioner(gp_residual, X, r_hist, s0, conditioning=conditioning, history_var=hist_var, **kp)
+        cond = SlidingConditioner(gp_residual, X, r_hist, nugget, conditioning=conditioning, history_var=hist_var, **kp)
 
     rep = lambda x: torch.as_tensor(x, dtype=gp).repeat_interleave(M, 0)  # noqa: E731
     p, v = rep(arr["p0"]), rep(arr["v0"])

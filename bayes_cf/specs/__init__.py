@@ -155,8 +155,8 @@ class NutsSpec:
     target_accept: float = 0.8
     max_tree_depth: int = 10
     jit: bool = False
-    sampler: str = "lean"   # lean (closed-form potential, NumPy NUTS; acceleration-only models) | pyro
-    dense_mass: bool = False  # lean sampler: adapt a dense metric (needs long warm-up windows)
+    sampler: str = "lean"   # lean (Pyro's NUTS on the closed-form potential; acceleration-only models) | pyro
+    dense_mass: bool = False  # adapt a dense mass matrix (needs long warm-up windows)
 
 
 @dataclass(frozen=True)

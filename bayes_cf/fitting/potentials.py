@@ -1,0 +1,320 @@
+"""The Bayesian IDM's posterior in closed form: the potential ``U(z)`` and its gradient, without tracing.
+
+Pyro's NUTS on the Pyro model re-traces the model and autograds through it at every leapfrog step, a few
+milliseconds for a model whose arithmetic takes tens of microseconds. Here the same posterior is evaluated
+directly:
+
+* :class:`PooledIDMPotential`: ``U(z) = |z|^2 / 2 - log p(a | theta(z))`` over the standard-normal sites
+  ``z_<name>`` of :class:`~bayes_cf.fitting.bayes.BayesianIDM` (``theta = median * exp(log_sd * z)``), with
+  its gradient in closed form (the IDM's partial derivatives; ``C^-1 r`` and
+  ``(alpha alpha^T - C^-1) / 2`` for the Gaussian). The segments of a stationary kernel share one time
+  grid, so they share one ``T x T`` covariance and one Cholesky; under NUTS the Gibbs kernel's context
+  network is fixed, so each segment's ``K`` is fixed and is diagonalised once, and only the nugget moves.
+  It equals Pyro's potential for the same model up to a constant (tested).
+* :class:`HierarchicalIDMPotential`: the likelihood in closed form per segment, the small map from the
+  hyper-parameters to the drivers' parameters by torch.
+
+The acceleration-only likelihood with a residual of :data:`CLOSED_FORMS` takes this path; the sampler that
+runs it is Pyro's NUTS (:mod:`bayes_cf.fitting.nuts`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+__all__ = ["CLOSED_FORMS", "HierarchicalIDMPotential", "PooledIDMPotential", "potential_for", "supports"]
+
+IDM = ("v0", "T", "s0", "a", "b")
+
+
+#: Residuals whose likelihood is written out here; others run NUTS on the traced Pyro model.
+CLOSED_FORMS = ("gibbs", "matern52", "se", "white")
+
+
+def supports(bm) -> bool:
+    """Whether the closed-form path takes this Bayesian model (the acceleration-only likelihood, a residual of
+    :data:`CLOSED_FORMS`)."""
+    return bm.model.spec.likelihood == "accel" and bm.model.spec.residual in CLOSED_FORMS
+
+
+def potential_for(bm, batch):
+    """The lean potential of a Bayesian IDM: pooled or hierarchical."""
+    return HierarchicalIDMPotential(bm, batch) if bm.hierarchical else PooledIDMPotential(bm, batch)
+
+
+def _kernel_sites(residual: str) -> list:
+    if residual in ("se", "matern52"):
+        return ["lengthscale", "sigma", "sigma_0"]
+    return ["sigma"] if residual == "white" else ["sigma_0"]
+
+
+class _Likelihood:
+    """``log p(a | IDM parameters, kernel parameters)`` and its gradient, in closed form.
+
+    The IDM parameters may be per segment (arrays of shape ``(n, 1)``); the gradient then is per segment.
+    """
+
+    def __init__(self, bm, batch):
+        from bayes_cf.model.car_following import white_nugget
+
+        if not supports(bm):
+            raise ValueError("the lean potential takes the acceleration-only likelihood and the residuals "
+                             f"{', '.join(CLOSED_FORMS)}")
+        model = bm.model
+        self.residual = model.spec.residual
+        x = batch.context[:, batch.warmup:].double().numpy()
+        self.s, self.dv, self.v = x[..., 0], x[..., 1], x[..., 2]
+        self.y = model.observations(batch, "accel").double().numpy()
+        self.n, self.T = self.y.shape
+        self.kernel_sites = _kernel_sites(self.residual)
+        if self.residual == "white":
+            self.white_nugget2 = white_nugget(model.spec) ** 2
+        elif self.residual == "gibbs":  # the network's K per segment, fixed under NUTS; the nugget sampled
+            with torch.no_grad():  # the kernels' forward gives dense tensors
+                K = model.covariance(batch.t, model.mean_outputs(batch))
+            lam, Q = np.linalg.eigh(K.double().numpy())
+            self.lam, self.Q = np.clip(lam, 0.0, None), Q
+        else:
+            t = batch.t.double().numpy()
+            r = np.abs(t[:, :, None] - t[:, None, :])
+            if not np.allclose(r, r[:1], atol=1e-9):
+                raise ValueError("the segments' time grids differ: the lean potential needs one shared grid")
+            self.r = r[0]
+
+    def _idm(self, v0, T, s0, a, b):
+        """The IDM mean ``(n, T)`` and its partial derivatives ``(5, n, T)`` (``max(0, .)``'s subgradient 0)."""
+        s, dv, v = self.s, self.dv, self.v
+        i2 = v * dv * (0.5 / np.sqrt(a * b))
+        inter = v * T + i2
+        on = inter > 0
+        s_star = s0 + np.where(on, inter, 0.0)
+        ratio = s_star / s
+        vv = (v / v0) ** 4
+        base = 1.0 - vv - ratio ** 2
+        c = -2.0 * a * ratio / s                          # d mean / d s_star
+        c_on = np.where(on, c, 0.0)
+        grads = (a * 4.0 * vv / v0,                       # v0
+                 c_on * v,                                # T
+                 c,                                       # s0
+                 base - c_on * i2 / (2.0 * a),            # a
+                 -c_on * i2 / (2.0 * b))                  # b
+        return a * base, grads
+
+    def _stationary(self, ell, sig):
+        r = self.r
+        if self.residual == "se":
+            k = sig * sig * np.exp(-0.5 * (r / ell) ** 2)
+            dk_dell = k * r * r / ell ** 3
+        else:  # Matérn-5/2
+            u = math.sqrt(5.0) * r / ell
+            e = np.exp(-u)
+            k = sig * sig * (1.0 + u + u * u / 3.0) * e
+            dk_dell = sig * sig * u * u * (1.0 + u) / (3.0 * ell) * e
+        return k, dk_dell, 2.0 * k / sig
+
+    def segment_ll(self, idm, kern) -> np.ndarray:
+        """``(n,)`` log-likelihood of each segment (no gradient); ``-inf`` everywhere outside the support."""
+        with np.errstate(all="ignore"):
+            mean, _ = self._idm(*idm)
+            res = self.y - mean
+            const = 0.5 * self.T * math.log(2.0 * math.pi)
+            if self.residual == "white":
+                var = kern[0] ** 2 + self.white_nugget2
+                ll = -0.5 * np.sum(res * res, -1) / var - 0.5 * self.T * math.log(var) - const
+            elif self.residual == "gibbs":
+                d = self.lam + kern[0] ** 2
+                proj = np.einsum("nij,ni->nj", self.Q, res)
+                ll = -0.5 * np.sum(proj * proj / d, -1) - 0.5 * np.sum(np.log(d), -1) - const
+            else:
+                ell, sig, s0n = kern
+                k, _, _ = self._stationary(ell, sig)
+                try:
+                    L = np.linalg.cholesky(k + s0n * s0n * np.eye(self.T))
+                except np.linalg.LinAlgError:
+                    return np.full(self.n, -math.inf)
+                Linv = _tri_inv(L)
+                w = res @ Linv.T                                               # rows L^-1 r
+                ll = -0.5 * np.sum(w * w, -1) - np.sum(np.log(np.diag(L))) - const
+        return np.where(np.isfinite(ll), ll, -math.inf)
+
+    def __call__(self, idm, kern, per_segment: bool = False):
+        """``(ll, d ll / d idm, d ll / d kern)`` for IDM parameters ``idm`` (5 scalars, or ``(5, n, 1)`` per
+        segment) and kernel parameters ``kern`` (in the order of ``kernel_sites``); the IDM gradient is
+        ``(5,)``, or ``(5, n)`` with ``per_segment``; ``ll = -inf`` outside the support."""
+        fail = (-math.inf, None, None)
+        with np.errstate(all="ignore"):
+            mean, dmean = self._idm(*idm)
+            if not np.all(np.isfinite(mean)):
+                return fail
+            res = self.y - mean
+            g_k = np.zeros(len(kern))
+            if self.residual == "white":
+                var = kern[0] ** 2 + self.white_nugget2
+                ll = -0.5 * np.sum(res * res) / var - 0.5 * res.size * math.log(2.0 * math.pi * var)
+                alpha = res / var
+                g_k[0] = (0.5 * np.sum(res * res) / var ** 2 - 0.5 * res.size / var) * 2.0 * kern[0]
+            elif self.residual == "gibbs":
+                d = self.lam + kern[0] ** 2                                    # (n, T)
+                proj = np.einsum("nij,ni->nj", self.Q, res)                    # Q^T r
+                ll = -0.5 * np.sum(proj * proj / d) - 0.5 * np.sum(np.log(d)) - 0.5 * res.size * math.log(2 * math.pi)
+                alpha = np.einsum("nij,nj->ni", self.Q, proj / d)              # C^-1 r
+                g_k[0] = 0.5 * (np.sum(alpha * alpha) - np.sum(1.0 / d)) * 2.0 * kern[0]
+            else:
+                ell, sig, s0n = kern
+                k, dk_dell, dk_dsig = self._stationary(ell, sig)
+                C = k + s0n * s0n * np.eye(self.T)
+                try:
+                    L = np.linalg.cholesky(C)
+                except np.linalg.LinAlgError:
+                    return fail
+                Linv = _tri_inv(L)
+                Cinv = Linv.T @ Linv
+                alpha = res @ Cinv                                             # C symmetric: rows are C^-1 r
+                ll = (-0.5 * np.sum(alpha * res) - self.n * np.sum(np.log(np.diag(L)))
+                      - 0.5 * res.size * math.log(2 * math.pi))
+                G = 0.5 * (alpha.T @ alpha - self.n * Cinv)                    # d ll / d C
+                g_k[:] = np.sum(G * dk_dell), np.sum(G * dk_dsig), np.trace(G) * 2.0 * s0n
+            if per_segment:
+                g_idm = np.stack([np.sum(d * alpha, -1) for d in dmean])      # (5, n)
+            else:
+                g_idm = np.array([float(np.vdot(d, alpha)) for d in dmean])  # (5,)
+        if not np.isfinite(ll):
+            return fail
+        return float(ll), g_idm, g_k
+
+
+def _lognormal(priors, names, z):
+    median = np.array([priors[k][0] for k in names])
+    log_sd = np.array([priors[k][1] for k in names])
+    with np.errstate(over="ignore"):  # a wild warm-up proposal: zero density, not a warning
+        theta = median * np.exp(log_sd * z)
+    return theta, log_sd
+
+
+def _in_support(theta) -> bool:
+    return bool(np.all(np.isfinite(theta)) and np.all(theta > 1e-8) and np.all(theta < 1e6))
+
+
+class PooledIDMPotential:
+    """``U(z)`` and ``dU/dz`` of the pooled Bayesian IDM on one batch of segments.
+
+    ``names`` are the sampled sites (``z_v0`` ... in the order of the flat vector ``z``).
+    """
+
+    def __init__(self, bm, batch):
+        if bm.hierarchical:
+            raise ValueError("a hierarchical model: use HierarchicalIDMPotential")
+        self.lik = _Likelihood(bm, batch)
+        self.priors = bm.priors
+        self.sites = list(IDM) + self.lik.kernel_sites
+        self.names = [f"z_{k}" for k in self.sites]
+        self.dim = len(self.sites)
+
+    def __call__(self, z: np.ndarray):
+        """``(U, dU/dz)``; ``U = inf`` outside the model's support."""
+        z = np.asarray(z, dtype=float)
+        theta, log_sd = _lognormal(self.priors, self.sites, z)
+        if not _in_support(theta):
+            return math.inf, np.zeros_like(z)
+        ll, g_idm, g_k = self.lik(theta[:5], theta[5:])
+        if not math.isfinite(ll):
+            return math.inf, np.zeros_like(z)
+        g_theta = np.concatenate([g_idm, g_k])
+        return 0.5 * float(z @ z) - ll, z - g_theta * log_sd * theta
+
+    def draws_to_sites(self, q: np.ndarray) -> dict:
+        """Flat draws ``(..., dim)`` to ``{z_name: (...)}``."""
+        return {name: q[..., i] for i, name in enumerate(self.names)}
+
+    def segment_ll(self, z: np.ndarray) -> np.ndarray:
+        """``(n,)`` log-likelihood of each segment at the flat draw ``z`` (the pointwise values for LOO)."""
+        theta, _ = _lognormal(self.priors, self.sites, np.asarray(z, dtype=float))
+        return self.lik.segment_ll(theta[:5], theta[5:])
+
+
+class HierarchicalIDMPotential:
+    """``U`` and its gradient for the hierarchical Bayesian IDM, over the unconstrained sites.
+
+    Sites, as in :class:`~bayes_cf.fitting.bayes.BayesianIDM`: ``z_pop`` (5), ``tau`` (5, HalfNormal(0.3),
+    sampled as ``log tau``), ``L_corr`` (LKJCholesky(5, 2), sampled through torch's ``corr_cholesky``
+    bijection, 10 numbers), ``z_driver`` (drivers x 5) and the pooled kernel sites. The likelihood and its
+    gradient with respect to every segment's IDM parameters are closed-form (:class:`_Likelihood`); the
+    small map from the sites to those parameters is differentiated by torch.
+    """
+
+    def __init__(self, bm, batch):
+        import pyro.distributions as dist
+        from torch.distributions import biject_to, constraints
+
+        self.lik = _Likelihood(bm, batch)
+        self.priors = bm.priors
+        self.driver = bm.driver.numpy()
+        self.D = bm.n_drivers
+        self.kernel_sites = self.lik.kernel_sites
+        self.k = len(self.kernel_sites)
+        self.corr = biject_to(constraints.corr_cholesky)
+        self.lkj = dist.LKJCholesky(5, torch.tensor(2.0, dtype=torch.float64))
+        self.half = dist.HalfNormal(torch.full((5,), 0.3, dtype=torch.float64))
+        self.median = torch.tensor([self.priors[k][0] for k in IDM], dtype=torch.float64)
+        self.log_sd = torch.tensor([self.priors[k][1] for k in IDM], dtype=torch.float64)
+        self.layout = [("z_pop", (5,)), ("tau", (5,)), ("L_corr", (10,)), ("z_driver", (self.D, 5))]
+        self.layout += [(f"z_{k}", ()) for k in self.kernel_sites]
+        self.dim = sum(int(np.prod(sh)) for _, sh in self.layout)
+        self.names = [n for n, _ in self.layout]
+
+    def _split(self, q):
+        out, i = {}, 0
+        for name, shape in self.layout:
+            size = int(np.prod(shape))
+            out[name] = q[..., i:i + size].reshape(tuple(q.shape[:-1]) + tuple(shape))
+            i += size
+        return out
+
+    def __call__(self, q: np.ndarray):
+        q = np.asarray(q, dtype=float)
+        qt = torch.tensor(q, dtype=torch.float64, requires_grad=True)
+        p = self._split(qt)
+        tau = p["tau"].exp()
+        L = self.corr(p["L_corr"])
+        lp = (-0.5 * (p["z_pop"] ** 2).sum() - 0.5 * (p["z_driver"] ** 2).sum()
+              + self.half.log_prob(tau).sum() + p["tau"].sum()
+              + self.lkj.log_prob(L) + self.corr.log_abs_det_jacobian(p["L_corr"], L))
+        zk = torch.stack([p[f"z_{k}"] for k in self.kernel_sites]) if self.k else qt.new_zeros(0)
+        lp = lp - 0.5 * (zk ** 2).sum()
+        zd = p["z_pop"] + (tau.unsqueeze(-1) * L @ p["z_driver"].unsqueeze(-1)).squeeze(-1)   # (D, 5)
+        theta_seg = self.median * torch.exp(self.log_sd * zd[self.driver])                   # (n, 5)
+        kmed = torch.tensor([self.priors[k][0] for k in self.kernel_sites], dtype=torch.float64)
+        klsd = torch.tensor([self.priors[k][1] for k in self.kernel_sites], dtype=torch.float64)
+        kern = kmed * torch.exp(klsd * zk)
+        th, kn = theta_seg.detach().numpy(), kern.detach().numpy()
+        if not (_in_support(th) and _in_support(kn) and bool(torch.isfinite(lp.detach()))):
+            return math.inf, np.zeros_like(q)
+        ll, g_idm, g_k = self.lik(th.T[:, :, None], kn, per_segment=True)
+        if not math.isfinite(ll):
+            return math.inf, np.zeros_like(q)
+        # a surrogate whose gradient is the posterior's: the likelihood's gradient held as a constant
+        surrogate = lp + (theta_seg * torch.as_tensor(g_idm.T)).sum() + (kern * torch.as_tensor(g_k)).sum()
+        (grad,) = torch.autograd.grad(surrogate, qt)
+        return -(lp.detach().item() + ll), -grad.numpy()
+
+    def draws_to_sites(self, q: np.ndarray) -> dict:
+        """Flat draws ``(..., dim)`` to the model's sites, constrained (``tau > 0``, ``L_corr`` 5 x 5)."""
+        p = self._split(torch.as_tensor(q, dtype=torch.float64))
+        out = {k: v.numpy() for k, v in p.items()}
+        out["tau"] = np.exp(out["tau"])
+        out["L_corr"] = self.corr(p["L_corr"]).numpy()
+        return out
+
+
+def _tri_inv(L: np.ndarray) -> np.ndarray:
+    """``L^-1`` of a lower-triangular ``L`` (LAPACK's ``trtri``: several times faster than a triangular solve
+    against the identity at the T = 50 of a segment)."""
+    from scipy.linalg import lapack
+
+    inv, info = lapack.dtrtri(L, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"trtri failed (info {info})")
+    return np.tril(inv)
