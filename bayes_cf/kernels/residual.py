@@ -90,10 +90,9 @@ class GPResidual(nn.Module):
     def covariance(self, t: torch.Tensor, out=None, given: dict | None = None):
         """The residual covariance over span times ``t`` ``(n, L)``, for the likelihood."""
         x = self.inputs(t, out)
-        K = self.forward(x, x, **self.hyper(out, given))
-        if self.diagonal:
-            return DiagLinearOperator(K.diagonal(dim1=-2, dim2=-1))
-        return K
+        if self.diagonal:  # the variances alone: no T x T matrix is built
+            return DiagLinearOperator(self.forward(x, x, diag=True, **self.hyper(out, given)))
+        return self.forward(x, x, **self.hyper(out, given))
 
     @property
     def lengthscale(self) -> torch.Tensor | None:
