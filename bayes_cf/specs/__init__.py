@@ -260,7 +260,11 @@ def _read(path, kind: str = "model", _chain: tuple = ()) -> tuple[dict, str]:
         base = table.pop("base")
         if not isinstance(base, str):
             raise SpecError(path, f"must be a spec name or path (a string), got {base!r}", key="base")
-        base_path = spec_path(base, kind, relative_to=path.parent).resolve()
+        try:
+            base_path = spec_path(base, kind, relative_to=path.parent).resolve()
+        except SpecError:
+            raise SpecError(path, f"no spec file {base!r} beside this one and no shipped {kind} spec of that name "
+                                  f"(shipped: {', '.join(shipped_specs(kind))})", key="base") from None
         if base_path in _chain or base_path == path.resolve():
             raise SpecError(path, f"the bases form a cycle through {base_path.name}", key="base")
         base_table, _ = _read(base_path, kind, _chain + (path.resolve(),))
