@@ -32,7 +32,7 @@ from bayes_cf.evaluate.metrics import (crps, energy_score, interval_coverage, pi
                                        spread_skill_ratio)
 from bayes_cf.fitting.run import load_posterior
 from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text
-from bayes_cf.runfolder import EvalFolder, RunFolder
+from bayes_cf.runfolder import EvalFolder
 from bayes_cf.simulate.rollout import RESIDUAL_MODES, STATES, Rollouts, simulate_rollouts
 
 __all__ = ["EVAL_OUTPUTS", "METRICS", "PIT_BINS", "calibration_frame", "calibration_summary", "column_label",
@@ -210,8 +210,10 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
                 "decompose": bool(decompose), "data_hash": table.content_hash(),
                 "limits": None if limits is None else limits.to_dict()}
     want = {"run": str(Path(run_dir).resolve()), "protocol": protocol}
-    run = RunFolder(run_dir)
-    run.read_fit()  # not a run folder, or a damaged record: bad input before anything is written
+    if fitted is None:  # read once; no run folder, or a damaged file, is bad input before anything is written
+        from bayes_cf.fitting import load_run
+
+        fitted = load_run(run_dir)
 
     def work():
         if check_identity(out_dir, EvalFolder.SUMMARY, want, overwrite, "evaluation"):
@@ -227,11 +229,9 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
 
 
 def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, conditioning, decompose, limits,
-                  protocol, fitted=None):
+                  protocol, fitted):
     from bayes_cf.errors import DataError
-    from bayes_cf.fitting import load_run
 
-    fitted = fitted or load_run(run_dir)
     run, fit, model = fitted.folder.path, fitted.record, fitted.model
     draws = None
     if fitted.posterior is not None:
