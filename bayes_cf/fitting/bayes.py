@@ -428,13 +428,17 @@ def diagnostics(idata, method: str) -> dict:
 
     names = [k for k in (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0") if k in idata.posterior]
     out = {"method": method, "parameters": names}
-    summ = az.summary(idata, var_names=names, kind="all" if method == "nuts" else "stats", round_to="none")
+    # a statistic that a short or one-draw posterior cannot give is NaN in the table, not a warning
+    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Degrees of freedom <= 0", category=RuntimeWarning)
+        summ = az.summary(idata, var_names=names, kind="all" if method == "nuts" else "stats", round_to="none")
     out["summary"] = summ.reset_index().rename(columns={"index": "parameter"}).to_dict(orient="records")
     if method == "nuts":
         ss = idata.sample_stats
         out["divergences"] = int(ss["diverging"].values.sum())
         out["divergences_per_chain"] = ss["diverging"].values.sum(1).astype(int).tolist()
-        out["bfmi"] = [float(x) for x in az.bfmi(idata)]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out["bfmi"] = [float(x) for x in az.bfmi(idata)]
         out["max_r_hat"] = float(summ["r_hat"].max())
         out["min_ess_bulk"] = float(summ["ess_bulk"].min())
         out["mean_tree_depth"] = float(ss["tree_depth"].values.mean())
@@ -453,7 +457,9 @@ def compare_fits(fits: dict, ic: str = "loo"):
     sizes = {k: int(d.log_likelihood.sizes["segment"]) for k, d in data.items()}
     if len(set(sizes.values())) > 1:
         raise SpecError("compare", f"the fits score different numbers of segments: {sizes}", key="bayes.n_segments")
-    return az.compare(data, ic=ic)
+    with warnings.catch_warnings():  # a large Pareto k is in the table's "warning" column, not a warning
+        warnings.filterwarnings("ignore", message="Estimated shape parameter of Pareto", category=UserWarning)
+        return az.compare(data, ic=ic)
 
 
 def svi_against_nuts(svi: dict, nuts, names=None):
