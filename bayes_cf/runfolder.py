@@ -202,6 +202,20 @@ def clear(folder, names) -> None:
 
 
 # ---------------------------------------------------------------------- the folders' schema
+class _File:
+    """A named entry of a folder kind: on an instance the path (or a folder object of ``kind``), on the class
+    the name."""
+
+    def __init__(self, name: str, kind=None):
+        self.name, self.kind = name, kind
+
+    def __get__(self, folder, owner=None):
+        if folder is None:
+            return self.name
+        path = folder.path / self.name
+        return path if self.kind is None else self.kind(path)
+
+
 class _Folder:
     """A folder of a known kind: its files by name (class attributes), as paths under :attr:`path`."""
 
@@ -230,21 +244,10 @@ class ReportFolder(_Folder):
     FILES = "report_files"
     OUTPUTS = (HTML, MD, JSON, FILES)
 
-    @property
-    def html(self) -> Path:
-        return self.path / self.HTML
-
-    @property
-    def md(self) -> Path:
-        return self.path / self.MD
-
-    @property
-    def json(self) -> Path:
-        return self.path / self.JSON
-
-    @property
-    def files(self) -> Path:
-        return self.path / self.FILES
+    html = _File(HTML)
+    md = _File(MD)
+    json = _File(JSON)
+    files = _File(FILES)
 
 
 class EvalFolder(_Folder):
@@ -258,17 +261,9 @@ class EvalFolder(_Folder):
     CALIBRATION_CSV = "calibration.csv"
     OUTPUTS = (SCORES_CSV, SCORES, SUMMARY_MD, SUMMARY, CALIBRATION_CSV, CALIBRATION)
 
-    @property
-    def scores(self) -> Path:
-        return self.path / self.SCORES
-
-    @property
-    def summary(self) -> Path:
-        return self.path / self.SUMMARY
-
-    @property
-    def calibration(self) -> Path:
-        return self.path / self.CALIBRATION
+    scores = _File(SCORES)
+    summary = _File(SUMMARY)
+    calibration = _File(CALIBRATION)
 
     def read_summary(self) -> dict:
         return read_json(self.summary, "evaluation summary")
@@ -286,33 +281,13 @@ class RunFolder(_Folder):
     EVAL = "eval"
     OUTPUTS = (MODEL, FIT, CHECKPOINT, LOG, EVAL, POSTERIOR, DIAGNOSTICS, *ReportFolder.OUTPUTS)
 
-    @property
-    def fit(self) -> Path:
-        return self.path / self.FIT
-
-    @property
-    def model(self) -> Path:
-        return self.path / self.MODEL
-
-    @property
-    def checkpoint(self) -> Path:
-        return self.path / self.CHECKPOINT
-
-    @property
-    def log(self) -> Path:
-        return self.path / self.LOG
-
-    @property
-    def posterior(self) -> Path:
-        return self.path / self.POSTERIOR
-
-    @property
-    def diagnostics(self) -> Path:
-        return self.path / self.DIAGNOSTICS
-
-    @property
-    def eval(self) -> EvalFolder:
-        return EvalFolder(self.path / self.EVAL)
+    fit = _File(FIT)
+    model = _File(MODEL)
+    checkpoint = _File(CHECKPOINT)
+    log = _File(LOG)
+    posterior = _File(POSTERIOR)
+    diagnostics = _File(DIAGNOSTICS)
+    eval = _File(EVAL, EvalFolder)
 
     def finished(self) -> bool:
         """A fit finished here: its model and its record are written (the record last)."""
@@ -347,45 +322,16 @@ class CellFolder(_Folder):
     STRING_STABILITY = "platoon_string_stability.csv"
     CONTEXT_SCALES = "context_scales.parquet"
 
-    @property
-    def record(self) -> Path:
-        return self.path / self.RECORD
-
-    @property
-    def log(self) -> Path:
-        return self.path / self.LOG
-
-    @property
-    def run(self) -> RunFolder:
-        return RunFolder(self.path / self.RUN)
-
-    @property
-    def eval(self) -> EvalFolder:
-        return EvalFolder(self.path / self.EVAL)
-
-    @property
-    def scores(self) -> Path:
-        return self.path / self.SCORES
-
-    @property
-    def calibration(self) -> Path:
-        return self.path / self.CALIBRATION
-
-    @property
-    def examples(self) -> Path:
-        return self.path / self.EXAMPLES
-
-    @property
-    def platoon(self) -> Path:
-        return self.path / self.PLATOON
-
-    @property
-    def string_stability(self) -> Path:
-        return self.path / self.STRING_STABILITY
-
-    @property
-    def context_scales(self) -> Path:
-        return self.path / self.CONTEXT_SCALES
+    record = _File(RECORD)
+    log = _File(LOG)
+    run = _File(RUN, RunFolder)
+    eval = _File(EVAL, EvalFolder)
+    scores = _File(SCORES)
+    calibration = _File(CALIBRATION)
+    examples = _File(EXAMPLES)
+    platoon = _File(PLATOON)
+    string_stability = _File(STRING_STABILITY)
+    context_scales = _File(CONTEXT_SCALES)
 
     def read_record(self) -> dict:
         """The cell's record, or ``{}`` where there is none yet or it cannot be read (the cell then reruns)."""
@@ -412,40 +358,17 @@ class GridFolder(_Folder):
     LOG = "grid.log"
     DEMO = "demo.json"
 
-    @property
-    def cells(self) -> Path:
-        return self.path / self.CELLS
+    cells = _File(CELLS)
+    scores = _File(SCORES)
+    calibration = _File(CALIBRATION)
+    summary = _File(SUMMARY)
+    summary_md = _File(SUMMARY_MD)
+    grid = _File(GRID)
+    demo = _File(DEMO)
+    log = _File(LOG)
 
     def cell(self, name: str) -> CellFolder:
         return CellFolder(self.path / self.CELLS / name)
 
     def cell_folders(self) -> list[CellFolder]:
         return [CellFolder(p) for p in sorted(self.cells.glob("*")) if p.is_dir()] if self.cells.is_dir() else []
-
-    @property
-    def scores(self) -> Path:
-        return self.path / self.SCORES
-
-    @property
-    def calibration(self) -> Path:
-        return self.path / self.CALIBRATION
-
-    @property
-    def summary(self) -> Path:
-        return self.path / self.SUMMARY
-
-    @property
-    def summary_md(self) -> Path:
-        return self.path / self.SUMMARY_MD
-
-    @property
-    def grid(self) -> Path:
-        return self.path / self.GRID
-
-    @property
-    def demo(self) -> Path:
-        return self.path / self.DEMO
-
-    @property
-    def log(self) -> Path:
-        return self.path / self.LOG
