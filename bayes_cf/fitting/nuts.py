@@ -15,7 +15,6 @@ divergence, step size, energy), for ArviZ's ``sample_stats``.
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import torch
@@ -97,9 +96,7 @@ def nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, ta
     torch.manual_seed(int(seed))
     mcmc = MCMC(kernel, num_samples=int(draws), warmup_steps=int(warmup),
                 initial_params={"q": torch.as_tensor(q0, dtype=torch.float64)}, disable_progbar=not progress)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*potential_fn.*")
-        mcmc.run()
+    mcmc.run()
     out = mcmc.get_samples()["q"].detach().numpy().reshape(int(draws), -1)
     recorded = kernel.stats[-int(draws):] if draws else []
     stats = {k: np.array([s[k] for s in recorded]) for k in recorded[0]} if recorded else {}

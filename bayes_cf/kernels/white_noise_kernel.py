@@ -49,12 +49,6 @@ class WhiteResidual(StationaryResidual):
     diagonal = True
     sampled_scales = ("sigma",)
 
-    def __init__(self, lengthscale: float = 1.0, sigma: float = 0.3):
-        super().__init__(lengthscale=lengthscale, sigma=sigma)  # the lengthscale has no meaning here
-
     @staticmethod
     def base_kernel(**kwargs):
         return WhiteNoiseKernel(**kwargs)
-
-    def forward(self, x1, x2=None, diag: bool = False, lengthscale=None, sigma=None) -> torch.Tensor:
-        return super().forward(x1, x2, diag, None, sigma)

@@ -4,6 +4,7 @@ Each maps a context ``(n, warmup + L, 3)`` of raw ``(s, dv, v)`` to :class:`Mean
 ``L`` steps, and has a ``step`` method for simulation. :func:`make_mean` builds one from a model spec.
 """
 
+from bayes_cf.kernels import residual_class
 from bayes_cf.means.base import L_MIN, SIGMA_MIN, ContextScaler, MeanOutput, AccelScaleHeads
 from bayes_cf.means.deepar_mean import DeepARMean
 from bayes_cf.means.idm_mean import IDM_PARAMS, IDMMean
@@ -21,6 +22,4 @@ def make_mean(spec):
         return DeepARMean(**o, **init)
     if spec.mean == "mlp":
         return MLPMean(**o, **init)
-    from bayes_cf.kernels import residual_class
-
     return IDMMean(**o, context_net=residual_class(spec.residual).context_scales, **init)

@@ -22,7 +22,7 @@ from gpytorch.constraints import Positive
 from torch import nn
 
 from bayes_cf import settings
-from bayes_cf.kernels import make_residual
+from bayes_cf.kernels import make_residual, residual_class
 from bayes_cf.likelihoods import BatchGaussian, MultiStateGaussian
 from bayes_cf.means import MeanOutput, make_mean
 from bayes_cf.model.batch import ModelBatch
@@ -41,8 +41,6 @@ def white_nugget(spec: ModelSpec) -> float | None:
     There ``sigma^2 + sigma_0^2`` is all the data identify; every method (MAP, NUTS, SVI) fixes
     ``sigma_0`` at the spec's ``noise.sigma_0``, and learns ``sigma``, which the simulation draws.
     """
-    from bayes_cf.kernels import residual_class
-
     diagonal = residual_class(spec.residual).diagonal
     return float(spec.noise.sigma_0) if diagonal and spec.likelihood == "accel" else None
 
