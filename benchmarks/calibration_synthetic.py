@@ -29,7 +29,7 @@ from bayes_cf.dynamics import simulate_truth  # noqa: E402
 from bayes_cf.dynamics.synthetic import Residual  # noqa: E402
 from bayes_cf.evaluate import calibration_frame, calibration_summary  # noqa: E402
 from bayes_cf.fitting import fit_bayes, fit_map  # noqa: E402
-from bayes_cf.fitting.bayes import posterior_draws  # noqa: E402
+from bayes_cf.fitting.inference_data import posterior_draws  # noqa: E402
 from bayes_cf.fitting.map import fitted_parameters  # noqa: E402
 from bayes_cf.model import CarFollowingModel  # noqa: E402
 from bayes_cf.simulate import simulate_rollouts  # noqa: E402

@@ -6,7 +6,7 @@ Two cases on synthetic truth: the white-noise residual on 2,000 steps (40 segmen
 residual on 20 segments of 50 steps. The project: the lean path (Pyro's NUTS on the closed-form potential of
 :mod:`bayes_cf.fitting.potentials`, :func:`bayes_cf.fitting.nuts.nuts_chain`; what
 ``bayes-cf fit --inference nuts`` runs for these models: the closed-form potential of
-:class:`bayes_cf.fitting.BayesianIDM`'s non-centred posterior). Beside it, in the same
+:meth:`bayes_cf.model.CarFollowingModel.model`'s non-centred posterior with the spec's priors). Beside it, in the same
 run: ``pyro_ours``, Pyro's NUTS on the project's Pyro model (``sampler = "pyro"``), and the reference,
 the same model written plainly in Pyro (log-normal priors on the parameters themselves, i.e. centred;
 ``MultivariateNormal``/``Normal`` likelihood; default NUTS, no JIT). One chain each, the same warm-up and
@@ -28,10 +28,12 @@ import torch
 from pyro.infer import MCMC, NUTS
 
 from bayes_cf.dynamics import IDMParams, Residual, idm_acceleration, simulate_truth
-from bayes_cf.fitting.bayes import BayesianIDM, select_segments
+from bayes_cf.fitting.bayes import select_segments
 from bayes_cf.fitting.nuts import RecordingNUTS, nuts_chain
 from bayes_cf.fitting.potentials import PooledIDMPotential
+from bayes_cf.fitting.samplers import bayes_model
 from bayes_cf.model import CarFollowingModel
+from bayes_cf.model.priors import Priors
 from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec
 from common import emit
 
@@ -75,17 +77,18 @@ def main() -> None:
     for residual, n_seg in (("white", 40), ("se", 20)):
         data = simulate_truth(n_pairs=40, duration=60, idm=truth, residual=Residual(residual, 1.0, 0.2),
                               nugget=0.05, seed=0)
-        batch, _ = select_segments(data, n_seg, 50, seed=0)
+        batch = select_segments(data, n_seg, 50, seed=0)
         model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt)
-        bm = BayesianIDM(model, DEFAULT_PRIORS)
-        pot = PooledIDMPotential(bm, batch)
+        priors = Priors(model.spec)
+        bm = bayes_model(model, priors)
+        pot = PooledIDMPotential(model, priors, batch)
         rng = __import__("numpy").random.default_rng(0)
         t0 = time.perf_counter()
         q, stats, info = nuts_chain(pot, rng.uniform(-2, 2, pot.dim), args.warmup, args.draws, seed=0)
         t_lean = time.perf_counter() - t0
-        lean = bm.constrain(pot.draws_to_sites(q[None]))
+        lean = priors.constrain(pot.draws_to_sites(q[None]))
         ours, t_ours = run(RecordingNUTS(bm), (batch,), args.warmup, args.draws, 0)
-        named = bm.constrain(ours)
+        named = priors.constrain(ours)
         x = batch.context.double()
         plain, t_plain = run(NUTS(plain_model), (x, batch.a, batch.t, residual), args.warmup, args.draws, 0)
         keys = [k for k in (*NAMES, "sigma", "lengthscale", "sigma_0") if k in plain and k in named]

@@ -25,11 +25,12 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
-from bayes_cf.fitting.bayes import BayesianIDM, select_segments
+from bayes_cf.fitting.bayes import select_segments
 from bayes_cf.fitting.nuts import nuts_chain
 from bayes_cf.fitting.potentials import PooledIDMPotential
 from bayes_cf.model import CarFollowingModel
-from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec
+from bayes_cf.model.priors import Priors
+from bayes_cf.specs import ModelSpec
 from common import emit
 from numpy_nuts import nuts_chain as numpy_nuts_chain
 
@@ -47,10 +48,10 @@ def main() -> None:
     for residual, n_seg, length in cases:
         data = simulate_truth(n_pairs=40, duration=120, idm=truth, residual=Residual(residual, 1.0, 0.2),
                               nugget=0.05, seed=0)
-        batch, _ = select_segments(data, n_seg, length, seed=0)
+        batch = select_segments(data, n_seg, length, seed=0)
         model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt)
-        bm = BayesianIDM(model, DEFAULT_PRIORS)
-        pot = PooledIDMPotential(bm, batch)
+        priors = Priors(model.spec)
+        pot = PooledIDMPotential(model, priors, batch)
         res = {}
         with threadpool_limits(limits=1, user_api="blas"):
             for name in ("numpy", "pyro"):
@@ -65,7 +66,7 @@ def main() -> None:
                     divs += int(np.sum(stats["diverging"]))
                     zs.append(q)
                 secs = time.perf_counter() - t0
-                post = bm.constrain(pot.draws_to_sites(np.stack(zs)))
+                post = priors.constrain(pot.draws_to_sites(np.stack(zs)))
                 ess = {k: float(az.ess(np.asarray(v))) for k, v in post.items() if np.asarray(v).ndim == 2}
                 res[name] = dict(seconds=round(secs, 2), gradients=grads, divergences=divs,
                                  ess_T_per_s=round(ess["T"] / secs, 2), min_ess_per_s=round(min(ess.values()) / secs, 2),

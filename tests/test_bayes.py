@@ -45,9 +45,9 @@ def test_nuts_inference_data_has_every_group_with_dims(synthetic, tmp_path):
     post = idata.posterior
     assert dict(post.sizes)["chain"] == 2 and dict(post.sizes)["draw"] == 20
     assert set(NAMES) <= set(post.data_vars) and "z_v0" in post
-    assert idata.log_likelihood["obs"].dims == ("chain", "draw", "segment")
-    assert idata.observed_data["obs"].dims == ("segment", "step")
-    assert idata.posterior_predictive["obs"].shape[-2:] == (4, 20)
+    assert idata.log_likelihood["accel"].dims == ("chain", "draw", "segment")
+    assert idata.observed_data["accel"].dims == ("segment", "step")
+    assert idata.posterior_predictive["accel"].shape[-2:] == (4, 20)
     for k in ("diverging", "energy", "step_size", "tree_depth", "acceptance_rate", "lp", "n_steps"):
         assert idata.sample_stats[k].shape == (2, 20), k
     # LOO works on the pointwise log-likelihood (forty draws of four segments: its Pareto k warning is expected)
@@ -102,9 +102,9 @@ def test_loo_comparison_and_prior_predictive_check(synthetic):
 
 @pytest.mark.parametrize("sampler", ["lean", "pyro"])
 def test_a_failing_chain_keeps_the_others(synthetic, monkeypatch, sampler):
-    import bayes_cf.fitting.nuts as nuts_mod
+    import bayes_cf.fitting.samplers as samplers_mod
 
-    owner, attr = (nuts_mod, "nuts_chain") if sampler == "lean" else (bayes_mod.MCMC, "run")
+    owner, attr = (samplers_mod, "nuts_chain") if sampler == "lean" else (samplers_mod.MCMC, "run")
     real = getattr(owner, attr)
     calls = {"n": 0}
 
@@ -180,13 +180,15 @@ def test_simulation_based_calibration_of_the_pooled_model():
     truth among the posterior draws: over replications the ranks are uniform (Talts et al. 2018)."""
     from scipy import stats
 
-    from bayes_cf.fitting.bayes import BayesianIDM, _run_nuts
-    from bayes_cf.specs import DEFAULT_PRIORS, NutsSpec
+    from bayes_cf.fitting.samplers import bayes_model, run_nuts
+    from bayes_cf.model.priors import Priors
+    from bayes_cf.specs import NutsSpec
 
     data = simulate_truth(n_pairs=8, duration=30, idm=TRUTH, residual=Residual("white", 1.0, 0.3), seed=3)
-    batch, _ = bayes_mod.select_segments(data, 4, 40, seed=0)
+    batch = bayes_mod.select_segments(data, 4, 40, seed=0)
     model = bayes_mod.CarFollowingModel(_spec("white"), data.dt)
-    bm = BayesianIDM(model, DEFAULT_PRIORS)
+    priors = Priors(model.spec)
+    bm = bayes_model(model, priors)
     ns = NutsSpec(chains=1, warmup=100, draws=150, max_tree_depth=6)
     names = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma"]
     ranks = {k: [] for k in names}
@@ -196,9 +198,8 @@ def test_simulation_based_calibration_of_the_pooled_model():
         with torch.no_grad():
             tr = pyro.poutine.trace(bm).get_trace(batch, obs=None)
         truth = {k: float(tr.nodes[k]["value"]) for k in names}
-        fake = bayes_mod.ModelBatch(batch.context, batch.t, tr.nodes["obs"]["value"], batch.v, batch.p,
-                                    batch.warmup, batch.dt)
-        post, _, errors = _run_nuts(bm, fake, ns, seed=rep, quiet=True)
+        fake = replace(batch, a=tr.nodes[model.site]["value"])
+        post, _, errors = run_nuts(model, priors, fake, ns, seed=rep, quiet=True)
         assert not errors
         for k in names:
             draws = post[k][0, ::thin]
@@ -216,14 +217,16 @@ def test_hierarchical_nuts_recovers_each_drivers_parameters():
     """Observations drawn from the hierarchical model itself at known population and driver parameters
     (behind real synthetic contexts), then fitted by the lean NUTS: the drivers' 90 % intervals cover their
     true parameters about as often as they should, and the population's cover it."""
-    from bayes_cf.fitting.bayes import BayesianIDM, _run_nuts
-    from bayes_cf.specs import DEFAULT_PRIORS, NutsSpec
+    from bayes_cf.fitting.samplers import bayes_model, run_nuts
+    from bayes_cf.model.priors import Priors
+    from bayes_cf.specs import NutsSpec
 
     data = simulate_truth(n_pairs=4, duration=60, idm=TRUTH, residual=Residual("white", 1.0, 0.2), seed=4)
-    batch, driver = bayes_mod.select_segments(data, 12, 30, seed=0)
-    assert len(set(driver)) == 4
+    batch = bayes_mod.select_segments(data, 12, 30, seed=0)
+    assert len(set(batch.driver.tolist())) == 4
     model = bayes_mod.CarFollowingModel(_spec("white"), data.dt)
-    bm = BayesianIDM(model, DEFAULT_PRIORS, hierarchical=True, driver=driver)
+    priors = Priors(model.spec, hierarchical=True)
+    bm = bayes_model(model, priors)
     rng = np.random.default_rng(5)
     truth = {"z_pop": torch.tensor([0.3, 0.2, 0.1, 0.2, 0.1], dtype=torch.float64),
              "tau": torch.full((5,), 0.3, dtype=torch.float64),
@@ -233,9 +236,8 @@ def test_hierarchical_nuts_recovers_each_drivers_parameters():
     pyro.set_rng_seed(6)
     with torch.no_grad():
         tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=truth)).get_trace(batch, obs=None)
-    fake = bayes_mod.ModelBatch(batch.context, batch.t, tr.nodes["obs"]["value"], batch.v, batch.p, batch.warmup,
-                                batch.dt)
-    post, sstats, errors = _run_nuts(bm, fake, NutsSpec(chains=2, warmup=200, draws=150, max_tree_depth=7), seed=0,
+    fake = replace(batch, a=tr.nodes[model.site]["value"])
+    post, sstats, errors = run_nuts(model, priors, fake, NutsSpec(chains=2, warmup=200, draws=150, max_tree_depth=7), seed=0,
                                      quiet=True)
     assert not errors
     assert sstats["diverging"].mean() < 0.02
@@ -249,3 +251,19 @@ def test_hierarchical_nuts_recovers_each_drivers_parameters():
     lo, hi = np.quantile(post["z_pop"].reshape(-1, 5), [0.005, 0.995], axis=0)
     assert np.all((lo <= truth["z_pop"].numpy()) & (truth["z_pop"].numpy() <= hi))
     assert az.rhat(az.convert_to_dataset({"z_pop": post["z_pop"]}))["z_pop"].values.max() < 1.05
+
+
+def test_a_fixed_parameter_and_the_multi_state_noise_under_nuts(synthetic):
+    """One model for every method: the multi-state likelihood's noise terms get their priors (they used to be
+    held silently), and a parameter fixed by name has no site, its constant in the posterior and no row in
+    the diagnostics."""
+    spec = ModelSpec.from_dict(dict(name="idm-se-ms", mean="idm", residual="se", likelihood="multistate",
+                                    priors={"T": 1.3}))
+    r = fit_bayes(spec, _inf("nuts"), synthetic, seed=0, quiet=True)
+    post = r.idata.posterior
+    assert "z_T" not in post and np.all(post["T"].values == 1.3)
+    assert {"z_sigma_v", "z_sigma_p"} <= set(post.data_vars) and float(post["sigma_v"].std()) > 0
+    assert "T" not in r.diagnostics["parameters"] and r.diagnostics["fixed"] == {"T": 1.3}
+    assert r.diagnostics["sampler"] == "pyro"             # the closed form is the acceleration-only likelihood's
+    assert list(r.idata.log_likelihood.data_vars) == ["avp"]
+    assert float(r.model.mean.param("T").detach()) == pytest.approx(1.3)

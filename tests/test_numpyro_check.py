@@ -18,10 +18,11 @@ numpyro = pytest.importorskip("numpyro")
 jax = pytest.importorskip("jax")
 
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth  # noqa: E402
-from bayes_cf.fitting.bayes import BayesianIDM, select_segments  # noqa: E402
+from bayes_cf.fitting.bayes import select_segments  # noqa: E402
 from bayes_cf.fitting.nuts import nuts_chain  # noqa: E402
 from bayes_cf.fitting.potentials import potential_for  # noqa: E402
 from bayes_cf.model import CarFollowingModel  # noqa: E402
+from bayes_cf.model.priors import Priors  # noqa: E402
 from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec  # noqa: E402
 
 IDM = ("v0", "T", "s0", "a", "b")
@@ -64,11 +65,10 @@ def test_posterior_agrees_with_numpyro(residual):
     jax.config.update("jax_enable_x64", True)
     data = simulate_truth(n_pairs=16, duration=60, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
                           residual=Residual("se", 1.0, 0.25), nugget=0.1, seed=11)
-    batch, _ = select_segments(data, 0, 30, seed=0)
+    batch = select_segments(data, 0, 30, seed=0)
     torch.manual_seed(0)
     model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt).eval()
-    bm = BayesianIDM(model, DEFAULT_PRIORS)
-    pot = potential_for(bm, batch)
+    pot = potential_for(model, Priors(model.spec), batch)
     ours = []
     for c in range(2):
         rng = np.random.default_rng(c)

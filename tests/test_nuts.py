@@ -10,26 +10,41 @@ from pyro.infer.mcmc.util import initialize_model
 from pyro.ops.integrator import potential_grad
 
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
-from bayes_cf.fitting.bayes import BayesianIDM, select_segments
+from bayes_cf.fitting.bayes import select_segments
 from bayes_cf.fitting.nuts import nuts_chain
 from bayes_cf.fitting.potentials import potential_for
+from bayes_cf.fitting.samplers import bayes_model
 from bayes_cf.model import CarFollowingModel
-from bayes_cf.specs import DEFAULT_PRIORS, ModelSpec
+from bayes_cf.model.priors import Priors
+from bayes_cf.specs import ModelSpec
+
+#: A spec that fixes parameters by name: none, an IDM parameter (pooled only), a kernel scale and the nugget.
+FIXED = {"none": {}, "idm": {"T": 1.3}, "kernel": {"sigma": 0.25, "lengthscale": 1.1, "sigma_0": 0.07}}
 
 
+@pytest.mark.parametrize("fixed", list(FIXED))
 @pytest.mark.parametrize("hierarchical", [False, True], ids=["pooled", "hierarchical"])
 @pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])
-def test_potential_equals_pyros_up_to_a_constant(residual, hierarchical):
+def test_potential_equals_the_pyro_models_up_to_a_constant(residual, hierarchical, fixed):
+    """The closed-form potential the lean NUTS runs on is the one Pyro model's (``CarFollowingModel.model`` with
+    the spec's priors), value and gradient, with and without parameters fixed by name."""
+    held = {k: v for k, v in FIXED[fixed].items()
+            if k == "sigma_0" and residual != "white" or k in {"white": ("sigma",), "gibbs": ()}.get(
+                residual, ("sigma", "lengthscale")) or k == "T"}
+    if hierarchical and "T" in held or (fixed != "none" and not held):
+        pytest.skip("the hierarchical model fixes no IDM parameter; nothing of this residual to fix")
     data = simulate_truth(n_pairs=12, duration=40, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
                           residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=1)
-    batch, driver = select_segments(data, 8, 30, seed=0)
+    batch = select_segments(data, 8, 30, seed=0)
     torch.manual_seed(0)
-    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt)
+    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual, priors=held)),
+                              data.dt)
     model.mean.scaler.fit(torch.tensor(data.frame[["s", "dv", "v"]].to_numpy()))
     model.eval()
-    bm = BayesianIDM(model, DEFAULT_PRIORS, hierarchical=hierarchical, driver=driver if hierarchical else None)
-    pot = potential_for(bm, batch)
-    _, pyro_pot, _, _ = initialize_model(bm, model_args=(batch,))
+    priors = Priors(model.spec, hierarchical=hierarchical)
+    pot = potential_for(model, priors, batch)
+    assert not any(n.removeprefix("z_") in held for n in pot.names)     # a fixed parameter is not sampled
+    _, pyro_pot, _, _ = initialize_model(bayes_model(model, priors), model_args=(batch,))
     rng = np.random.default_rng(0)
     diffs = []
     for _ in range(5):
@@ -96,13 +111,14 @@ def test_pointwise_log_likelihood_equals_the_pyro_models(residual):
     import pyro
 
     data = simulate_truth(n_pairs=10, duration=40, residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=2)
-    batch, _ = select_segments(data, 0, 30, seed=0)
+    batch = select_segments(data, 0, 30, seed=0)
     torch.manual_seed(0)
     model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt)
     model.mean.scaler.fit(torch.tensor(data.frame[["s", "dv", "v"]].to_numpy()))
     model.eval()
-    bm = BayesianIDM(model, DEFAULT_PRIORS)
-    pot = potential_for(bm, batch)
+    priors = Priors(model.spec)
+    bm = bayes_model(model, priors)
+    pot = potential_for(model, priors, batch)
     rng = np.random.default_rng(1)
     obs = model.observations(batch, "accel")
     for _ in range(3):
@@ -110,6 +126,6 @@ def test_pointwise_log_likelihood_equals_the_pyro_models(residual):
         cond = {n: torch.tensor(z[i], dtype=torch.float64) for i, n in enumerate(pot.names)}
         with torch.no_grad():
             tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=cond)).get_trace(batch, obs=True)
-            want = tr.nodes["obs"]["fn"].log_prob(obs).numpy()
+            want = tr.nodes[model.site]["fn"].log_prob(obs).numpy()
         np.testing.assert_allclose(pot.segment_ll(z), want, rtol=1e-9, atol=1e-8)
     assert batch.n_segments == len(want) and batch.n_segments > 8   # every segment: n_segments = 0 takes all

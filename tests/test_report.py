@@ -145,10 +145,10 @@ def test_report_of_a_single_nuts_fit(tmp_path):
     md = (run / "report.md").read_text()
     assert "4 segments of 20 steps (80 steps), a seeded subsample" in md
     from bayes_cf.evaluate import load_posterior
-    from bayes_cf.fitting.bayes import loo_by_group
+    from bayes_cf.fitting.inference_data import loo_by_group
 
     idata = load_posterior(run / "posterior.nc")       # each segment's pair survives the netCDF round trip
-    pairs = idata.log_likelihood["obs"].coords["pair"].values
+    pairs = idata.log_likelihood["accel"].coords["pair"].values
     (_, k_seg), (loo_pair, k_pair) = loo_by_group(idata, "segment"), loo_by_group(idata, "pair")
     assert len(k_seg) == 4 and len(k_pair) == len(set(pairs)) and list(k_pair.index) == sorted(set(pairs))
 

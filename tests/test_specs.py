@@ -72,6 +72,16 @@ def test_map_spec_has_the_papers_settings():
     ('name="x"\nmean="idm"\nresidual="se"\n[mean_options]\nhidden=3\n', "mean_options.hidden", "unknown key for the idm"),
     ('name="x"\nmean="mlp"\nresidual="se"\n[segments]\nwarmup=2\n', "segments.warmup", "warm-up"),
     ('name="x"\nmean="idm"\nresidual="se"\n[noise]\nsigma_0=0.0\n', "noise.sigma_0", "positive"),
+    ('name="x"\nmean="idm"\nresidual="se"\n[priors]\nv1=[1.0, 0.5]\n', "priors.v1", "unknown key"),
+    ('name="x"\nmean="idm"\nresidual="se"\n[priors]\nT=[1.2]\n', "priors.T", "must be [median, log_sd]"),
+    ('name="x"\nmean="idm"\nresidual="se"\n[priors]\nT=[1.2, -0.4]\n', "priors.T.log_sd", "positive"),
+    ('name="x"\nmean="idm"\nresidual="se"\n[priors]\nT={family="gamma"}\n', "priors.T.family", "must be one of"),
+    ('name="x"\nmean="idm"\nresidual="se"\n[priors]\nT={family="fixed"}\n', "priors.T.value", "needs value"),
+    ('name="x"\nmean="idm"\nresidual="gibbs"\n[priors]\nlengthscale=1.0\n', "priors.lengthscale",
+     "does not have"),
+    ('name="x"\nmean="deepar"\nresidual="se"\n[priors]\nT=1.2\n', "priors.T", "does not have"),
+    ('name="x"\nmean="idm"\nresidual="se"\n[mean_options]\ndelta=0.0\n', "mean_options.delta", "positive"),
+    ('name="x"\nmean="idm"\nresidual="se"\n[hyperpriors]\ntau=0.3\n', "hyperpriors.tau", "unknown key"),
 ])
 def test_bad_model_specs_name_file_and_key(tmp_path, text, key, words, capsys):
     f = tmp_path / "bad.toml"
@@ -82,6 +92,54 @@ def test_bad_model_specs_name_file_and_key(tmp_path, text, key, words, capsys):
     assert main(["fit", str(f), "--data", "fhwa-hv", "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"key '{key}'" in err and not (tmp_path / "run").exists()
+
+
+def test_priors_live_with_the_model_in_three_forms(tmp_path):
+    (tmp_path / "m.toml").write_text('base = "idm-se"\n[priors]\nT = 1.4\nv0 = {family = "lognormal", median = 28.0, '
+                                     'log_sd = 0.3}\nsigma_0 = {family = "fixed", value = 0.08}\n'
+                                     '[hyperpriors]\ntau_scale = 0.5\n')
+    m = load_model_spec(tmp_path / "m.toml")
+    assert m.fixed() == {"T": 1.4, "sigma_0": 0.08}
+    assert (m.priors["v0"].median, m.priors["v0"].log_sd) == (28.0, 0.3)
+    assert m.priors["s0"] == load_model_spec("idm-se").priors["s0"]           # the base's, entry by entry
+    assert (m.hyperpriors.tau_scale, m.hyperpriors.lkj_concentration) == (0.5, 2.0)
+    assert ModelSpec.from_dict(m.to_dict()) == m
+    # a variant may turn a fixed parameter back into a prior: an entry is replaced whole, not merged
+    (tmp_path / "n.toml").write_text('base = "m.toml"\n[priors]\nsigma_0 = [0.1, 0.5]\n')
+    assert "sigma_0" not in load_model_spec(tmp_path / "n.toml").fixed()
+    # the priors left the inference spec: an old one that still has them is told where they went
+    f = tmp_path / "inf.toml"
+    f.write_text('method = "nuts"\n[priors]\nT = [1.2, 0.4]\n')
+    with pytest.raises(SpecError, match="priors belong to the model") as e:
+        load_inference_spec(f)
+    assert e.value.key == "priors"
+
+
+def test_a_parameter_fixed_by_name_is_held_by_map_and_the_idm_uses_delta(tmp_path):
+    import torch
+
+    from bayes_cf.dynamics import simulate_truth
+    from bayes_cf.fitting import fit_map
+    from bayes_cf.model import CarFollowingModel
+
+    data = simulate_truth(n_pairs=4, duration=30, seed=0)
+    spec = ModelSpec.from_dict(dict(name="x", mean="idm", residual="se", priors={"T": 1.7, "lengthscale": 0.8}))
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 2, "min_steps": 1, "batch_size": 4},
+                                   "split": {"n_test": 0}})
+    fit = fit_map(spec, inf, data, seed=0, quiet=True)
+    fitted = {k: float(v.detach()) for k, v in fit.model.mean.params().items()}
+    assert fitted["T"] == pytest.approx(1.7, abs=1e-12)
+    assert float(fit.model.residual.lengthscale.detach()) == pytest.approx(0.8, abs=1e-12)
+    assert fitted["v0"] != pytest.approx(30.0, abs=1e-6)   # the others move
+    x = torch.tensor([[[20.0, 1.0, 20.0]]])
+
+    def accel(**options):
+        spec = ModelSpec.from_dict(dict(name="y", mean="idm", residual="se", mean_options=options))
+        return float(CarFollowingModel(spec, 0.2).mean(x).a.detach())
+
+    a4, a2 = accel(), accel(delta=2.0)
+    # a = a_max (1 - (v/v0)^delta - (s*/s)^2) with v/v0 = 2/3: the free-road terms differ by (2/3)^2 - (2/3)^4
+    assert a2 - a4 == pytest.approx(-1.0 * ((2 / 3) ** 2 - (2 / 3) ** 4), rel=1e-9)
 
 
 def test_bad_inference_spec_and_invalid_toml(tmp_path):

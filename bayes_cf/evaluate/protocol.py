@@ -235,7 +235,7 @@ def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, cond
     run, fit, model = fitted.folder.path, fitted.record, fitted.model
     draws = None
     if fitted.posterior is not None:
-        from bayes_cf.fitting.bayes import posterior_draws
+        from bayes_cf.fitting.inference_data import posterior_draws
 
         draws = posterior_draws(fitted.posterior, samples, seed)
     if protocol["data_hash"] == fit["data"].get("hash"):

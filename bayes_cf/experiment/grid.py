@@ -355,7 +355,7 @@ def _figures_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protoc
     test = table.subset(fitted.record["split"]["test"], name=f"{table.name}[test]")
     draws = None
     if fitted.posterior is not None:
-        from bayes_cf.fitting.bayes import posterior_draws
+        from bayes_cf.fitting.inference_data import posterior_draws
 
         draws = posterior_draws(fitted.posterior, protocol.example_rollouts, cell.seed)
     figs = example_rollouts(model, test, n_pairs=protocol.examples, samples=protocol.example_rollouts,

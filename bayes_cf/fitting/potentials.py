@@ -5,7 +5,8 @@ milliseconds for a model whose arithmetic takes tens of microseconds. Here the s
 directly:
 
 * :class:`PooledIDMPotential`: ``U(z) = |z|^2 / 2 - log p(a | theta(z))`` over the standard-normal sites
-  ``z_<name>`` of :class:`~bayes_cf.fitting.bayes.BayesianIDM` (``theta = median * exp(log_sd * z)``), with
+  ``z_<name>`` of the model's priors (:class:`~bayes_cf.model.priors.Priors`, ``theta = median * exp(log_sd * z)``;
+  a parameter the spec fixes is held), with
   its gradient in closed form (the IDM's partial derivatives; ``C^-1 r`` and
   ``(alpha alpha^T - C^-1) / 2`` for the Gaussian). The segments of a stationary kernel share one time
   grid, so they share one ``T x T`` covariance and one Cholesky; under NUTS the Gibbs kernel's context
@@ -34,21 +35,16 @@ IDM = ("v0", "T", "s0", "a", "b")
 CLOSED_FORMS = ("gibbs", "matern52", "se", "white")
 
 
-def supports(bm) -> bool:
-    """Whether the closed-form path takes this Bayesian model (the acceleration-only likelihood, a residual of
-    :data:`CLOSED_FORMS`)."""
-    return bm.model.spec.likelihood == "accel" and bm.model.spec.residual in CLOSED_FORMS
+def supports(model) -> bool:
+    """Whether the closed-form path takes this model (an IDM mean, the acceleration-only likelihood, a
+    residual of :data:`CLOSED_FORMS`)."""
+    spec = model.spec
+    return spec.mean == "idm" and spec.likelihood == "accel" and spec.residual in CLOSED_FORMS
 
 
-def potential_for(bm, batch):
-    """The lean potential of a Bayesian IDM: pooled or hierarchical."""
-    return HierarchicalIDMPotential(bm, batch) if bm.hierarchical else PooledIDMPotential(bm, batch)
-
-
-def _kernel_sites(residual: str) -> list:
-    if residual in ("se", "matern52"):
-        return ["lengthscale", "sigma", "sigma_0"]
-    return ["sigma"] if residual == "white" else ["sigma_0"]
+def potential_for(model, priors, batch):
+    """The closed-form potential of ``model.model(batch, obs=True, priors=priors)``: pooled or hierarchical."""
+    return (HierarchicalIDMPotential if priors.hierarchical else PooledIDMPotential)(model, priors, batch)
 
 
 class _Likelihood:
@@ -57,19 +53,19 @@ class _Likelihood:
     The IDM parameters may be per segment (arrays of shape ``(n, 1)``); the gradient then is per segment.
     """
 
-    def __init__(self, bm, batch):
+    def __init__(self, model, priors, batch):
         from bayes_cf.model.car_following import white_nugget
 
-        if not supports(bm):
-            raise ValueError("the lean potential takes the acceleration-only likelihood and the residuals "
-                             f"{', '.join(CLOSED_FORMS)}")
-        model = bm.model
+        if not supports(model):
+            raise ValueError("the lean potential takes the IDM mean, the acceleration-only likelihood and the "
+                             f"residuals {', '.join(CLOSED_FORMS)}")
         self.residual = model.spec.residual
+        self.delta = model.mean.delta
         x = batch.context[:, batch.warmup:].double().numpy()
         self.s, self.dv, self.v = x[..., 0], x[..., 1], x[..., 2]
         self.y = model.observations(batch, "accel").double().numpy()
         self.n, self.T = self.y.shape
-        self.kernel_sites = _kernel_sites(self.residual)
+        self.kernel_sites = priors.kernel + priors.noise  # the residual's own scales, then the nugget
         if self.residual == "white":
             self.white_nugget2 = white_nugget(model.spec) ** 2
         elif self.residual == "gibbs":  # the network's K per segment, fixed under NUTS; the nugget sampled
@@ -92,11 +88,11 @@ class _Likelihood:
         on = inter > 0
         s_star = s0 + np.where(on, inter, 0.0)
         ratio = s_star / s
-        vv = (v / v0) ** 4
+        vv = (v / v0) ** self.delta
         base = 1.0 - vv - ratio ** 2
         c = -2.0 * a * ratio / s                          # d mean / d s_star
         c_on = np.where(on, c, 0.0)
-        grads = (a * 4.0 * vv / v0,                       # v0
+        grads = (a * self.delta * vv / v0,                # v0
                  c_on * v,                                # T
                  c,                                       # s0
                  base - c_on * i2 / (2.0 * a),            # a
@@ -186,12 +182,21 @@ class _Likelihood:
         return float(ll), g_idm, g_k
 
 
-def _lognormal(priors, names, z):
-    median = np.array([priors[k][0] for k in names])
-    log_sd = np.array([priors[k][1] for k in names])
-    with np.errstate(over="ignore"):  # a wild warm-up proposal: zero density, not a warning
-        theta = median * np.exp(log_sd * z)
-    return theta, log_sd
+class _Layout:
+    """The flat vector of a potential: the free parameters' ``z`` in the order of ``names``; fixed ones held."""
+
+    def __init__(self, priors, names):
+        self.names = list(names)
+        self.free = np.array([not priors.table[k].fixed for k in self.names], dtype=bool)
+        self.median = np.array([priors.median(k) for k in self.names])
+        self.log_sd = np.array([0.0 if priors.table[k].fixed else priors.table[k].log_sd for k in self.names])
+
+    def theta(self, z):
+        """Every parameter (fixed ones at their values) from the free ``z``."""
+        full = np.zeros(len(self.names))
+        full[self.free] = z
+        with np.errstate(over="ignore"):  # a wild warm-up proposal: zero density, not a warning
+            return self.median * np.exp(self.log_sd * full)
 
 
 def _in_support(theta) -> bool:
@@ -204,26 +209,27 @@ class PooledIDMPotential:
     ``names`` are the sampled sites (``z_v0`` ... in the order of the flat vector ``z``).
     """
 
-    def __init__(self, bm, batch):
-        if bm.hierarchical:
+    def __init__(self, model, priors, batch):
+        if priors.hierarchical:
             raise ValueError("a hierarchical model: use HierarchicalIDMPotential")
-        self.lik = _Likelihood(bm, batch)
-        self.priors = bm.priors
-        self.sites = list(IDM) + self.lik.kernel_sites
+        self.lik = _Likelihood(model, priors, batch)
+        self.layout = _Layout(priors, list(IDM) + self.lik.kernel_sites)
+        self.sites = [k for k, f in zip(self.layout.names, self.layout.free) if f]
         self.names = [f"z_{k}" for k in self.sites]
         self.dim = len(self.sites)
 
     def __call__(self, z: np.ndarray):
         """``(U, dU/dz)``; ``U = inf`` outside the model's support."""
         z = np.asarray(z, dtype=float)
-        theta, log_sd = _lognormal(self.priors, self.sites, z)
+        theta = self.layout.theta(z)
         if not _in_support(theta):
             return math.inf, np.zeros_like(z)
         ll, g_idm, g_k = self.lik(theta[:5], theta[5:])
         if not math.isfinite(ll):
             return math.inf, np.zeros_like(z)
-        g_theta = np.concatenate([g_idm, g_k])
-        return 0.5 * float(z @ z) - ll, z - g_theta * log_sd * theta
+        free = self.layout.free
+        g_theta = np.concatenate([g_idm, g_k])[free]
+        return 0.5 * float(z @ z) - ll, z - g_theta * self.layout.log_sd[free] * theta[free]
 
     def draws_to_sites(self, q: np.ndarray) -> dict:
         """Flat draws ``(..., dim)`` to ``{z_name: (...)}``."""
@@ -231,35 +237,38 @@ class PooledIDMPotential:
 
     def segment_ll(self, z: np.ndarray) -> np.ndarray:
         """``(n,)`` log-likelihood of each segment at the flat draw ``z`` (the pointwise values for LOO)."""
-        theta, _ = _lognormal(self.priors, self.sites, np.asarray(z, dtype=float))
+        theta = self.layout.theta(np.asarray(z, dtype=float))
         return self.lik.segment_ll(theta[:5], theta[5:])
 
 
 class HierarchicalIDMPotential:
     """``U`` and its gradient for the hierarchical Bayesian IDM, over the unconstrained sites.
 
-    Sites, as in :class:`~bayes_cf.fitting.bayes.BayesianIDM`: ``z_pop`` (5), ``tau`` (5, HalfNormal(0.3),
-    sampled as ``log tau``), ``L_corr`` (LKJCholesky(5, 2), sampled through torch's ``corr_cholesky``
-    bijection, 10 numbers), ``z_driver`` (drivers x 5) and the pooled kernel sites. The likelihood and its
+    Sites, as in :class:`~bayes_cf.model.priors.Priors`: ``z_pop`` (5), ``tau`` (5, HalfNormal(tau_scale),
+    sampled as ``log tau``), ``L_corr`` (LKJCholesky(5, lkj_concentration), sampled through torch's
+    ``corr_cholesky`` bijection, 10 numbers), ``z_driver`` (drivers x 5) and the free pooled kernel sites. The likelihood and its
     gradient with respect to every segment's IDM parameters are closed-form (:class:`_Likelihood`); the
     small map from the sites to those parameters is differentiated by torch.
     """
 
-    def __init__(self, bm, batch):
+    def __init__(self, model, priors, batch):
         import pyro.distributions as dist
         from torch.distributions import biject_to, constraints
 
-        self.lik = _Likelihood(bm, batch)
-        self.priors = bm.priors
-        self.driver = bm.driver.numpy()
-        self.D = bm.n_drivers
-        self.kernel_sites = self.lik.kernel_sites
+        if batch.driver is None:
+            raise ValueError("a hierarchical model needs the batch's driver index (ModelBatch.driver)")
+        self.lik = _Likelihood(model, priors, batch)
+        self.driver = batch.driver.numpy()
+        self.D = int(self.driver.max()) + 1
+        self.kernel_layout = _Layout(priors, self.lik.kernel_sites)
+        self.kernel_sites = [k for k, f in zip(self.kernel_layout.names, self.kernel_layout.free) if f]
         self.k = len(self.kernel_sites)
         self.corr = biject_to(constraints.corr_cholesky)
-        self.lkj = dist.LKJCholesky(5, torch.tensor(2.0, dtype=torch.float64))
-        self.half = dist.HalfNormal(torch.full((5,), 0.3, dtype=torch.float64))
-        self.median = torch.tensor([self.priors[k][0] for k in IDM], dtype=torch.float64)
-        self.log_sd = torch.tensor([self.priors[k][1] for k in IDM], dtype=torch.float64)
+        hyper = priors.hyper
+        self.lkj = dist.LKJCholesky(5, torch.tensor(hyper.lkj_concentration, dtype=torch.float64))
+        self.half = dist.HalfNormal(torch.full((5,), hyper.tau_scale, dtype=torch.float64))
+        self.median = torch.tensor([priors.median(k) for k in IDM], dtype=torch.float64)
+        self.log_sd = torch.tensor([priors.table[k].log_sd for k in IDM], dtype=torch.float64)
         self.layout = [("z_pop", (5,)), ("tau", (5,)), ("L_corr", (10,)), ("z_driver", (self.D, 5))]
         self.layout += [(f"z_{k}", ()) for k in self.kernel_sites]
         self.dim = sum(int(np.prod(sh)) for _, sh in self.layout)
@@ -286,9 +295,10 @@ class HierarchicalIDMPotential:
         lp = lp - 0.5 * (zk ** 2).sum()
         zd = p["z_pop"] + (tau.unsqueeze(-1) * L @ p["z_driver"].unsqueeze(-1)).squeeze(-1)   # (D, 5)
         theta_seg = self.median * torch.exp(self.log_sd * zd[self.driver])                   # (n, 5)
-        kmed = torch.tensor([self.priors[k][0] for k in self.kernel_sites], dtype=torch.float64)
-        klsd = torch.tensor([self.priors[k][1] for k in self.kernel_sites], dtype=torch.float64)
-        kern = kmed * torch.exp(klsd * zk)
+        lay = self.kernel_layout
+        free = torch.as_tensor(lay.free)
+        zfull = qt.new_zeros(len(lay.names)).masked_scatter(free, zk) if self.k else qt.new_zeros(len(lay.names))
+        kern = torch.as_tensor(lay.median) * torch.exp(torch.as_tensor(lay.log_sd) * zfull)
         th, kn = theta_seg.detach().numpy(), kern.detach().numpy()
         if not (_in_support(th) and _in_support(kn) and bool(torch.isfinite(lp.detach()))):
             return math.inf, np.zeros_like(q)

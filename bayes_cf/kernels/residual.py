@@ -198,6 +198,11 @@ class StationaryResidual(GPResidual):
         value = torch.as_tensor(value, dtype=self.kernel.raw_outputscale.dtype)
         self.kernel.outputscale = value ** 2
 
+    def freeze(self, name: str) -> None:
+        """Hold an own scale (``"lengthscale"`` or ``"sigma"``) at its value: no optimiser moves it."""
+        raw = self.kernel.raw_outputscale if name == "sigma" else self.kernel.base_kernel.raw_lengthscale
+        raw.requires_grad_(False)
+
     def hyper(self, out=None, given: dict | None = None) -> dict:
         """Sampled scales ``given`` first, then the batch means of the network's ``l`` and ``sigma``."""
         if given:

@@ -15,7 +15,8 @@ IDM_PARAMS = ("v0", "T", "s0", "a", "b")
 
 
 class IDMMean(nn.Module):
-    """``a = a_IDM(s, dv, v; v0, T, s0, a, b)`` with delta 4 (:func:`bayes_cf.dynamics.idm_acceleration`).
+    """``a = a_IDM(s, dv, v; v0, T, s0, a, b)`` with the free-road exponent ``delta`` (4, the spec's
+    ``mean_options.delta``; :func:`bayes_cf.dynamics.idm_acceleration`).
 
     The five parameters are stored raw with a ``Positive`` constraint (``raw_v0`` ... and properties
     ``v0`` ...). With ``context_net=True`` (the Gibbs residual) a small network on the standardised
@@ -27,6 +28,8 @@ class IDMMean(nn.Module):
     ----------
     v0, T, s0, a, b : float
         Starting values (m/s, s, m, m/s^2, m/s^2).
+    delta : float
+        The free-road exponent, a constant of the model (not fitted).
     context_net : bool
     context_hidden : int
     init_lengthscale, init_sigma : float
@@ -36,9 +39,14 @@ class IDMMean(nn.Module):
         context are used instead (the oracle of a synthetic source; nothing is learned).
     """
 
-    def __init__(self, v0=30.0, T=1.2, s0=2.0, a=1.0, b=1.5, context_net: bool = False, context_hidden: int = 16,
-                 init_lengthscale: float = 1.0, init_sigma: float = 0.3, scales: str = "network"):
+    #: The parameters a spec can give priors or fix (``model.spec.priors``).
+    IDM_NAMES = IDM_PARAMS
+
+    def __init__(self, v0=30.0, T=1.2, s0=2.0, a=1.0, b=1.5, delta: float = 4.0, context_net: bool = False,
+                 context_hidden: int = 16, init_lengthscale: float = 1.0, init_sigma: float = 0.3,
+                 scales: str = "network"):
         super().__init__()
+        self.delta = float(delta)
         self.uses_scales = bool(context_net)
         self.scaler = ContextScaler()
         self.truth = None
@@ -76,7 +84,7 @@ class IDMMean(nn.Module):
     def forward(self, context: torch.Tensor, warmup: int = 0, params: dict | None = None) -> MeanOutput:
         x = context[:, warmup:].double()
         p = params if params is not None else self.params()
-        a = idm_acceleration(x[..., 0], x[..., 1], x[..., 2], *(p[n] for n in IDM_PARAMS))
+        a = idm_acceleration(x[..., 0], x[..., 1], x[..., 2], *(p[n] for n in IDM_PARAMS), delta=self.delta)
         if not self.uses_scales:
             return MeanOutput(a, None, None)
         if self.truth is not None:

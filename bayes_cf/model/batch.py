@@ -26,6 +26,10 @@ class ModelBatch:
         ``(n, L)`` observed acceleration, speed and position over the span, in the GP dtype.
     warmup : int
     dt : float
+    pairs : numpy.ndarray, optional
+        Each segment's pair id (for leave-one-pair-out checks).
+    driver : torch.Tensor, optional
+        Each segment's driver index (long), for the hierarchical model.
     """
 
     context: torch.Tensor
@@ -35,6 +39,8 @@ class ModelBatch:
     p: torch.Tensor
     warmup: int
     dt: float
+    pairs: object = None
+    driver: torch.Tensor | None = None
 
     @property
     def n_segments(self) -> int:
@@ -45,7 +51,9 @@ class ModelBatch:
         return self.t.shape[-1]
 
     def __getitem__(self, idx) -> "ModelBatch":
-        return ModelBatch(self.context[idx], self.t[idx], self.a[idx], self.v[idx], self.p[idx], self.warmup, self.dt)
+        return ModelBatch(self.context[idx], self.t[idx], self.a[idx], self.v[idx], self.p[idx], self.warmup, self.dt,
+                          None if self.pairs is None else self.pairs[idx],
+                          None if self.driver is None else self.driver[idx])
 
 
 def to_batch(seg: SegmentBatch, dt: float) -> ModelBatch:

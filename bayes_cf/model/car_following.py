@@ -2,7 +2,7 @@
 
 Sample sites (module constants, documented once):
 
-- :data:`SITE_ACCEL` (``"a"``): the acceleration over each segment's span, ``(n, L)``, under the
+- :data:`SITE_ACCEL` (``"accel"``): the acceleration over each segment's span, ``(n, L)``, under the
   acceleration-only likelihood :class:`~bayes_cf.likelihoods.BatchGaussian`;
 - :data:`SITE_STATES` (``"avp"``): acceleration, speed and position, ``(n, 3, L - 1)``, under the
   multi-state :class:`~bayes_cf.likelihoods.MultiStateGaussian`. The speed and position means are the
@@ -12,9 +12,16 @@ Sample sites (module constants, documented once):
 
 Both sit inside the plate :data:`PLATE` (``"segments"``). ``model(batch, obs=None)`` with ``obs=None``
 samples (the predictive); with observations it scores them.
+
+Every method fits this one model. MAP takes it with its parameters as point values (the module's own,
+optimised; flat priors, as in the paper); NUTS and SVI pass ``priors=`` (:class:`~bayes_cf.model.priors.Priors`,
+from the spec's ``[priors]``), and the physical parameters become sample sites ``z_<name>``. A parameter the
+spec fixes is held at its value by all three.
 """
 
 from __future__ import annotations
+
+import math
 
 import pyro
 import torch
@@ -30,7 +37,7 @@ from bayes_cf.specs import ModelSpec
 
 __all__ = ["CarFollowingModel", "PLATE", "SITE_ACCEL", "SITE_STATES", "nugget_treatment", "white_nugget"]
 
-SITE_ACCEL = "a"
+SITE_ACCEL = "accel"
 SITE_STATES = "avp"
 PLATE = "segments"
 
@@ -39,10 +46,14 @@ def white_nugget(spec: ModelSpec) -> float | None:
     """The fixed nugget of a white-noise model under the acceleration-only likelihood (else ``None``).
 
     There ``sigma^2 + sigma_0^2`` is all the data identify; every method (MAP, NUTS, SVI) fixes
-    ``sigma_0`` at the spec's ``noise.sigma_0``, and learns ``sigma``, which the simulation draws.
+    ``sigma_0`` at the spec's ``noise.sigma_0`` (or the value ``[priors]`` fixes it at), and learns ``sigma``,
+    which the simulation draws.
     """
     diagonal = residual_class(spec.residual).diagonal
-    return float(spec.noise.sigma_0) if diagonal and spec.likelihood == "accel" else None
+    if not (diagonal and spec.likelihood == "accel"):
+        return None
+    prior = spec.priors.get("sigma_0")
+    return float(prior.value) if prior is not None and prior.fixed else float(spec.noise.sigma_0)
 
 
 def nugget_treatment(spec: ModelSpec) -> str:
@@ -88,6 +99,31 @@ class CarFollowingModel(nn.Module):
         if spec.likelihood == "multistate":
             self.raw_sigma_vp = nn.Parameter(self.positive.inverse_transform(
                 torch.tensor([spec.noise.sigma_v, spec.noise.sigma_p], dtype=gp)))
+        self._hold_fixed()
+
+    def _hold_fixed(self) -> None:
+        """Set the parameters the spec's ``[priors]`` fixes to their values and stop their gradients."""
+        fixed = self.spec.fixed()
+        gp = settings.gp_dtype.value()
+        with torch.no_grad():
+            for name, value in fixed.items():
+                if name in getattr(self.mean, "IDM_NAMES", ()):
+                    self.mean.set_param(name, value)
+                    getattr(self.mean, f"raw_{name}").requires_grad_(False)
+                elif name in ("lengthscale", "sigma") and name in self.residual.sampled_scales:
+                    setattr(self.residual, name, value)
+                    self.residual.freeze(name)
+                elif name == "sigma_0":
+                    self.raw_sigma_0.copy_(self.positive.inverse_transform(torch.tensor(value, dtype=gp)))
+                    self.raw_sigma_0.requires_grad_(False)
+                elif name in ("sigma_v", "sigma_p") and self.spec.likelihood == "multistate":
+                    i = 0 if name == "sigma_v" else 1
+                    self.raw_sigma_vp[i] = self.positive.inverse_transform(torch.tensor(value, dtype=gp))
+        held = [i for i, k in enumerate(("sigma_v", "sigma_p")) if k in fixed]
+        if held and self.spec.likelihood == "multistate":
+            mask = torch.ones(2, dtype=gp)
+            mask[held] = 0.0
+            self.raw_sigma_vp.register_hook(lambda g: g * mask)
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -114,8 +150,9 @@ class CarFollowingModel(nn.Module):
         """The residual covariance over span times ``t`` ``(n, L)`` (GP dtype; diagonal for white noise)."""
         return self.residual.covariance(t, out, kernel_params)
 
-    def distribution(self, batch: ModelBatch, mean_kwargs=None, kernel_params=None, sigma_0=None):
-        """The likelihood's distribution for a batch (batch shape ``(n,)``)."""
+    def distribution(self, batch: ModelBatch, mean_kwargs=None, kernel_params=None, sigma_0=None, noise_vp=None):
+        """The likelihood's distribution for a batch (batch shape ``(n,)``); the keywords replace the module's
+        own values (the mean's parameters, the residual's scales, the nugget, ``(sigma_v, sigma_p)``)."""
         out = self.mean_outputs(batch, **(mean_kwargs or {}))
         a_mean = out.a.to(batch.t.dtype)
         nugget = self.sigma_0 if sigma_0 is None else sigma_0
@@ -130,7 +167,8 @@ class CarFollowingModel(nn.Module):
         a0 = a_mean[:, :-1]
         loc = torch.stack([a0, batch.v[:, :-1] + a0 * dt,
                            batch.p[:, :-1] + batch.v[:, :-1] * dt + 0.5 * a0 * dt * dt], -2)
-        noise = self.noise_std if sigma_0 is None else torch.cat([nugget.reshape(1), self.noise_std[1:]])
+        vp = self.noise_std[1:] if noise_vp is None else noise_vp
+        noise = torch.cat([nugget.reshape(1).to(vp.dtype), vp])
         return MultiStateGaussian(loc, K, noise, dt)
 
     @staticmethod
@@ -144,14 +182,41 @@ class CarFollowingModel(nn.Module):
         return batch.n_segments * L
 
     # ------------------------------------------------------------------ the Pyro model
-    def model(self, batch: ModelBatch, obs=None, mean_kwargs=None, kernel_params=None, sigma_0=None):
-        """The Pyro model: with ``obs=None`` it samples, else it scores ``obs``.
+    @property
+    def site(self) -> str:
+        """The observed site's name: :data:`SITE_ACCEL` or :data:`SITE_STATES`."""
+        return SITE_ACCEL if self.spec.likelihood == "accel" else SITE_STATES
 
-        ``obs=True`` scores the batch's own observations.
+    def model(self, batch: ModelBatch, obs=None, priors=None):
+        """The Pyro model: with ``obs=None`` it samples, else it scores ``obs`` (``obs=True``: the batch's own).
+
+        ``priors`` (:class:`~bayes_cf.model.priors.Priors`): the physical parameters are drawn from them
+        (NUTS, SVI, the prior predictive); without, they are the module's own point values (MAP).
         """
-        site = SITE_ACCEL if self.spec.likelihood == "accel" else SITE_STATES
         if obs is True:
             obs = self.observations(batch, self.spec.likelihood)
-        d = self.distribution(batch, mean_kwargs, kernel_params, sigma_0)
+        d = self.distribution(batch) if priors is None else self._sampled_distribution(batch, priors)
         with pyro.plate(PLATE, batch.n_segments):
-            return pyro.sample(site, d, obs=obs)
+            return pyro.sample(self.site, d, obs=obs)
+
+    def _sampled_distribution(self, batch: ModelBatch, priors):
+        idm, kernel, noise = priors.sample_all(batch.driver)
+        nugget = noise.get("sigma_0")
+        if nugget is None:  # held at the spec's value (white residual, acceleration-only likelihood)
+            nugget = torch.tensor(float(self.spec.noise.sigma_0), dtype=torch.float64)
+        vp = torch.stack([noise["sigma_v"], noise["sigma_p"]]) if "sigma_v" in noise else None
+        a_mean = self.mean(batch.context, batch.warmup, params=idm or None).a
+        scales = [nugget, *kernel.values()] + ([] if vp is None else [vp])
+        if not (bool(torch.isfinite(a_mean).all()) and all(bool(((x > 1e-8) & (x < 1e6)).all()) for x in scales)):
+            # outside the support the sampler can handle (a warm-up proposal with v0 near 0, or a scale that
+            # over- or underflows): zero density, a divergent transition for NUTS, rather than an error that
+            # would end the chain; the distribution below is evaluated at the priors' medians
+            pyro.factor("outside_support", torch.tensor(-math.inf, dtype=torch.float64))
+            idm = {k: torch.tensor(priors.median(k), dtype=torch.float64) for k in idm}
+            kernel = {k: torch.tensor(priors.median(k), dtype=torch.float64) for k in kernel}
+            nugget = torch.tensor(priors.median("sigma_0") if "sigma_0" in noise else float(self.spec.noise.sigma_0),
+                                  dtype=torch.float64)
+            vp = None if vp is None else torch.tensor([priors.median("sigma_v"), priors.median("sigma_p")],
+                                                      dtype=torch.float64)
+        return self.distribution(batch, mean_kwargs={"params": idm} if idm else None, kernel_params=kernel or None,
+                                 sigma_0=nugget, noise_vp=vp)

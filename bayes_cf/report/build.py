@@ -336,7 +336,7 @@ def _speeds(info: dict) -> str:
 def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
     """What a statistician checks beyond R-hat: the data set by prior against posterior, the IDM parameters'
     correlations, the energy plot, and PSIS-LOO leaving out a segment and a pair, with Pareto k."""
-    from bayes_cf.fitting.bayes import loo_by_group
+    from bayes_cf.fitting.inference_data import loo_by_group
     from bayes_cf.report.figures import energy_figure, khat_figure, pair_figure, prior_posterior_figure
 
     name = r["name"]
@@ -376,7 +376,7 @@ def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
 
 def _svi_section(rep: Report, loaded: dict):
     """SVI posteriors against the NUTS posterior of the same model, data, seed and segments."""
-    from bayes_cf.fitting.bayes import svi_against_nuts
+    from bayes_cf.fitting.inference_data import svi_against_nuts
 
     def key(r):
         inf = r.get("inference_spec") or {}

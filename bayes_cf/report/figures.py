@@ -226,10 +226,12 @@ def ppc_figure(idata, title: str, draws: int = 50) -> Figure:
     """ArviZ posterior predictive check of the observed accelerations."""
     import arviz as az
 
+    from bayes_cf.fitting.inference_data import observed_name
+
     fig = Figure(figsize=(6.5, 3.8), layout="constrained")
     ax = fig.subplots()
     n = int(idata.posterior_predictive.sizes["chain"] * idata.posterior_predictive.sizes["draw"])
-    az.plot_ppc(idata, var_names=["obs"], ax=ax, num_pp_samples=min(draws, n), random_seed=0, show=False)
+    az.plot_ppc(idata, var_names=[observed_name(idata)], ax=ax, num_pp_samples=min(draws, n), random_seed=0, show=False)
     ax.set_title(f"{title}: posterior predictive check", fontsize=10)
     ax.set_xlabel("acceleration (m/s²)")
     return fig

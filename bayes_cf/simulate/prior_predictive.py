@@ -11,13 +11,13 @@ import numpy as np
 from bayes_cf.data.table import PairTable
 from bayes_cf.means import IDM_PARAMS
 from bayes_cf.model import CarFollowingModel
-from bayes_cf.model.car_following import white_nugget
+from bayes_cf.model.priors import Priors
 from bayes_cf.simulate.rollout import forecast_starts, simulate_rollouts
 
 __all__ = ["prior_predictive_check"]
 
 
-def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: dict, n_draws: int = 100,
+def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: Priors, n_draws: int = 100,
                            horizon: float = 10.0, seed: int = 0, max_starts: int = 5) -> dict:
     """Simulate rollouts with parameters drawn from the priors; report implausible outcomes.
 
@@ -27,9 +27,8 @@ def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: d
     rng = np.random.default_rng(seed)
     names = list(IDM_PARAMS) + [k for k in ("lengthscale", "sigma", "sigma_0")
                                 if k != "lengthscale" or k in model.residual.sampled_scales]
-    draws = {k: priors[k][0] * np.exp(priors[k][1] * rng.standard_normal(n_draws)) for k in names}
-    if white_nugget(model.spec) is not None:
-        draws["sigma_0"] = np.full(n_draws, white_nugget(model.spec))
+    draws = priors.draw(n_draws, rng, names=names)
+    draws.update({k: np.full(n_draws, v) for k, v in priors.held().items() if k in names})
     starts = forecast_starts(table, 60, every=10.0, horizon=horizon)
     if len(starts) == 0:
         return {"rollouts": 0, "note": "no pair long enough for a prior predictive check"}

@@ -29,6 +29,10 @@ Model spec (``<mean>-<residual>.toml``)::
     [residual_init]              # lengthscale (s), sigma (m/s^2): starting values
     [noise]                      # sigma_0 (m/s^2); for multistate also sigma_v (m/s), sigma_p (m)
     [segments]                   # length, warmup, min_span (steps)
+    [priors]                     # the Bayesian methods' priors, per parameter (v0, T, s0, a, b, lengthscale,
+                                 # sigma, sigma_0, sigma_v, sigma_p): [median, log_sd] (log-normal), a number
+                                 # (fixed at it, by every method), or {family = "lognormal" | "fixed", ...}
+    [hyperpriors]                # tau_scale, lkj_concentration (the hierarchical IDM)
 
 Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.toml``)::
 
@@ -40,7 +44,6 @@ Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.tom
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
     [svi]                        # guide (normal | lowrank | multivariate_normal | delta), steps, lr, draws
     [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
-    [priors]                     # name = [median, log_sd] for v0, T, s0, a, b, lengthscale, sigma, sigma_0
 """
 
 from __future__ import annotations
@@ -52,8 +55,8 @@ from pathlib import Path
 
 from bayes_cf.errors import SpecError
 
-__all__ = ["INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR", "ModelSpec", "RESIDUALS", "load_inference_spec",
-           "load_model_spec", "shipped_specs", "spec_path"]
+__all__ = ["DEFAULT_PRIORS", "HyperPriors", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR", "ModelSpec",
+           "PRIOR_NAMES", "Prior", "RESIDUALS", "load_inference_spec", "load_model_spec", "shipped_specs", "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm")
 #: Integers above this in a spec are taken as typing errors (and would overflow torch's sizes).
@@ -73,7 +76,8 @@ METHODS = ("map", "nuts", "svi", "oracle")
 MEAN_KEYS = {
     "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "head_hidden": 32},
     "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.1, "head_hidden": 32},
-    "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "context_hidden": 16, "scales": "network"},
+    "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "delta": 4.0, "context_hidden": 16,
+            "scales": "network"},
 }
 
 
@@ -97,6 +101,55 @@ class ResidualInit:
     sigma: float = 0.3
 
 
+#: The parameters a prior can be given (or fixed): the IDM's five, the residual's own scales, the noise terms.
+PRIOR_NAMES = ("v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0", "sigma_v", "sigma_p")
+PRIOR_FAMILIES = ("lognormal", "fixed")
+
+
+@dataclass(frozen=True)
+class Prior:
+    """One parameter's prior.
+
+    ``lognormal``: ``theta = median * exp(log_sd * z)``, ``z ~ N(0, 1)`` (the sampler sees ``z``: a
+    non-centred, round posterior). ``fixed``: no prior, the parameter is held at ``value`` by every method
+    (MAP does not move it; NUTS and SVI do not sample it).
+    """
+
+    family: str = "lognormal"
+    median: float = 1.0
+    log_sd: float = 0.5
+    value: float = 0.0
+
+    @property
+    def fixed(self) -> bool:
+        return self.family == "fixed"
+
+    def to_spec(self):
+        """The TOML form: ``[median, log_sd]`` for a log-normal prior, the bare value for a fixed one."""
+        return self.value if self.fixed else [self.median, self.log_sd]
+
+
+#: Log-normal priors around literature values (Treiber and Kesting's IDM values for v0, T, s0, a, b; the
+#: nugget, the residual's scales and the multi-state noise around what acceleration data from drones show):
+#: name -> (median, log_sd).
+DEFAULT_PRIORS = {"v0": (25.0, 0.4), "T": (1.2, 0.4), "s0": (2.0, 0.4), "a": (1.0, 0.5), "b": (1.5, 0.5),
+                  "lengthscale": (1.0, 0.5), "sigma": (0.3, 0.5), "sigma_0": (0.1, 0.5),
+                  "sigma_v": (0.05, 0.7), "sigma_p": (0.05, 0.7)}
+
+
+@dataclass(frozen=True)
+class HyperPriors:
+    """The hierarchical IDM's hyperpriors: per-driver spread ``tau ~ HalfNormal(tau_scale)`` (on the
+    standard-normal scale of each parameter) and an ``LKJCholesky(5, lkj_concentration)`` correlation."""
+
+    tau_scale: float = 0.3
+    lkj_concentration: float = 2.0
+
+
+def default_priors() -> dict:
+    return {k: Prior("lognormal", m, sd) for k, (m, sd) in DEFAULT_PRIORS.items()}
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """A mean model x a residual kernel x a likelihood, with hyperparameters."""
@@ -109,11 +162,18 @@ class ModelSpec:
     residual_init: ResidualInit = field(default_factory=ResidualInit)
     noise: NoiseSpec = field(default_factory=NoiseSpec)
     segments: SegmentSpec = field(default_factory=SegmentSpec)
+    priors: dict = field(default_factory=default_priors)
+    hyperpriors: HyperPriors = field(default_factory=HyperPriors)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["mean_options"] = dict(self.mean_options)
+        d["priors"] = {k: p.to_spec() for k, p in self.priors.items()}
         return d
+
+    def fixed(self) -> dict:
+        """``name -> value`` of the parameters the spec fixes."""
+        return {k: p.value for k, p in self.priors.items() if p.fixed}
 
     @classmethod
     def from_dict(cls, d: dict, origin: str = "spec") -> "ModelSpec":
@@ -176,16 +236,11 @@ class BayesSpec:
     posterior_predictive_draws: int = 100
 
 
-#: Prior medians and log-scale standard deviations: log-normal priors around literature values
-#: (Treiber and Kesting's IDM values for v0, T, s0, a, b; the nugget and residual scales around what
-#: acceleration data from drones show).
-DEFAULT_PRIORS = {"v0": (25.0, 0.4), "T": (1.2, 0.4), "s0": (2.0, 0.4), "a": (1.0, 0.5), "b": (1.5, 0.5),
-                  "lengthscale": (1.0, 0.5), "sigma": (0.3, 0.5), "sigma_0": (0.1, 0.5)}
 
 
 @dataclass(frozen=True)
 class InferenceSpec:
-    """How to fit: the method and its settings, the priors, and how to split the data."""
+    """How to fit: the method and its settings, and how to split the data (the priors are the model's)."""
 
     method: str = "map"
     map: MapSpec = field(default_factory=MapSpec)
@@ -193,12 +248,9 @@ class InferenceSpec:
     nuts: NutsSpec = field(default_factory=NutsSpec)
     svi: SviSpec = field(default_factory=SviSpec)
     bayes: BayesSpec = field(default_factory=BayesSpec)
-    priors: dict = field(default_factory=lambda: dict(DEFAULT_PRIORS))
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["priors"] = {k: list(v) for k, v in self.priors.items()}
-        return d
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict, origin: str = "spec") -> "InferenceSpec":
@@ -237,12 +289,13 @@ def spec_path(ref, kind: str, relative_to: Path | None = None) -> Path:
 
 
 def _merge(base: dict, over: dict) -> dict:
-    """``over``'s keys replace ``base``'s; tables merge key by key."""
+    """``over``'s keys replace ``base``'s; a section (a table) merges key by key, and an entry of a section
+    (a prior written as a table, say) is replaced whole."""
     out = dict(base)
     if "mean" in over and over["mean"] != base.get("mean"):
         out.pop("mean_options", None)  # the base's options belong to its own mean
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = {**out[k], **v} if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -319,11 +372,11 @@ def _choice(table, key, choices, origin, required=True, default=None):
 
 
 def _model_from_table(t: dict, origin: str) -> ModelSpec:
-    allowed = {"name", "mean", "residual", "likelihood", "mean_options", "residual_init", "noise", "segments"}
+    allowed = ("name", "mean", "residual", "likelihood", "mean_options", "residual_init", "noise", "segments",
+               "priors", "hyperpriors")
     for k in t:
         if k not in allowed:
-            raise SpecError(origin, "unknown key (known: name, mean, residual, likelihood, mean_options, "
-                            "residual_init, noise, segments)", key=k)
+            raise SpecError(origin, f"unknown key (known: {', '.join(allowed)})", key=k)
     if "name" not in t:
         raise SpecError(origin, "required field is missing", key="name")
     if not isinstance(t["name"], str) or not t["name"]:
@@ -366,29 +419,84 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
                    ("residual_init.sigma", init.sigma)):
         if not v > 0:
             raise SpecError(origin, f"must be positive, got {v}", key=key)
+    if not opts.get("delta", 4.0) > 0:
+        raise SpecError(origin, f"must be positive, got {opts['delta']}", key="mean_options.delta")
+    priors = _priors(t.get("priors"), origin)
+    _check_fixed(priors, mean, residual, likelihood, origin)
+    hyper = _section(HyperPriors, t.get("hyperpriors"), origin, "hyperpriors")
+    if not (hyper.tau_scale > 0 and hyper.lkj_concentration > 0):
+        raise SpecError(origin, "tau_scale and lkj_concentration must be positive", key="hyperpriors")
     return ModelSpec(name=t["name"], mean=mean, residual=residual, likelihood=likelihood, mean_options=opts,
-                     residual_init=init, noise=noise, segments=seg)
+                     residual_init=init, noise=noise, segments=seg, priors=priors,
+                     hyperpriors=hyper)
+
+
+def _check_fixed(priors: dict, mean: str, residual: str, likelihood: str, origin) -> None:
+    """A parameter fixed by name must be one this model has."""
+    from bayes_cf.kernels import residual_class
+
+    has = {"sigma_0"} | set(residual_class(residual).sampled_scales)
+    if mean == "idm":
+        has |= {"v0", "T", "s0", "a", "b"}
+    if likelihood == "multistate":
+        has |= {"sigma_v", "sigma_p"}
+    for k, p in priors.items():
+        if p.fixed and k not in has:
+            raise SpecError(origin, f"fixes a parameter this model does not have ({mean} mean, {residual} residual, "
+                                    f"{likelihood} likelihood)", key=f"priors.{k}")
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _prior(v, origin, key) -> Prior:
+    """A prior from its TOML form: ``[median, log_sd]`` (log-normal), a number (fixed), or a table with
+    ``family`` (``lognormal`` with ``median``, ``log_sd``; ``fixed`` with ``value``)."""
+    if _number(v):
+        v = {"family": "fixed", "value": v}
+    elif isinstance(v, (list, tuple)):
+        if len(v) != 2 or not all(_number(x) for x in v):
+            raise SpecError(origin, "must be [median, log_sd], a number (fixed) or a table with family", key=key)
+        v = {"family": "lognormal", "median": v[0], "log_sd": v[1]}
+    if not isinstance(v, dict):
+        raise SpecError(origin, "must be [median, log_sd], a number (fixed) or a table with family", key=key)
+    family = v.get("family", "lognormal")
+    if family not in PRIOR_FAMILIES:
+        raise SpecError(origin, f"must be one of {', '.join(PRIOR_FAMILIES)}, got {family!r}", key=f"{key}.family")
+    want = ("value",) if family == "fixed" else ("median", "log_sd")
+    for k in v:
+        if k not in ("family",) + want:
+            raise SpecError(origin, f"unknown key for a {family} prior (known: family, {', '.join(want)})",
+                            key=f"{key}.{k}")
+    for k in want:
+        if k not in v:
+            raise SpecError(origin, f"a {family} prior needs {k}", key=f"{key}.{k}")
+        if not (_number(v[k]) and v[k] > 0):
+            raise SpecError(origin, f"must be a positive number, got {v[k]!r}", key=f"{key}.{k}")
+    if family == "fixed":
+        return Prior("fixed", value=float(v["value"]))
+    return Prior("lognormal", median=float(v["median"]), log_sd=float(v["log_sd"]))
 
 
 def _priors(table, origin) -> dict:
-    out = dict(DEFAULT_PRIORS)
+    out = default_priors()
     if table is None:
         return out
     if not isinstance(table, dict):
         raise SpecError(origin, "must be a table", key="priors")
     for k, v in table.items():
-        if k not in DEFAULT_PRIORS:
-            raise SpecError(origin, f"unknown key (known: {', '.join(DEFAULT_PRIORS)})", key=f"priors.{k}")
-        ok = isinstance(v, (list, tuple)) and len(v) == 2 and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-        if not ok or not (v[0] > 0 and v[1] > 0):
-            raise SpecError(origin, "must be [median, log_sd] with both positive", key=f"priors.{k}")
-        out[k] = (float(v[0]), float(v[1]))
+        if k not in PRIOR_NAMES:
+            raise SpecError(origin, f"unknown key (known: {', '.join(PRIOR_NAMES)})", key=f"priors.{k}")
+        out[k] = _prior(v, origin, f"priors.{k}")
     return out
 
 
 def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
-    known = ("method", "map", "split", "nuts", "svi", "bayes", "priors")
+    if "priors" in t:
+        raise SpecError(origin, "priors belong to the model: move this table to the model spec's [priors]",
+                        key="priors")
+    known = ("method", "map", "split", "nuts", "svi", "bayes")
     for k in t:
         if k not in known:
             raise SpecError(origin, f"unknown key (known: {', '.join(known)})", key=k)
@@ -397,8 +505,7 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
                          split=_section(SplitSpec, t.get("split"), origin, "split"),
                          nuts=_section(NutsSpec, t.get("nuts"), origin, "nuts"),
                          svi=_section(SviSpec, t.get("svi"), origin, "svi"),
-                         bayes=_section(BayesSpec, t.get("bayes"), origin, "bayes"),
-                         priors=_priors(t.get("priors"), origin))
+                         bayes=_section(BayesSpec, t.get("bayes"), origin, "bayes"))
     if spec.svi.guide not in GUIDES:
         raise SpecError(origin, f"must be one of {', '.join(GUIDES)}", key="svi.guide")
     if spec.nuts.sampler not in ("lean", "pyro"):

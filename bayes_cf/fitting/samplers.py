@@ -1,0 +1,158 @@
+"""Running NUTS and SVI on the model with its priors: chains, guides, progress, failures kept per chain.
+
+Both take the one Pyro model, ``CarFollowingModel.model(batch, obs, priors=...)``. NUTS runs either on the
+closed-form potential of that model (``sampler = "lean"``, :mod:`bayes_cf.fitting.potentials`, for the
+acceleration-only likelihood and a residual with a closed form) or on the traced model itself
+(``sampler = "pyro"``). Each returns ``(draws, sample_stats, chain_errors)`` with draws of the latent sites as
+NumPy arrays ``(chain, draw, ...)``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import warnings
+
+import numpy as np
+import pyro
+import torch
+from pyro.infer import MCMC
+
+from bayes_cf.fitting.nuts import RecordingNUTS, nuts_chain
+from bayes_cf.fitting.potentials import potential_for, supports
+from bayes_cf.linalg import JitterWarning
+from bayes_cf.model import CarFollowingModel, ModelBatch
+from bayes_cf.model.priors import HIERARCHY_SITES, Priors
+
+__all__ = ["bayes_model", "is_latent", "lean", "run_nuts", "run_svi"]
+
+
+def bayes_model(model: CarFollowingModel, priors: Priors, learn_network: bool = False):
+    """The model with its priors as a Pyro callable ``f(batch, obs=True)`` (scoring the batch's observations
+    unless told otherwise); with ``learn_network`` the Gibbs residual's context network is a Pyro parameter
+    (a point mass that SVI learns with the rest)."""
+    network = learn_network and model.mean.uses_scales
+
+    def with_priors(batch, obs=True):
+        if network:
+            pyro.module("context", model.mean.context)
+            pyro.module("heads", model.mean.heads)
+        return model.model(batch, obs, priors=priors)
+
+    return with_priors
+
+
+def is_latent(site: str) -> bool:
+    """Whether a site is one of the priors' (``z_<name>`` or the hierarchy's)."""
+    return site.startswith("z_") or site in HIERARCHY_SITES
+
+
+def lean(model: CarFollowingModel, ns) -> bool:
+    """Whether NUTS runs on the closed-form potential."""
+    return ns.sampler == "lean" and supports(model)
+
+
+def _tty() -> bool:
+    return sys.stderr.isatty()
+
+
+def run_nuts(model: CarFollowingModel, priors: Priors, batch: ModelBatch, ns, seed: int, quiet: bool):
+    """``ns.chains`` chains of NUTS, one after another, each seeded (``seed * 1009 + chain``)."""
+    if lean(model, ns):
+        from threadpoolctl import threadpool_limits
+
+        # BLAS on one thread: the matrices are one segment long (T x T), where a second thread only adds
+        # synchronisation, and on a busy machine several times the work
+        with threadpool_limits(limits=1, user_api="blas"):
+            return _lean_chains(model, priors, batch, ns, seed, quiet)
+    return _traced_chains(model, priors, batch, ns, seed, quiet)
+
+
+def _start(pot, rng) -> np.ndarray:
+    """A starting point in the support: Pyro's init_to_uniform radius, in the standardised space."""
+    q0 = rng.uniform(-2.0, 2.0, pot.dim)
+    for _ in range(100):
+        if math.isfinite(pot(q0)[0]):
+            break
+        q0 = rng.uniform(-2.0, 2.0, pot.dim)
+    return q0
+
+
+def _lean_chains(model, priors, batch, ns, seed, quiet):
+    pot = potential_for(model, priors, batch)
+    chains, stats, errors = [], [], []
+    for c in range(ns.chains):
+        q0 = _start(pot, np.random.default_rng(seed * 1009 + c))
+        try:
+            draws, st, _ = nuts_chain(pot, q0, ns.warmup, ns.draws, seed=seed * 1009 + c,
+                                      target_accept=ns.target_accept, max_tree_depth=ns.max_tree_depth,
+                                      dense_mass=ns.dense_mass, progress=not quiet and _tty())
+        except Exception as exc:  # one failing chain does not lose the others' draws
+            errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        chains.append(pot.draws_to_sites(draws))
+        stats.append(st)
+    if not chains:
+        raise RuntimeError(f"every NUTS chain failed: {errors}")
+    post = {k: np.stack([ch[k] for ch in chains]) for k in chains[0]}
+    return post, {k: np.stack([st[k] for st in stats]) for k in stats[0]}, errors
+
+
+def _traced_chains(model, priors, batch, ns, seed, quiet):
+    fn = bayes_model(model, priors)
+    chains, stats, errors = [], [], []
+    for c in range(ns.chains):
+        pyro.set_rng_seed(seed * 1009 + c)
+        kernel = RecordingNUTS(fn, target_accept_prob=ns.target_accept, max_tree_depth=ns.max_tree_depth,
+                               jit_compile=ns.jit, ignore_jit_warnings=True)
+        mcmc = MCMC(kernel, num_samples=ns.draws, warmup_steps=ns.warmup, num_chains=1,
+                    disable_progbar=quiet or not _tty())
+        try:
+            with warnings.catch_warnings():  # jitter on extreme warm-up proposals is expected
+                warnings.simplefilter("ignore", JitterWarning)
+                mcmc.run(batch)
+        except Exception as exc:  # one failing chain does not lose the others' draws
+            errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        chains.append({k: v.detach().numpy() for k, v in mcmc.get_samples().items()})
+        stats.append(kernel.stats[-ns.draws:])
+    if not chains:
+        raise RuntimeError(f"every NUTS chain failed: {errors}")
+    post = {k: np.stack([ch[k] for ch in chains]) for k in chains[0]}
+    return post, {k: np.array([[s[k] for s in st] for st in stats]) for k in stats[0][0]}, errors
+
+
+GUIDES = {"normal": "AutoNormal", "lowrank": "AutoLowRankMultivariateNormal",
+          "multivariate_normal": "AutoMultivariateNormal", "delta": "AutoDelta"}
+
+
+def run_svi(model: CarFollowingModel, priors: Priors, batch: ModelBatch, ss, seed: int, quiet: bool):
+    """SVI with the spec's autoguide; the Gibbs context network is learned jointly (a point mass).
+
+    Returns draws of the fitted guide as one "chain" (one draw for the point-mass guide) and the loss per step.
+    """
+    from pyro.infer import SVI, Trace_ELBO, autoguide
+
+    pyro.clear_param_store()
+    pyro.set_rng_seed(seed)
+    fn = bayes_model(model, priors, learn_network=True)
+    guide = getattr(autoguide, GUIDES[ss.guide])(pyro.poutine.block(fn, hide=[model.site]))
+    svi = SVI(fn, guide, pyro.optim.ClippedAdam({"lr": ss.lr}), Trace_ELBO())
+    losses = []
+    bar = None
+    if not quiet and _tty():
+        from tqdm import tqdm
+        bar = tqdm(total=ss.steps, desc=f"svi ({ss.guide})", unit="step", leave=False)
+    for i in range(ss.steps):
+        losses.append(float(svi.step(batch)))
+        if bar is not None:
+            bar.update(1)
+            if i % 50 == 0:
+                bar.set_postfix(elbo=f"{-losses[-1]:.1f}")
+    if bar is not None:
+        bar.close()
+    n = 1 if ss.guide == "delta" else ss.draws
+    with torch.no_grad():
+        samples = pyro.infer.Predictive(fn, guide=guide, num_samples=n, return_sites=None)(batch, obs=None)
+    post = {k: v.detach().numpy()[None] for k, v in samples.items() if is_latent(k)}
+    return post, {"elbo": np.array(losses)}, []
