@@ -146,9 +146,14 @@ def _normalisation_rows(groups) -> torch.Tensor:
     return torch.cat([g.context.reshape(-1, 3) for g in groups])
 
 
-def _check_resume(ck: dict, model_spec, inference_spec, seed, data_hash, path):
-    for key, want in (("model_spec", model_spec.to_dict()), ("inference_spec", inference_spec.to_dict()),
-                      ("seed", seed), ("data_hash", data_hash)):
+def _identity(model_spec, inference_spec, seed: int, data_hash: str) -> dict:
+    """What a checkpoint must match to be resumed: the specs, the seed and the data."""
+    return {"model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed,
+            "data_hash": data_hash}
+
+
+def _check_resume(ck: dict, identity: dict, path):
+    for key, want in identity.items():
         if ck.get(key) != want:
             raise SpecError(path, f"this checkpoint was made with a different {key.replace('_', ' ')}; "
                             "use another output folder, or --overwrite to replace it", key=key)
@@ -179,7 +184,7 @@ def guard_run_folder(out_dir, model_spec: ModelSpec, inference_spec: InferenceSp
     if not other and ck.exists() and inference_spec.method == "map":
         blob = torch_load(ck, "checkpoint", required=("model_spec", "inference_spec", "seed", "data_hash"))
         try:
-            _check_resume(blob, model_spec, inference_spec, seed, data_hash, ck)
+            _check_resume(blob, _identity(model_spec, inference_spec, seed, data_hash), ck)
         except SpecError:
             if not overwrite:
                 raise
@@ -234,8 +239,38 @@ def fit_map(model_spec: ModelSpec, inference_spec: InferenceSpec, data: PairTabl
         return _fit_map(*args)
 
 
-def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback,
-             data_hash) -> FitResult:
+@dataclass
+class _TrainState:
+    """Where a MAP fit stands after an epoch: what a checkpoint stores beside the model and optimiser."""
+
+    best_state: dict
+    history: list = field(default_factory=list)
+    best_val: float = float("inf")
+    best_epoch: int = 0
+    bad: int = 0          # epochs since the best
+    epoch: int = 0
+    opt_steps: int = 0
+
+    def stopped_early(self, ms) -> bool:
+        """Patience used up, and the networks have had their minimum of optimiser steps."""
+        return self.bad >= ms.patience and self.opt_steps >= ms.min_steps
+
+    def judge(self, criterion: float, model: CarFollowingModel) -> None:
+        """Keep the parameters of the best epoch so far."""
+        if criterion < self.best_val:
+            self.best_val, self.best_epoch, self.bad = criterion, self.epoch, 0
+            self.best_state = copy.deepcopy(model.state_dict())
+        else:
+            self.bad += 1
+
+    def checkpoint(self, model, opt, gen, identity: dict) -> dict:
+        return {"format": FORMAT, "epoch": self.epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                "best_state": self.best_state, "best_val": self.best_val, "best_epoch": self.best_epoch,
+                "bad_epochs": self.bad, "history": self.history, "torch_rng": torch.get_rng_state(),
+                "shuffle_rng": gen.get_state(), "optimizer_steps": self.opt_steps, **identity}
+
+
+def _settings(inference_spec: InferenceSpec, max_epochs):
     if inference_spec.method != "map":
         raise SpecError("inference spec", f"fit_map needs method = 'map', got {inference_spec.method!r}",
                         key="method")
@@ -243,132 +278,157 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
     max_epochs = ms.max_epochs if max_epochs is None else int(max_epochs)
     if max_epochs < 1:
         raise SpecError("--max-epochs", f"must be at least 1, got {max_epochs}")
-    out_dir = Path(out_dir) if out_dir is not None else None
-    split = split_for(inference_spec, data, seed)
+    return ms, max_epochs
+
+
+def _training_batches(model_spec: ModelSpec, split, dt: float):
+    """The training segments, their batches, and the validation batches (the training ones when the data
+    has too few pairs for a validation set: early stopping then watches the training NLL)."""
     train_segs = segment_for(model_spec, split.train)
-    train = _batches_of(train_segs, data.dt)
-    val = _batches_of(segment_for(model_spec, split.val), data.dt) if len(split.val) else []
-    if not val:
-        val = train  # too few pairs for a validation set: early stopping watches the training NLL
-    torch.manual_seed(seed)
-    model = CarFollowingModel(model_spec, data.dt)
+    train = _batches_of(train_segs, dt)
+    val = _batches_of(segment_for(model_spec, split.val), dt) if len(split.val) else []
+    return train_segs, train, val or train
+
+
+def _model_and_optimiser(model_spec: ModelSpec, ms, train, dt: float):
+    """A fresh model scaled to the training contexts, and Adam with weight decay on the networks only."""
+    model = CarFollowingModel(model_spec, dt)
     model.mean.scaler.fit(_normalisation_rows(train))
     groups = [{"params": model.network_parameters(), "weight_decay": ms.weight_decay},
               {"params": model.physical_parameters(), "weight_decay": 0.0, "lr": ms.physical_lr}]
-    opt = torch.optim.Adam(groups, lr=ms.lr)
-    gen = torch.Generator().manual_seed(seed)
+    return model, torch.optim.Adam(groups, lr=ms.lr)
 
-    history, best_val, best_epoch, bad, epoch, opt_steps = [], float("inf"), 0, 0, 0, 0
-    best_state = copy.deepcopy(model.state_dict())
-    ck_path = RunFolder(out_dir).checkpoint if out_dir else None
-    log = None
-    if out_dir:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        log = open(RunFolder(out_dir).log, "a")
-    if ck_path is not None and ck_path.exists() and resume:
-        from bayes_cf.runfolder import torch_load
 
-        ck = torch_load(ck_path, "checkpoint", required=("model", "optimizer", "epoch", "history", "best_state"))
-        _check_resume(ck, model_spec, inference_spec, seed, data_hash, ck_path)
-        try:
-            model.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            torch.set_rng_state(ck["torch_rng"])
-            gen.set_state(ck["shuffle_rng"])
-        except (RuntimeError, TypeError, ValueError, KeyError) as exc:
-            raise DataError(ck_path, "this checkpoint does not match the model (saved by another version of "
-                                     f"bayes_cf, or damaged: {str(exc).splitlines()[0][:100]}); remove it to "
-                                     "start the fit afresh, or use another output folder") from None
-        best_state, best_val, best_epoch = ck["best_state"], ck["best_val"], ck["best_epoch"]
-        bad, epoch, history = ck["bad_epochs"], ck["epoch"], list(ck["history"])
-        opt_steps = int(ck.get("optimizer_steps", sum(r.get("optimizer_steps", 0) for r in history)))
-        _log(log, f"resumed from {ck_path} after epoch {epoch}")
+def _resume(ck_path: Path, model, opt, gen, identity: dict, log) -> _TrainState:
+    """Load a matching checkpoint into the model, the optimiser and the RNGs; the state it was saved in."""
+    from bayes_cf.runfolder import torch_load
 
-    stopped = "max epochs"
-    if bad >= ms.patience and opt_steps >= ms.min_steps:
-        stopped = "early stopping"
-    progress = _progress(max_epochs, epoch, quiet, model_spec.name)
+    ck = torch_load(ck_path, "checkpoint", required=("model", "optimizer", "epoch", "history", "best_state"))
+    _check_resume(ck, identity, ck_path)
     try:
-        while epoch < max_epochs and stopped != "early stopping":
-            t0 = time.perf_counter()
-            model.train()
-            total, steps, n_opt, roll_total, roll_n = 0.0, 0, 0, 0.0, 0
-            for gi, idx in _plan(train, ms.batch_size, gen):
-                batch = train[gi][idx]
-                opt.zero_grad(set_to_none=True)
-                nll, n = _score(model, batch)
-                loss = nll / n
-                term = _rollout_term(model, batch, ms, data.dt)
-                if term is not None:
-                    loss = loss + ms.rollout_weight * term
-                    roll_total += term.detach().item()
-                    roll_n += 1
-                if not torch.isfinite(loss):
-                    raise NumericalError(f"{model_spec.name}: the loss became {loss.item()} in epoch {epoch + 1}")
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), ms.clip_norm)
-                opt.step()
-                n_opt += 1
-                total += nll.item()
-                steps += n
-            epoch += 1
-            opt_steps += n_opt
-            train_nll = total / steps
-            val_nll = evaluate_nll(model, val)
-            val_roll = evaluate_rollout(model, val, ms, data.dt)
-            criterion = val_nll + (ms.rollout_weight * val_roll if val_roll is not None else 0.0)
-            if criterion < best_val:
-                best_val, best_epoch, bad = criterion, epoch, 0
-                best_state = copy.deepcopy(model.state_dict())
-            else:
-                bad += 1
-            record = {"epoch": epoch, "train_nll": train_nll, "val_nll": val_nll,
-                      "seconds": time.perf_counter() - t0, "steps": steps, "optimizer_steps": n_opt,
-                      "optimizer_steps_total": opt_steps}
-            if ms.objective == "closed_loop":
-                record.update(train_rollout=roll_total / roll_n if roll_n else None, val_rollout=val_roll,
-                              val_objective=criterion)
-            history.append(record)
-            if bad >= ms.patience and opt_steps >= ms.min_steps:
-                stopped = "early stopping"
-            if ck_path is not None:
-                atomic_torch_save(ck_path, {
-                    "format": FORMAT, "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "best_state": best_state, "best_val": best_val, "best_epoch": best_epoch, "bad_epochs": bad,
-                    "history": history, "torch_rng": torch.get_rng_state(), "shuffle_rng": gen.get_state(),
-                    "optimizer_steps": opt_steps,
-                    "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),
-                    "seed": seed, "data_hash": data_hash, "dt": data.dt})
-            _log(log, json.dumps(record))
-            progress(epoch, record)
-            if callback is not None:
-                callback(epoch, record)
-    finally:
-        progress(None, None)
-        if log:
-            log.close()
-    model.load_state_dict(best_state)
-    model.eval()
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        torch.set_rng_state(ck["torch_rng"])
+        gen.set_state(ck["shuffle_rng"])
+    except (RuntimeError, TypeError, ValueError, KeyError) as exc:
+        raise DataError(ck_path, "this checkpoint does not match the model (saved by another version of "
+                                 f"bayes_cf, or damaged: {str(exc).splitlines()[0][:100]}); remove it to "
+                                 "start the fit afresh, or use another output folder") from None
+    history = list(ck["history"])
+    state = _TrainState(best_state=ck["best_state"], history=history, best_val=ck["best_val"],
+                        best_epoch=ck["best_epoch"], bad=ck["bad_epochs"], epoch=ck["epoch"],
+                        opt_steps=int(ck.get("optimizer_steps", sum(r.get("optimizer_steps", 0) for r in history))))
+    _log(log, f"resumed from {ck_path} after epoch {state.epoch}")
+    return state
+
+
+def _train_epoch(model, opt, train, ms, gen, dt: float, name: str, epoch: int) -> dict:
+    """One pass over the training batches in a seeded order: one optimiser step per batch."""
+    model.train()
+    total, steps, n_opt, roll_total, roll_n = 0.0, 0, 0, 0.0, 0
+    for gi, idx in _plan(train, ms.batch_size, gen):
+        batch = train[gi][idx]
+        opt.zero_grad(set_to_none=True)
+        nll, n = _score(model, batch)
+        loss = nll / n
+        term = _rollout_term(model, batch, ms, dt)
+        if term is not None:
+            loss = loss + ms.rollout_weight * term
+            roll_total += term.detach().item()
+            roll_n += 1
+        if not torch.isfinite(loss):
+            raise NumericalError(f"{name}: the loss became {loss.item()} in epoch {epoch + 1}")
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), ms.clip_norm)
+        opt.step()
+        n_opt += 1
+        total += nll.item()
+        steps += n
+    return {"train_nll": total / steps, "steps": steps, "optimizer_steps": n_opt,
+            "train_rollout": roll_total / roll_n if roll_n else None}
+
+
+def _epoch(model, opt, train, val, ms, gen, dt: float, name: str, state: _TrainState) -> dict:
+    """Train one epoch, validate, keep the best parameters; the epoch's record (also appended to the history)."""
+    t0 = time.perf_counter()
+    trained = _train_epoch(model, opt, train, ms, gen, dt, name, state.epoch)
+    state.epoch += 1
+    state.opt_steps += trained["optimizer_steps"]
+    val_nll = evaluate_nll(model, val)
+    val_roll = evaluate_rollout(model, val, ms, dt)
+    criterion = val_nll + (ms.rollout_weight * val_roll if val_roll is not None else 0.0)
+    state.judge(criterion, model)
+    record = {"epoch": state.epoch, "train_nll": trained["train_nll"], "val_nll": val_nll,
+              "seconds": time.perf_counter() - t0, "steps": trained["steps"],
+              "optimizer_steps": trained["optimizer_steps"], "optimizer_steps_total": state.opt_steps}
+    if ms.objective == "closed_loop":
+        record.update(train_rollout=trained["train_rollout"], val_rollout=val_roll, val_objective=criterion)
+    state.history.append(record)
+    return record
+
+
+def _check_mean(model, split, name: str, run: RunFolder | None, quiet: bool) -> dict:
+    """The fitted mean's diagnostics on the training (and validation) pairs; a degenerate one is a warning in
+    the log and on the console."""
     diag = {"train": mean_diagnostics(model, split.train)}
     if len(split.val):
         diag["validation"] = mean_diagnostics(model, split.val)
     judged = diag.get("validation", diag["train"])
     if judged.get("degenerate"):
-        line = (f"warning: {model_spec.name}: the fitted mean is degenerate on the "
+        line = (f"warning: {name}: the fitted mean is degenerate on the "
                 f"{'validation' if 'validation' in diag else 'training'} pairs: {judged['reason']}")
-        if out_dir:
-            with open(RunFolder(out_dir).log, "a") as fh:
+        if run is not None:
+            with open(run.log, "a") as fh:
                 _log(fh, line)
         if not quiet:
             print(f"[fit] {line}", file=sys.stderr, flush=True)
-    result = FitResult(model=model, history=history, best_epoch=best_epoch, stopped=stopped, split=split.ids(),
-                       data_hash=data_hash, seed=seed, out_dir=out_dir,
+    return diag
+
+
+def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback,
+             data_hash) -> FitResult:
+    ms, max_epochs = _settings(inference_spec, max_epochs)
+    run = RunFolder(Path(out_dir)) if out_dir is not None else None
+    split = split_for(inference_spec, data, seed)
+    train_segs, train, val = _training_batches(model_spec, split, data.dt)
+    torch.manual_seed(seed)
+    model, opt = _model_and_optimiser(model_spec, ms, train, data.dt)
+    gen = torch.Generator().manual_seed(seed)
+    identity = _identity(model_spec, inference_spec, seed, data_hash)
+    state = _TrainState(best_state=copy.deepcopy(model.state_dict()))
+    log = None
+    if run is not None:
+        run.path.mkdir(parents=True, exist_ok=True)
+        log = open(run.log, "a")
+    progress = None
+    try:
+        if run is not None and run.checkpoint.exists() and resume:
+            state = _resume(run.checkpoint, model, opt, gen, identity, log)
+        progress = _progress(max_epochs, state.epoch, quiet, model_spec.name)
+        while state.epoch < max_epochs and not state.stopped_early(ms):
+            record = _epoch(model, opt, train, val, ms, gen, data.dt, model_spec.name, state)
+            if run is not None:
+                atomic_torch_save(run.checkpoint, state.checkpoint(model, opt, gen, {**identity, "dt": data.dt}))
+            _log(log, json.dumps(record))
+            progress(state.epoch, record)
+            if callback is not None:
+                callback(state.epoch, record)
+    finally:
+        if progress is not None:
+            progress(None, None)
+        if log:
+            log.close()
+    model.load_state_dict(state.best_state)
+    model.eval()
+    result = FitResult(model=model, history=state.history, best_epoch=state.best_epoch,
+                       stopped="early stopping" if state.stopped_early(ms) else "max epochs", split=split.ids(),
+                       data_hash=data_hash, seed=seed, out_dir=run.path if run is not None else None,
                        segments={"train_segments": train_segs.n_segments, "train_steps": train_segs.n_steps,
                                  "dropped": train_segs.dropped, "batch_size": ms.batch_size,
-                                 "optimizer_steps": opt_steps},
-                       mean_diagnostics=diag)
-    if out_dir:
-        save_fitted(result, out_dir, inference_spec, data)
+                                 "optimizer_steps": state.opt_steps},
+                       mean_diagnostics=_check_mean(model, split, model_spec.name, run, quiet))
+    if run is not None:
+        save_fitted(result, run.path, inference_spec, data)
     return result
 
 
