@@ -227,50 +227,26 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
         would reach its recorded leader stops at a zero gap behind it (:mod:`bayes_cf.simulate.physics`).
     """
     limits = limits or PhysicalLimits()
-    if conditioning not in CONDITIONING_RULES:
-        raise ValueError(f"conditioning must be one of {', '.join(CONDITIONING_RULES)}, got {conditioning!r}")
-    if residual not in RESIDUAL_MODES:
-        raise ValueError(f"residual must be one of {', '.join(RESIDUAL_MODES)}, got {residual!r}")
-    if abs(table.dt - model.dt) > 1e-9:
-        raise DataError(table.name, f"the table's step {table.dt} s is not the model's {model.dt} s", column="t")
+    _check_options(model, table, conditioning, residual)
     model.eval()
-    gp = settings.gp_dtype.value()
     dt, M = model.dt, int(samples)
     S = int(round(horizon / dt))
-    mean, gp_residual, spec = model.mean, model.residual, model.spec
     draws = {k: np.asarray(v, dtype=float).reshape(M) for k, v in (draws or {}).items()}
     with torch.no_grad():
-        if history is None:
-            if gp_residual.diagonal:
-                history = 5
-            elif not mean.uses_scales:
-                history = default_history(gp_residual.typical_lengthscale(given=draws), dt)
-            # else: from the network's lengthscale over the conditioning windows, below
-        warm = max(spec.segments.warmup, getattr(mean, "delay", 1) - 1)
-        W = warm + (history or 50)
+        history = _own_history(model, draws) if history is None else history
+        W = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1) - 1) + (history or 50)
         if starts is None:
             starts = forecast_starts(table, max(int(round(first_start / dt)), W), every, horizon)
-        if len(starts) == 0:
-            raise DataError(table.name, f"no pair is long enough for {W} steps of history and a {horizon:g} s "
-                            "horizon")
-        if int(starts["k0"].min()) < W:
-            raise DataError(table.name, f"a start at step {int(starts['k0'].min())} leaves less than the {W} steps "
-                            "of history this model needs")
+        _check_starts(table, starts, W, horizon)
         arr = _gather(table, starts, W, S)
         n0 = len(starts)
         ctx = torch.as_tensor(arr["ctx"], dtype=torch.float32)  # the networks' dtype, as in training
-        if history is None:
-            out_h, _ = mean.prime(ctx)
+        if history is None:  # from the network's lengthscale over the conditioning windows
+            out_h, _ = model.mean.prime(ctx)
             history = default_history(float(out_h.l[:, -50:].mean()), dt)
         H = int(history)
-        z = torch.randn(n0 * M, S, generator=torch.Generator().manual_seed(int(seed)), dtype=gp)
-        sim = {k: np.empty((n0, M, S)) for k in STATES}
-        keep = keep_scales and mean.uses_scales
-        scales = {k: np.empty((n0, M, S), dtype=np.float32) for k in ("l", "sigma")} if keep else {}
-        collided = np.zeros((n0, M), bool)
-        clipped = np.zeros((n0, M), np.int32)
-        events = {"bound_hits": np.zeros((n0, M), np.int32), "outside": np.zeros((n0, M), np.int32),
-                  "contact_step": np.full((n0, M), -1, np.int32), "contact_speed": np.full((n0, M), np.nan)}
+        z = torch.randn(n0 * M, S, generator=torch.Generator().manual_seed(int(seed)), dtype=settings.gp_dtype.value())
+        out = _RolloutArrays(n0, M, S, keep_scales and model.mean.uses_scales)
         per = max(int(chunk) // M, 1)
         spans = [(i0, min(i0 + per, n0)) for i0 in range(0, n0, per)]
 
@@ -280,24 +256,72 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                 torch.set_num_threads(1)
             with torch.no_grad():  # grad mode is per thread
                 part = {k: v[i0:i1] for k, v in arr.items()}
-                res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], keep,
+                res = _simulate_chunk(model, ctx[i0:i1], part, draws, M, S, H, W, z[i0 * M:i1 * M], out.keep,
                                       conditioning, residual, limits)
-            for k in STATES:  # disjoint slices: safe from several threads
-                sim[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
-            for k in scales:
-                scales[k][i0:i1] = res[k].reshape(i1 - i0, M, S)
-            collided[i0:i1] = res["collided"].reshape(i1 - i0, M)
-            clipped[i0:i1] = res["clipped"].reshape(i1 - i0, M)
-            for k in events:
-                events[k][i0:i1] = res[k].reshape(i1 - i0, M)
+            out.store(i0, i1, res)
 
         _run_chunks(work, spans, workers)
-    truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
-    return Rollouts(starts=starts.reset_index(drop=True), sim=sim, truth=truth, scales=scales, collided=collided,
-                    speed_clipped=clipped, history=H, dt=dt, seed=int(seed), events=events,
-                    info={"model": spec.name, "samples": M, "conditioning": conditioning, "residual": residual,
-                          "limits": limits.to_dict(),
-                          "training_range_known": bool(torch.isfinite(mean.scaler.quantiles).all())})
+    info = {"model": model.spec.name, "samples": M, "conditioning": conditioning, "residual": residual,
+            "limits": limits.to_dict(), "training_range_known": bool(torch.isfinite(model.mean.scaler.quantiles).all())}
+    return out.rollouts(starts, arr, H, dt, int(seed), info)
+
+
+def _check_options(model, table: PairTable, conditioning: str, residual: str) -> None:
+    if conditioning not in CONDITIONING_RULES:
+        raise ValueError(f"conditioning must be one of {', '.join(CONDITIONING_RULES)}, got {conditioning!r}")
+    if residual not in RESIDUAL_MODES:
+        raise ValueError(f"residual must be one of {', '.join(RESIDUAL_MODES)}, got {residual!r}")
+    if abs(table.dt - model.dt) > 1e-9:
+        raise DataError(table.name, f"the table's step {table.dt} s is not the model's {model.dt} s", column="t")
+
+
+def _own_history(model, draws: dict) -> int | None:
+    """The residual history in steps when the model alone decides it: a short window for white noise, the
+    kernel's (or the draws') lengthscale; ``None`` where a network predicts the lengthscale."""
+    if model.residual.diagonal:
+        return 5
+    if not model.mean.uses_scales:
+        return default_history(model.residual.typical_lengthscale(given=draws), model.dt)
+    return None
+
+
+def _check_starts(table: PairTable, starts: pd.DataFrame, W: int, horizon: float) -> None:
+    if len(starts) == 0:
+        raise DataError(table.name, f"no pair is long enough for {W} steps of history and a {horizon:g} s horizon")
+    if int(starts["k0"].min()) < W:
+        raise DataError(table.name, f"a start at step {int(starts['k0'].min())} leaves less than the {W} steps "
+                        "of history this model needs")
+
+
+class _RolloutArrays:
+    """The outputs of ``n0`` starts x ``M`` rollouts x ``S`` steps, filled chunk by chunk (disjoint slices:
+    safe from several threads)."""
+
+    def __init__(self, n0: int, M: int, S: int, keep: bool):
+        self.M, self.S, self.keep = M, S, keep
+        self.sim = {k: np.empty((n0, M, S)) for k in STATES}
+        self.scales = {k: np.empty((n0, M, S), dtype=np.float32) for k in ("l", "sigma")} if keep else {}
+        self.collided = np.zeros((n0, M), bool)
+        self.clipped = np.zeros((n0, M), np.int32)
+        self.events = {"bound_hits": np.zeros((n0, M), np.int32), "outside": np.zeros((n0, M), np.int32),
+                       "contact_step": np.full((n0, M), -1, np.int32), "contact_speed": np.full((n0, M), np.nan)}
+
+    def store(self, i0: int, i1: int, res: dict) -> None:
+        n, M, S = i1 - i0, self.M, self.S
+        for k in STATES:
+            self.sim[k][i0:i1] = res[k].reshape(n, M, S)
+        for k in self.scales:
+            self.scales[k][i0:i1] = res[k].reshape(n, M, S)
+        self.collided[i0:i1] = res["collided"].reshape(n, M)
+        self.clipped[i0:i1] = res["clipped"].reshape(n, M)
+        for k in self.events:
+            self.events[k][i0:i1] = res[k].reshape(n, M)
+
+    def rollouts(self, starts, arr, H: int, dt: float, seed: int, info: dict) -> Rollouts:
+        truth = {"a": arr["ta"], "v": arr["tv"], "s": arr["ts"]}
+        return Rollouts(starts=starts.reset_index(drop=True), sim=self.sim, truth=truth, scales=self.scales,
+                        collided=self.collided, speed_clipped=self.clipped, history=H, dt=dt, seed=seed,
+                        events=self.events, info=info)
 
 
 def _run_chunks(work, spans: list, workers: int | None) -> None:
