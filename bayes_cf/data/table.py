@@ -213,6 +213,24 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
     check_positions : bool
         Whether to check ``p``, ``p_leader`` against speeds and the gap.
     """
+    _check_columns(frame, origin)
+    pid = frame["pair_id"].astype(str).to_numpy()
+    starts, same = _check_pairs(frame, origin, pid)
+    dt = _check_clock(frame, origin, pid, same)
+    _check_magnitudes(frame, origin, pid)
+    _check_closing_speed(frame, origin)
+    if check_positions:
+        _check_positions(frame, origin)
+        _check_speed_units(frame, origin, pid, starts, same, np.diff(frame["t"].to_numpy(np.float64)))
+    return dt
+
+
+def _first(mask) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def _check_columns(frame: pd.DataFrame, origin: str) -> None:
+    """Rows, one column of each name, pair ids, and finite numbers in every numeric column."""
     if len(frame) == 0:
         raise DataError(origin, "no data rows")
     if frame.columns.duplicated().any():
@@ -224,61 +242,70 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
         check_number_kind(frame, c, origin)
         if not pd.api.types.is_numeric_dtype(col):
             bad = pd.to_numeric(col, errors="coerce").isna() & col.notna()
-            pos = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
+            pos = _first(bad.to_numpy()) if bad.any() else 0
             raise DataError(origin, f"not a number: {col.iloc[pos]!r}", column=c, row=_line(frame, pos))
         vals = col.to_numpy(np.float64)
         bad = ~np.isfinite(vals)
         if bad.any():
-            pos = int(np.flatnonzero(bad)[0])
+            pos = _first(bad)
             raise DataError(origin, f"{vals[pos]} is not a finite number", column=c, row=_line(frame, pos))
 
-    pid = frame["pair_id"].astype(str).to_numpy()
-    t = frame["t"].to_numpy(np.float64)
+
+def _check_pairs(frame: pd.DataFrame, origin: str, pid: np.ndarray):
+    """A pair's rows are contiguous and at least two; returns each pair's first row and the mask of rows that
+    continue the pair of the row before."""
     same = pid[1:] == pid[:-1]
-    # a pair's rows must be contiguous
     starts = np.r_[0, np.flatnonzero(~same) + 1]
-    seen = pd.Series(pid[starts])
-    dup = seen.duplicated()
+    dup = pd.Series(pid[starts]).duplicated()
     if dup.any():
-        pos = int(starts[int(np.flatnonzero(dup.to_numpy())[0])])
+        pos = int(starts[_first(dup.to_numpy())])
         raise DataError(origin, f"rows of pair {pid[pos]!r} are not contiguous", column="pair_id",
                         row=_line(frame, pos))
     sizes = np.diff(np.r_[starts, len(frame)])
     if (sizes < 2).any():
-        k = int(np.flatnonzero(sizes < 2)[0])
+        k = _first(sizes < 2)
         raise DataError(origin, f"pair {pid[starts[k]]!r} has a single row (shorter than one step)",
                         column="pair_id", row=_line(frame, int(starts[k])))
-    dt_all = np.diff(t)
-    dts = dt_all[same]
+    return starts, same
+
+
+def _check_clock(frame: pd.DataFrame, origin: str, pid: np.ndarray, same: np.ndarray) -> float:
+    """Time rises by one step within every pair, the same step everywhere; returns the step."""
+    t = frame["t"].to_numpy(np.float64)
+    dts = np.diff(t)[same]
     where = np.flatnonzero(same)
     if (dts == 0).any():
-        pos = int(where[np.flatnonzero(dts == 0)[0]]) + 1
+        pos = int(where[_first(dts == 0)]) + 1
         raise DataError(origin, f"duplicated time {t[pos]:g} in pair {pid[pos]!r}", column="t",
                         row=_line(frame, pos))
     if (dts < 0).any():
-        pos = int(where[np.flatnonzero(dts < 0)[0]]) + 1
+        pos = int(where[_first(dts < 0)]) + 1
         raise DataError(origin, f"time goes backwards ({t[pos]:g} after {t[pos - 1]:g}) in pair {pid[pos]!r}",
                         column="t", row=_line(frame, pos))
     dt = float(np.median(dts))
     off = np.abs(dts - dt) > DT_RTOL * dt
     if off.any():
-        pos = int(where[np.flatnonzero(off)[0]]) + 1
-        raise DataError(origin, f"mixed sampling steps: {dts[np.flatnonzero(off)[0]]:.4g} s here, "
+        pos = int(where[_first(off)]) + 1
+        raise DataError(origin, f"mixed sampling steps: {dts[_first(off)]:.4g} s here, "
                         f"{dt:.4g} s elsewhere (pair {pid[pos]!r})", column="t", row=_line(frame, pos))
+    return dt
 
+
+def _check_magnitudes(frame: pd.DataFrame, origin: str, pid: np.ndarray) -> None:
+    """Gaps positive and car-following, speeds not negative, magnitudes that rule out a unit error."""
     s = frame["s"].to_numpy(np.float64)
     if (s <= 0).any():
-        pos = int(np.flatnonzero(s <= 0)[0])
+        pos = _first(s <= 0)
         raise DataError(origin, f"gap must be positive, got {s[pos]:g} m (pair {pid[pos]!r})", column="s",
                         row=_line(frame, pos))
     if (s > MAX_GAP).any():
-        pos = int(np.flatnonzero(s > MAX_GAP)[0])
+        pos = _first(s > MAX_GAP)
         raise DataError(origin, f"gap {s[pos]:g} m exceeds {MAX_GAP:g} m: not a car following another (or a unit "
                                 "error)", column="s", row=_line(frame, pos))
     for c in ("v", "v_leader"):
         v = frame[c].to_numpy(np.float64)
         if (v < -0.5).any():
-            pos = int(np.flatnonzero(v < -0.5)[0])
+            pos = _first(v < -0.5)
             raise DataError(origin, f"negative speed {v[pos]:g} m/s", column=c, row=_line(frame, pos))
         if np.abs(v).max() > MAX_SPEED:
             pos = int(np.argmax(np.abs(v)))
@@ -291,31 +318,35 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
             pos = int(np.argmax(np.abs(a)))
             raise DataError(origin, f"acceleration {a[pos]:g} exceeds {MAX_ACCEL:g} m/s^2: wrong unit?",
                             column=c, row=_line(frame, pos))
+
+
+def _check_closing_speed(frame: pd.DataFrame, origin: str) -> None:
+    """``dv`` is ``v - v_leader`` (positive when closing in)."""
     v, vl, dv = (frame[c].to_numpy(np.float64) for c in ("v", "v_leader", "dv"))
     bad = np.abs(dv - (v - vl)) > 1e-3 + 1e-3 * np.abs(v)
     if bad.any():
-        pos = int(np.flatnonzero(bad)[0])
+        pos = _first(bad)
         flipped = abs(dv[pos] + (v[pos] - vl[pos])) <= 1e-3 + 1e-3 * abs(v[pos])
         hint = " (it has the opposite sign: dv is v - v_leader, positive when closing in)" if flipped else ""
         raise DataError(origin, f"dv = {dv[pos]:g} is not v - v_leader = {v[pos] - vl[pos]:g}{hint}",
                         column="dv", row=_line(frame, pos))
-    if not check_positions:
-        return dt
 
+
+def _check_positions(frame: pd.DataFrame, origin: str) -> None:
+    """Leader lengths not negative, and positions that give the recorded gap."""
     L = frame["leader_length"].to_numpy(np.float64)
     if (L < 0).any():
-        pos = int(np.flatnonzero(L < 0)[0])
+        pos = _first(L < 0)
         raise DataError(origin, f"leader length {L[pos]:g} m is negative", column="leader_length",
                         row=_line(frame, pos))
+    s = frame["s"].to_numpy(np.float64)
     p, pl = frame["p"].to_numpy(np.float64), frame["p_leader"].to_numpy(np.float64)
     gap = pl - L - p
     bad = np.abs(gap - s) > 0.05 + 1e-3 * s
     if bad.any():
-        pos = int(np.flatnonzero(bad)[0])
+        pos = _first(bad)
         raise DataError(origin, f"positions give a gap of {gap[pos]:.3f} m but s = {s[pos]:.3f} m",
                         column="p", row=_line(frame, pos))
-    _check_speed_units(frame, origin, pid, starts, same, dt_all)
-    return dt
 
 
 def _check_speed_units(frame, origin, pid, starts, same, dt_all):
