@@ -200,6 +200,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``bayes-cf`` parser: global flags, then one subparser per command."""
     parser = _Parser(
         prog="bayes-cf",
         description="Stochastic car-following models: a mean model of the driving context plus a "
@@ -218,6 +219,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser = lambda *a, **k: _add(*a, parents=[common], **k)  # noqa: E731
     sub.required = True
 
+    _data_parser(sub, common)
+    _fit_parser(sub)
+    _evaluate_parser(sub)
+    _ablate_parser(sub)
+    _report_parser(sub)
+    _demo_parser(sub)
+    return parser
+
+
+def _data_parser(sub, common) -> None:
+    """``bayes-cf data info``."""
     data = sub.add_parser("data", help="inspect car-following data", description="Inspect car-following data.")
     data_sub = data.add_subparsers(dest="data_command", metavar="ACTION")
     data_sub.required = True
@@ -227,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_source_options(info)
     info.set_defaults(func=_cmd_data_info)
 
+
+def _fit_parser(sub) -> None:
+    """``bayes-cf fit``."""
     fit = sub.add_parser("fit", help="fit a model spec to data",
                          description="Fit MODEL_SPEC (a spec file, or a shipped spec's name such as idm-se) to SOURCE by the method of the "
                                      "inference spec (default: MAP with the paper's settings). Writes the fitted "
@@ -242,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="replace a finished fit of other specs, seed or data in --out (its outputs are removed)")
     fit.set_defaults(func=_cmd_fit)
 
+
+def _evaluate_parser(sub) -> None:
+    """``bayes-cf evaluate``."""
     ev = sub.add_parser("evaluate", help="simulate and score a fitted model",
                         description="Roll the model fitted in RUN_DIR forward from starts every 5 s along the test "
                                     "pairs (RUN_DIR's split when SOURCE is the data it was fitted on, else every "
@@ -256,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="replace an evaluation of another run or protocol in --out")
     ev.set_defaults(func=_cmd_evaluate)
 
+
+def _ablate_parser(sub) -> None:
+    """``bayes-cf ablate``."""
     ab = sub.add_parser("ablate", help="run an ablation grid (model specs x inference specs x seeds) on Dask",
                         description="Every model spec x inference spec x seed is one cell: fit, evaluate with the "
                                     "protocol (rollouts, RMSE/CRPS/energy score, a platoon), save. Cells run as "
@@ -289,6 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds of each cell's platoon (default 300)")
     ab.set_defaults(func=_cmd_ablate)
 
+
+def _report_parser(sub) -> None:
+    """``bayes-cf report``."""
     rp = sub.add_parser("report", help="write the HTML report and its Markdown twin for a grid or a fit",
                         description="From a grid's folder (bayes-cf ablate, bayes-cf demo) or one fit's run folder "
                                     "(bayes-cf fit): the summary table in the paper's layout (best per row marked, "
@@ -303,11 +327,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--title", help="the report's title")
     rp.set_defaults(func=_cmd_report)
 
+
+def _demo_parser(sub) -> None:
+    """``bayes-cf demo``."""
     demo = sub.add_parser("demo", help="run the demo study on the bundled data",
-                          description="The demo study on the bundled fhwa-hv pairs: the twelve MAP fits, the pooled "
-                                      "Bayesian IDM by NUTS with the SE and Gibbs residuals, the evaluation protocol, "
-                                      "a platoon per model, and the report (report.html, report.md), as a grid of "
-                                      "fourteen cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a "
+                          description="The demo study on the bundled fhwa-hv pairs: the twelve MAP fits, three "
+                                      "closed-loop MAP fits, the pooled Bayesian IDM by NUTS with the SE and Gibbs "
+                                      "residuals and by SVI with three guides, the evaluation protocol, a platoon per "
+                                      "model, and the report (report.html, report.md), as a grid of twenty cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a "
                                       "cell failed (its error is in the report and in cells/<cell>/cell.log).")
     demo.add_argument("--seed", type=_rule("seed"), default=0,
                       help="seed of the split, the fits and the rollouts (default 0)")
@@ -317,7 +344,6 @@ def build_parser() -> argparse.ArgumentParser:
                       help="LocalCluster worker processes (default: one per core)")
     demo.add_argument("--scheduler", metavar="ADDRESS", help="run the cells on this Dask scheduler instead")
     demo.set_defaults(func=_cmd_demo)
-    return parser
 
 
 def main(argv=None) -> int:
