@@ -179,24 +179,55 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
     rng = np.random.default_rng(seed)
     if leaders is not None:
         dt = leaders.dt
-        groups = [g for _, g in leaders.groups()]
-        steps = max(len(g) for g in groups)
-        n = len(groups)
-        pl = np.full((n, steps), np.nan)
-        vl, al = pl.copy(), pl.copy()
-        L = np.zeros(n)
-        lengths = np.array([len(g) for g in groups])
-        for i, g in enumerate(groups):
-            pl[i, :len(g)], vl[i, :len(g)], al[i, :len(g)] = g["p_leader"], g["v_leader"], g["a_leader"]
-            L[i] = g["leader_length"].iloc[0]
-        leader_ids = [str(g["pair_id"].iloc[0]) for g in groups]
+        lead = _recorded_leaders(leaders)
     else:
         steps = int(round(duration / dt)) + 1
         n = int(n_pairs)
         pl, vl, al, L = _generated_leaders(n, steps, dt, rng, stop_and_go)
-        lengths = np.full(n, steps)
-        leader_ids = [f"gen-{i}" for i in range(n)]
+        lead = _Leaders(pl, vl, al, L, np.full(n, steps), [f"gen-{i}" for i in range(n)])
+    run = _drive(lead, idm, residual, dt, int(history), rng)
+    a_obs = run["a"] + rng.normal(0.0, nugget, run["a"].shape)
+    frame, ids = _truth_frame(lead, run, a_obs, dt)
+    meta = pd.DataFrame({"source": "synthetic", "recording": f"seed-{seed}",
+                         "follower_id": ids, "leader_id": [lead.ids[int(i.split('-')[1])] for i in ids],
+                         "vehicle_class": "car", "leader_class": "recorded" if leaders is not None else "generated"},
+                        index=pd.Index(ids, name="pair_id"))
+    truth = {"idm": idm.as_dict(), "delta": 4.0, "residual": residual.describe(), "nugget": float(nugget),
+             "seed": int(seed), "history": int(history), "dt": float(dt), "collisions": run["collisions"],
+             "speed_clipped_steps": run["clipped"]}
+    return PairTable(frame, meta, dt, name=f"synthetic(seed={seed})", info={"truth": truth})
 
+
+@dataclass
+class _Leaders:
+    """Leaders' trajectories ``(n, steps)`` (NaN after a leader's end), lengths, steps per pair and ids."""
+
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    length: np.ndarray
+    steps: np.ndarray
+    ids: list
+
+
+def _recorded_leaders(leaders: PairTable) -> _Leaders:
+    groups = [g for _, g in leaders.groups()]
+    steps = max(len(g) for g in groups)
+    n = len(groups)
+    pl = np.full((n, steps), np.nan)
+    vl, al = pl.copy(), pl.copy()
+    L = np.zeros(n)
+    for i, g in enumerate(groups):
+        pl[i, :len(g)], vl[i, :len(g)], al[i, :len(g)] = g["p_leader"], g["v_leader"], g["a_leader"]
+        L[i] = g["leader_length"].iloc[0]
+    return _Leaders(pl, vl, al, L, np.array([len(g) for g in groups]), [str(g["pair_id"].iloc[0]) for g in groups])
+
+
+def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int, rng) -> dict:
+    """Every follower behind its leader, step by step: the true IDM plus the residual drawn given its last
+    ``H`` values; a follower that reaches its leader ends there (counted), a speed below zero is clipped."""
+    pl, vl, L, lengths = lead.p, lead.v, lead.length, lead.steps
+    n, steps = pl.shape
     prm = idm.as_dict()
     v = np.empty((n, steps)); p = np.empty((n, steps)); a = np.empty((n, steps))
     a_mean = np.empty((n, steps)); delta = np.zeros((n, steps))
@@ -206,9 +237,7 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
     p[:, 0] = pl[:, 0] - L - gap0
     t = np.arange(steps) * dt
     alive = np.ones(n, bool)
-    collisions = 0
-    clipped = 0
-    H = int(history)
+    collisions = clipped = 0
     for k in range(steps):
         s_k = pl[:, k] - L - p[:, k]
         dv_k = v[:, k] - vl[:, k]
@@ -232,32 +261,30 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
                 p_new = p[:, k] + 0.5 * (v[:, k] + v_new) * dt
             p[:, k + 1], v[:, k + 1] = p_new, v_new
         a[:, k] = a_k
-    a_obs = a + rng.normal(0.0, nugget, a.shape)
+    return {"p": p, "v": v, "a": a, "a_mean": a_mean, "delta": delta, "ell": ell, "sig": sig, "t": t,
+            "collisions": collisions, "clipped": clipped}
 
+
+def _truth_frame(lead: _Leaders, run: dict, a_obs: np.ndarray, dt: float):
+    """The followers as rows of the canonical schema plus the truth's columns (validated), and their ids."""
+    pl, vl, al, L = lead.p, lead.v, lead.a, lead.length
+    p, v, t = run["p"], run["v"], run["t"]
     rows = []
-    for i in range(n):
-        m = int(lengths[i])
+    for i in range(len(L)):
+        m = int(lead.steps[i])
         if m < 2:
             continue
         rows.append(pd.DataFrame({
             "pair_id": f"syn-{i}", "t": t[:m], "s": (pl[i] - L[i] - p[i])[:m], "dv": (v[i] - vl[i])[:m],
             "v": v[i, :m], "a": a_obs[i, :m], "p": p[i, :m], "p_leader": pl[i, :m], "v_leader": vl[i, :m],
-            "a_leader": al[i, :m], "leader_length": L[i], "a_mean": a_mean[i, :m], "residual": delta[i, :m],
-            "true_l": ell[i, :m], "true_sigma": sig[i, :m],
+            "a_leader": al[i, :m], "leader_length": L[i], "a_mean": run["a_mean"][i, :m],
+            "residual": run["delta"][i, :m], "true_l": run["ell"][i, :m], "true_sigma": run["sig"][i, :m],
         }))
     if not rows:
         raise DataError("synthetic truth", "every simulated follower collided at once")
     frame = pd.concat(rows, ignore_index=True)
     validate_frame(frame, "synthetic truth")
-    ids = list(pd.unique(frame["pair_id"]))
-    meta = pd.DataFrame({"source": "synthetic", "recording": f"seed-{seed}",
-                         "follower_id": ids, "leader_id": [leader_ids[int(i.split('-')[1])] for i in ids],
-                         "vehicle_class": "car", "leader_class": "recorded" if leaders is not None else "generated"},
-                        index=pd.Index(ids, name="pair_id"))
-    truth = {"idm": idm.as_dict(), "delta": 4.0, "residual": residual.describe(), "nugget": float(nugget),
-             "seed": int(seed), "history": H, "dt": float(dt), "collisions": collisions,
-             "speed_clipped_steps": clipped}
-    return PairTable(frame, meta, dt, name=f"synthetic(seed={seed})", info={"truth": truth})
+    return frame, list(pd.unique(frame["pair_id"]))
 
 
 def _draw_residual(kind, k, t, delta, ell, sig, H, rng):
