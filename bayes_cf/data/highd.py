@@ -108,120 +108,140 @@ def _key(files: dict[str, Path], options: dict) -> str:
 
 def _extract(files: dict[str, Path], rid: str, min_duration: float, acceleration: str):
     """Parse one recording; return (frame, meta, dropped, info) at its native step."""
+    dt = _frame_step(files)
+    tm = _read(files["tracksMeta"], META_COLS).set_index("id")
+    k = _Tracks(files, tm)
+    rows, episode, dropped, info = _episodes(k, dt, min_duration)
+    if rows.size == 0:
+        return None, None, dropped, info
+    info.update(_check_gaps(files, k, rows))
+    lrows = k.li[rows]
+    ep_k = episode[rows]
+    first = np.r_[True, ep_k[1:] != ep_k[:-1]]
+    pid_first = np.array([f"highd-{rid}-{f}-{l}-{fr}" for f, l, fr in
+                          zip(k.vid[rows][first], k.lead[rows][first], k.frame_no[rows][first])], dtype=object)
+    frame = pd.DataFrame({
+        "pair_id": pid_first[np.cumsum(first) - 1], "t": k.frame_no[rows] * dt, "s": k.gap[rows],
+        "dv": k.vel[rows] - k.vel[lrows], "v": k.vel[rows], "a": _follower_acceleration(k, rows, first, dt,
+                                                                                      acceleration),
+        "p": k.front[rows], "p_leader": k.front[lrows], "v_leader": k.vel[lrows], "a_leader": k.acc[lrows],
+        "leader_length": k.length[lrows],
+    })
+    frame["_line"] = k.line[rows]
+    cls = tm["class"].astype(str).str.lower()
+    meta = pd.DataFrame({
+        "source": "highd", "recording": rid,
+        "follower_id": k.vid[rows][first].astype(str), "leader_id": k.lead[rows][first].astype(str),
+        "vehicle_class": cls.reindex(k.vid[rows][first]).to_numpy(),
+        "leader_class": cls.reindex(k.lead[rows][first]).to_numpy(),
+    }, index=pd.Index(pid_first, name="pair_id"))
+    validate_frame(frame, str(files["tracks"]))
+    return frame.drop(columns="_line"), meta, dropped, info
+
+
+def _frame_step(files) -> float:
     rec = _read(files["recordingMeta"], REC_COLS)
     fps = float(rec["frameRate"].iloc[0])
     if fps <= 0:
         raise DataError(files["recordingMeta"], f"frame rate must be positive, got {fps:g}", column="frameRate",
                         row=2)
-    dt = 1.0 / fps
-    tm = _read(files["tracksMeta"], META_COLS).set_index("id")
-    tr = _read(files["tracks"], TRACKS_COLS)
-    tr = tr.sort_values(["id", "frame"], kind="stable").reset_index()
-    line = tr.pop("index").to_numpy() + 2
-    vid = tr["id"].to_numpy(np.int64)
-    unknown = ~np.isin(vid, tm.index.to_numpy())
-    if unknown.any():
-        pos = int(np.flatnonzero(unknown)[0])
-        raise DataError(files["tracks"], f"vehicle {vid[pos]} is not in {files['tracksMeta'].name}",
-                        column="id", row=int(line[pos]))
-    direction = tm["drivingDirection"].reindex(vid).to_numpy()
-    bad = ~np.isin(direction, (1, 2))
-    if bad.any():
-        raise DataError(files["tracksMeta"], f"drivingDirection must be 1 or 2, got {direction[bad][0]}",
-                        column="drivingDirection")
-    frame_no = tr["frame"].to_numpy(np.int64)
-    x = tr["x"].to_numpy(np.float64)
-    length = tr["width"].to_numpy(np.float64)
-    sign = np.where(direction == 1, -1.0, 1.0)
-    front = np.where(direction == 1, -x, x + length)
-    vel = sign * tr["xVelocity"].to_numpy(np.float64)
-    acc = sign * tr["xAcceleration"].to_numpy(np.float64)
-    lane = tr["laneId"].to_numpy(np.int64)
-    lead = tr["precedingId"].to_numpy(np.int64)
-    dhw = tr["dhw"].to_numpy(np.float64)
-    cls = tm["class"].astype(str).str.lower()
+    return 1.0 / fps
 
-    big = int(frame_no.max()) + 1
-    index = pd.Index(vid * big + frame_no)
-    if not index.is_unique:
-        dup = index.duplicated()
-        pos = int(np.flatnonzero(dup)[0])
-        raise DataError(files["tracks"], f"vehicle {vid[pos]} has frame {frame_no[pos]} twice", column="frame",
-                        row=int(line[pos]))
-    li = np.where(lead > 0, index.get_indexer(lead * big + frame_no), -1)
-    valid = li >= 0
-    lsafe = np.where(valid, li, 0)
-    valid &= lane[lsafe] == lane
-    gap = front[lsafe] - length[lsafe] - front
 
+class _Tracks:
+    """A recording's tracks as arrays along the driving direction (one row per vehicle and frame, sorted),
+    with each row's leader row ``li`` (-1 where there is none in the same lane) and the gap to it."""
+
+    def __init__(self, files, tm: pd.DataFrame):
+        tr = _read(files["tracks"], TRACKS_COLS).sort_values(["id", "frame"], kind="stable").reset_index()
+        self.line = tr.pop("index").to_numpy() + 2
+        self.vid = vid = tr["id"].to_numpy(np.int64)
+        unknown = ~np.isin(vid, tm.index.to_numpy())
+        if unknown.any():
+            pos = int(np.flatnonzero(unknown)[0])
+            raise DataError(files["tracks"], f"vehicle {vid[pos]} is not in {files['tracksMeta'].name}",
+                            column="id", row=int(self.line[pos]))
+        direction = tm["drivingDirection"].reindex(vid).to_numpy()
+        bad = ~np.isin(direction, (1, 2))
+        if bad.any():
+            raise DataError(files["tracksMeta"], f"drivingDirection must be 1 or 2, got {direction[bad][0]}",
+                            column="drivingDirection")
+        self.frame_no = frame_no = tr["frame"].to_numpy(np.int64)
+        x = tr["x"].to_numpy(np.float64)
+        self.length = length = tr["width"].to_numpy(np.float64)
+        sign = np.where(direction == 1, -1.0, 1.0)
+        self.front = front = np.where(direction == 1, -x, x + length)
+        self.vel = sign * tr["xVelocity"].to_numpy(np.float64)
+        self.acc = sign * tr["xAcceleration"].to_numpy(np.float64)
+        self.lane = lane = tr["laneId"].to_numpy(np.int64)
+        self.lead = lead = tr["precedingId"].to_numpy(np.int64)
+        self.dhw = tr["dhw"].to_numpy(np.float64)
+        big = int(frame_no.max()) + 1
+        index = pd.Index(vid * big + frame_no)
+        if not index.is_unique:
+            pos = int(np.flatnonzero(index.duplicated())[0])
+            raise DataError(files["tracks"], f"vehicle {vid[pos]} has frame {frame_no[pos]} twice", column="frame",
+                            row=int(self.line[pos]))
+        self.li = li = np.where(lead > 0, index.get_indexer(lead * big + frame_no), -1)
+        valid = li >= 0
+        lsafe = np.where(valid, li, 0)
+        self.valid = valid & (lane[lsafe] == lane)
+        self.gap = front[lsafe] - length[lsafe] - front
+
+
+def _episodes(k: _Tracks, dt: float, min_duration: float):
+    """Car-following episodes: consecutive frames behind one leader in one lane (a lane change or a new
+    leader starts another); the rows of those lasting ``min_duration``, each row's episode, what was dropped."""
+    vid, frame_no, lane, lead, valid = k.vid, k.frame_no, k.lane, k.lead, k.valid
     prev = np.r_[False, (vid[1:] == vid[:-1]) & (frame_no[1:] == frame_no[:-1] + 1)]
     both = prev & valid & np.r_[False, valid[:-1]]
     lane_change = both & (lane != np.r_[0, lane[:-1]])
     switch = both & ~lane_change & (lead != np.r_[0, lead[:-1]])  # a new leader in the same lane
     cont = both & ~switch & ~lane_change
-    new = valid & ~cont
-    episode = np.cumsum(new) - 1
+    episode = np.cumsum(valid & ~cont) - 1
     ep = episode[valid]
-    idx = np.flatnonzero(valid)
-    n_per = np.bincount(ep)
-    dur = (n_per - 1) * dt
+    dur = (np.bincount(ep) - 1) * dt
     keep_ep = dur >= min_duration - 1e-9
-    rows = idx[keep_ep[ep]]
+    rows = np.flatnonzero(valid)[keep_ep[ep]]
     dropped = {}
     n_short = int((~keep_ep).sum())
     if n_short:
         dropped[f"shorter than {min_duration:g} s"] = n_short
     info = {"highd_lane_changes": int(lane_change.sum()), "highd_leader_switches": int(switch.sum()),
             "native_dt": dt}
-    if rows.size == 0:
-        return None, None, dropped, info
+    return rows, episode, dropped, info
 
-    s = gap[rows]
+
+def _check_gaps(files, k: _Tracks, rows: np.ndarray) -> dict:
+    """Gaps positive, and ``dhw`` agreeing with them as bumper-to-bumper or front-to-front (which, recorded)."""
+    s = k.gap[rows]
     if (s <= 0).any():
         pos = int(rows[np.flatnonzero(s <= 0)[0]])
-        raise DataError(files["tracks"], f"vehicle {vid[pos]} overlaps its leader {lead[pos]} in frame "
-                        f"{frame_no[pos]} (gap {gap[pos]:.2f} m)", column="x", row=int(line[pos]))
-    lrows = li[rows]
-    d = dhw[rows]
+        raise DataError(files["tracks"], f"vehicle {k.vid[pos]} overlaps its leader {k.lead[pos]} in frame "
+                        f"{k.frame_no[pos]} (gap {k.gap[pos]:.2f} m)", column="x", row=int(k.line[pos]))
+    d, lead_len = k.dhw[rows], k.length[k.li[rows]]
     err_gap = np.median(np.abs(d - s))
-    err_head = np.median(np.abs(d - (s + length[lrows])))
+    err_head = np.median(np.abs(d - (s + lead_len)))
     convention = "gap" if err_gap <= err_head else "headway"
     err = min(err_gap, err_head)
     if err > 0.5:
-        pos = int(rows[0])
         raise DataError(files["tracks"], f"dhw disagrees with the gap computed from x and width by a median "
                         f"of {err:.2f} m (neither bumper-to-bumper nor front-to-front)", column="dhw",
-                        row=int(line[pos]))
-    ref = s if convention == "gap" else s + length[lrows]
-    info.update({"highd_dhw_convention": convention, "highd_dhw_max_abs_dev_m": round(float(np.abs(d - ref).max()), 4)})
+                        row=int(k.line[int(rows[0])]))
+    ref = s if convention == "gap" else s + lead_len
+    return {"highd_dhw_convention": convention, "highd_dhw_max_abs_dev_m": round(float(np.abs(d - ref).max()), 4)}
 
-    ep_k = episode[rows]
-    first = np.r_[True, ep_k[1:] != ep_k[:-1]]
-    first_frame = frame_no[rows][first]
-    pid_first = np.array([f"highd-{rid}-{f}-{l}-{fr}" for f, l, fr in
-                          zip(vid[rows][first], lead[rows][first], first_frame)], dtype=object)
-    pid = pid_first[np.cumsum(first) - 1]
-    a = acc[rows]
-    if acceleration == "differentiate":
-        a = np.empty(rows.size)
-        starts = np.r_[np.flatnonzero(first), rows.size]
-        v_rows = vel[rows]
-        for i0, i1 in zip(starts[:-1], starts[1:]):
-            a[i0:i1] = np.gradient(v_rows[i0:i1], dt)
-    frame = pd.DataFrame({
-        "pair_id": pid, "t": frame_no[rows] * dt, "s": s, "dv": vel[rows] - vel[lrows], "v": vel[rows], "a": a,
-        "p": front[rows], "p_leader": front[lrows], "v_leader": vel[lrows], "a_leader": acc[lrows],
-        "leader_length": length[lrows],
-    })
-    frame["_line"] = line[rows]
-    meta = pd.DataFrame({
-        "source": "highd", "recording": rid,
-        "follower_id": vid[rows][first].astype(str), "leader_id": lead[rows][first].astype(str),
-        "vehicle_class": cls.reindex(vid[rows][first]).to_numpy(),
-        "leader_class": cls.reindex(lead[rows][first]).to_numpy(),
-    }, index=pd.Index(pid_first, name="pair_id"))
-    validate_frame(frame, str(files["tracks"]))
-    return frame.drop(columns="_line"), meta, dropped, info
+
+def _follower_acceleration(k: _Tracks, rows, first, dt: float, acceleration: str) -> np.ndarray:
+    """The recorded acceleration, or (``"differentiate"``) the speed's gradient within each episode."""
+    if acceleration != "differentiate":
+        return k.acc[rows]
+    a = np.empty(rows.size)
+    starts = np.r_[np.flatnonzero(first), rows.size]
+    v_rows = k.vel[rows]
+    for i0, i1 in zip(starts[:-1], starts[1:]):
+        a[i0:i1] = np.gradient(v_rows[i0:i1], dt)
+    return a
 
 
 def _load_cached(files, rid, options, cache_dir):
