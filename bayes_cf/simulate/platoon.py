@@ -182,79 +182,96 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
     dt, N = model.dt, int(n_vehicles)
     K = int(round(duration / dt))
     t = np.arange(K + 1) * dt
-    mean, residual, spec = model.mean, model.residual, model.spec
-    warm = max(spec.segments.warmup, getattr(mean, "delay", 1) - 1, 1)
+    warm = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1) - 1, 1)
     with torch.no_grad():
         v_start = float(leader.speed(0.0))
         s_eq = _equilibrium_gap(model, v_start, warm)
         ctx = torch.tensor([s_eq, 0.0, v_start], dtype=torch.float32).expand(N, warm, 3).contiguous()
-        out_h, state = mean.prime(ctx)
+        out_h, state = model.mean.prime(ctx)
         if history is None:
-            ell = residual.typical_lengthscale(out_h)
+            ell = model.residual.typical_lengthscale(out_h)
             history = 5 if ell is None else default_history(ell, dt)
         H = int(history)
-        t_hist = (torch.arange(-H, 0, dtype=gp) * dt)[None]
-        window = None
-        if out_h.l is not None:  # the scales at the equilibrium the platoon starts from, over the window
-            window = MeanOutput(out_h.a[:, -1:].expand(N, H), out_h.l[:, -1:].to(gp).expand(N, H),
-                                out_h.sigma[:, -1:].to(gp).expand(N, H))
-        X = residual.inputs(t_hist, window)
-        kp = residual.hyper(window)
-        hist_var = None
-        if conditioning == "exact":  # no recorded history: the window's initial slots carry no information
-            hist_var = unobserved_variance(residual.forward(X, X, diag=True, **kp))
-        cond = SlidingConditioner(residual, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp),
-                                  conditioning=conditioning, history_var=hist_var, **kp)
-        gen = torch.Generator().manual_seed(int(seed))
-        z = torch.randn(K, N, generator=gen, dtype=gp)
-
+        cond = _start_conditioner(model, out_h, N, H, conditioning)
+        z = torch.randn(K, N, generator=torch.Generator().manual_seed(int(seed)), dtype=gp)
         P = np.empty((N + 1, K + 1))
         V, A = np.empty_like(P), np.zeros_like(P)
         V[0] = leader.speed(t)
         P[0] = np.concatenate([[0.0], np.cumsum(0.5 * (V[0, 1:] + V[0, :-1]) * dt)])
         A[0, :-1] = np.diff(V[0]) / dt
-        p = torch.tensor(P[0, 0] - np.arange(1, N + 1) * (s_eq + vehicle_length), dtype=gp)
-        v = torch.full((N,), v_start, dtype=gp)
-        P[1:, 0], V[1:, 0] = p.numpy(), v.numpy()
-        collided = np.zeros(N, dtype=bool)
-        in_contact = np.zeros(N, dtype=bool)
-        clipped = torch.zeros(N, dtype=torch.int32)
-        hits = torch.zeros(N, dtype=torch.int32)
-        outside = 0
-        events = []
-        q = getattr(mean.scaler, "quantiles", None)
-        for k in range(K):
-            p_lead = torch.cat([torch.tensor([P[0, k]], dtype=gp), p[:-1]])
-            v_lead = torch.cat([torch.tensor([V[0, k]], dtype=gp), v[:-1]])
-            s = p_lead - vehicle_length - p
-            x = torch.stack([s.clamp_min(GAP_FLOOR), v - v_lead, v], -1)
-            outside += int(outside_training(x, q).sum())
-            v_old = v
-            a, p, v, neg, state, _, hit = advance(model, cond, state, x, k * dt, z[k], p, v, limits=limits)
-            clipped += neg.to(torch.int32)
-            hits += hit.to(torch.int32)
-            pn, vn, an = p.numpy().copy(), v.numpy().copy(), a.numpy().copy()
-            contact = _stop_behind_platoon(pn, vn, P[0, k + 1], V[0, k + 1], vehicle_length)
-            if contact.any():
-                an[contact] = (vn[contact] - v_old.numpy()[contact]) / dt
-                lead_v = np.concatenate([[V[0, k + 1]], vn[:-1]])
-                for i in np.flatnonzero(contact & ~in_contact):  # a new contact: an event
-                    events.append((float(t[k + 1]), int(i + 1), float(v.numpy()[i] - lead_v[i])))
-                collided |= contact
-                p, v = torch.from_numpy(pn), torch.from_numpy(vn)
-            in_contact = contact
-            P[1:, k + 1], V[1:, k + 1], A[1:, k] = pn, vn, an
-    ev = pd.DataFrame(events, columns=["t", "vehicle", "closing_speed"])
-    pl = Platoon(t=t, p=P, v=V, a=A, vehicle_length=vehicle_length, leader=leader, collided=collided,
-                 speed_clipped=clipped.numpy(), events=ev,
-                 info={"model": spec.name, "history": H, "initial_gap": s_eq, "seed": int(seed),
+        P[1:, 0] = P[0, 0] - np.arange(1, N + 1) * (s_eq + vehicle_length)
+        V[1:, 0] = v_start
+        run = _drive(model, cond, state, z, P, V, A, vehicle_length, limits)
+    q = getattr(model.mean.scaler, "quantiles", None)
+    pl = Platoon(t=t, p=P, v=V, a=A, vehicle_length=vehicle_length, leader=leader, collided=run["collided"],
+                 speed_clipped=run["clipped"], events=run["events"],
+                 info={"model": model.spec.name, "history": H, "initial_gap": s_eq, "seed": int(seed),
                        "conditioning": conditioning, "limits": limits.to_dict(),
-                       "speed_clipped_steps": int(clipped.sum()), "bound_hits": int(hits.sum()),
-                       "outside_training_share": outside / (N * K) if q is not None and bool(torch.isfinite(q).all())
-                       else None,
+                       "speed_clipped_steps": int(run["clipped"].sum()), "bound_hits": run["bound_hits"],
+                       "outside_training_share": run["outside"] / (N * K)
+                       if q is not None and bool(torch.isfinite(q).all()) else None,
                        "leader_speeds": [leader.v_low, leader.v_high]})
     pl.info.update(pl.safety())
     return pl
+
+
+def _start_conditioner(model, out_h: MeanOutput, N: int, H: int, conditioning: str) -> SlidingConditioner:
+    """The residual's window of ``H`` steps before the start: zeros that carry no information (``exact``), at
+    the scales of the equilibrium the platoon starts from."""
+    gp = settings.gp_dtype.value()
+    residual = model.residual
+    t_hist = (torch.arange(-H, 0, dtype=gp) * model.dt)[None]
+    window = None
+    if out_h.l is not None:
+        window = MeanOutput(out_h.a[:, -1:].expand(N, H), out_h.l[:, -1:].to(gp).expand(N, H),
+                            out_h.sigma[:, -1:].to(gp).expand(N, H))
+    X = residual.inputs(t_hist, window)
+    kp = residual.hyper(window)
+    hist_var = None
+    if conditioning == "exact":  # no recorded history: the window's initial slots carry no information
+        hist_var = unobserved_variance(residual.forward(X, X, diag=True, **kp))
+    return SlidingConditioner(residual, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp),
+                              conditioning=conditioning, history_var=hist_var, **kp)
+
+
+def _drive(model, cond, state, z, P, V, A, vehicle_length: float, limits: PhysicalLimits) -> dict:
+    """Every follower step by step behind the one ahead (row 0 of ``P, V, A`` is the leader), filling the
+    rows in place; a follower that would reach the vehicle ahead stops behind it (a contact event)."""
+    gp = settings.gp_dtype.value()
+    dt = model.dt
+    N, K = P.shape[0] - 1, P.shape[1] - 1
+    p = torch.tensor(P[1:, 0], dtype=gp)
+    v = torch.tensor(V[1:, 0], dtype=gp)
+    collided = np.zeros(N, dtype=bool)
+    in_contact = np.zeros(N, dtype=bool)
+    clipped = torch.zeros(N, dtype=torch.int32)
+    hits = torch.zeros(N, dtype=torch.int32)
+    outside = 0
+    events = []
+    q = getattr(model.mean.scaler, "quantiles", None)
+    for k in range(K):
+        p_lead = torch.cat([torch.tensor([P[0, k]], dtype=gp), p[:-1]])
+        v_lead = torch.cat([torch.tensor([V[0, k]], dtype=gp), v[:-1]])
+        s = p_lead - vehicle_length - p
+        x = torch.stack([s.clamp_min(GAP_FLOOR), v - v_lead, v], -1)
+        outside += int(outside_training(x, q).sum())
+        v_old = v
+        a, p, v, neg, state, _, hit = advance(model, cond, state, x, k * dt, z[k], p, v, limits=limits)
+        clipped += neg.to(torch.int32)
+        hits += hit.to(torch.int32)
+        pn, vn, an = p.numpy().copy(), v.numpy().copy(), a.numpy().copy()
+        contact = _stop_behind_platoon(pn, vn, P[0, k + 1], V[0, k + 1], vehicle_length)
+        if contact.any():
+            an[contact] = (vn[contact] - v_old.numpy()[contact]) / dt
+            lead_v = np.concatenate([[V[0, k + 1]], vn[:-1]])
+            for i in np.flatnonzero(contact & ~in_contact):  # a new contact: an event
+                events.append((float((k + 1) * dt), int(i + 1), float(v.numpy()[i] - lead_v[i])))
+            collided |= contact
+            p, v = torch.from_numpy(pn), torch.from_numpy(vn)
+        in_contact = contact
+        P[1:, k + 1], V[1:, k + 1], A[1:, k] = pn, vn, an
+    return {"collided": collided, "clipped": clipped.numpy(), "bound_hits": int(hits.sum()), "outside": outside,
+            "events": pd.DataFrame(events, columns=["t", "vehicle", "closing_speed"])}
 
 
 def _stop_behind_platoon(p: np.ndarray, v: np.ndarray, p_leader: float, v_leader: float, length: float) -> np.ndarray:
