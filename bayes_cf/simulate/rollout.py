@@ -381,18 +381,25 @@ def advance(model, cond: SlidingConditioner | None, state, x: torch.Tensor, t_no
     return a, p + 0.5 * (v + v_new) * dt, v_new, neg, state, out, hit
 
 
-def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="exact", residual="conditioned",
-                    limits=None):
-    """Advance the rollouts of some starts (``M`` each) over ``S`` steps; arrays of ``(n * M, S)``."""
+def _per_draw_mean(model, draws: dict, n0: int, M: int) -> dict:
+    """``{"params": ...}`` with the IDM parameters of each rollout's posterior draw ``(R, 1)``, or ``{}``."""
+    if not any(k in draws for k in ("v0", "T", "s0", "a", "b")):
+        return {}
     gp = settings.gp_dtype.value()
-    dt, mean, gp_residual = model.dt, model.mean, model.residual
+    own = model.mean.params()
+    return {"params": {k: (_per_rollout(draws[k], n0, M, gp)[:, None] if k in draws else own[k])
+                       for k in own}}  # (R, 1): broadcasts against (R, steps) contexts
+
+
+def _chunk_start(model, ctx, arr, draws, M, H, W, conditioning, residual):
+    """The mean's state after the history, and the residual's conditioner on the recorded residuals of the
+    last ``H`` steps (the history minus the mean of each rollout's draw), at the draws' or the network's
+    scales; ``None`` when the residual is off."""
+    gp = settings.gp_dtype.value()
+    mean, gp_residual = model.mean, model.residual
     n0 = ctx.shape[0]
     R = n0 * M
-    mean_kw = {}
-    if any(k in draws for k in ("v0", "T", "s0", "a", "b")):
-        own = mean.params()
-        mean_kw["params"] = {k: (_per_rollout(draws[k], n0, M, gp)[:, None] if k in draws else own[k])
-                             for k in own}  # (R, 1): broadcasts against (R, steps) contexts
+    mean_kw = _per_draw_mean(model, draws, n0, M)
     out_h, state = mean.prime(ctx)
     n_out = out_h.a.shape[1]
     a_hist = torch.as_tensor(arr["a_hist"][:, W - H:], dtype=gp).repeat_interleave(M, 0)
@@ -401,7 +408,9 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
     else:
         r_hist = a_hist - out_h.a[:, n_out - H:].to(gp).repeat_interleave(M, 0)
     state = _expand_state(state, M)
-    t_hist = (torch.arange(-H, 0, dtype=gp) * dt)[None]  # (1, H): one grid for every rollout
+    if residual == "off":
+        return mean_kw, state, None
+    t_hist = (torch.arange(-H, 0, dtype=gp) * model.dt)[None]  # (1, H): one grid for every rollout
     window = None
     if out_h.l is not None:  # the network's scales over the window, one row per rollout
         window = MeanOutput(out_h.a[:, n_out - H:], out_h.l[:, n_out - H:].to(gp).repeat_interleave(M, 0),
@@ -412,13 +421,20 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
         given = {k: given.get(k, torch.full((R,), v, dtype=gp)) for k, v in gp_residual.own_scales().items()}
     kp = gp_residual.hyper(window, None if window is not None else given)
     nugget = _per_rollout(draws["sigma_0"], n0, M, gp) if "sigma_0" in draws else model.sigma_0.to(gp)
-    cond = None
-    if residual != "off":
-        hist_var = None
-        if residual == "unconditioned":  # the window's recorded slots carry no information
-            prior = gp_residual.forward(X, X, diag=True, **kp)
-            hist_var = unobserved_variance(prior)  # broadcastable: a shared window stays shared
-        cond = SlidingConditioner(gp_residual, X, r_hist, nugget, conditioning=conditioning, history_var=hist_var, **kp)
+    hist_var = None
+    if residual == "unconditioned":  # the window's recorded slots carry no information
+        hist_var = unobserved_variance(gp_residual.forward(X, X, diag=True, **kp))  # a shared window stays shared
+    return mean_kw, state, SlidingConditioner(gp_residual, X, r_hist, nugget, conditioning=conditioning,
+                                              history_var=hist_var, **kp)
+
+
+def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="exact", residual="conditioned",
+                    limits=None):
+    """Advance the rollouts of some starts (``M`` each) over ``S`` steps; arrays of ``(n * M, S)``."""
+    gp = settings.gp_dtype.value()
+    dt, mean = model.dt, model.mean
+    R = ctx.shape[0] * M
+    mean_kw, state, cond = _chunk_start(model, ctx, arr, draws, M, H, W, conditioning, residual)
 
     rep = lambda x: torch.as_tensor(x, dtype=gp).repeat_interleave(M, 0)  # noqa: E731
     p, v = rep(arr["p0"]), rep(arr["v0"])
@@ -430,7 +446,6 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
     collided = torch.zeros(R, dtype=torch.bool)
     clipped = torch.zeros(R, dtype=torch.int32)
     bound_hits = torch.zeros(R, dtype=torch.int32)
-    outside = torch.zeros(R, dtype=torch.int32)
     contact_step = torch.full((R,), -1, dtype=torch.int32)
     contact_speed = torch.full((R,), float("nan"), dtype=gp)
     v_start, s_start = v, pl[:, 0] - L - p
@@ -451,16 +466,22 @@ def _simulate_chunk(model, ctx, arr, draws, M, S, H, W, z, keep, conditioning="e
         out_a[j], out_v[j], out_s[j] = a, v, pl[:, j + 1] - L - p
         if keep:
             out_l[j], out_sig[j] = out.l, out.sigma
-    # the contexts the mean saw, all steps at once: (S, R) each
-    q = getattr(mean.scaler, "quantiles", None)
-    if q is not None and bool(torch.isfinite(q).all()):
-        s_seen = torch.cat([s_start[None], out_s[:-1]]).clamp_min(GAP_FLOOR)
-        v_seen = torch.cat([v_start[None], out_v[:-1]])
-        x_seen = torch.stack([s_seen, v_seen - vl[:, :S].T, v_seen], -1)
-        outside = outside_training(x_seen.reshape(-1, 3), q).reshape(S, R).sum(0, dtype=torch.int32)
+    outside = _outside_counts(mean, s_start, v_start, out_s, out_v, vl)
     res = {"a": out_a.T.numpy(), "v": out_v.T.numpy(), "s": out_s.T.numpy(), "collided": collided.numpy(),
            "clipped": clipped.numpy(), "bound_hits": bound_hits.numpy(), "outside": outside.numpy(),
            "contact_step": contact_step.numpy(), "contact_speed": contact_speed.numpy()}
     if keep:
         res.update(l=out_l.T.numpy(), sigma=out_sig.T.numpy())
     return res
+
+
+def _outside_counts(mean, s_start, v_start, out_s, out_v, vl) -> torch.Tensor:
+    """Per rollout, the steps whose context (all steps at once, ``(S, R)``) lay outside the training range."""
+    S, R = out_s.shape
+    q = getattr(mean.scaler, "quantiles", None)
+    if q is None or not bool(torch.isfinite(q).all()):
+        return torch.zeros(R, dtype=torch.int32)
+    s_seen = torch.cat([s_start[None], out_s[:-1]]).clamp_min(GAP_FLOOR)
+    v_seen = torch.cat([v_start[None], out_v[:-1]])
+    x_seen = torch.stack([s_seen, v_seen - vl[:, :S].T, v_seen], -1)
+    return outside_training(x_seen.reshape(-1, 3), q).reshape(S, R).sum(0, dtype=torch.int32)
