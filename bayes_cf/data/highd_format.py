@@ -46,12 +46,34 @@ def write_recording(directory, rid: int, tracks: pd.DataFrame, frame_rate: float
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    d = _tracks_rows(tracks, section, dhw)
+    out = d[TRACKS_COLUMNS].copy()
+    for c in ("x", "xVelocity", "xAcceleration", "width"):
+        out[c] = out[c].round(4)
+    paths = {k: directory / f"{rid:02d}_{k}.csv" for k in ("tracks", "tracksMeta", "recordingMeta")}
+    out.to_csv(paths["tracks"], index=False)
+    meta = _tracks_meta(d)
+    meta.to_csv(paths["tracksMeta"], index=False)
+    n_frames = int(d["frame"].max()) + 1
+    pd.DataFrame([{
+        "id": rid, "frameRate": frame_rate, "locationId": 1, "speedLimit": -1, "month": "01.2018",
+        "weekDay": "Tue", "startTime": "10:00", "duration": round(n_frames / frame_rate, 2),
+        "totalDrivenDistance": 0.0, "upperLaneMarkings": "8.5;12.3;16.0", "lowerLaneMarkings": "20.0;24.0;28.0",
+        "numVehicles": int(meta.shape[0]), "numCars": int((meta["class"] == "Car").sum()),
+        "numTrucks": int((meta["class"] == "Truck").sum()),
+    }]).to_csv(paths["recordingMeta"], index=False)
+    return paths
+
+
+def _tracks_rows(tracks: pd.DataFrame, section: tuple, dhw: str) -> pd.DataFrame:
+    """Every column of ``tracks.csv``, for the rows inside ``section``, sorted by vehicle and frame."""
     d = tracks.copy()
     d1 = d["direction"].to_numpy() == 1
     d["x"] = np.where(d1, -d["p"], d["p"] - d["length"])
     lo, hi = section
     d = d[(d["x"] >= lo) & (d["x"] + d["length"] <= hi)].copy()
     d = d.sort_values(["frame", "lane", "p"], kind="stable").reset_index(drop=True)
+    d1 = d["direction"].to_numpy() == 1
     # preceding vehicle: next one ahead in the same frame, lane (and so direction)
     same = (d["frame"].to_numpy()[1:] == d["frame"].to_numpy()[:-1]) & \
            (d["lane"].to_numpy()[1:] == d["lane"].to_numpy()[:-1])
@@ -79,14 +101,13 @@ def write_recording(directory, rid: int, tracks: pd.DataFrame, frame_rate: float
     d["frontSightDistance"] = np.where(d1, d["x"] - lo, hi - d["x"] - d["length"]).round(2)
     d["backSightDistance"] = np.where(d1, hi - d["x"] - d["length"], d["x"] - lo).round(2)
     d["laneId"] = d["lane"]
-    d = d.sort_values(["id", "frame"], kind="stable")
-    out = d[TRACKS_COLUMNS].copy()
-    for c in ("x", "xVelocity", "xAcceleration", "width"):
-        out[c] = out[c].round(4)
-    paths = {k: directory / f"{rid:02d}_{k}.csv" for k in ("tracks", "tracksMeta", "recordingMeta")}
-    out.to_csv(paths["tracks"], index=False)
+    return d.sort_values(["id", "frame"], kind="stable")
+
+
+def _tracks_meta(d: pd.DataFrame) -> pd.DataFrame:
+    """``tracksMeta.csv``: one row per vehicle."""
     g = d.groupby("id", sort=True)
-    meta = pd.DataFrame({
+    return pd.DataFrame({
         "id": g["id"].first(), "width": g["length"].first(), "height": g["height"].first(),
         "initialFrame": g["frame"].min(), "finalFrame": g["frame"].max(), "numFrames": g.size(),
         "class": g["cls"].first(), "drivingDirection": g["direction"].first(),
@@ -94,13 +115,3 @@ def write_recording(directory, rid: int, tracks: pd.DataFrame, frame_rate: float
         "maxXVelocity": g["v"].max().round(2), "meanXVelocity": g["v"].mean().round(2), "minDHW": -1,
         "minTHW": -1, "minTTC": -1, "numLaneChanges": g["lane"].nunique() - 1,
     })
-    meta.to_csv(paths["tracksMeta"], index=False)
-    n_frames = int(d["frame"].max()) + 1
-    pd.DataFrame([{
-        "id": rid, "frameRate": frame_rate, "locationId": 1, "speedLimit": -1, "month": "01.2018",
-        "weekDay": "Tue", "startTime": "10:00", "duration": round(n_frames / frame_rate, 2),
-        "totalDrivenDistance": 0.0, "upperLaneMarkings": "8.5;12.3;16.0", "lowerLaneMarkings": "20.0;24.0;28.0",
-        "numVehicles": int(meta.shape[0]), "numCars": int((meta["class"] == "Car").sum()),
-        "numTrucks": int((meta["class"] == "Truck").sum()),
-    }]).to_csv(paths["recordingMeta"], index=False)
-    return paths
