@@ -408,11 +408,6 @@ def _svi_section(rep: Report, loaded: dict):
 
 def _bayes_section(rep: Report, runs: list):
     """Diagnostics of every Bayesian fit in ``runs``, a list of ``(record, run folder)``."""
-    import arviz as az
-
-    from bayes_cf.fitting import compare_fits, load_posterior
-    from bayes_cf.report.figures import ppc_figure, rank_figure, trace_figure
-
     bayes = [(r, RunFolder(run)) for r, run in runs if r.get("status") == "done" and RunFolder(run).has_posterior()]
     if not bayes:
         return
@@ -420,41 +415,66 @@ def _bayes_section(rep: Report, runs: list):
     loaded = {}
     for r, run in bayes:
         r = {**r, "_run": str(run.path)}
-        idata = load_posterior(run.posterior)
-        loaded[r["name"]] = (r, idata)
-        diag = _read_json(run.diagnostics)
-        rep.h(f"{r['name']} ({r.get('method', '').upper()})", 3)
-        bits = []
-        if "divergences" in diag:
-            bits.append(f"divergences {diag['divergences']} (per chain {diag.get('divergences_per_chain')})")
-        if diag.get("bfmi"):
-            bits.append("BFMI " + ", ".join(f"{b:.2f}" for b in diag["bfmi"]))
-        if "max_r_hat" in diag:
-            bits.append(f"max R-hat {diag['max_r_hat']:.3f}, min bulk ESS {diag['min_ess_bulk']:.0f}")
-        if "mean_tree_depth" in diag:
-            bits.append(f"mean tree depth {diag['mean_tree_depth']:.1f}")
-        if diag.get("chain_errors"):
-            bits.append(f"**{len(diag['chain_errors'])} chains failed**: {diag['chain_errors']}")
-        rep.p("; ".join(bits) + "." if bits else "Variational fit (no chain diagnostics).")
-        names = diag.get("parameters") or [k for k in idata.posterior.data_vars if not k.startswith("z_")][:8]
-        # an SVI posterior is one set of independent draws: chain diagnostics (R-hat, ESS) do not apply
-        summ = az.summary(idata, var_names=names, kind="all" if r.get("method") == "nuts" else "stats",
-                          round_to="none")
-        cols = [c for c in ("mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat") if c in summ]
-        rep.table(summ[cols].map(_fmt), f"{r['name']}: ArviZ summary (R-hat, bulk and tail ESS, MCSE)")
-        if r.get("method") == "nuts":
-            rep.figure(f"trace_{r['name']}", trace_figure(idata, names, r["name"]),
-                       f"{r['name']}: posterior densities per chain and the chains' draws.")
-            rep.figure(f"rank_{r['name']}", rank_figure(idata, names, r["name"]),
-                       f"{r['name']}: rank plots (near-uniform bars mean the chains mix).")
-        if "posterior_predictive" in idata.groups():
-            rep.figure(f"ppc_{r['name']}", ppc_figure(idata, r["name"]),
-                       f"{r['name']}: posterior predictive densities of the observed accelerations against the data.")
-        _posterior_shape(rep, r, idata, names, diag)
-        pp = diag.get("prior_predictive_check")
-        if pp:
-            rep.p("Prior predictive check: " + ", ".join(f"{k} {_fmt(v)}" for k, v in pp.items()) + ".")
+        loaded[r["name"]] = (r, _bayes_fit(rep, r, run))
     _svi_section(rep, loaded)
+    _loo_comparison(rep, loaded)
+
+
+def _chain_line(diag: dict) -> str:
+    bits = []
+    if "divergences" in diag:
+        bits.append(f"divergences {diag['divergences']} (per chain {diag.get('divergences_per_chain')})")
+    if diag.get("bfmi"):
+        bits.append("BFMI " + ", ".join(f"{b:.2f}" for b in diag["bfmi"]))
+    if "max_r_hat" in diag:
+        bits.append(f"max R-hat {diag['max_r_hat']:.3f}, min bulk ESS {diag['min_ess_bulk']:.0f}")
+    if "mean_tree_depth" in diag:
+        bits.append(f"mean tree depth {diag['mean_tree_depth']:.1f}")
+    if diag.get("chain_errors"):
+        bits.append(f"**{len(diag['chain_errors'])} chains failed**: {diag['chain_errors']}")
+    line = "; ".join(bits) + "." if bits else "Variational fit (no chain diagnostics)."
+    if diag.get("fixed"):
+        line += " Held fixed (not sampled): " + ", ".join(f"{k} = {_fmt(v)}" for k, v in diag["fixed"].items()) + "."
+    return line
+
+
+def _bayes_fit(rep: Report, r: dict, run: RunFolder):
+    """One Bayesian fit's diagnostics: the chains, the ArviZ summary, trace, rank and predictive plots, the
+    posterior's shape, the prior predictive check. Returns its posterior."""
+    import arviz as az
+
+    from bayes_cf.fitting import load_posterior
+    from bayes_cf.report.figures import ppc_figure, rank_figure, trace_figure
+
+    idata = load_posterior(run.posterior)
+    diag = _read_json(run.diagnostics)
+    rep.h(f"{r['name']} ({r.get('method', '').upper()})", 3)
+    rep.p(_chain_line(diag))
+    names = diag.get("parameters") or [k for k in idata.posterior.data_vars if not k.startswith("z_")][:8]
+    # an SVI posterior is one set of independent draws: chain diagnostics (R-hat, ESS) do not apply
+    summ = az.summary(idata, var_names=names, kind="all" if r.get("method") == "nuts" else "stats",
+                      round_to="none")
+    cols = [c for c in ("mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat") if c in summ]
+    rep.table(summ[cols].map(_fmt), f"{r['name']}: ArviZ summary (R-hat, bulk and tail ESS, MCSE)")
+    if r.get("method") == "nuts":
+        rep.figure(f"trace_{r['name']}", trace_figure(idata, names, r["name"]),
+                   f"{r['name']}: posterior densities per chain and the chains' draws.")
+        rep.figure(f"rank_{r['name']}", rank_figure(idata, names, r["name"]),
+                   f"{r['name']}: rank plots (near-uniform bars mean the chains mix).")
+    if "posterior_predictive" in idata.groups():
+        rep.figure(f"ppc_{r['name']}", ppc_figure(idata, r["name"]),
+                   f"{r['name']}: posterior predictive densities of the observed accelerations against the data.")
+    _posterior_shape(rep, r, idata, names, diag)
+    pp = diag.get("prior_predictive_check")
+    if pp:
+        rep.p("Prior predictive check: " + ", ".join(f"{k} {_fmt(v)}" for k, v in pp.items()) + ".")
+    return idata
+
+
+def _loo_comparison(rep: Report, loaded: dict) -> None:
+    """``az.compare`` of the fits that score the same segments (same seed, ``bayes`` settings and data)."""
+    from bayes_cf.fitting import compare_fits
+
     groups = {}
     for name, (r, idata) in loaded.items():
         key = (r.get("seed"), json.dumps(r.get("inference_spec", {}).get("bayes"), sort_keys=True),
