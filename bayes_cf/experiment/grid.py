@@ -459,78 +459,90 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
         return _run_grid(cells, data, Path(out), protocol, scheduler, workers, quiet, skipped)
 
 
+class _GridLog:
+    """``grid.log`` (time-stamped lines) and, unless quiet, the console (above the progress bar when one runs)."""
+
+    def __init__(self, path, quiet: bool):
+        self.path, self.quiet, self.bar = path, quiet, None
+
+    def __call__(self, line: str) -> None:
+        with open(self.path, "a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}\n")
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.write(f"[grid] {line}")
+        else:
+            print(f"[grid] {line}", flush=True)
+
+
 def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped) -> GridResult:
     data_hash = data.content_hash()
     folders = {c.name: c.folder(out, data_hash, protocol) for c in cells}
     todo = [c for c in cells if not is_done(folders[c.name])]
-    log = GridFolder(out).log
-    bar = None
-
-    def say(line: str) -> None:
-        with open(log, "a") as fh:
-            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}\n")
-        if quiet:
-            return
-        if bar is not None:
-            bar.write(f"[grid] {line}")
-        else:
-            print(f"[grid] {line}", flush=True)
-
+    say = _GridLog(GridFolder(out).log, quiet)
     t_start = time.perf_counter()
     say(f"{len(cells)} cells, {len(cells) - len(todo)} finished before, {len(todo)} to run")
     if todo:
-        from distributed import as_completed
-        from distributed.scheduler import KilledWorker
-
         client, cluster = _client(scheduler, workers, quiet)
         try:
             say(f"scheduler {client.scheduler.address}, {len(client.scheduler_info()['workers'])} workers")
             _share_cores(client)
-            [data_f] = client.scatter([data], broadcast=True)
-            # at most one cell per worker thread in flight: a cell is given to a worker only when one is free
-            # (cells submitted all at once were assigned eagerly, and a worker that finished its share idled)
-            slots = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
-            pending = sorted(todo, key=_cost, reverse=True)
-            futs = {}
-
-            def submit(c):
-                fut = client.submit(run_cell, c, data_f, str(folders[c.name]), protocol, priority=_cost(c),
-                                    key=f"cell-{c.name}-{c.key(data_hash, protocol)}", pure=False)
-                futs[fut] = c
-                return fut
-
-            ac = as_completed([submit(pending.pop(0)) for _ in range(min(slots, len(pending)))])
-            if not quiet and _tty():
-                from tqdm.auto import tqdm
-
-                bar = tqdm(total=len(todo), desc="grid", unit="cell")
-            for fut in ac:
-                if pending:
-                    ac.add(submit(pending.pop(0)))
-                cell = futs[fut]
-                try:
-                    rec = fut.result()
-                except KilledWorker as exc:
-                    rec = _lost(cell, folders[cell.name], f"KilledWorker: the workers running this cell died "
-                                                          f"repeatedly ({exc})")
-                except Exception as exc:  # the task itself could not run (e.g. unpicklable input)
-                    rec = _lost(cell, folders[cell.name], f"{type(exc).__name__}: {exc}")
-                extra = f" after {rec['attempts']} attempts" if rec.get("attempts", 1) > 1 else ""
-                state = "done" if rec["status"] == "done" else f"FAILED ({rec.get('error')})"
-                say(f"{cell.name}: {state} in {rec['wall_seconds'].get('total', 0):.1f} s{extra}")
-                if bar is not None:
-                    bar.update(1)
+            _run_cells(client, todo, data, folders, protocol, data_hash, say)
         finally:
-            if bar is not None:
-                bar.close()
             client.close()
             if cluster is not None:
                 cluster.close()
     result = collect(out, cells, data, protocol, skipped=skipped or [],
                      wall_seconds=round(time.perf_counter() - t_start, 2), scheduler=scheduler)
     say(f"collected {len(result.records) - len(result.failed)} finished cells, {len(result.failed)} failed; "
-        f"{out / 'summary.md'}")
+        f"{GridFolder(out).summary_md}")
     return result
+
+
+def _run_cells(client, todo: list, data, folders: dict, protocol, data_hash: str, say: _GridLog) -> None:
+    """Every cell of ``todo`` as a task, the longest first; a cell is given to a worker only when one is free
+    (cells submitted all at once were assigned eagerly, and a worker that finished its share idled)."""
+    from distributed import as_completed
+    from distributed.scheduler import KilledWorker
+
+    [data_f] = client.scatter([data], broadcast=True)
+    slots = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
+    pending = sorted(todo, key=_cost, reverse=True)
+    futs = {}
+
+    def submit(c):
+        fut = client.submit(run_cell, c, data_f, str(folders[c.name]), protocol, priority=_cost(c),
+                            key=f"cell-{c.name}-{c.key(data_hash, protocol)}", pure=False)
+        futs[fut] = c
+        return fut
+
+    ac = as_completed([submit(pending.pop(0)) for _ in range(min(slots, len(pending)))])
+    if not say.quiet and _tty():
+        from tqdm.auto import tqdm
+
+        say.bar = tqdm(total=len(todo), desc="grid", unit="cell")
+    try:
+        for fut in ac:
+            if pending:
+                ac.add(submit(pending.pop(0)))
+            cell = futs[fut]
+            try:
+                rec = fut.result()
+            except KilledWorker as exc:
+                rec = _lost(cell, folders[cell.name], f"KilledWorker: the workers running this cell died "
+                                                      f"repeatedly ({exc})")
+            except Exception as exc:  # the task itself could not run (e.g. unpicklable input)
+                rec = _lost(cell, folders[cell.name], f"{type(exc).__name__}: {exc}")
+            extra = f" after {rec['attempts']} attempts" if rec.get("attempts", 1) > 1 else ""
+            state = "done" if rec["status"] == "done" else f"FAILED ({rec.get('error')})"
+            say(f"{cell.name}: {state} in {rec['wall_seconds'].get('total', 0):.1f} s{extra}")
+            if say.bar is not None:
+                say.bar.update(1)
+    finally:
+        if say.bar is not None:
+            say.bar.close()
+            say.bar = None
 
 
 def _cost(cell: Cell) -> int:
