@@ -12,7 +12,7 @@ from bayes_cf.data import load
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
 from bayes_cf.errors import SpecError
 from bayes_cf.fitting import evaluate_nll, fit_map, fitted_parameters, load_fitted, segment_for
-from bayes_cf.fitting.map import _batches_of
+from bayes_cf.model import to_batch
 from bayes_cf.model import to_batch
 from bayes_cf.specs import InferenceSpec, MODELS_DIR, ModelSpec, load_model_spec
 
@@ -80,7 +80,7 @@ def test_fitted_model_saves_and_loads(fhwa, tmp_path):
     blob = torch.load(tmp_path / "model.pt", weights_only=True)
     assert blob["model_spec"]["name"] == "mlp-se"
     m = load_fitted(tmp_path, spec)
-    groups = _batches_of(segment_for(spec, fhwa), fhwa.dt)
+    groups = [to_batch(b, fhwa.dt) for b in segment_for(spec, fhwa).batches]
     assert evaluate_nll(m, groups) == evaluate_nll(r.model, groups)
     with pytest.raises(SpecError, match="different spec"):
         load_fitted(tmp_path, load_model_spec(MODELS_DIR / "mlp-gibbs.toml"))
@@ -110,7 +110,7 @@ def test_map_recovers_idm_and_se_parameters():
     for k, rel in tol.items():
         assert abs(p[k] - truth[k]) <= rel * truth[k], (k, p[k], truth[k])
     # the optimiser reached the likelihood's optimum: no worse than the truth itself
-    groups = _batches_of(segment_for(spec, data), data.dt)
+    groups = [to_batch(b, data.dt) for b in segment_for(spec, data).batches]
     fitted_nll = evaluate_nll(r.model, groups)
     m = r.model
     for k, v in TRUE_IDM.as_dict().items():

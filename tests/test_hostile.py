@@ -172,23 +172,21 @@ def test_out_that_is_a_file_or_under_one(tmp_path):
 
 
 def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(tmp_path, monkeypatch, capsys):
-    """ENOSPC at the write call (a stub: no small file system can be mounted here for the test)."""
+    """ENOSPC when ``fit.json``'s temporary file is flushed to disk (the operating system's call is replaced:
+    no small file system can be mounted here for the test)."""
     import errno
+    import os
 
-    from bayes_cf import provenance
     from bayes_cf.cli import main
 
-    def full(fh_fd, *a, **k):
-        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "r" / "fit.json"))
+    real_fsync = os.fsync
 
-    real = provenance._atomic
+    def fsync(fd):
+        if ".fit.json." in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "r" / "fit.json"))
+        return real_fsync(fd)
 
-    def atomic(path, write):
-        if Path(path).name == "fit.json":
-            return real(path, lambda fh: full(fh))
-        return real(path, write)
-
-    monkeypatch.setattr(provenance, "_atomic", atomic)
+    monkeypatch.setattr(os, "fsync", fsync)
     rc = main(["fit", IDM, "--data", "fhwa-hv", "--out", str(tmp_path / "r"), "--max-epochs", "1", "--quiet"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "No space left on device" in err
