@@ -264,6 +264,28 @@ def test_a_fixed_parameter_and_the_multi_state_noise_under_nuts(synthetic):
     assert "z_T" not in post and np.all(post["T"].values == 1.3)
     assert {"z_sigma_v", "z_sigma_p"} <= set(post.data_vars) and float(post["sigma_v"].std()) > 0
     assert "T" not in r.diagnostics["parameters"] and r.diagnostics["fixed"] == {"T": 1.3}
-    assert r.diagnostics["sampler"] == "pyro"             # the closed form is the acceleration-only likelihood's
+    assert r.diagnostics["sampler"] == "lean"             # the multi-state likelihood's closed form
     assert list(r.idata.log_likelihood.data_vars) == ["avp"]
     assert float(r.model.mean.param("T").detach()) == pytest.approx(1.3)
+    # (that the closed form is the traced model's density, value and gradient, is tests/test_nuts.py's); the
+    # pointwise log-likelihood from the closed form is the traced model's at the same draws
+    np.testing.assert_allclose(r.idata.log_likelihood["avp"].values[0, :3],
+                               _traced_ll(r.model, spec, synthetic, post), rtol=1e-9, atol=1e-8)
+
+
+def _traced_ll(model, spec, data, post):
+    from bayes_cf.fitting.bayes import select_segments
+    from bayes_cf.fitting.map import split_for
+    from bayes_cf.fitting.samplers import bayes_model
+    from bayes_cf.model.priors import Priors
+
+    inf = _inf("nuts")
+    batch = select_segments(split_for(inf, data, 0).train, 4, 20, seed=0)
+    fn = bayes_model(model, Priors(spec))
+    out = []
+    for d in range(3):
+        cond = {k: torch.as_tensor(post[k].values[0, d]) for k in post.data_vars if k.startswith("z_")}
+        with torch.no_grad():
+            tr = pyro.poutine.trace(pyro.poutine.condition(fn, data=cond)).get_trace(batch, obs=True)
+        out.append(tr.nodes["avp"]["fn"].log_prob(model.observations(batch, "multistate")).numpy())
+    return np.stack(out)

@@ -22,23 +22,24 @@ from bayes_cf.specs import ModelSpec
 FIXED = {"none": {}, "idm": {"T": 1.3}, "kernel": {"sigma": 0.25, "lengthscale": 1.1, "sigma_0": 0.07}}
 
 
+@pytest.mark.parametrize("likelihood", ["accel", "multistate"])
 @pytest.mark.parametrize("fixed", list(FIXED))
 @pytest.mark.parametrize("hierarchical", [False, True], ids=["pooled", "hierarchical"])
 @pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])
-def test_potential_equals_the_pyro_models_up_to_a_constant(residual, hierarchical, fixed):
+def test_potential_equals_the_pyro_models_up_to_a_constant(residual, hierarchical, fixed, likelihood):
     """The closed-form potential the lean NUTS runs on is the one Pyro model's (``CarFollowingModel.model`` with
     the spec's priors), value and gradient, with and without parameters fixed by name."""
     held = {k: v for k, v in FIXED[fixed].items()
-            if k == "sigma_0" and residual != "white" or k in {"white": ("sigma",), "gibbs": ()}.get(
-                residual, ("sigma", "lengthscale")) or k == "T"}
+            if k == "sigma_0" and (residual != "white" or likelihood == "multistate")
+            or k in {"white": ("sigma",), "gibbs": ()}.get(residual, ("sigma", "lengthscale")) or k == "T"}
     if hierarchical and "T" in held or (fixed != "none" and not held):
         pytest.skip("the hierarchical model fixes no IDM parameter; nothing of this residual to fix")
     data = simulate_truth(n_pairs=12, duration=40, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
                           residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=1)
     batch = select_segments(data, 8, 30, seed=0)
     torch.manual_seed(0)
-    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual, priors=held)),
-                              data.dt)
+    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual, priors=held,
+                                                       likelihood=likelihood)), data.dt)
     model.mean.scaler.fit(torch.tensor(data.frame[["s", "dv", "v"]].to_numpy()))
     model.eval()
     priors = Priors(model.spec, hierarchical=hierarchical)

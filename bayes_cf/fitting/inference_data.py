@@ -18,7 +18,7 @@ import pyro
 import torch
 
 from bayes_cf.errors import DataError, SpecError
-from bayes_cf.fitting.potentials import PooledIDMPotential, supports
+from bayes_cf.fitting.potentials import potential_for, supports
 from bayes_cf.fitting.samplers import bayes_model, is_latent
 from bayes_cf.means import IDM_PARAMS
 from bayes_cf.model.priors import Priors
@@ -80,11 +80,11 @@ def pointwise(model, priors: Priors, batch, post: dict, n_pred: int, seed: int):
 
 def _closed_form_ll(model, priors: Priors, batch, post: dict):
     """``(chain, draw) -> (n,)`` per-segment log-likelihoods from the closed-form potential (the same
-    density as the Pyro model's, tested equal), or ``None`` where it does not apply (multi-state,
-    hierarchical)."""
+    density as the Pyro model's, tested equal), or ``None`` where it does not apply (hierarchical, a residual
+    without a closed form)."""
     if priors.hierarchical or not supports(model):
         return None
-    pot = PooledIDMPotential(model, priors, batch)
+    pot = potential_for(model, priors, batch)
     if not all(name in post for name in pot.names):
         return None
     return lambda c, d: pot.segment_ll(np.array([post[name][c, d] for name in pot.names], dtype=float))

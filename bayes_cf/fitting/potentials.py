@@ -15,8 +15,9 @@ directly:
 * :class:`HierarchicalIDMPotential`: the likelihood in closed form per segment, the small map from the
   hyper-parameters to the drivers' parameters by torch.
 
-The acceleration-only likelihood with a residual of :data:`CLOSED_FORMS` takes this path; the sampler that
-runs it is Pyro's NUTS (:mod:`bayes_cf.fitting.nuts`).
+A residual of :data:`CLOSED_FORMS` takes this path under the acceleration-only likelihood and, through
+:mod:`bayes_cf.fitting.multistate_potential`, under the multi-state one; the sampler that runs it is Pyro's
+NUTS (:mod:`bayes_cf.fitting.nuts`).
 """
 
 from __future__ import annotations
@@ -36,14 +37,19 @@ CLOSED_FORMS = ("gibbs", "matern52", "se", "white")
 
 
 def supports(model) -> bool:
-    """Whether the closed-form path takes this model (an IDM mean, the acceleration-only likelihood, a
-    residual of :data:`CLOSED_FORMS`)."""
+    """Whether the closed-form path takes this model (an IDM mean and a residual of :data:`CLOSED_FORMS`,
+    under either likelihood)."""
     spec = model.spec
-    return spec.mean == "idm" and spec.likelihood == "accel" and spec.residual in CLOSED_FORMS
+    return spec.mean == "idm" and spec.residual in CLOSED_FORMS
 
 
 def potential_for(model, priors, batch):
-    """The closed-form potential of ``model.model(batch, obs=True, priors=priors)``: pooled or hierarchical."""
+    """The closed-form potential of ``model.model(batch, obs=True, priors=priors)``: pooled or hierarchical,
+    acceleration-only or multi-state (:mod:`bayes_cf.fitting.multistate_potential`)."""
+    if model.spec.likelihood == "multistate":
+        from bayes_cf.fitting.multistate_potential import MultiStateIDMPotential
+
+        return MultiStateIDMPotential(model, priors, batch)
     return (HierarchicalIDMPotential if priors.hierarchical else PooledIDMPotential)(model, priors, batch)
 
 
@@ -56,8 +62,8 @@ class _Likelihood:
     def __init__(self, model, priors, batch):
         from bayes_cf.model.car_following import white_nugget
 
-        if not supports(model):
-            raise ValueError("the lean potential takes the IDM mean, the acceleration-only likelihood and the "
+        if not supports(model) or model.spec.likelihood != "accel":
+            raise ValueError("this potential takes the IDM mean, the acceleration-only likelihood and the "
                              f"residuals {', '.join(CLOSED_FORMS)}")
         self.residual = model.spec.residual
         self.delta = model.mean.delta

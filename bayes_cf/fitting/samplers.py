@@ -1,8 +1,8 @@
 """Running NUTS and SVI on the model with its priors: chains, guides, progress, failures kept per chain.
 
 Both take the one Pyro model, ``CarFollowingModel.model(batch, obs, priors=...)``. NUTS runs either on the
-closed-form potential of that model (``sampler = "lean"``, :mod:`bayes_cf.fitting.potentials`, for the
-acceleration-only likelihood and a residual with a closed form) or on the traced model itself
+closed-form potential of that model (``sampler = "lean"``, :mod:`bayes_cf.fitting.potentials`, for a
+residual with a closed form under either likelihood) or on the traced model itself
 (``sampler = "pyro"``). Each returns ``(draws, sample_stats, chain_errors)`` with draws of the latent sites as
 NumPy arrays ``(chain, draw, ...)``.
 """
