@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from bayes_cf.dynamics.idm import idm_acceleration
-from bayes_cf.fitting.potentials import IDM, _Layout
+from bayes_cf.fitting.potentials import IDM, _Hierarchy, _Layout, split_flat
 from bayes_cf.likelihoods.multi_state_gaussian import state_coefficients
 
 __all__ = ["MultiStateIDMPotential"]
@@ -103,42 +103,22 @@ class MultiStateIDMPotential:
     """
 
     def __init__(self, model, priors, batch):
-        import pyro.distributions as dist
-        from torch.distributions import biject_to, constraints
-
         self.lik = _MultiStateLikelihood(model, batch)
         self.hierarchical = priors.hierarchical
         self.white_nugget = priors.white_nugget          # None: the multi-state likelihood samples sigma_0
         pooled = ([] if self.hierarchical else list(IDM)) + priors.kernel + priors.noise
         self.pooled = _Layout(priors, pooled)
-        free = [k for k, f in zip(self.pooled.names, self.pooled.free) if f]
-        self.layout = [(f"z_{k}", ()) for k in free]
+        self.free_pooled = [k for k, f in zip(self.pooled.names, self.pooled.free) if f]
+        self.layout = [(f"z_{k}", ()) for k in self.free_pooled]
         if self.hierarchical:
-            if batch.driver is None:
-                raise ValueError("a hierarchical model needs the batch's driver index (ModelBatch.driver)")
-            self.driver = batch.driver
-            D = int(self.driver.max()) + 1
-            self.layout = [("z_pop", (5,)), ("tau", (5,)), ("L_corr", (10,)), ("z_driver", (D, 5))] + self.layout
-            self.corr = biject_to(constraints.corr_cholesky)
-            self.lkj = dist.LKJCholesky(5, torch.tensor(priors.hyper.lkj_concentration, dtype=F64))
-            self.half = dist.HalfNormal(torch.full((5,), priors.hyper.tau_scale, dtype=F64))
-            self.median = torch.tensor([priors.median(k) for k in IDM], dtype=F64)
-            self.log_sd = torch.tensor([priors.table[k].log_sd for k in IDM], dtype=F64)
-        self.free_pooled = free
+            self.hierarchy = _Hierarchy(priors, batch)
+            self.layout = self.hierarchy.layout + self.layout
         self.names = [n for n, _ in self.layout]
         self.dim = sum(int(np.prod(sh)) for _, sh in self.layout)
 
-    def _split(self, q):
-        out, i = {}, 0
-        for name, shape in self.layout:
-            size = int(np.prod(shape))
-            out[name] = q[..., i:i + size].reshape(tuple(q.shape[:-1]) + tuple(shape))
-            i += size
-        return out
-
     def _parameters(self, q: torch.Tensor):
         """``(log prior, IDM, kernel, noise)`` at the flat point ``q`` (torch, differentiable)."""
-        p = self._split(q)
+        p = split_flat(q, self.layout)
         lay = self.pooled
         zfull = q.new_zeros(len(lay.names))
         if self.free_pooled:
@@ -150,13 +130,8 @@ class MultiStateIDMPotential:
         named = dict(zip(lay.names, theta))
         lp = -0.5 * zfree.square().sum()
         if self.hierarchical:
-            tau = p["tau"].exp()
-            L = self.corr(p["L_corr"])
-            lp = (lp - 0.5 * p["z_pop"].square().sum() - 0.5 * p["z_driver"].square().sum()
-                  + self.half.log_prob(tau).sum() + p["tau"].sum()
-                  + self.lkj.log_prob(L) + self.corr.log_abs_det_jacobian(p["L_corr"], L))
-            zd = p["z_pop"] + (tau.unsqueeze(-1) * L @ p["z_driver"].unsqueeze(-1)).squeeze(-1)    # (D, 5)
-            per_seg = self.median * torch.exp(self.log_sd * zd[self.driver])                        # (n, 5)
+            lp_h, per_seg = self.hierarchy(p)
+            lp = lp + lp_h
             idm = {k: per_seg[:, i:i + 1] for i, k in enumerate(IDM)}
         else:
             idm = {k: named[k] for k in IDM}
@@ -186,12 +161,8 @@ class MultiStateIDMPotential:
 
     def draws_to_sites(self, q: np.ndarray) -> dict:
         """Flat draws ``(..., dim)`` to the model's sites (``tau > 0``, ``L_corr`` 5 x 5 when hierarchical)."""
-        p = self._split(torch.as_tensor(q, dtype=F64))
-        out = {k: v.numpy() for k, v in p.items()}
-        if self.hierarchical:
-            out["tau"] = np.exp(out["tau"])
-            out["L_corr"] = self.corr(p["L_corr"]).numpy()
-        return out
+        p = split_flat(torch.as_tensor(q, dtype=F64), self.layout)
+        return self.hierarchy.to_sites(p) if self.hierarchical else {k: v.numpy() for k, v in p.items()}
 
     def segment_ll(self, q: np.ndarray) -> np.ndarray:
         """``(n,)`` log-likelihood of each segment at the flat draw ``q`` (the pointwise values for LOO)."""

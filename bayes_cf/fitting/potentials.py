@@ -247,6 +247,54 @@ class PooledIDMPotential:
         return self.lik.segment_ll(theta[:5], theta[5:])
 
 
+def split_flat(q, layout) -> dict:
+    """A flat vector ``(..., dim)`` to ``{site: (..., *shape)}`` in the order of ``layout`` (name, shape)."""
+    out, i = {}, 0
+    for name, shape in layout:
+        size = int(np.prod(shape))
+        out[name] = q[..., i:i + size].reshape(tuple(q.shape[:-1]) + tuple(shape))
+        i += size
+    return out
+
+
+class _Hierarchy:
+    """The hierarchical IDM's sites and prior in torch: ``z_pop`` (5), ``log tau`` (5), ``L_corr`` (10 numbers
+    through ``corr_cholesky``), ``z_driver`` (drivers x 5); each segment's IDM parameters from its driver's."""
+
+    def __init__(self, priors, batch):
+        import pyro.distributions as dist
+        from torch.distributions import biject_to, constraints
+
+        if batch.driver is None:
+            raise ValueError("a hierarchical model needs the batch's driver index (ModelBatch.driver)")
+        self.driver = batch.driver
+        self.D = int(self.driver.max()) + 1
+        self.corr = biject_to(constraints.corr_cholesky)
+        hyper = priors.hyper
+        self.lkj = dist.LKJCholesky(5, torch.tensor(hyper.lkj_concentration, dtype=torch.float64))
+        self.half = dist.HalfNormal(torch.full((5,), hyper.tau_scale, dtype=torch.float64))
+        self.median = torch.tensor([priors.median(k) for k in IDM], dtype=torch.float64)
+        self.log_sd = torch.tensor([priors.table[k].log_sd for k in IDM], dtype=torch.float64)
+        self.layout = [("z_pop", (5,)), ("tau", (5,)), ("L_corr", (10,)), ("z_driver", (self.D, 5))]
+
+    def __call__(self, p: dict):
+        """``(log prior, (n, 5) IDM parameters per segment)`` from the split sites ``p`` (torch)."""
+        tau = p["tau"].exp()
+        L = self.corr(p["L_corr"])
+        lp = (-0.5 * (p["z_pop"] ** 2).sum() - 0.5 * (p["z_driver"] ** 2).sum()
+              + self.half.log_prob(tau).sum() + p["tau"].sum()
+              + self.lkj.log_prob(L) + self.corr.log_abs_det_jacobian(p["L_corr"], L))
+        zd = p["z_pop"] + (tau.unsqueeze(-1) * L @ p["z_driver"].unsqueeze(-1)).squeeze(-1)   # (D, 5)
+        return lp, self.median * torch.exp(self.log_sd * zd[self.driver])                    # (n, 5)
+
+    def to_sites(self, p: dict) -> dict:
+        """The split sites as the model's (numpy; ``tau > 0``, ``L_corr`` 5 x 5)."""
+        out = {k: v.numpy() for k, v in p.items()}
+        out["tau"] = np.exp(out["tau"])
+        out["L_corr"] = self.corr(p["L_corr"]).numpy()
+        return out
+
+
 class HierarchicalIDMPotential:
     """``U`` and its gradient for the hierarchical Bayesian IDM, over the unconstrained sites.
 
@@ -258,49 +306,22 @@ class HierarchicalIDMPotential:
     """
 
     def __init__(self, model, priors, batch):
-        import pyro.distributions as dist
-        from torch.distributions import biject_to, constraints
-
-        if batch.driver is None:
-            raise ValueError("a hierarchical model needs the batch's driver index (ModelBatch.driver)")
         self.lik = _Likelihood(model, priors, batch)
-        self.driver = batch.driver.numpy()
-        self.D = int(self.driver.max()) + 1
+        self.hierarchy = _Hierarchy(priors, batch)
         self.kernel_layout = _Layout(priors, self.lik.kernel_sites)
         self.kernel_sites = [k for k, f in zip(self.kernel_layout.names, self.kernel_layout.free) if f]
         self.k = len(self.kernel_sites)
-        self.corr = biject_to(constraints.corr_cholesky)
-        hyper = priors.hyper
-        self.lkj = dist.LKJCholesky(5, torch.tensor(hyper.lkj_concentration, dtype=torch.float64))
-        self.half = dist.HalfNormal(torch.full((5,), hyper.tau_scale, dtype=torch.float64))
-        self.median = torch.tensor([priors.median(k) for k in IDM], dtype=torch.float64)
-        self.log_sd = torch.tensor([priors.table[k].log_sd for k in IDM], dtype=torch.float64)
-        self.layout = [("z_pop", (5,)), ("tau", (5,)), ("L_corr", (10,)), ("z_driver", (self.D, 5))]
-        self.layout += [(f"z_{k}", ()) for k in self.kernel_sites]
+        self.layout = self.hierarchy.layout + [(f"z_{k}", ()) for k in self.kernel_sites]
         self.dim = sum(int(np.prod(sh)) for _, sh in self.layout)
         self.names = [n for n, _ in self.layout]
-
-    def _split(self, q):
-        out, i = {}, 0
-        for name, shape in self.layout:
-            size = int(np.prod(shape))
-            out[name] = q[..., i:i + size].reshape(tuple(q.shape[:-1]) + tuple(shape))
-            i += size
-        return out
 
     def __call__(self, q: np.ndarray):
         q = np.asarray(q, dtype=float)
         qt = torch.tensor(q, dtype=torch.float64, requires_grad=True)
-        p = self._split(qt)
-        tau = p["tau"].exp()
-        L = self.corr(p["L_corr"])
-        lp = (-0.5 * (p["z_pop"] ** 2).sum() - 0.5 * (p["z_driver"] ** 2).sum()
-              + self.half.log_prob(tau).sum() + p["tau"].sum()
-              + self.lkj.log_prob(L) + self.corr.log_abs_det_jacobian(p["L_corr"], L))
+        p = split_flat(qt, self.layout)
+        lp, theta_seg = self.hierarchy(p)
         zk = torch.stack([p[f"z_{k}"] for k in self.kernel_sites]) if self.k else qt.new_zeros(0)
         lp = lp - 0.5 * (zk ** 2).sum()
-        zd = p["z_pop"] + (tau.unsqueeze(-1) * L @ p["z_driver"].unsqueeze(-1)).squeeze(-1)   # (D, 5)
-        theta_seg = self.median * torch.exp(self.log_sd * zd[self.driver])                   # (n, 5)
         lay = self.kernel_layout
         free = torch.as_tensor(lay.free)
         zfull = qt.new_zeros(len(lay.names)).masked_scatter(free, zk) if self.k else qt.new_zeros(len(lay.names))
@@ -318,11 +339,7 @@ class HierarchicalIDMPotential:
 
     def draws_to_sites(self, q: np.ndarray) -> dict:
         """Flat draws ``(..., dim)`` to the model's sites, constrained (``tau > 0``, ``L_corr`` 5 x 5)."""
-        p = self._split(torch.as_tensor(q, dtype=torch.float64))
-        out = {k: v.numpy() for k, v in p.items()}
-        out["tau"] = np.exp(out["tau"])
-        out["L_corr"] = self.corr(p["L_corr"]).numpy()
-        return out
+        return self.hierarchy.to_sites(split_flat(torch.as_tensor(q, dtype=torch.float64), self.layout))
 
 
 def _tri_inv(L: np.ndarray) -> np.ndarray:
