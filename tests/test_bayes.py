@@ -122,6 +122,14 @@ def test_a_failing_chain_keeps_the_others(synthetic, monkeypatch, sampler):
     assert r.chain_errors == [{"chain": 0, "error": "RuntimeError: boom"}]
 
 
+def test_chains_in_worker_processes_give_the_same_draws(synthetic):
+    inf = _inf("nuts")
+    one = fit_bayes(_spec(), inf, synthetic, seed=0, quiet=True)
+    two = fit_bayes(_spec(), replace(inf, nuts=replace(inf.nuts, workers=2)), synthetic, seed=0, quiet=True)
+    for k in ("z_T", "z_v0", "sigma_0"):
+        np.testing.assert_array_equal(one.idata.posterior[k].values, two.idata.posterior[k].values)
+
+
 def test_lean_and_pyro_samplers_agree(synthetic):
     inf = _inf("nuts")
     lean = fit_bayes(_spec(), inf, synthetic, seed=0, quiet=True)

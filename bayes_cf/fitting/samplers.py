@@ -78,24 +78,52 @@ def _start(pot, rng) -> np.ndarray:
     return q0
 
 
+def _lean_chain(pot, ns, seed: int, chain: int, progress: bool):
+    """One chain on the closed-form potential: ``(sites, stats)``, or ``None`` and the error."""
+    q0 = _start(pot, np.random.default_rng(seed * 1009 + chain))
+    try:
+        draws, st, _ = nuts_chain(pot, q0, ns.warmup, ns.draws, seed=seed * 1009 + chain,
+                                  target_accept=ns.target_accept, max_tree_depth=ns.max_tree_depth,
+                                  dense_mass=ns.dense_mass, progress=progress)
+    except Exception as exc:  # one failing chain does not lose the others' draws
+        return None, {"chain": chain, "error": f"{type(exc).__name__}: {exc}"}
+    return (pot.draws_to_sites(draws), st), None
+
+
+def _chain_task(args):
+    """A chain in a worker process (BLAS on one thread there too)."""
+    from threadpoolctl import threadpool_limits
+
+    pot, ns, seed, chain = args
+    torch.set_num_threads(1)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _lean_chain(pot, ns, seed, chain, False)
+
+
+def _parallel_ok(ns) -> bool:
+    """Chains in worker processes: asked for, and possible (a daemonic process, such as a Dask worker, cannot
+    start processes of its own: there the chains run one after another, with the same draws)."""
+    import multiprocessing
+
+    return ns.workers > 1 and ns.chains > 1 and not multiprocessing.current_process().daemon
+
+
 def _lean_chains(model, priors, batch, ns, seed, quiet):
     pot = potential_for(model, priors, batch)
-    chains, stats, errors = [], [], []
-    for c in range(ns.chains):
-        q0 = _start(pot, np.random.default_rng(seed * 1009 + c))
-        try:
-            draws, st, _ = nuts_chain(pot, q0, ns.warmup, ns.draws, seed=seed * 1009 + c,
-                                      target_accept=ns.target_accept, max_tree_depth=ns.max_tree_depth,
-                                      dense_mass=ns.dense_mass, progress=not quiet and _tty())
-        except Exception as exc:  # one failing chain does not lose the others' draws
-            errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
-            continue
-        chains.append(pot.draws_to_sites(draws))
-        stats.append(st)
+    if _parallel_ok(ns):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(ns.workers, ns.chains), mp_context=multiprocessing.get_context("spawn")) as ex:
+            results = list(ex.map(_chain_task, [(pot, ns, seed, c) for c in range(ns.chains)]))
+    else:
+        results = [_lean_chain(pot, ns, seed, c, not quiet and _tty()) for c in range(ns.chains)]
+    chains = [r for r, _ in results if r is not None]
+    errors = [e for _, e in results if e is not None]
     if not chains:
         raise RuntimeError(f"every NUTS chain failed: {errors}")
-    post = {k: np.stack([ch[k] for ch in chains]) for k in chains[0]}
-    return post, {k: np.stack([st[k] for st in stats]) for k in stats[0]}, errors
+    post = {k: np.stack([ch[k] for ch, _ in chains]) for k in chains[0][0]}
+    return post, {k: np.stack([st[k] for _, st in chains]) for k in chains[0][1]}, errors
 
 
 def _traced_chains(model, priors, batch, ns, seed, quiet):

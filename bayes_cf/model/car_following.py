@@ -201,9 +201,10 @@ class CarFollowingModel(nn.Module):
 
     def _sampled_distribution(self, batch: ModelBatch, priors):
         idm, kernel, noise = priors.sample_all(batch.driver)
+        held = priors.white_nugget  # white residual, acceleration-only likelihood: the nugget is not sampled
         nugget = noise.get("sigma_0")
-        if nugget is None:  # held at the spec's value (white residual, acceleration-only likelihood)
-            nugget = torch.tensor(float(self.spec.noise.sigma_0), dtype=torch.float64)
+        if nugget is None:
+            nugget = torch.tensor(held, dtype=torch.float64)
         vp = torch.stack([noise["sigma_v"], noise["sigma_p"]]) if "sigma_v" in noise else None
         a_mean = self.mean(batch.context, batch.warmup, params=idm or None).a
         scales = [nugget, *kernel.values()] + ([] if vp is None else [vp])
@@ -214,8 +215,7 @@ class CarFollowingModel(nn.Module):
             pyro.factor("outside_support", torch.tensor(-math.inf, dtype=torch.float64))
             idm = {k: torch.tensor(priors.median(k), dtype=torch.float64) for k in idm}
             kernel = {k: torch.tensor(priors.median(k), dtype=torch.float64) for k in kernel}
-            nugget = torch.tensor(priors.median("sigma_0") if "sigma_0" in noise else float(self.spec.noise.sigma_0),
-                                  dtype=torch.float64)
+            nugget = torch.tensor(priors.median("sigma_0") if "sigma_0" in noise else held, dtype=torch.float64)
             vp = None if vp is None else torch.tensor([priors.median("sigma_v"), priors.median("sigma_p")],
                                                       dtype=torch.float64)
         return self.distribution(batch, mean_kwargs={"params": idm} if idm else None, kernel_params=kernel or None,

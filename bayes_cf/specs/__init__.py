@@ -215,8 +215,9 @@ class NutsSpec:
     target_accept: float = 0.8
     max_tree_depth: int = 10
     jit: bool = False
-    sampler: str = "lean"   # lean (Pyro's NUTS on the closed-form potential; acceleration-only models) | pyro
+    sampler: str = "lean"   # lean (Pyro's NUTS on the closed-form potential) | pyro (tracing the Pyro model)
     dense_mass: bool = False  # adapt a dense mass matrix (needs long warm-up windows)
+    workers: int = 1        # lean: processes running chains at once (the same draws as one after another)
 
 
 @dataclass(frozen=True)
@@ -510,6 +511,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, f"must be one of {', '.join(GUIDES)}", key="svi.guide")
     if spec.nuts.sampler not in ("lean", "pyro"):
         raise SpecError(origin, "must be one of lean, pyro", key="nuts.sampler")
+    if spec.nuts.workers < 1:
+        raise SpecError(origin, "must be at least 1", key="nuts.workers")
     if spec.nuts.chains < 1 or spec.nuts.draws < 1 or not 0 < spec.nuts.target_accept < 1:
         raise SpecError(origin, "chains and draws must be at least 1 and target_accept in (0, 1)", key="nuts")
     if spec.split.test_selection not in ("random", "longest"):
