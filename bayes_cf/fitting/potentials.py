@@ -69,6 +69,7 @@ class _Likelihood:
         self.delta = model.mean.delta
         x = batch.context[:, batch.warmup:].double().numpy()
         self.s, self.dv, self.v = x[..., 0], x[..., 1], x[..., 2]
+        self.inv_s, self.v_dv = 1.0 / self.s, self.v * self.dv   # what every evaluation of the IDM reuses
         self.y = model.observations(batch, "accel").double().numpy()
         self.n, self.T = self.y.shape
         self.kernel_sites = priors.kernel + priors.noise  # the residual's own scales, then the nugget
@@ -88,16 +89,16 @@ class _Likelihood:
 
     def _idm(self, v0, T, s0, a, b):
         """The IDM mean ``(n, T)`` and its partial derivatives ``(5, n, T)`` (``max(0, .)``'s subgradient 0)."""
-        s, dv, v = self.s, self.dv, self.v
-        i2 = v * dv * (0.5 / np.sqrt(a * b))
+        v, inv_s = self.v, self.inv_s
+        i2 = self.v_dv * (0.5 / np.sqrt(a * b))
         inter = v * T + i2
         on = inter > 0
-        s_star = s0 + np.where(on, inter, 0.0)
-        ratio = s_star / s
-        vv = (v / v0) ** self.delta
-        base = 1.0 - vv - ratio ** 2
-        c = -2.0 * a * ratio / s                          # d mean / d s_star
-        c_on = np.where(on, c, 0.0)
+        ratio = (s0 + np.maximum(inter, 0.0)) * inv_s
+        x = v * (1.0 / v0)
+        vv = _power(x, self.delta)
+        base = 1.0 - vv - ratio * ratio
+        c = (-2.0 * a) * ratio * inv_s                    # d mean / d s_star
+        c_on = c * on
         grads = (a * self.delta * vv / v0,                # v0
                  c_on * v,                                # T
                  c,                                       # s0
@@ -340,6 +341,17 @@ class HierarchicalIDMPotential:
     def draws_to_sites(self, q: np.ndarray) -> dict:
         """Flat draws ``(..., dim)`` to the model's sites, constrained (``tau > 0``, ``L_corr`` 5 x 5)."""
         return self.hierarchy.to_sites(split_flat(torch.as_tensor(q, dtype=torch.float64), self.layout))
+
+
+def _power(x: np.ndarray, delta: float) -> np.ndarray:
+    """``x ** delta``, by multiplications for the IDM's usual integer exponents (``pow`` is several times
+    slower per element)."""
+    if delta == 4.0:
+        x2 = x * x
+        return x2 * x2
+    if delta == 2.0:
+        return x * x
+    return x ** delta
 
 
 def _tri_inv(L: np.ndarray) -> np.ndarray:
