@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=500)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", help="a run folder to keep the fit in (posterior.nc, diagnostics.json)")
     args = ap.parse_args()
     residual = args.residual or ("se" if args.case == "pooled" else "white")
     if args.case == "pooled":
@@ -47,7 +48,8 @@ def main() -> None:
                                 posterior_predictive_draws=20))
     inf = replace(inf, split=replace(inf.split, n_test=0, val_fraction=0.0))  # every pair (and driver) is fitted
     t0 = time.perf_counter()
-    res = fit_bayes(load_model_spec(f"idm-{residual}"), inf, data, seed=args.seed, quiet=True)
+    res = fit_bayes(load_model_spec(f"idm-{residual}"), inf, data, seed=args.seed, quiet=True, out_dir=args.out,
+                    overwrite=True)
     wall = time.perf_counter() - t0
     d = res.diagnostics
     post = res.idata.posterior

@@ -146,12 +146,15 @@ def inference_data(model, priors: Priors, post, sstats, ll, pred, obs, prior, me
 
 
 def diagnostics(idata, method: str, fixed=()) -> dict:
-    """R-hat, bulk and tail ESS, MCSE per parameter; divergences and BFMI per chain (NUTS). SVI's draws are
+    """R-hat, bulk and tail ESS, MCSE per parameter (the pooled ones, and a hierarchy's population parameters
+    and spreads ``tau``); divergences and BFMI per chain (NUTS). SVI's draws are
     independent draws of the fitted guide (one "chain"): mean, sd and HDI only, as R-hat and ESS say nothing
     about them."""
     import arviz as az
 
-    names = [k for k in NAMED if k in idata.posterior and k not in fixed]
+    post = idata.posterior
+    names = [k for k in NAMED if k in post and k not in fixed and post[k].ndim == 2]   # pooled parameters
+    names += [k for k in (*(f"{p}_pop" for p in IDM_PARAMS), "tau") if k in post]      # a hierarchy's
     out = {"method": method, "parameters": names}
     # a statistic that a short or one-draw posterior cannot give is NaN in the table, not a warning
     with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():

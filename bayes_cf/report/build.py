@@ -451,20 +451,21 @@ def _bayes_fit(rep: Report, r: dict, run: RunFolder):
     rep.h(f"{r['name']} ({r.get('method', '').upper()})", 3)
     rep.p(_chain_line(diag))
     names = diag.get("parameters") or [k for k in idata.posterior.data_vars if not k.startswith("z_")][:8]
+    scalars = [k for k in names if idata.posterior[k].ndim == 2]   # the plots take one number per draw
     # an SVI posterior is one set of independent draws: chain diagnostics (R-hat, ESS) do not apply
     summ = az.summary(idata, var_names=names, kind="all" if r.get("method") == "nuts" else "stats",
                       round_to="none")
     cols = [c for c in ("mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat") if c in summ]
     rep.table(summ[cols].map(_fmt), f"{r['name']}: ArviZ summary (R-hat, bulk and tail ESS, MCSE)")
     if r.get("method") == "nuts":
-        rep.figure(f"trace_{r['name']}", trace_figure(idata, names, r["name"]),
+        rep.figure(f"trace_{r['name']}", trace_figure(idata, scalars, r["name"]),
                    f"{r['name']}: posterior densities per chain and the chains' draws.")
-        rep.figure(f"rank_{r['name']}", rank_figure(idata, names, r["name"]),
+        rep.figure(f"rank_{r['name']}", rank_figure(idata, scalars, r["name"]),
                    f"{r['name']}: rank plots (near-uniform bars mean the chains mix).")
     if "posterior_predictive" in idata.groups():
         rep.figure(f"ppc_{r['name']}", ppc_figure(idata, r["name"]),
                    f"{r['name']}: posterior predictive densities of the observed accelerations against the data.")
-    _posterior_shape(rep, r, idata, names, diag)
+    _posterior_shape(rep, r, idata, scalars, diag)
     pp = diag.get("prior_predictive_check")
     if pp:
         rep.p("Prior predictive check: " + ", ".join(f"{k} {_fmt(v)}" for k, v in pp.items()) + ".")
