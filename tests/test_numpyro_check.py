@@ -30,7 +30,7 @@ KERNEL_SITES = {"white": ("sigma",), "se": ("lengthscale", "sigma", "sigma_0"),
                 "matern52": ("lengthscale", "sigma", "sigma_0")}
 
 
-def _numpyro_model(s, dv, v, t, y, residual, white_nugget):
+def numpyro_model(s, dv, v, t, y, residual, white_nugget):
     import jax.numpy as jnp
     import numpyro.distributions as nd
 
@@ -82,7 +82,7 @@ def test_posterior_agrees_with_numpyro(residual):
     x = batch.context[:, batch.warmup:].double().numpy()
     args = dict(s=x[..., 0], dv=x[..., 1], v=x[..., 2], t=batch.t[0].double().numpy(),
                 y=batch.a.double().numpy(), residual=residual, white_nugget=float(model.spec.noise.sigma_0))
-    mcmc = MCMC(NUTS(_numpyro_model), num_warmup=500, num_samples=1500, num_chains=2, chain_method="sequential",
+    mcmc = MCMC(NUTS(numpyro_model), num_warmup=500, num_samples=1500, num_chains=2, chain_method="sequential",
                 progress_bar=False)
     mcmc.run(jax.random.PRNGKey(0), **args)
     theirs = {n: np.asarray(v) for n, v in mcmc.get_samples().items() if n in sites}
