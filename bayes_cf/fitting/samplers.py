@@ -57,7 +57,8 @@ def _tty() -> bool:
 
 
 def run_nuts(model: CarFollowingModel, priors: Priors, batch: ModelBatch, ns, seed: int, quiet: bool):
-    """``ns.chains`` chains of NUTS, one after another, each seeded (``seed * 1009 + chain``)."""
+    """``ns.chains`` chains of NUTS, each seeded (``seed * 1009 + chain``): one after another, or on the lean path
+    ``ns.workers`` at a time in worker processes (the same draws)."""
     if lean(model, ns):
         from threadpoolctl import threadpool_limits
 
