@@ -10,7 +10,6 @@ import argparse
 import json
 import sys
 import traceback
-from pathlib import Path
 
 from bayes_cf import __version__
 from bayes_cf.arguments import RULES
