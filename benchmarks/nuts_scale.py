@@ -34,6 +34,8 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=500)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--likelihood", choices=["multistate", "accel"], default=None,
+                    help="default: the shipped spec's (multistate); the README's figures name the one they ran")
     ap.add_argument("--out", help="a run folder to keep the fit in (posterior.nc, diagnostics.json)")
     args = ap.parse_args()
     residual = args.residual or ("se" if args.case == "pooled" else "white")
@@ -48,13 +50,15 @@ def main() -> None:
                                 posterior_predictive_draws=20))
     inf = replace(inf, split=replace(inf.split, n_test=0, val_fraction=0.0))  # every pair (and driver) is fitted
     t0 = time.perf_counter()
-    res = fit_bayes(load_model_spec(f"idm-{residual}"), inf, data, seed=args.seed, quiet=True, out_dir=args.out,
+    spec = load_model_spec(f"idm-{residual}")
+    spec = replace(spec, likelihood=args.likelihood or spec.likelihood)
+    res = fit_bayes(spec, inf, data, seed=args.seed, quiet=True, out_dir=args.out,
                     overwrite=True)
     wall = time.perf_counter() - t0
     d = res.diagnostics
     post = res.idata.posterior
     n_seg = int(post.sizes.get("segment", 0)) or int(res.idata.log_likelihood.sizes["segment"])
-    row = {"bench": f"nuts_{args.case}_idm_{residual}", "data": data.name, "segments": n_seg,
+    row = {"bench": f"nuts_{args.case}_idm_{residual}", "likelihood": spec.likelihood, "data": data.name, "segments": n_seg,
            "steps": n_seg * inf.bayes.segment_length, "chains": args.chains, "warmup": args.warmup,
            "draws": args.draws, "workers": args.workers, "wall_s": round(wall, 1),
            "max_r_hat": round(d["max_r_hat"], 4), "min_ess_bulk": round(d["min_ess_bulk"], 1),

@@ -3,7 +3,9 @@
 Runs an ablation grid (:func:`bayes_cf.experiment.run_grid`, a Dask ``LocalCluster``) on
 ``synthetic:<truth>?hours=H``: the IDM with the truth's kernel, DeepAR + Gibbs and MLP + Gibbs, each by MAP
 under the paper's objective (``likelihood``) and, with ``--objectives likelihood closed_loop``, under the
-closed-loop one; the oracle (the true process) is added by the grid. The protocol is the paper's (200
+closed-loop one (``--idm-objectives`` gives the IDM its own); the IDM's likelihood is its shipped spec's
+(multi-state; ``--both-likelihoods`` adds the paper's acceleration-only one); the oracle (the true process)
+is added by the grid. The protocol is the paper's (200
 rollouts per start over 10 s on the 30 held-out pairs; a 100-vehicle, 1,000 s platoon per model).
 
 Prints one JSON line per cell: CRPS(v) and CRPS(s) and their ratios to the oracle's, the mean's agreement
@@ -39,9 +41,13 @@ def main() -> None:
     ap.add_argument("--truth", default="idm-se", choices=sorted(KERNEL))
     ap.add_argument("--hours", type=float, default=10.0)
     ap.add_argument("--objectives", nargs="+", default=["likelihood"], choices=["likelihood", "closed_loop"])
+    ap.add_argument("--idm-objectives", nargs="+", default=None, choices=["likelihood", "closed_loop"],
+                    help="the IDM's objectives, when they differ from the neural means' (default: --objectives)")
     ap.add_argument("--models", nargs="+", default=None, help="model spec stems (default: the IDM with the "
                     "truth's kernel, deepar-gibbs, mlp-gibbs)")
-    ap.add_argument("--multistate", action="store_true", help="fit the IDM under the multi-state likelihood too")
+    ap.add_argument("--both-likelihoods", action="store_true",
+                    help="fit the IDM under the other likelihood too (the paper's acceleration-only one beside the "
+                         "shipped specs' multi-state one)")
     ap.add_argument("--max-epochs", type=int, default=None)
     ap.add_argument("--rollout-horizon", type=float, default=None, help="closed_loop: seconds per rollout")
     ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
@@ -54,16 +60,19 @@ def main() -> None:
     models = args.models or [f"idm-{KERNEL[args.truth]}", "deepar-gibbs", "mlp-gibbs"]
     base = load_inference_spec(INFERENCE_DIR / "map.toml")
     cells = []
-    for obj in args.objectives:
+    for obj in dict.fromkeys(args.objectives + (args.idm_objectives or [])):
         extra = {"max_epochs": args.max_epochs} if args.max_epochs else {}
         if args.rollout_horizon:
             extra["rollout_horizon"] = args.rollout_horizon
         inf = replace(base, map=replace(base.map, objective=obj, **extra))
         label = "map" if obj == "likelihood" else "map-closed-loop"
         specs = [load_model_spec(MODELS_DIR / f"{m}.toml") for m in models]
-        if args.multistate:
-            specs += [replace(ms, name=f"{ms.name}-multistate", likelihood="multistate") for ms in specs
-                      if ms.mean == "idm"]
+        idm_objectives = args.idm_objectives or args.objectives
+        specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
+        if args.both_likelihoods:
+            other = {"multistate": "accel", "accel": "multistate"}
+            specs += [replace(ms, name=f"{ms.name}-{other[ms.likelihood]}", likelihood=other[ms.likelihood])
+                      for ms in specs if ms.mean == "idm"]
         for f in args.train_fractions or [1.0]:
             lab = label if not args.train_fractions else f"{label}-f{f:g}"
             sp = replace(inf, split=replace(inf.split, train_fraction=f))

@@ -13,7 +13,6 @@ from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
 from bayes_cf.errors import SpecError
 from bayes_cf.fitting import evaluate_nll, fit_map, fitted_parameters, load_fitted, segment_for
 from bayes_cf.model import to_batch
-from bayes_cf.model import to_batch
 from bayes_cf.specs import InferenceSpec, MODELS_DIR, ModelSpec, load_model_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,6 +119,26 @@ def test_map_recovers_idm_and_se_parameters():
         m.raw_sigma_0.copy_(m.positive.inverse_transform(torch.tensor(0.05, dtype=torch.float64)))
     assert fitted_nll <= evaluate_nll(m, groups) + 1e-3
 
+
+
+@pytest.mark.slow
+def test_the_shipped_idm_spec_recovers_the_idm_that_the_paper_likelihood_biases(tmp_path):
+    """The shipped IDM specs fit the multi-state likelihood: on half an hour of a named synthetic truth (the
+    residual moves the follower; stop-and-go leaders) it recovers every IDM parameter within 5 %, where the
+    paper's acceleration-only likelihood leaves ``a`` more than 20 % low (measured 0.99 against 0.64)."""
+    data = load("synthetic:idm-se?hours=0.5&seed=1", cache_dir=tmp_path)
+    base = load_model_spec("idm-se")
+    assert base.likelihood == "multistate"
+    spec = replace(base, segments=replace(base.segments, length=128, warmup=0, min_span=10))
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"physical_lr": 0.05, "max_epochs": 70, "patience": 70,
+                                                            "batch_size": 32}, "split": {"n_test": 0}})
+    truth = data.info["truth"]["idm"]
+    fits = {lik: fitted_parameters(fit_map(replace(spec, likelihood=lik), inf, data, seed=0, quiet=True).model)
+            for lik in ("multistate", "accel")}
+    for k in ("v0", "T", "s0", "a", "b"):
+        assert abs(fits["multistate"][k] - truth[k]) <= 0.05 * truth[k], (k, fits["multistate"][k], truth[k])
+    assert fits["accel"]["a"] < 0.8 * truth["a"], fits["accel"]["a"]
+    assert abs(fits["multistate"]["sigma"] - 0.3) <= 0.12 * 0.3 and abs(fits["multistate"]["sigma_0"] - 0.1) <= 0.005
 
 def true_lengthscale(s, dv, v):
     return 0.4 + 1.6 / (1.0 + np.exp(-(s - 30.0) / 6.0))

@@ -190,7 +190,8 @@ def _likelihood_section(rep: Report, model_specs: list):
           "residual that moves the follower, and a nugget that is measurement noise only), the acceleration-only "
           "likelihood treats the context as independent of the residual and estimates `a` and `b` too low; the "
           "multi-state (a, v, p) likelihood sees the residual through the speed and position increments and "
-          "recovers them. Use `likelihood = \"multistate\"` when speeds and positions are recorded. Measured by "
+          "recovers them: the shipped IDM specs use `likelihood = \"multistate\"`, and `\"accel\"` is the "
+          "paper's acceleration-only likelihood, kept as an option. Measured by "
           f"`{rec['command']}` (commit `{str(rec.get('git_commit'))[:12]}`, {rec.get('date')}); with every other "
           f"parameter true, the acceleration-only profile's best `a` is {rec.get('profile_best_a')} per nugget.")
     cols = ["nugget", "likelihood", "v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0"]
@@ -510,6 +511,14 @@ def _objective(record: dict) -> str:
     return str((inf.get("map") or {}).get("objective", "likelihood"))
 
 
+def _likelihood(record: dict) -> str:
+    """The likelihood a cell's model was fitted under (``multistate`` or the paper's ``accel``; ``-`` for the oracle,
+    which is not fitted)."""
+    if record.get("method") == "oracle":
+        return "-"
+    return str((record.get("model_spec") or {}).get("likelihood", "accel"))
+
+
 def _crps_by_cell(scores: pd.DataFrame) -> pd.DataFrame:
     """Mean CRPS of speed and gap over starts per grid cell (rows: cell keys; columns ``v``, ``s``), from the
     conditioned rollouts (the protocol's numbers)."""
@@ -532,7 +541,8 @@ def _oracle_section(rep: Report, scores: pd.DataFrame, records: list):
             continue
         ref = next((o for o in oracles if done[o].get("seed") == r.get("seed")), oracles[0])
         truth = ((r.get("mean_diagnostics") or {}).get("test") or {}).get("truth") or {}
-        rows.append({"cell": r["name"], "objective": _objective(r), "training data (h)": r.get("train_hours"),
+        rows.append({"cell": r["name"], "objective": _objective(r), "likelihood": _likelihood(r),
+                     "training data (h)": r.get("train_hours"),
                      "CRPS(v) / oracle": crps.loc[key, "v"] / crps.loc[ref, "v"],
                      "CRPS(s) / oracle": crps.loc[key, "s"] / crps.loc[ref, "s"],
                      "explained true mean": truth.get("explained_true_mean"),
@@ -586,7 +596,7 @@ def _cells_section(rep: Report, records: list, skipped: list):
     for r in records:
         w = r.get("wall_seconds", {})
         rows.append({"cell": r.get("name"), "status": r.get("status"), "attempts": r.get("attempts"),
-                     "objective": _objective(r),
+                     "objective": _objective(r), "likelihood": _likelihood(r),
                      "training data (h)": _fmt(r.get("train_hours")),
                      "fit (s)": _fmt(w.get("fit")), "evaluate (s)": _fmt(w.get("evaluate")),
                      "figures + platoon (s)": _fmt(w.get("figures_and_platoon")), "total (s)": _fmt(w.get("total")),

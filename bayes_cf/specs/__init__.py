@@ -23,7 +23,8 @@ Model spec (``<mean>-<residual>.toml``)::
     name = "deepar-gibbs"        # required (a variant with a base: the file's stem by default)
     mean = "deepar"              # deepar | mlp | idm
     residual = "gibbs"           # gibbs | matern52 | se | white
-    likelihood = "accel"         # accel | multistate
+    likelihood = "accel"         # accel (the paper's, and the default when omitted) | multistate (a, v, p:
+                                 # the shipped IDM specs' choice, unbiased when the residual moves the follower)
 
     [mean_options]               # keys depend on the mean (see MEAN_KEYS)
     [residual_init]              # lengthscale (s), sigma (m/s^2): starting values
