@@ -10,6 +10,7 @@ import io
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from matplotlib.ticker import FixedFormatter, FixedLocator, NullFormatter
 
 __all__ = ["context_scales_figure", "coverage_figure", "energy_figure", "khat_figure", "learning_curve_figure",
            "pair_figure", "prior_posterior_figure", "learning_curve_figure", "response_figure", "error_distributions", "example_pairs", "pit_figure",
@@ -334,6 +335,11 @@ def learning_curve_figure(curve: pd.DataFrame) -> Figure:
             ax.axhline(curve.loc[curve["oracle"], col].mean(), color="k", ls="--", lw=0.9,
                        label="oracle" if ax is axes[0] else None)
         ax.set_xscale("log")
+        # the measured hours as the ticks (a log axis's own minor labels overlap over a short range)
+        hours = sorted(fitted["hours"].dropna().unique())
+        ax.xaxis.set_major_locator(FixedLocator(hours))
+        ax.xaxis.set_major_formatter(FixedFormatter([f"{h:.2g}" for h in hours]))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("hours of training data")
         ax.set_ylabel(f"CRPS, {state}")
         ax.grid(alpha=0.3, which="both")
