@@ -58,7 +58,8 @@ def main() -> None:
     d = res.diagnostics
     post = res.idata.posterior
     n_seg = int(post.sizes.get("segment", 0)) or int(res.idata.log_likelihood.sizes["segment"])
-    row = {"bench": f"nuts_{args.case}_idm_{residual}", "likelihood": spec.likelihood, "data": data.name, "segments": n_seg,
+    row = {"bench": f"nuts_{args.case}_idm_{residual}", "likelihood": spec.likelihood, "data": data.name,
+           "segments": n_seg,
            "steps": n_seg * inf.bayes.segment_length, "chains": args.chains, "warmup": args.warmup,
            "draws": args.draws, "workers": args.workers, "wall_s": round(wall, 1),
            "max_r_hat": round(d["max_r_hat"], 4), "min_ess_bulk": round(d["min_ess_bulk"], 1),
