@@ -59,18 +59,18 @@ def main() -> None:
     table = load(f"synthetic:{args.truth}?hours={args.hours:g}")
     models = args.models or [f"idm-{KERNEL[args.truth]}", "deepar-gibbs", "mlp-gibbs"]
     base = load_inference_spec(INFERENCE_DIR / "map.toml")
+    idm_objectives = args.idm_objectives or args.objectives
+    other = {"multistate": "accel", "accel": "multistate"}
     cells = []
-    for obj in dict.fromkeys(args.objectives + (args.idm_objectives or [])):
+    for obj in dict.fromkeys(args.objectives + idm_objectives):
         extra = {"max_epochs": args.max_epochs} if args.max_epochs else {}
         if args.rollout_horizon:
             extra["rollout_horizon"] = args.rollout_horizon
         inf = replace(base, map=replace(base.map, objective=obj, **extra))
         label = "map" if obj == "likelihood" else "map-closed-loop"
         specs = [load_model_spec(MODELS_DIR / f"{m}.toml") for m in models]
-        idm_objectives = args.idm_objectives or args.objectives
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
         if args.both_likelihoods:
-            other = {"multistate": "accel", "accel": "multistate"}
             specs += [replace(ms, name=f"{ms.name}-{other[ms.likelihood]}", likelihood=other[ms.likelihood])
                       for ms in specs if ms.mean == "idm"]
         for f in args.train_fractions or [1.0]:
