@@ -76,7 +76,9 @@ def main() -> None:
         if what == "nuts":
             inf = load_inference_spec(INFERENCE_DIR / "nuts.toml")
             inf = replace(inf, split=replace(inf.split, n_test=15))
-            res = fit_bayes(spec, inf, table, seed=0, quiet=True)
+            # acceleration-only: this truth's positions are the exact integral of its speeds, where the
+            # multi-state likelihood has no bound (bayes_cf.fitting.data_checks); as before that spec changed
+            res = fit_bayes(replace(spec, likelihood="accel"), inf, table, seed=0, quiet=True)
             model, draws = res.model, posterior_draws(res.idata, 200, 0)
             from bayes_cf.data.split import split_pairs
 

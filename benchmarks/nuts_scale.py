@@ -3,7 +3,9 @@
     python benchmarks/nuts_scale.py pooled [--hours 10] [--chains 4] [--warmup 500] [--draws 500] [--workers 2]
     python benchmarks/nuts_scale.py hierarchical [--residual white] [--chains 4] [--warmup 500] [--draws 500]
 
-``pooled``: IDM + SE on every pair of ``synthetic:idm-se?hours=H`` (every segment of 50 steps), by
+``pooled``: IDM + SE on every pair of ``synthetic:idm-se?hours=H`` (every segment of 50 steps; under the
+multi-state likelihood the source carries ``--observation-noise`` on speed and position, without which that
+likelihood is unbounded and the fit refuses the records), by
 ``fit_bayes`` with the shipped NUTS settings (lean sampler, chains in ``--workers`` processes). Targets
 (issue 12, this 2-core machine): 10 hours (180,000 steps), 4 chains of 500 + 500 in under 10 minutes,
 R-hat at most 1.01 and bulk ESS at least 400 for every parameter; the true IDM should sit inside the
@@ -36,11 +38,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--likelihood", choices=["multistate", "accel"], default=None,
                     help="default: the shipped spec's (multistate); the README's figures name the one they ran")
+    ap.add_argument("--observation-noise", type=float, default=0.01,
+                    help="the synthetic source's sigma_v (m/s) and sigma_p (m) under the multi-state likelihood "
+                         "(default 0.01, about the bundled records' size)")
     ap.add_argument("--out", help="a run folder to keep the fit in (posterior.nc, diagnostics.json)")
     args = ap.parse_args()
     residual = args.residual or ("se" if args.case == "pooled" else "white")
+    spec = load_model_spec(f"idm-{residual}")
+    spec = replace(spec, likelihood=args.likelihood or spec.likelihood)
     if args.case == "pooled":
-        data = load(f"synthetic:idm-se?hours={args.hours:g}")
+        noise = args.observation_noise if spec.likelihood == "multistate" else 0.0
+        extra = f"&sigma_v={noise:g}&sigma_p={noise:g}" if noise > 0 else ""
+        data = load(f"synthetic:idm-se?hours={args.hours:g}{extra}")
     else:
         data = load("fhwa-hv")
     inf = load_inference_spec("nuts")
@@ -50,8 +59,6 @@ def main() -> None:
                                 posterior_predictive_draws=20))
     inf = replace(inf, split=replace(inf.split, n_test=0, val_fraction=0.0))  # every pair (and driver) is fitted
     t0 = time.perf_counter()
-    spec = load_model_spec(f"idm-{residual}")
-    spec = replace(spec, likelihood=args.likelihood or spec.likelihood)
     res = fit_bayes(spec, inf, data, seed=args.seed, quiet=True, out_dir=args.out,
                     overwrite=True)
     wall = time.perf_counter() - t0
@@ -69,10 +76,10 @@ def main() -> None:
         row["drivers"] = int(post.sizes["driver"])
         names = [f"{k}_pop" for k in ("v0", "T", "s0", "a", "b")]
     else:
-        names = ["v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0"]
+        names = ["v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0", "sigma_v", "sigma_p"]
         truth = data.info.get("truth", {})
         row["truth"] = {**truth.get("idm", {}), **{k: truth.get("residual", {}).get(k) for k in ("lengthscale", "sigma")},
-                        "sigma_0": truth.get("nugget")}
+                        "sigma_0": truth.get("nugget"), **truth.get("observation_noise", {})}
     row["posterior_mean"] = {k: round(float(post[k].mean()), 4) for k in names if k in post}
     row["posterior_sd"] = {k: round(float(post[k].std()), 4) for k in names if k in post}
     emit(**row)

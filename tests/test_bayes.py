@@ -1,5 +1,6 @@
 """The Bayesian IDM: NUTS and SVI runs, the ArviZ groups and dims, diagnostics, failing chains; recovery (slow)."""
 
+import json
 import warnings
 from dataclasses import replace
 
@@ -11,10 +12,11 @@ import pytest
 
 from bayes_cf.cli import main
 from bayes_cf.dynamics import IDMParams, Residual, simulate_truth
-from bayes_cf.errors import SpecError
-from bayes_cf.fitting import fit_bayes
+from bayes_cf.errors import DataError, SpecError
+from bayes_cf.fitting import fit_bayes, fit_map
+from bayes_cf.fitting.data_checks import require_noisy_records
 from bayes_cf.fitting import bayes as bayes_mod
-from bayes_cf.specs import InferenceSpec, ModelSpec
+from bayes_cf.specs import InferenceSpec, ModelSpec, Prior
 
 TRUTH = IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8)
 NAMES = ["v0", "T", "s0", "a", "b", "lengthscale", "sigma", "sigma_0"]
@@ -261,13 +263,47 @@ def test_hierarchical_nuts_recovers_each_drivers_parameters():
     assert az.rhat(az.convert_to_dataset({"z_pop": post["z_pop"]}))["z_pop"].values.max() < 1.05
 
 
-def test_a_fixed_parameter_and_the_multi_state_noise_under_nuts(synthetic):
+@pytest.fixture(scope="module")
+def noisy():
+    """The same truth with the multi-state likelihood's observation noise on speed and position."""
+    return simulate_truth(n_pairs=12, duration=40, idm=TRUTH, residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=0,
+                          speed_noise=0.02, position_noise=0.02)
+
+
+def test_the_bayesian_methods_refuse_records_that_leave_the_multi_state_noise_unbounded(synthetic, noisy, tmp_path,
+                                                                                         capsys):
+    """A simulation's positions are the exact integral of its speeds: the multi-state likelihood grows without
+    bound as sigma_v, sigma_p go to zero, and NUTS sat on a wrong posterior there (a 4.69 for 1.0, measured). NUTS
+    and SVI refuse such records in one line (exit 2 through the CLI) unless a noise term carrying the relation is
+    held; noisy records pass; MAP warns and records the finding in fit.json."""
+    spec = ModelSpec.from_dict(dict(name="idm-se-ms", mean="idm", residual="se", likelihood="multistate"))
+    for method in ("nuts", "svi"):
+        with pytest.raises(DataError, match="trapezoid integral of the speeds.*sigma_v and sigma_p have no lower bound"):
+            fit_bayes(spec, _inf(method), synthetic, seed=0, quiet=True)
+    held = replace(spec, priors={**spec.priors, "sigma_p": Prior(family="fixed", value=0.01)})
+    assert require_noisy_records(held, synthetic)["held"] == ["sigma_p"]
+    assert require_noisy_records(spec, noisy) is None
+    assert require_noisy_records(replace(spec, likelihood="accel"), synthetic) is None
+    capsys.readouterr()
+    code = main(["fit", "idm-se", "--inference", "nuts", "--data", "synthetic:idm-se?hours=0.05",
+                 "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and not (tmp_path / "run" / "fit.json").exists()
+    assert "trapezoid" in err[0] and "sigma_p = 0.01" in err[0]
+    fit = fit_map(spec, InferenceSpec.from_dict({"method": "map", "split": {"n_test": 0}}), synthetic,
+                  out_dir=tmp_path / "map", max_epochs=1, quiet=True)
+    record = json.loads((tmp_path / "map" / "fit.json").read_text())["data_checks"]["kinematics"]
+    assert record["terms"] == ["sigma_v", "sigma_p"] and record["rms"] < 1e-9 and fit.data_checks["kinematics"]
+    assert "warning: idm-se-ms" in (tmp_path / "map" / "fit.log").read_text()
+
+
+def test_a_fixed_parameter_and_the_multi_state_noise_under_nuts(noisy):
     """One model for every method: the multi-state likelihood's noise terms get their priors (they used to be
     held silently), and a parameter fixed by name has no site, its constant in the posterior and no row in
     the diagnostics."""
     spec = ModelSpec.from_dict(dict(name="idm-se-ms", mean="idm", residual="se", likelihood="multistate",
                                     priors={"T": 1.3}))
-    r = fit_bayes(spec, _inf("nuts"), synthetic, seed=0, quiet=True)
+    r = fit_bayes(spec, _inf("nuts"), noisy, seed=0, quiet=True)
     post = r.idata.posterior
     assert "z_T" not in post and np.all(post["T"].values == 1.3)
     assert {"z_sigma_v", "z_sigma_p"} <= set(post.data_vars) and float(post["sigma_v"].std()) > 0
@@ -278,7 +314,7 @@ def test_a_fixed_parameter_and_the_multi_state_noise_under_nuts(synthetic):
     # (that the closed form is the traced model's density, value and gradient, is tests/test_nuts.py's); the
     # pointwise log-likelihood from the closed form is the traced model's at the same draws
     np.testing.assert_allclose(r.idata.log_likelihood["avp"].values[0, :3],
-                               _traced_ll(r.model, spec, synthetic, post), rtol=1e-9, atol=1e-8)
+                               _traced_ll(r.model, spec, noisy, post), rtol=1e-9, atol=1e-8)
 
 
 def _traced_ll(model, spec, data, post):

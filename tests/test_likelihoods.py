@@ -1,6 +1,7 @@
 """The likelihoods against dense Gaussians, and the conditioning against the textbook formula."""
 
 
+import numpy as np
 import pyro
 import pytest
 import torch
@@ -266,3 +267,25 @@ def test_batch_gaussian_gradients_match_dense():
     g2 = torch.autograd.grad(ref, (l, s0, loc))
     for u, v in zip(g1, g2):
         assert torch.allclose(u, v, rtol=1e-10, atol=1e-12)
+
+
+def test_exact_kinematics_finds_the_relation_that_leaves_the_multi_state_noise_unbounded():
+    """The two combinations of the rows that carry noise only (the speed's Euler residual from the recorded
+    accelerations, the position's trapezoid residual from the speeds): zero in the data is found and named
+    with the noise terms that carry it; records with noise on both pass."""
+    from bayes_cf.likelihoods import exact_kinematics
+
+    rng = np.random.default_rng(0)
+    dt, n = 0.2, 300
+    a = rng.normal(0, 0.5, n)
+    v = 10 + np.cumsum(a) * dt + rng.normal(0, 0.02, n)             # speeds not the integral of a
+    trapz = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+    found = exact_kinematics([(a, v, trapz)], dt)
+    assert found["relation"].startswith("the positions are the trapezoid") and found["terms"] == ["sigma_v", "sigma_p"]
+    assert found["rms"] < 1e-9
+    v_euler = 10 + np.concatenate([[0.0], np.cumsum(a[:-1] * dt)])    # speeds from the recorded accelerations
+    p_noisy = np.concatenate([[0.0], np.cumsum(v_euler[:-1] * dt)]) + rng.normal(0, 0.02, n)
+    found = exact_kinematics([(a, v_euler, p_noisy)], dt)
+    assert found["relation"].startswith("the speeds are the Euler") and found["terms"] == ["sigma_0", "sigma_v"]
+    assert exact_kinematics([(a, v, trapz + rng.normal(0, 0.02, n))], dt) is None
+    assert exact_kinematics([], dt) is None

@@ -30,11 +30,15 @@ def gibbs_table(tmp_path_factory):
 
 
 def test_parse_source_fills_defaults_and_refuses_unknowns():
-    assert parse_source("synthetic:idm-se") == ("idm-se", {"hours": 10.0, "seed": 0})
-    assert parse_source("synthetic:idm-gibbs?hours=2&seed=3") == ("idm-gibbs", {"hours": 2.0, "seed": 3})
+    quiet = {"sigma_v": 0.0, "sigma_p": 0.0}
+    assert parse_source("synthetic:idm-se") == ("idm-se", {"hours": 10.0, "seed": 0, **quiet})
+    assert parse_source("synthetic:idm-gibbs?hours=2&seed=3") == ("idm-gibbs", {"hours": 2.0, "seed": 3, **quiet})
+    assert parse_source("synthetic:idm-se?sigma_v=0.01&sigma_p=0.02")[1] == {"hours": 10.0, "seed": 0,
+                                                                              "sigma_v": 0.01, "sigma_p": 0.02}
     for bad, word in (("synthetic:idm-xx", "unknown synthetic source"), ("synthetic:idm-se?speed=3", "speed"),
                       ("synthetic:idm-se?hours=0", "hours"), ("synthetic:idm-se?hours=abc", "number"),
-                      ("synthetic:idm-se?hours=1e9", "hours"), ("synthetic:idm-se?seed=-1", "seed")):
+                      ("synthetic:idm-se?hours=1e9", "hours"), ("synthetic:idm-se?seed=-1", "seed"),
+                      ("synthetic:idm-se?sigma_v=-0.1", "sigma_v"), ("synthetic:idm-se?sigma_p=nan", "sigma_p")):
         with pytest.raises(DataError, match=word):
             parse_source(bad)
 
@@ -48,6 +52,30 @@ def test_a_source_is_simulated_once_then_read_from_its_cache(tmp_path):
     assert abs(first.durations().sum() / 3600 - 0.2) < 0.05
     other = load("synthetic:idm-se?hours=0.2&seed=1", cache_dir=tmp_path)
     assert other.content_hash() != first.content_hash()
+
+
+def test_observation_noise_is_the_multi_state_likelihoods_own(tmp_path):
+    """With ``sigma_v``, ``sigma_p`` each step's speed and position are the kinematic update of the previous
+    recorded ones under the true acceleration (without the nugget), plus that noise: the multi-state model.
+    Without them the table is the one made before the options existed (same label, same content)."""
+    plain = load("synthetic:idm-se?hours=0.2", cache_dir=tmp_path)
+    assert plain.name == "synthetic:idm-se?hours=0.2&seed=0" and "observation_noise" not in plain.info["truth"]
+    noisy = load("synthetic:idm-se?hours=0.2&sigma_v=0.02&sigma_p=0.03", cache_dir=tmp_path)
+    assert noisy.name == "synthetic:idm-se?hours=0.2&seed=0&sigma_v=0.02&sigma_p=0.03"
+    assert noisy.info["truth"]["observation_noise"] == {"sigma_v": 0.02, "sigma_p": 0.03}
+    dt = noisy.dt
+    for table, sv, sp in ((plain, 0.0, 0.0), (noisy, 0.02, 0.03)):
+        ev, ep = [], []
+        for _, g in table.groups():
+            a = (g["a_mean"] + g["residual"]).to_numpy()
+            v, p = g["v"].to_numpy(), g["p"].to_numpy()
+            moving = v[1:] > 0                      # a stop clips the speed (counted by the truth)
+            ev.append((v[1:] - v[:-1] - a[:-1] * dt)[moving])
+            ep.append((p[1:] - p[:-1] - v[:-1] * dt - 0.5 * a[:-1] * dt * dt)[moving])
+        ev, ep = np.concatenate(ev), np.concatenate(ep)
+        assert abs(ev.std() - sv) < 0.05 * sv + 1e-9 and abs(ep.std() - sp) < 0.05 * sp + 1e-9
+        assert abs(np.corrcoef(ev[:-1], ev[1:])[0, 1]) < 0.05 if sv else True   # independent, step to step
+    assert not np.allclose(noisy.frame["a"], plain.frame["a"])   # the follower reacts to its noisy state
 
 
 def test_ten_hours_mix_recorded_and_stop_and_go_leaders(tmp_path):

@@ -3,7 +3,10 @@
 ``load("synthetic:idm-se")`` (or ``--data synthetic:idm-se`` on the command line) gives ten hours of
 followers driving a known IDM plus a known residual, behind the bundled ``fhwa-hv`` leaders (recorded,
 0.8 h) and generated leaders (300 s each, with stop-and-go: 0.5 episodes per minute down to 0-3 m/s).
-Options follow a ``?``: ``synthetic:idm-gibbs?hours=2&seed=3`` (parsed, never evaluated). The table
+Options follow a ``?``: ``synthetic:idm-gibbs?hours=2&seed=3`` (parsed, never evaluated); ``sigma_v`` and
+``sigma_p`` (default 0) give the records the multi-state likelihood's observation noise of speed (m/s) and
+position (m) (:func:`~bayes_cf.dynamics.simulate_truth`), without which the positions are the exact integral
+of the speeds and that likelihood's noise terms have no lower bound. The table
 carries its truth in ``info["truth"]`` (the IDM, the residual, the nugget, the seed) and per-step columns
 ``a_mean``, ``residual``, ``true_l`` and ``true_sigma``; the truth's model is the *oracle* of
 :func:`bayes_cf.fitting.fit_oracle`.
@@ -73,7 +76,10 @@ TRUTHS = {
     "idm-gibbs": {"idm": IDMParams(), "residual": Residual("gibbs", lengthscale_fn=gibbs_lengthscale,
                                                            sigma_fn=gibbs_sigma), "nugget": 0.1},
 }
-OPTIONS = {"hours": 10.0, "seed": 0}
+OPTIONS = {"hours": 10.0, "seed": 0, "sigma_v": 0.0, "sigma_p": 0.0}
+#: Options that are left out of a source's label and cache key at their default, so that adding them did not
+#: rename (or re-simulate) the tables made before.
+_QUIET_DEFAULTS = ("sigma_v", "sigma_p")
 
 
 def truth_scales(name: str):
@@ -84,7 +90,8 @@ def truth_scales(name: str):
 
 
 def parse_source(source: str) -> tuple[str, dict]:
-    """``"synthetic:idm-se?hours=2&seed=1"`` -> ``("idm-se", {"hours": 2.0, "seed": 1})`` (defaults filled)."""
+    """``"synthetic:idm-se?hours=2&seed=1"`` -> ``("idm-se", {"hours": 2.0, "seed": 1, "sigma_v": 0.0,
+    "sigma_p": 0.0})`` (defaults filled)."""
     body = source[len(PREFIX):] if source.startswith(PREFIX) else source
     name, _, query = body.partition("?")
     if name not in TRUTHS:
@@ -100,13 +107,15 @@ def parse_source(source: str) -> tuple[str, dict]:
 
 def _option(source, key, value):
     try:
-        x = float(value) if key == "hours" else int(value)
+        x = int(value) if key == "seed" else float(value)
     except ValueError:
         raise DataError(source, f"option {key} must be a number, got {value!r}") from None
     if key == "hours" and not (math.isfinite(x) and 0 < x <= 1000):
         raise DataError(source, f"option hours must be in (0, 1000], got {value}")
     if key == "seed" and not 0 <= x < 2 ** 32:
         raise DataError(source, f"option seed must be in [0, 2^32), got {value}")
+    if key in ("sigma_v", "sigma_p") and not (math.isfinite(x) and 0 <= x < 1):
+        raise DataError(source, f"option {key} (observation noise, m/s or m) must be in [0, 1), got {value}")
     return x
 
 
@@ -118,8 +127,10 @@ def load_synthetic(source: str, hours: float | None = None, seed: int | None = N
         opts["hours"] = _option(source, "hours", hours)
     if seed is not None:
         opts["seed"] = _option(source, "seed", seed)
-    label = f"{PREFIX}{name}?hours={opts['hours']:g}&seed={opts['seed']}"
-    key = hashlib.sha256(json.dumps({"name": name, **opts, "version": VERSION}, sort_keys=True).encode()).hexdigest()
+    named = {k: v for k, v in opts.items() if not (k in _QUIET_DEFAULTS and v == OPTIONS[k])}
+    label = f"{PREFIX}{name}?" + "&".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                                          for k, v in named.items())
+    key = hashlib.sha256(json.dumps({"name": name, **named, "version": VERSION}, sort_keys=True).encode()).hexdigest()
     if cache:
         from bayes_cf.data.highd import default_cache_dir
 
@@ -139,7 +150,7 @@ def _simulate(name: str, opts: dict, label: str) -> PairTable:
     from bayes_cf.data.fhwa import load_fhwa
     from bayes_cf.data.resample import downsample
 
-    truth = TRUTHS[name]
+    truth = {**TRUTHS[name], "speed_noise": opts["sigma_v"], "position_noise": opts["sigma_p"]}
     seed = int(opts["seed"])
     leaders = downsample(load_fhwa("fhwa-hv"), 0.2, "take")
     total = opts["hours"] * 3600.0

@@ -143,7 +143,7 @@ def _generated_leaders(n, steps, dt, rng, stop_and_go: float = 0.0):
 def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
                    idm: IDMParams | None = None, residual: Residual | None = None, nugget: float = 0.05,
                    leaders: PairTable | None = None, history: int = 50, seed: int = 0,
-                   stop_and_go: float = 0.0) -> PairTable:
+                   stop_and_go: float = 0.0, speed_noise: float = 0.0, position_noise: float = 0.0) -> PairTable:
     """Simulate followers with a known IDM and residual; return them as a pair table with the truth.
 
     Parameters
@@ -167,6 +167,13 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
     seed : int
     stop_and_go : float
         Stop-and-go episodes per minute of each generated leader (none by default).
+    speed_noise, position_noise : float
+        The multi-state likelihood's observation noise of speed (m/s) and position (m), as that likelihood
+        has it: each step's speed and position are the kinematic update from the previous ones plus
+        independent ``N(0, speed_noise^2)`` and ``N(0, position_noise^2)``, so that the truth contains the
+        model. Zero by default: then positions are the exact integral of speeds, and the multi-state
+        likelihood has no lower bound for its noise on them (see :mod:`bayes_cf.fitting.data_checks`).
+        Drawn from their own stream, so a table without them is unchanged.
 
     Returns
     -------
@@ -185,7 +192,11 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
         n = int(n_pairs)
         pl, vl, al, L = _generated_leaders(n, steps, dt, rng, stop_and_go)
         lead = _Leaders(pl, vl, al, L, np.full(n, steps), [f"gen-{i}" for i in range(n)])
-    run = _drive(lead, idm, residual, dt, int(history), rng)
+    kicks = None
+    if speed_noise > 0 or position_noise > 0:
+        krng = np.random.default_rng([seed, 0x0B5E])
+        kicks = (float(speed_noise), float(position_noise), krng)
+    run = _drive(lead, idm, residual, dt, int(history), rng, kicks)
     a_obs = run["a"] + rng.normal(0.0, nugget, run["a"].shape)
     frame, ids = _truth_frame(lead, run, a_obs, dt)
     meta = pd.DataFrame({"source": "synthetic", "recording": f"seed-{seed}",
@@ -195,6 +206,8 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
     truth = {"idm": idm.as_dict(), "delta": 4.0, "residual": residual.describe(), "nugget": float(nugget),
              "seed": int(seed), "history": int(history), "dt": float(dt), "collisions": run["collisions"],
              "speed_clipped_steps": run["clipped"]}
+    if kicks is not None:
+        truth["observation_noise"] = {"sigma_v": float(speed_noise), "sigma_p": float(position_noise)}
     return PairTable(frame, meta, dt, name=f"synthetic(seed={seed})", info={"truth": truth})
 
 
@@ -223,9 +236,10 @@ def _recorded_leaders(leaders: PairTable) -> _Leaders:
     return _Leaders(pl, vl, al, L, np.array([len(g) for g in groups]), [str(g["pair_id"].iloc[0]) for g in groups])
 
 
-def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int, rng) -> dict:
+def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int, rng, kicks=None) -> dict:
     """Every follower behind its leader, step by step: the true IDM plus the residual drawn given its last
-    ``H`` values; a follower that reaches its leader ends there (counted), a speed below zero is clipped."""
+    ``H`` values; a follower that reaches its leader ends there (counted), a speed below zero is clipped.
+    ``kicks``: ``(sigma_v, sigma_p, rng)``, noise added to each step's speed and position update."""
     pl, vl, L, lengths = lead.p, lead.v, lead.length, lead.steps
     n, steps = pl.shape
     prm = idm.as_dict()
@@ -253,12 +267,16 @@ def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int
         a_k = a_mean[:, k] + delta[:, k]
         if k + 1 < steps:
             p_new, v_new = integrate_step(p[:, k], v[:, k], a_k, dt)
+            if kicks is not None:  # p_new = p + v dt + a dt^2 / 2 + e_p, v_new = v + a dt + e_v
+                sv, sp, krng = kicks
+                v_new = v_new + sv * krng.standard_normal(n)
+                p_new = p_new + sp * krng.standard_normal(n)
             neg = v_new < 0
             if neg.any():  # a stopped vehicle does not reverse: clip the speed, record what was applied
                 clipped += int((neg & (k + 1 < lengths)).sum())
                 v_new = np.where(neg, 0.0, v_new)
                 a_k = np.where(neg, -v[:, k] / dt, a_k)
-                p_new = p[:, k] + 0.5 * (v[:, k] + v_new) * dt
+                p_new = np.where(neg, p[:, k] + 0.5 * v[:, k] * dt, p_new)
             p[:, k + 1], v[:, k + 1] = p_new, v_new
         a[:, k] = a_k
     return {"p": p, "v": v, "a": a, "a_mean": a_mean, "delta": delta, "ell": ell, "sig": sig, "t": t,

@@ -30,6 +30,7 @@ from bayes_cf import settings
 from bayes_cf.data.segments import segment
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, SpecError
+from bayes_cf.fitting.data_checks import require_noisy_records
 from bayes_cf.fitting.inference_data import (compare_fits, diagnostics, inference_data, loo_by_group, match_shapes,
                                              pointwise, posterior_draws, prior_draws, site_shapes, svi_against_nuts,
                                              write_netcdf)
@@ -143,6 +144,7 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_che
     t0 = time.perf_counter()
     bs = inference_spec.bayes
     split = _split(inference_spec, data, seed)
+    kinematics = require_noisy_records(model_spec, split.train)   # before any work: a singular posterior
     model = _starting_model(model_spec, inference_spec, data, split, seed, quiet)
     batch = select_segments(split.train, bs.n_segments, bs.segment_length, seed)
     priors = Priors(model_spec, hierarchical=bs.hierarchical)
@@ -157,6 +159,7 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_che
                                           {"note": "not run: fit_bayes was given no prior_check (pass "
                                                    "bayes_cf.simulate.prior_predictive_check)"})
     diag["fixed"] = priors.held()
+    diag["kinematics_check"] = kinematics
     diag["seconds"] = time.perf_counter() - t0
     _at_posterior_mean(model, idata)
     if out_dir is not None:

@@ -36,6 +36,7 @@ from bayes_cf.data.split import split_pairs
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, NumericalError, SpecError
 from bayes_cf.fitting.closed_loop import closed_loop_loss
+from bayes_cf.fitting.data_checks import describe, kinematics_check
 from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.model.car_following import nugget_treatment
 from bayes_cf.model.diagnostics import mean_diagnostics
@@ -61,6 +62,7 @@ class FitResult:
     out_dir: Path | None = None
     segments: dict = field(default_factory=dict)
     mean_diagnostics: dict = field(default_factory=dict)
+    data_checks: dict = field(default_factory=dict)
 
 
 def split_for(inference_spec: InferenceSpec, data: PairTable, seed: int):
@@ -385,6 +387,18 @@ def _check_mean(model, split, name: str, run: RunFolder | None, quiet: bool) -> 
     return diag
 
 
+def _check_records(model_spec, train, log, quiet: bool) -> dict | None:
+    """The multi-state likelihood's check of the training records: a warning in the log and on the console
+    when nothing bounds it (MAP's early stopping keeps the noise terms finite; its optimum does not exist)."""
+    found = kinematics_check(model_spec, train)
+    if found is not None and not found["held"]:
+        line = f"warning: {model_spec.name}: {train.name}: {describe(found)}"
+        _log(log, line)
+        if not quiet:
+            print(f"[fit] {line}", file=sys.stderr, flush=True)
+    return found
+
+
 def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback,
              data_hash) -> FitResult:
     ms, max_epochs = _settings(inference_spec, max_epochs)
@@ -400,6 +414,7 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
     if run is not None:
         run.path.mkdir(parents=True, exist_ok=True)
         log = open(run.log, "a")
+    checks = {"kinematics": _check_records(model_spec, split.train, log, quiet)}
     progress = None
     try:
         if run is not None and run.checkpoint.exists() and resume:
@@ -426,7 +441,8 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
                        segments={"train_segments": train_segs.n_segments, "train_steps": train_segs.n_steps,
                                  "dropped": train_segs.dropped, "batch_size": ms.batch_size,
                                  "optimizer_steps": state.opt_steps},
-                       mean_diagnostics=_check_mean(model, split, model_spec.name, run, quiet))
+                       mean_diagnostics=_check_mean(model, split, model_spec.name, run, quiet),
+                       data_checks=checks)
     if run is not None:
         save_fitted(result, run.path, inference_spec, data)
     return result
@@ -470,6 +486,7 @@ def save_fitted(result: FitResult, out_dir, inference_spec: InferenceSpec, data:
         "split": result.split, "segments": result.segments, "best_epoch": result.best_epoch,
         "stopped": result.stopped, "history": result.history, "parameters": fitted_parameters(m),
         "nugget": nugget_treatment(m.spec), "mean_diagnostics": result.mean_diagnostics,
+        "data_checks": result.data_checks,
         "provenance": provenance()})
 
 

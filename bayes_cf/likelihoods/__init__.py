@@ -8,7 +8,8 @@
 
 from bayes_cf.likelihoods.batch_gaussian import BatchGaussian
 from bayes_cf.likelihoods.conditioning import CONDITIONING_RULES, SlidingConditioner, predict_next, unobserved_variance
-from bayes_cf.likelihoods.multi_state_gaussian import MultiStateGaussian, state_coefficients
+from bayes_cf.likelihoods.multi_state_gaussian import (NOISE_TERMS, MultiStateGaussian, exact_kinematics,
+                                                       state_coefficients)
 
-__all__ = ["BatchGaussian", "CONDITIONING_RULES", "MultiStateGaussian", "SlidingConditioner", "predict_next",
-           "state_coefficients", "unobserved_variance"]
+__all__ = ["BatchGaussian", "CONDITIONING_RULES", "MultiStateGaussian", "NOISE_TERMS", "SlidingConditioner",
+           "exact_kinematics", "predict_next", "state_coefficients", "unobserved_variance"]

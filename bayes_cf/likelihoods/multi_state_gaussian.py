@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from linear_operator import LinearOperator
 from pyro.distributions import TorchDistribution
@@ -11,7 +12,7 @@ from torch.distributions import constraints
 
 from bayes_cf.linalg import check_finite, gaussian_core, psd_cholesky
 
-__all__ = ["MultiStateGaussian", "state_coefficients"]
+__all__ = ["MultiStateGaussian", "NOISE_TERMS", "exact_kinematics", "state_coefficients"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -20,6 +21,48 @@ def state_coefficients(dt, dtype=torch.float64, device=None) -> torch.Tensor:
     """``c = [1, dt, dt^2 / 2]``: how a residual acceleration enters acceleration, speed and position."""
     dt = float(dt)
     return torch.tensor([1.0, dt, 0.5 * dt * dt], dtype=dtype, device=device)
+
+
+#: The observation noise terms of the three rows (acceleration, speed, position), in the specs' names.
+NOISE_TERMS = ("sigma_0", "sigma_v", "sigma_p")
+
+
+def exact_kinematics(pairs, dt: float, tol: float = 1e-6) -> dict | None:
+    """Whether the records satisfy an exact linear relation that the likelihood's noise has to explain.
+
+    Under the model each row is ``base + c (mean + f) + noise``, so any combination ``lam . r`` with
+    ``lam . c = 0`` carries noise only. Two such combinations span them all: the speed's Euler residual
+    ``e_v = v[t+1] - v[t] - a[t] dt`` (``lam = (dt, -1, 0)``) and the position's trapezoid residual
+    ``e_p = p[t+1] - p[t] - (v[t] + v[t+1]) dt / 2`` (``lam = (0, dt/2, -1)``). When some combination of
+    them is zero in the data (positions integrated from speeds, as in a simulation, or speeds from the
+    recorded accelerations) its variance ``sum_i lam_i^2 s_i^2`` can go to zero and the likelihood has no
+    upper bound: the noise terms with weight in ``lam`` run to zero unless one of them is held fixed.
+
+    ``pairs``: an iterable of ``(a, v, p)`` arrays, one per pair. Returns ``None`` when no combination is
+    smaller than ``tol`` (m/s or m, root mean square), else ``{"relation", "rms", "terms"}``: the relation in
+    words, its size in the data and the noise terms (:data:`NOISE_TERMS`) that carry it.
+    """
+    ev, ep = [], []
+    for a, v, p in pairs:
+        a, v, p = (np.asarray(x, dtype=float) for x in (a, v, p))
+        ev.append(v[1:] - v[:-1] - a[:-1] * dt)
+        ep.append(p[1:] - p[:-1] - 0.5 * (v[1:] + v[:-1]) * dt)
+    if not ev or not sum(len(x) for x in ev):
+        return None
+    E = np.stack([np.concatenate(ev), np.concatenate(ep)], 1) / math.sqrt(sum(len(x) for x in ev))
+    _, sv, vt = np.linalg.svd(E, full_matrices=False)
+    if sv[-1] >= tol:
+        return None
+    al, be = vt[-1]
+    lam = np.array([al * dt, -al + be * dt / 2.0, -be])
+    terms = [n for n, x in zip(NOISE_TERMS, lam) if abs(x) > 1e-3 * np.abs(lam).max()]
+    if abs(al) < 1e-3 * abs(be):
+        relation = "the positions are the trapezoid integral of the speeds"
+    elif abs(be) < 1e-3 * abs(al):
+        relation = "the speeds are the Euler integral of the recorded accelerations"
+    else:
+        relation = "the speeds and positions are an exact integral of the recorded accelerations"
+    return {"relation": relation, "rms": float(sv[-1]), "terms": terms}
 
 
 class MultiStateGaussian(TorchDistribution):
