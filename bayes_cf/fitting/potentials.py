@@ -47,9 +47,9 @@ def potential_for(model, priors, batch):
     """The closed-form potential of ``model.model(batch, obs=True, priors=priors)``: pooled or hierarchical,
     acceleration-only or multi-state (:mod:`bayes_cf.fitting.multistate_potential`)."""
     if model.spec.likelihood == "multistate":
-        from bayes_cf.fitting.multistate_potential import MultiStateIDMPotential
+        from bayes_cf.fitting.multistate_potential import multistate_potential
 
-        return MultiStateIDMPotential(model, priors, batch)
+        return multistate_potential(model, priors, batch)
     return (HierarchicalIDMPotential if priors.hierarchical else PooledIDMPotential)(model, priors, batch)
 
 
@@ -59,29 +59,33 @@ class _Likelihood:
     The IDM parameters may be per segment (arrays of shape ``(n, 1)``); the gradient then is per segment.
     """
 
-    def __init__(self, model, priors, batch):
+    def __init__(self, model, priors, batch, steps: int | None = None):
         from bayes_cf.model.car_following import white_nugget
 
-        if not supports(model) or model.spec.likelihood != "accel":
+        if not supports(model) or (steps is None and model.spec.likelihood != "accel"):
             raise ValueError("this potential takes the IDM mean, the acceleration-only likelihood and the "
                              f"residuals {', '.join(CLOSED_FORMS)}")
+        # ``steps``: the first steps of each segment only, with the observations set by the caller (the
+        # multi-state likelihood's pseudo-observations, :mod:`bayes_cf.fitting.multistate_potential`)
         self.residual = model.spec.residual
         self.delta = model.mean.delta
-        x = batch.context[:, batch.warmup:].double().numpy()
+        T = batch.length if steps is None else steps
+        x = batch.context[:, batch.warmup:batch.warmup + T].double().numpy()
         self.s, self.dv, self.v = x[..., 0], x[..., 1], x[..., 2]
         self.inv_s, self.v_dv = 1.0 / self.s, self.v * self.dv   # what every evaluation of the IDM reuses
-        self.y = model.observations(batch, "accel").double().numpy()
+        self.y = (model.observations(batch, "accel").double().numpy() if steps is None
+                  else np.zeros_like(self.s))
         self.n, self.T = self.y.shape
         self.kernel_sites = priors.kernel + priors.noise  # the residual's own scales, then the nugget
         if self.residual == "white":
-            self.white_nugget2 = white_nugget(model.spec) ** 2
+            self.white_nugget2 = (white_nugget(model.spec) or 0.0) ** 2
         elif self.residual == "gibbs":  # the network's K per segment, fixed under NUTS; the nugget sampled
             with torch.no_grad():  # the kernels' forward gives dense tensors
-                K = model.covariance(batch.t, model.mean_outputs(batch))
+                K = model.covariance(batch.t, model.mean_outputs(batch))[:, :T, :T]
             lam, Q = np.linalg.eigh(K.double().numpy())
             self.lam, self.Q = np.clip(lam, 0.0, None), Q
         else:
-            t = batch.t.double().numpy()
+            t = batch.t[:, :T].double().numpy()
             r = np.abs(t[:, :, None] - t[:, None, :])
             if not np.allclose(r, r[:1], atol=1e-9):
                 raise ValueError("the segments' time grids differ: the lean potential needs one shared grid")
@@ -143,11 +147,12 @@ class _Likelihood:
                 ll = -0.5 * np.sum(w * w, -1) - np.sum(np.log(np.diag(L))) - const
         return np.where(np.isfinite(ll), ll, -math.inf)
 
-    def __call__(self, idm, kern, per_segment: bool = False):
+    def __call__(self, idm, kern, per_segment: bool = False, with_alpha: bool = False):
         """``(ll, d ll / d idm, d ll / d kern)`` for IDM parameters ``idm`` (5 scalars, or ``(5, n, 1)`` per
         segment) and kernel parameters ``kern`` (in the order of ``kernel_sites``); the IDM gradient is
-        ``(5,)``, or ``(5, n)`` with ``per_segment``; ``ll = -inf`` outside the support."""
-        fail = (-math.inf, None, None)
+        ``(5,)``, or ``(5, n)`` with ``per_segment``; ``ll = -inf`` outside the support. ``with_alpha``: also
+        ``alpha = C^-1 (y - mean)`` (``(n, T)``; ``d ll / d y = -alpha``)."""
+        fail = (-math.inf, None, None) + ((None,) if with_alpha else ())
         with np.errstate(all="ignore"):
             mean, dmean = self._idm(*idm)
             if not np.all(np.isfinite(mean)):
@@ -186,7 +191,7 @@ class _Likelihood:
                 g_idm = np.array([float(np.vdot(d, alpha)) for d in dmean])  # (5,)
         if not np.isfinite(ll):
             return fail
-        return float(ll), g_idm, g_k
+        return (float(ll), g_idm, g_k) + ((alpha,) if with_alpha else ())
 
 
 class _Layout:
