@@ -54,9 +54,14 @@ def main() -> None:
                     help="a learning curve: shares of the training pairs' driving time")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--vehicles", type=int, default=100)
+    ap.add_argument("--observation-noise", type=float, default=0.0,
+                    help="the source's sigma_v (m/s) and sigma_p (m): speed and position noise, which the "
+                         "multi-state likelihood needs (default 0: positions integrate speeds exactly)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    table = load(f"synthetic:{args.truth}?hours={args.hours:g}")
+    noise = args.observation_noise
+    query = f"&sigma_v={noise:g}&sigma_p={noise:g}" if noise > 0 else ""
+    table = load(f"synthetic:{args.truth}?hours={args.hours:g}{query}")
     models = args.models or [f"idm-{KERNEL[args.truth]}", "deepar-gibbs", "mlp-gibbs"]
     base = load_inference_spec(INFERENCE_DIR / "map.toml")
     idm_objectives = args.idm_objectives or args.objectives
