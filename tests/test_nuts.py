@@ -132,27 +132,30 @@ def test_pointwise_log_likelihood_equals_the_pyro_models(residual):
     assert batch.n_segments == len(want) and batch.n_segments > 8   # every segment: n_segments = 0 takes all
 
 
+@pytest.mark.parametrize("hierarchical", [False, True], ids=["pooled", "hierarchical"])
 @pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])
-def test_the_pooled_multi_state_potential_is_the_autograd_one(residual):
-    """The pooled multi-state potential (the acceleration-only closed form on pseudo-observations, gradient by
-    hand) equals the torch one differentiated by autograd: value, gradient and pointwise log-likelihood."""
-    from bayes_cf.fitting.multistate_potential import MultiStateIDMPotential, PooledMultiStateIDMPotential
+def test_the_multi_state_potential_is_the_autograd_one(residual, hierarchical):
+    """The multi-state potential NUTS runs (the acceleration-only closed form on pseudo-observations, gradient
+    by hand) equals the reduction written in torch and differentiated by autograd: value, gradient and, pooled,
+    the pointwise log-likelihood; with and without noise or IDM parameters held."""
+    from bayes_cf.fitting.multistate_potential import MultiStateIDMPotential
 
     data = simulate_truth(n_pairs=12, duration=40, residual=Residual("se", 1.0, 0.2), seed=0, speed_noise=0.02,
                           position_noise=0.02)
     batch = select_segments(data, 0, 20, seed=0)
-    for held in ({}, {"sigma_v": 0.02}, {"T": 1.3, "sigma_0": 0.05}):
+    for held in ({}, {"sigma_v": 0.02}, {"sigma_0": 0.05} if hierarchical else {"T": 1.3, "sigma_0": 0.05}):
         torch.manual_seed(0)
         spec = ModelSpec.from_dict(dict(name="x", mean="idm", residual=residual, likelihood="multistate", priors=held))
         model = CarFollowingModel(spec, data.dt).eval()
-        priors = Priors(spec, hierarchical=False)
-        ref, pot = MultiStateIDMPotential(model, priors, batch), PooledMultiStateIDMPotential(model, priors, batch)
-        assert pot.names == ref.names and potential_for(model, priors, batch).__class__ is PooledMultiStateIDMPotential
+        priors = Priors(spec, hierarchical=hierarchical)
+        ref, pot = MultiStateIDMPotential(model, priors, batch), potential_for(model, priors, batch)
+        assert pot.names == ref.names and pot.dim == ref.dim and type(pot) is not MultiStateIDMPotential
         rng = np.random.default_rng(1)
         for _ in range(4):
-            q = rng.normal(0.0, 0.7, pot.dim)
+            q = rng.normal(0.0, 0.5, pot.dim)
             (u, g), (u_ref, g_ref) = pot(q), ref(q)
             assert u == pytest.approx(u_ref, rel=1e-10, abs=1e-8)
             np.testing.assert_allclose(g, g_ref, rtol=1e-8, atol=1e-8)
-            np.testing.assert_allclose(pot.segment_ll(q), ref.segment_ll(q), rtol=1e-10, atol=1e-8)
+            if not hierarchical:
+                np.testing.assert_allclose(pot.segment_ll(q), ref.segment_ll(q), rtol=1e-10, atol=1e-8)
         assert pot(np.full(pot.dim, 60.0))[0] == math.inf

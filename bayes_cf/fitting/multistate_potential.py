@@ -9,9 +9,11 @@ The likelihood is :class:`~bayes_cf.likelihoods.MultiStateGaussian`'s rank-one r
 so one ``T x T`` matrix ``M`` carries the kernel. The IDM mean enters only through ``u = w / g = y~ - a_IDM``
 with the pseudo-observation ``y~ = sum_i c_i r0_i / (s_i^2 g)`` (``r0_i``: the rows less the kinematic base), and
 ``sum_i |r_i|^2 / s_i^2 - |w|^2 / g`` does not depend on it; so the multi-state likelihood is the
-acceleration-only one of ``y~`` with nugget variance ``1 / g``, plus a term of the noise alone. The pooled
-potential (:class:`PooledMultiStateIDMPotential`) evaluates it that way, by the acceleration-only closed
-form and its hand-written gradient (NumPy), with the noise terms' derivatives through ``y~`` and ``g``. The segments of a stationary kernel share one time grid,
+acceleration-only one of ``y~`` with nugget variance ``1 / g``, plus a term of the noise alone. NUTS runs it
+that way (:class:`MultiStateClosedForm` under the acceleration-only potentials, pooled and hierarchical): the
+acceleration-only closed form and its hand-written gradient (NumPy), with the noise terms' derivatives
+through ``y~`` and ``g``. :class:`MultiStateIDMPotential` writes the reduction directly in torch and
+differentiates it by autograd: the reference the tests hold the fast one to. The segments of a stationary kernel share one time grid,
 hence one ``M`` and one Cholesky for all of them (the traced Pyro model factorises one per segment); under
 NUTS the Gibbs kernel's network is fixed, so each segment's ``K`` is diagonalised once and ``M``'s
 eigenvalues are ``lambda + 1/g``; white noise makes ``M`` diagonal. The IDM mean, the kernel and the priors'
@@ -27,10 +29,10 @@ import numpy as np
 import torch
 
 from bayes_cf.dynamics.idm import idm_acceleration
-from bayes_cf.fitting.potentials import IDM, _Hierarchy, _in_support, _Layout, _Likelihood, split_flat
+from bayes_cf.fitting.potentials import IDM, _Hierarchy, _Layout, _Likelihood, split_flat
 from bayes_cf.likelihoods.multi_state_gaussian import state_coefficients
 
-__all__ = ["MultiStateIDMPotential", "PooledMultiStateIDMPotential", "multistate_potential"]
+__all__ = ["MultiStateClosedForm", "MultiStateIDMPotential", "multistate_potential"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 F64 = torch.float64
@@ -177,30 +179,30 @@ class MultiStateIDMPotential:
 
 
 def multistate_potential(model, priors, batch):
-    """The multi-state potential: pooled by :class:`PooledMultiStateIDMPotential` (NumPy, hand-written
-    gradient), hierarchical by :class:`MultiStateIDMPotential` (torch, autograd)."""
-    return (MultiStateIDMPotential if priors.hierarchical else PooledMultiStateIDMPotential)(model, priors, batch)
+    """The multi-state potential, pooled or hierarchical: :class:`~bayes_cf.fitting.potentials.PooledIDMPotential`
+    or :class:`~bayes_cf.fitting.potentials.HierarchicalIDMPotential` on :class:`MultiStateClosedForm` (NumPy,
+    gradient by hand); :class:`MultiStateIDMPotential` (torch, autograd) is the reference it is tested against."""
+    from bayes_cf.fitting.potentials import HierarchicalIDMPotential, PooledIDMPotential
+
+    cls = HierarchicalIDMPotential if priors.hierarchical else PooledIDMPotential
+    return cls(model, priors, batch, lik=MultiStateClosedForm(model, priors, batch))
 
 
-class PooledMultiStateIDMPotential:
-    """``U(z)`` and ``dU/dz`` of the pooled multi-state Bayesian IDM: the acceleration-only closed form on the
-    pseudo-observations ``y~`` with nugget variance ``1/g`` (the module's text), plus the noise-only term.
-
-    ``z`` holds the free ``z_<name>`` sites in the order of :attr:`names` (the IDM's five, the residual's own
-    scales, then ``sigma_0``, ``sigma_v``, ``sigma_p``), as :class:`MultiStateIDMPotential` lays them out.
+class MultiStateClosedForm:
+    """``log p(a, v, p | IDM, kernel, noise)`` and its gradient: the acceleration-only closed form
+    (:class:`~bayes_cf.fitting.potentials._Likelihood`) on the pseudo-observations ``y~`` with nugget variance
+    ``1/g``, plus the noise-only term (the module's text), with the noise terms' derivatives through ``y~``
+    and ``g``. The same call as the acceleration-only likelihood: ``kern`` holds the values of
+    :attr:`kernel_sites` (the residual's own scales, then ``sigma_0``, ``sigma_v``, ``sigma_p``).
     """
 
     def __init__(self, model, priors, batch):
-        if priors.hierarchical:
-            raise ValueError("a hierarchical model: use MultiStateIDMPotential")
         T = batch.length - 1                                 # the last step of a span has no successor
-        self.lik = _Likelihood(model, priors, batch, steps=T)
+        self.acc = _Likelihood(model, priors, batch, steps=T)
         self.residual = model.spec.residual
-        self.kernel = list(priors.kernel)
-        self.layout = _Layout(priors, list(IDM) + priors.kernel + priors.noise)
-        self.sites = [k for k, f in zip(self.layout.names, self.layout.free) if f]
-        self.names = [f"z_{k}" for k in self.sites]
-        self.dim = len(self.sites)
+        self.own = len(priors.kernel)
+        self.noise = list(priors.noise)
+        self.kernel_sites = list(priors.kernel) + self.noise
         self.white_nugget = priors.white_nugget
         y = model.observations(batch, "multistate").double().numpy()                  # (n, 3, T)
         v, p, dt = batch.v.double().numpy(), batch.p.double().numpy(), batch.dt
@@ -210,86 +212,57 @@ class PooledMultiStateIDMPotential:
         self.S = np.einsum("nit,njt->ij", self.d, self.d)                               # sum_nt d_i d_j
         self.n, self.T = self.d.shape[0], T
 
-    def _noise(self, theta) -> np.ndarray:
-        """``(s_a, s_v, s_p)``."""
-        named = dict(zip(self.layout.names, theta))
-        s_a = named["sigma_0"] if "sigma_0" in named else self.white_nugget
-        return np.array([s_a, named["sigma_v"], named["sigma_p"]])
-
-    def _pseudo(self, prec):
-        """``(y~, g)`` for the rows' precisions ``prec``."""
+    def _prepare(self, kern):
+        """``(prec, y~, g, the acceleration-only likelihood's kernel arguments)``; sets its observations."""
+        named = dict(zip(self.noise, kern[self.own:]))
+        s = np.array([named.get("sigma_0", self.white_nugget), named["sigma_v"], named["sigma_p"]], dtype=float)
+        prec = 1.0 / (s * s)
         c = self.c
         g = float(np.sum(c * c * prec))
-        return np.einsum("i,nit->nt", c * prec, self.d) / g, g
-
-    def _kern(self, theta, g):
-        """The acceleration-only likelihood's kernel arguments with the nugget variance ``1/g``."""
-        named = dict(zip(self.layout.names, theta))
+        ytil = np.einsum("i,nit->nt", c * prec, self.d) / g
+        self.acc.y = ytil
+        own = [float(x) for x in kern[:self.own]]
         if self.residual == "white":
-            self.lik.white_nugget2 = 1.0 / g
-            return [named["sigma"]]
-        own = [named[k] for k in self.kernel]
-        return own + [1.0 / math.sqrt(g)]
+            self.acc.white_nugget2 = 1.0 / g                # sigma^2 + 1/g
+            return prec, ytil, g, own
+        return prec, ytil, g, own + [1.0 / math.sqrt(g)]
 
-    def _ll(self, theta, grad: bool):
-        s = self._noise(theta)
-        prec = 1.0 / (s * s)
-        ytil, g = self._pseudo(prec)
-        self.lik.y = ytil
-        kern = self._kern(theta, g)
-        out = self.lik(theta[:5], kern, with_alpha=True) if grad else None
-        return prec, ytil, g, kern, out
+    def __call__(self, idm, kern, per_segment: bool = False):
+        """``(ll, d ll / d idm, d ll / d kern)``, as :class:`~bayes_cf.fitting.potentials._Likelihood`."""
+        with np.errstate(all="ignore"):
+            prec, ytil, g, ak = self._prepare(kern)
+            ll_a, g_idm, g_k, alpha = self.acc(idm, ak, per_segment, with_alpha=True)
+            if not math.isfinite(ll_a):
+                return -math.inf, None, None
+            c, S, N = self.c, self.S, self.n * self.T
+            # the noise-only term: -(2 N log 2 pi - N sum log prec + N log g + R) / 2,
+            # R = sum_i prec_i S_ii - (sum_ij c_i c_j prec_i prec_j S_ij) / g
+            cp = c * prec
+            quad = float(cp @ S @ cp)
+            R = float(prec @ np.diag(S)) - quad / g
+            ll = ll_a - 0.5 * (2 * N * math.log(2 * math.pi) - N * np.sum(np.log(prec)) + N * math.log(g) + R)
+            # d ll / d prec_k: through y~ (d y~ / d prec_k = (c_k d_k - c_k^2 y~) / g; d ll / d y~ = -alpha),
+            # through the nugget variance 1/g, and the noise-only term
+            ad = np.einsum("nt,nit->i", alpha, self.d)
+            ay = float(np.sum(alpha * ytil))
+            d_ytil = -(c * ad - c * c * ay) / g
+            nug = ak[0] if self.residual == "white" else ak[-1]      # sigma (white) or the nugget's sd
+            d_var = g_k[0 if self.residual == "white" else -1] / (2.0 * nug)
+            d_nug = d_var * (-(c * c) / (g * g))
+            dR = np.diag(S) - 2.0 * c * (S @ cp) / g + (c * c) * quad / (g * g)
+            d_rest = -0.5 * (-N / prec + N * c * c / g + dR)
+            d_s = (d_ytil + d_nug + d_rest) * (-2.0 * prec ** 1.5)  # d prec / d s = -2 / s^3
+            g_own = np.asarray(g_k)[:self.own]
+            g_noise = [d_s[("sigma_0", "sigma_v", "sigma_p").index(k)] for k in self.noise]
+            g_out = np.concatenate([g_own, g_noise])
+        if not (math.isfinite(ll) and np.all(np.isfinite(g_out)) and np.all(np.isfinite(g_idm))):
+            return -math.inf, None, None
+        return float(ll), g_idm, g_out
 
-    def __call__(self, z: np.ndarray):
-        """``(U, dU/dz)``; ``U = inf`` outside the model's support."""
-        z = np.asarray(z, dtype=float)
-        theta = self.layout.theta(z)
-        if not _in_support(theta):
-            return math.inf, np.zeros_like(z)
-        prec, ytil, g, kern, (ll_a, g_idm, g_k, alpha) = self._ll(theta, True)
-        if not math.isfinite(ll_a):
-            return math.inf, np.zeros_like(z)
-        c, S, N = self.c, self.S, self.n * self.T
-        # the noise-only term: -(2 N log 2 pi - N sum log prec + N log g + R) / 2,
-        # R = sum_i prec_i S_ii - (sum_ij c_i c_j prec_i prec_j S_ij) / g
-        cp = c * prec
-        quad = float(cp @ S @ cp)
-        R = float(prec @ np.diag(S)) - quad / g
-        ll = ll_a - 0.5 * (2 * N * math.log(2 * math.pi) - N * np.sum(np.log(prec)) + N * math.log(g) + R)
-        # d ll / d prec_k: through y~ (d y~ / d prec_k = (c_k d_k - c_k^2 y~) / g), through the nugget 1/g,
-        # and the noise-only term
-        ad = np.einsum("nt,nit->i", alpha, self.d)                   # sum alpha d_k
-        ay = float(np.sum(alpha * ytil))
-        d_ytil = -(c * ad - c * c * ay) / g
-        if self.residual == "white":
-            dvar = g_k[0] / (2.0 * kern[0])                          # d ll / d (sigma^2 + 1/g)
-            g_own = g_k
-        else:
-            dvar = g_k[-1] / (2.0 * kern[-1])                        # d ll / d (nugget sd^2)
-            g_own = g_k[:-1]
-        d_nug = dvar * (-(c * c) / (g * g))
-        dR = np.diag(S) - 2.0 * c * (S @ cp) / g + (c * c) * quad / (g * g)
-        d_rest = -0.5 * (-N / prec + N * c * c / g + dR)
-        d_prec = d_ytil + d_nug + d_rest
-        s = 1.0 / np.sqrt(prec)
-        d_s = d_prec * (-2.0 / s ** 3)                               # d ll / d s_k
-        has_a = "sigma_0" in self.layout.names
-        g_theta = np.concatenate([g_idm, np.atleast_1d(g_own), d_s if has_a else d_s[1:]])
-        free = self.layout.free
-        g_theta = g_theta[free]
-        if not (math.isfinite(ll) and np.all(np.isfinite(g_theta))):
-            return math.inf, np.zeros_like(z)
-        return 0.5 * float(z @ z) - ll, z - g_theta * self.layout.log_sd[free] * theta[free]
-
-    def draws_to_sites(self, q: np.ndarray) -> dict:
-        """Flat draws ``(..., dim)`` to ``{z_name: (...)}``."""
-        return {name: q[..., i] for i, name in enumerate(self.names)}
-
-    def segment_ll(self, z: np.ndarray) -> np.ndarray:
-        """``(n,)`` log-likelihood of each segment at the flat draw ``z`` (the pointwise values for LOO)."""
-        theta = self.layout.theta(np.asarray(z, dtype=float))
-        prec, ytil, g, kern, _ = self._ll(theta, False)
-        ll_a = self.lik.segment_ll(theta[:5], kern)
+    def segment_ll(self, idm, kern) -> np.ndarray:
+        """``(n,)`` log-likelihood of each segment (no gradient)."""
+        prec, ytil, g, ak = self._prepare(kern)
+        ll_a = self.acc.segment_ll(idm, ak)
         T = self.T
         rest = np.einsum("i,nit->n", prec, self.d * self.d) - g * np.sum(ytil * ytil, -1)
         return ll_a - 0.5 * (2 * T * math.log(2 * math.pi) - T * np.sum(np.log(prec)) + T * math.log(g) + rest)

@@ -218,13 +218,15 @@ def _in_support(theta) -> bool:
 class PooledIDMPotential:
     """``U(z)`` and ``dU/dz`` of the pooled Bayesian IDM on one batch of segments.
 
-    ``names`` are the sampled sites (``z_v0`` ... in the order of the flat vector ``z``).
+    ``names`` are the sampled sites (``z_v0`` ... in the order of the flat vector ``z``). ``lik``: the
+    likelihood in closed form (default the acceleration-only one; the multi-state one is
+    :class:`~bayes_cf.fitting.multistate_potential.MultiStateClosedForm`).
     """
 
-    def __init__(self, model, priors, batch):
+    def __init__(self, model, priors, batch, lik=None):
         if priors.hierarchical:
             raise ValueError("a hierarchical model: use HierarchicalIDMPotential")
-        self.lik = _Likelihood(model, priors, batch)
+        self.lik = lik if lik is not None else _Likelihood(model, priors, batch)
         self.layout = _Layout(priors, list(IDM) + self.lik.kernel_sites)
         self.sites = [k for k, f in zip(self.layout.names, self.layout.free) if f]
         self.names = [f"z_{k}" for k in self.sites]
@@ -307,12 +309,13 @@ class HierarchicalIDMPotential:
     Sites, as in :class:`~bayes_cf.model.priors.Priors`: ``z_pop`` (5), ``tau`` (5, HalfNormal(tau_scale),
     sampled as ``log tau``), ``L_corr`` (LKJCholesky(5, lkj_concentration), sampled through torch's
     ``corr_cholesky`` bijection, 10 numbers), ``z_driver`` (drivers x 5) and the free pooled kernel sites. The likelihood and its
-    gradient with respect to every segment's IDM parameters are closed-form (:class:`_Likelihood`); the
-    small map from the sites to those parameters is differentiated by torch.
+    gradient with respect to every segment's IDM parameters are closed-form (``lik``: :class:`_Likelihood`, or
+    the multi-state :class:`~bayes_cf.fitting.multistate_potential.MultiStateClosedForm`); the small map from
+    the sites to those parameters is differentiated by torch.
     """
 
-    def __init__(self, model, priors, batch):
-        self.lik = _Likelihood(model, priors, batch)
+    def __init__(self, model, priors, batch, lik=None):
+        self.lik = lik if lik is not None else _Likelihood(model, priors, batch)
         self.hierarchy = _Hierarchy(priors, batch)
         self.kernel_layout = _Layout(priors, self.lik.kernel_sites)
         self.kernel_sites = [k for k, f in zip(self.kernel_layout.names, self.kernel_layout.free) if f]
