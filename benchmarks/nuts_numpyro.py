@@ -1,6 +1,7 @@
 """The pooled Bayesian IDM: the project's NUTS beside NumPyro's on the same model and data, ESS per second.
 
     python benchmarks/nuts_numpyro.py [--segments 0] [--length 50] [--warmup 500] [--draws 500] [--chains 2]
+                                      [--pairs 16]
 
 The model is the one ``tests/test_numpyro_check.py`` writes independently in NumPyro (JAX on CPU, float64)
 and checks against the project's posterior; the data are the same segments of a synthetic truth (every
@@ -44,9 +45,10 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=500)
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--residuals", nargs="+", default=["white", "se"])
+    ap.add_argument("--pairs", type=int, default=16, help="followers of the synthetic truth (60 s each)")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
-    data = simulate_truth(n_pairs=16, duration=60, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
+    data = simulate_truth(n_pairs=args.pairs, duration=60, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
                           residual=Residual("se", 1.0, 0.25), nugget=0.1, seed=11)
     batch = select_segments(data, args.segments, args.length, seed=0)
     for residual in args.residuals:
