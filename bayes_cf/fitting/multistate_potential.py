@@ -13,8 +13,9 @@ acceleration-only one of ``y~`` with nugget variance ``1 / g``, plus a term of t
 that way (:class:`MultiStateClosedForm` under the acceleration-only potentials, pooled and hierarchical): the
 acceleration-only closed form and its hand-written gradient (NumPy), with the noise terms' derivatives
 through ``y~`` and ``g``. :class:`MultiStateIDMPotential` writes the reduction directly in torch and
-differentiates it by autograd: the reference the tests hold the fast one to. The segments of a stationary kernel share one time grid,
-hence one ``M`` and one Cholesky for all of them (the traced Pyro model factorises one per segment); under
+differentiates it by autograd: the reference the tests hold the fast one to.
+
+The segments of a stationary kernel share one time grid, hence one ``M`` and one Cholesky for all of them (the traced Pyro model factorises one per segment); under
 NUTS the Gibbs kernel's network is fixed, so each segment's ``K`` is diagonalised once and ``M``'s
 eigenvalues are ``lambda + 1/g``; white noise makes ``M`` diagonal. The IDM mean, the kernel and the priors'
 map are torch, differentiated by autograd (no Pyro trace). Pooled or hierarchical, as
