@@ -15,10 +15,10 @@ acceleration-only closed form and its hand-written gradient (NumPy), with the no
 through ``y~`` and ``g``. :class:`MultiStateIDMPotential` writes the reduction directly in torch and
 differentiates it by autograd: the reference the tests hold the fast one to.
 
-The segments of a stationary kernel share one time grid, hence one ``M`` and one Cholesky for all of them (the traced Pyro model factorises one per segment); under
-NUTS the Gibbs kernel's network is fixed, so each segment's ``K`` is diagonalised once and ``M``'s
-eigenvalues are ``lambda + 1/g``; white noise makes ``M`` diagonal. The IDM mean, the kernel and the priors'
-map are torch, differentiated by autograd (no Pyro trace). Pooled or hierarchical, as
+Both use the structure of the data: the segments of a stationary kernel share one time grid, hence one ``M``
+and one Cholesky for all of them (the traced Pyro model factorises one per segment); under NUTS the Gibbs
+kernel's network is fixed, so each segment's ``K`` is diagonalised once and ``M``'s eigenvalues are
+``lambda + 1/g``; white noise makes ``M`` diagonal. Pooled or hierarchical, as
 :class:`~bayes_cf.model.priors.Priors` says; equal to the Pyro model's potential up to a constant (tested).
 """
 
