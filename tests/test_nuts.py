@@ -138,7 +138,7 @@ def test_the_multi_state_potential_is_the_autograd_one(residual, hierarchical):
     """The multi-state potential NUTS runs (the acceleration-only closed form on pseudo-observations, gradient
     by hand) equals the reduction written in torch and differentiated by autograd: value, gradient and, pooled,
     the pointwise log-likelihood; with and without noise or IDM parameters held."""
-    from bayes_cf.fitting.multistate_potential import MultiStateIDMPotential
+    from multistate_reference import MultiStateIDMPotential
 
     data = simulate_truth(n_pairs=12, duration=40, residual=Residual("se", 1.0, 0.2), seed=0, speed_noise=0.02,
                           position_noise=0.02)

@@ -65,7 +65,7 @@ class _Likelihood:
         if not supports(model) or (steps is None and model.spec.likelihood != "accel"):
             raise ValueError("this potential takes the IDM mean, the acceleration-only likelihood and the "
                              f"residuals {', '.join(CLOSED_FORMS)}")
-        # ``steps``: the first steps of each segment only, with the observations set by the caller (the
+        # ``steps``: the first steps of each segment only, the observations given with each call (the
         # multi-state likelihood's pseudo-observations, :mod:`bayes_cf.fitting.multistate_potential`)
         self.residual = model.spec.residual
         self.delta = model.mean.delta
@@ -73,9 +73,8 @@ class _Likelihood:
         x = batch.context[:, batch.warmup:batch.warmup + T].double().numpy()
         self.s, self.dv, self.v = x[..., 0], x[..., 1], x[..., 2]
         self.inv_s, self.v_dv = 1.0 / self.s, self.v * self.dv   # what every evaluation of the IDM reuses
-        self.y = (model.observations(batch, "accel").double().numpy() if steps is None
-                  else np.zeros_like(self.s))
-        self.n, self.T = self.y.shape
+        self.y = model.observations(batch, "accel").double().numpy() if steps is None else None
+        self.n, self.T = self.s.shape
         self.kernel_sites = priors.kernel + priors.noise  # the residual's own scales, then the nugget
         if self.residual == "white":
             self.white_nugget2 = (white_nugget(model.spec) or 0.0) ** 2
@@ -122,14 +121,14 @@ class _Likelihood:
             dk_dell = sig * sig * u * u * (1.0 + u) / (3.0 * ell) * e
         return k, dk_dell, 2.0 * k / sig
 
-    def segment_ll(self, idm, kern) -> np.ndarray:
+    def segment_ll(self, idm, kern, y=None, white_nugget2=None) -> np.ndarray:
         """``(n,)`` log-likelihood of each segment (no gradient); ``-inf`` everywhere outside the support."""
         with np.errstate(all="ignore"):
             mean, _ = self._idm(*idm)
-            res = self.y - mean
+            res = (self.y if y is None else y) - mean
             const = 0.5 * self.T * math.log(2.0 * math.pi)
             if self.residual == "white":
-                var = kern[0] ** 2 + self.white_nugget2
+                var = kern[0] ** 2 + (self.white_nugget2 if white_nugget2 is None else white_nugget2)
                 ll = -0.5 * np.sum(res * res, -1) / var - 0.5 * self.T * math.log(var) - const
             elif self.residual == "gibbs":
                 d = self.lam + kern[0] ** 2
@@ -147,20 +146,21 @@ class _Likelihood:
                 ll = -0.5 * np.sum(w * w, -1) - np.sum(np.log(np.diag(L))) - const
         return np.where(np.isfinite(ll), ll, -math.inf)
 
-    def __call__(self, idm, kern, per_segment: bool = False, with_alpha: bool = False):
+    def __call__(self, idm, kern, per_segment: bool = False, with_alpha: bool = False, y=None, white_nugget2=None):
         """``(ll, d ll / d idm, d ll / d kern)`` for IDM parameters ``idm`` (5 scalars, or ``(5, n, 1)`` per
         segment) and kernel parameters ``kern`` (in the order of ``kernel_sites``); the IDM gradient is
         ``(5,)``, or ``(5, n)`` with ``per_segment``; ``ll = -inf`` outside the support. ``with_alpha``: also
-        ``alpha = C^-1 (y - mean)`` (``(n, T)``; ``d ll / d y = -alpha``)."""
+        ``alpha = C^-1 (y - mean)`` (``(n, T)``; ``d ll / d y = -alpha``). ``y``, ``white_nugget2``: other
+        observations ``(n, T)`` and white-noise nugget variance than the batch's and the spec's."""
         fail = (-math.inf, None, None) + ((None,) if with_alpha else ())
         with np.errstate(all="ignore"):
             mean, dmean = self._idm(*idm)
             if not np.all(np.isfinite(mean)):
                 return fail
-            res = self.y - mean
+            res = (self.y if y is None else y) - mean
             g_k = np.zeros(len(kern))
             if self.residual == "white":
-                var = kern[0] ** 2 + self.white_nugget2
+                var = kern[0] ** 2 + (self.white_nugget2 if white_nugget2 is None else white_nugget2)
                 ll = -0.5 * np.sum(res * res) / var - 0.5 * res.size * math.log(2.0 * math.pi * var)
                 alpha = res / var
                 g_k[0] = (0.5 * np.sum(res * res) / var ** 2 - 0.5 * res.size / var) * 2.0 * kern[0]
