@@ -82,7 +82,9 @@ def _holder(lock: Path) -> dict:
 
 @contextmanager
 def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
-    """Hold the folder's lock while the block writes there (see the module's notes)."""
+    """Hold the folder's lock while the block writes there (see the module's notes). A folder this call
+    created is removed again if the block leaves it empty (a fit that failed before writing anything)."""
+    created = not Path(folder).exists()
     folder = ensure_folder(folder)
     lock = folder / LOCK
     me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -119,8 +121,17 @@ def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
         finally:
             if _holder(lock).get("pid") == me["pid"]:
                 lock.unlink(missing_ok=True)
+            if created:
+                _remove_if_empty(folder)
         return
     raise FolderBusyError(f"{folder}: could not take the {what}'s lock (another process keeps taking it)")
+
+
+def _remove_if_empty(folder: Path) -> None:
+    try:
+        folder.rmdir()          # only succeeds when nothing is in it
+    except OSError:
+        pass
 
 
 def _remove_partial_writes(folder: Path) -> None:

@@ -391,3 +391,23 @@ def test_an_output_folder_without_write_permission(tmp_path):
         proc = subprocess.run(cmd + [str(a) for a in args], cwd=ROOT, capture_output=True, text=True, timeout=300)
         refused(proc, str(ro), "permission denied")
     assert list(ro.iterdir()) == []
+
+
+def test_a_write_that_fails_leaves_no_empty_folder_behind(tmp_path):
+    from bayes_cf.runfolder import locked
+
+    new = tmp_path / "new" / "run"
+    with pytest.raises(RuntimeError, match="before anything was written"):
+        with locked(new):
+            raise RuntimeError("failed before anything was written")
+    assert not new.exists()
+    # a folder that was there before stays, and so does one the block wrote into
+    for folder, write in ((tmp_path / "existing", False), (tmp_path / "written", True)):
+        if not write:
+            folder.mkdir()
+        with pytest.raises(RuntimeError):
+            with locked(folder):
+                if write:
+                    (folder / "fit.log").write_text("epoch 1\n")
+                raise RuntimeError("later")
+        assert folder.is_dir()
