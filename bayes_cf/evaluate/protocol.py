@@ -41,8 +41,8 @@ __all__ = ["EVAL_OUTPUTS", "METRICS", "PIT_BINS", "calibration_frame", "calibrat
 
 METRICS = {"RMSE": rmse, "CRPS": crps, "ES": energy_score}
 RESIDUAL_ORDER = ("gibbs", "matern52", "se", "white")
-MEAN_ORDER = ("deepar", "mlp", "idm")
-MEAN_LABEL = {"deepar": "DeepAR", "mlp": "MLP (delay embedding)", "idm": "IDM"}
+MEAN_ORDER = ("deepar", "mlp", "idm", "hybrid")
+MEAN_LABEL = {"deepar": "DeepAR", "mlp": "MLP (delay embedding)", "idm": "IDM", "hybrid": "IDM + MLP correction"}
 
 
 #: Per-start calibration metrics in the tidy scores: the share of the horizon's steps whose record lies in

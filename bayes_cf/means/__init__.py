@@ -1,4 +1,5 @@
-"""Mean models of the follower's acceleration (one per file): DeepAR, MLP with delay embedding, IDM.
+"""Mean models of the follower's acceleration (one per file): DeepAR, MLP with delay embedding, IDM, and the
+IDM with a bounded MLP correction (``hybrid``).
 
 Each maps a context ``(n, warmup + L, 3)`` of raw ``(s, dv, v)`` to :class:`MeanOutput` over the last
 ``L`` steps, and has a ``step`` method for simulation. :func:`make_mean` builds one from a model spec.
@@ -7,10 +8,11 @@ Each maps a context ``(n, warmup + L, 3)`` of raw ``(s, dv, v)`` to :class:`Mean
 from bayes_cf.kernels import residual_class
 from bayes_cf.means.base import L_MIN, SIGMA_MIN, ContextScaler, MeanOutput, AccelScaleHeads
 from bayes_cf.means.deepar_mean import DeepARMean
+from bayes_cf.means.hybrid_mean import HybridMean
 from bayes_cf.means.idm_mean import IDM_PARAMS, IDMMean
 from bayes_cf.means.mlp_mean import MLPMean
 
-__all__ = ["ContextScaler", "DeepARMean", "IDMMean", "IDM_PARAMS", "L_MIN", "MLPMean", "MeanOutput",
+__all__ = ["ContextScaler", "DeepARMean", "HybridMean", "IDMMean", "IDM_PARAMS", "L_MIN", "MLPMean", "MeanOutput",
            "AccelScaleHeads", "SIGMA_MIN", "make_mean"]
 
 
@@ -22,4 +24,6 @@ def make_mean(spec):
         return DeepARMean(**o, **init)
     if spec.mean == "mlp":
         return MLPMean(**o, **init)
+    if spec.mean == "hybrid":
+        return HybridMean(**o, context_net=residual_class(spec.residual).context_scales, **init)
     return IDMMean(**o, context_net=residual_class(spec.residual).context_scales, **init)

@@ -56,10 +56,12 @@ from pathlib import Path
 
 from bayes_cf.errors import SpecError
 
-__all__ = ["DEFAULT_PRIORS", "HyperPriors", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR", "ModelSpec",
+__all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR", "ModelSpec",
            "PRIOR_NAMES", "Prior", "RESIDUALS", "load_inference_spec", "load_model_spec", "shipped_specs", "spec_path"]
 
-MEANS = ("deepar", "mlp", "idm")
+MEANS = ("deepar", "mlp", "idm", "hybrid")
+#: The means with the IDM's five parameters (``[priors]`` can fix them; the fit reports them).
+IDM_MEANS = ("idm", "hybrid")
 #: Integers above this in a spec are taken as typing errors (and would overflow torch's sizes).
 MAX_INT = 10 ** 7
 #: Network sizes that must be at least 1 (a zero-size network fits nothing).
@@ -79,6 +81,9 @@ MEAN_KEYS = {
     "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.1, "head_hidden": 32},
     "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "delta": 4.0, "context_hidden": 16,
             "scales": "network"},
+    # the IDM plus an MLP correction bounded by correction_bound (m/s^2): bayes_cf/means/hybrid_mean.py
+    "hybrid": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "delta": 4.0, "delay": 10, "hidden": 64,
+               "depth": 2, "dropout": 0.1, "head_hidden": 32, "correction_bound": 1.0},
 }
 
 
@@ -197,6 +202,7 @@ class MapSpec:
     rollout_every: float = 5.0     # closed_loop: seconds between rollout starts in a span
     rollout_v_scale: float = 1.0   # closed_loop: speed error (m/s) that counts one unit
     rollout_s_scale: float = 2.0   # closed_loop: gap error (m) that counts one unit
+    rollout_residual: str = "zero"  # closed_loop: what drives the rollouts besides the mean: zero | draws (of the residual)
 
 
 @dataclass(frozen=True)
@@ -412,7 +418,7 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
     seg = _section(SegmentSpec, t.get("segments"), origin, "segments")
     if seg.length < 2 or seg.min_span < 2 or seg.min_span > seg.length:
         raise SpecError(origin, "need 2 <= min_span <= length", key="segments")
-    if mean == "mlp" and seg.warmup < opts["delay"] - 1:
+    if mean in ("mlp", "hybrid") and seg.warmup < opts["delay"] - 1:
         raise SpecError(origin, f"the MLP's delay embedding of {opts['delay']} steps needs a warm-up of at least "
                         f"{opts['delay'] - 1}", key="segments.warmup")
     noise = _section(NoiseSpec, t.get("noise"), origin, "noise")
@@ -421,6 +427,8 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
                    ("residual_init.sigma", init.sigma)):
         if not v > 0:
             raise SpecError(origin, f"must be positive, got {v}", key=key)
+    if not opts.get("correction_bound", 1.0) > 0:
+        raise SpecError(origin, f"must be positive, got {opts['correction_bound']}", key="mean_options.correction_bound")
     if not opts.get("delta", 4.0) > 0:
         raise SpecError(origin, f"must be positive, got {opts['delta']}", key="mean_options.delta")
     priors = _priors(t.get("priors"), origin)
@@ -438,7 +446,7 @@ def _check_fixed(priors: dict, mean: str, residual: str, likelihood: str, origin
     from bayes_cf.kernels import residual_class
 
     has = {"sigma_0"} | set(residual_class(residual).sampled_scales)
-    if mean == "idm":
+    if mean in IDM_MEANS:
         has |= {"v0", "T", "s0", "a", "b"}
     if likelihood == "multistate":
         has |= {"sigma_v", "sigma_p"}
@@ -524,6 +532,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
     if spec.map.objective not in ("likelihood", "closed_loop"):
         raise SpecError(origin, "must be one of likelihood, closed_loop", key="map.objective")
+    if spec.map.rollout_residual not in ("zero", "draws"):
+        raise SpecError(origin, "must be one of zero, draws", key="map.rollout_residual")
     for k in ("rollout_horizon", "rollout_every", "rollout_v_scale", "rollout_s_scale"):
         if not getattr(spec.map, k) > 0:
             raise SpecError(origin, f"must be positive, got {getattr(spec.map, k)}", key=f"map.{k}")
