@@ -13,7 +13,7 @@ from bayes_cf.data.segments import segment
 from bayes_cf.dynamics import simulate_truth
 from bayes_cf.dynamics.synthetic import Residual
 from bayes_cf.errors import SpecError
-from bayes_cf.fitting.closed_loop import closed_loop_loss, rollout_starts
+from bayes_cf.fitting.closed_loop import closed_loop_loss, residual_paths, rollout_starts
 from bayes_cf.fitting.map import fit_map
 from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.specs import InferenceSpec, MODELS_DIR, SplitSpec, load_inference_spec, load_model_spec
@@ -33,13 +33,15 @@ def _batch(table, warmup=10, length=128):
     return to_batch(segs.batches[0], table.dt)
 
 
-def _reference(model, batch, horizon, every, v_scale, s_scale):
-    """One start at a time: the mean primed on the recorded prefix, then stepped on its own context."""
+def _reference(model, batch, horizon, every, v_scale, s_scale, draws=None):
+    """One start at a time: the mean primed on the recorded prefix, then stepped on its own context (plus
+    the residual ``draws``, ``(starts * n, horizon)`` start-major, when given)."""
     W, dt = batch.warmup, batch.dt
     ctx = batch.context
+    n = batch.n_segments
     ev, es = [], []
-    for k in rollout_starts(batch.length, horizon, every):
-        if model.spec.mean == "mlp":
+    for i, k in enumerate(rollout_starts(batch.length, horizon, every)):
+        if model.spec.mean in ("mlp", "hybrid"):
             d = model.mean.delay - 1
             state = ctx[:, W + k - d:W + k]
         elif model.spec.mean == "deepar":
@@ -50,7 +52,8 @@ def _reference(model, batch, horizon, every, v_scale, s_scale):
         s, dv = ctx[:, W + k, 0].double(), ctx[:, W + k, 1].double()
         for j in range(1, horizon + 1):
             out, state = model.mean.step(torch.stack([s.clamp_min(0.1), dv, v], -1).float(), state)
-            v_new = v + out.a.double() * dt
+            a = out.a.double() if draws is None else out.a.double() + draws[i * n:(i + 1) * n, j - 1]
+            v_new = v + a * dt
             p = p + 0.5 * (v + v_new) * dt
             v = v_new
             rear = batch.p[:, k + j] + ctx[:, W + k + j, 0].double()
@@ -62,7 +65,7 @@ def _reference(model, batch, horizon, every, v_scale, s_scale):
     return (ev / v_scale).pow(2).mean() + (es / s_scale).pow(2).mean()
 
 
-@pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-se", "idm-se"])
+@pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-se", "idm-se", "hybrid-gibbs"])
 def test_loss_equals_the_per_start_reference(truth_table, name):
     torch.manual_seed(0)
     model = CarFollowingModel(load_model_spec(MODELS / f"{name}.toml"), truth_table.dt).eval()
@@ -73,6 +76,39 @@ def test_loss_equals_the_per_start_reference(truth_table, name):
         want = _reference(model, batch, 25, 20, 1.0, 2.0)
     assert float(got) > 0
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["mlp-gibbs", "idm-se"])
+def test_with_residual_draws_the_loss_is_the_reference_driven_by_the_same_draws(truth_table, name):
+    torch.manual_seed(0)
+    model = CarFollowingModel(load_model_spec(MODELS / f"{name}.toml"), truth_table.dt).eval()
+    batch = _batch(truth_table)
+    model.mean.scaler.fit(batch.context)
+    starts = rollout_starts(batch.length, 25, 20)
+    with torch.no_grad():
+        got = closed_loop_loss(model, batch, 25, 20, residual="draws", generator=torch.Generator().manual_seed(3))
+        again = closed_loop_loss(model, batch, 25, 20, residual="draws", generator=torch.Generator().manual_seed(3))
+        draws = residual_paths(model, batch, starts, 25, torch.Generator().manual_seed(3))
+        want = _reference(model, batch, 25, 20, 1.0, 2.0, draws=draws)
+        zero = closed_loop_loss(model, batch, 25, 20)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+    assert float(got) == float(again) and float(got) != float(zero)     # seeded, and the draws drive it
+
+
+def test_residual_draws_have_the_fitted_covariance(truth_table):
+    model = CarFollowingModel(load_model_spec(MODELS / "idm-se.toml"), truth_table.dt)
+    with torch.no_grad():
+        model.residual.lengthscale, model.residual.sigma = 0.8, 0.4
+    batch = _batch(truth_table)
+    starts = rollout_starts(batch.length, 8, 8)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.cat([residual_paths(model, batch, starts, 8, gen) for _ in range(300)])   # (draws, 8)
+    assert x.shape[1] == 8 and x.shape[0] == 300 * len(starts) * batch.n_segments
+    lag = torch.arange(8, dtype=torch.float64) * truth_table.dt
+    want = 0.4 ** 2 * torch.exp(-0.5 * (lag[:, None] - lag[None]) ** 2 / 0.8 ** 2)
+    emp = x.T @ x / x.shape[0]
+    se = (want.diagonal()[:, None] * want.diagonal()[None] + want ** 2).sqrt() / x.shape[0] ** 0.5
+    assert ((emp - want).abs() < 5 * se).all()
 
 
 def test_the_true_idm_drives_its_own_record(truth_table):
@@ -90,11 +126,12 @@ def test_the_true_idm_drives_its_own_record(truth_table):
     assert exact < 1e-8 and wrong > 0.1
 
 
-def test_the_term_trains_the_mean_not_the_residual(truth_table):
+@pytest.mark.parametrize("residual", ["zero", "draws"])
+def test_the_term_trains_the_mean_not_the_residual(truth_table, residual):
     model = CarFollowingModel(load_model_spec(MODELS / "mlp-gibbs.toml"), truth_table.dt)
     batch = _batch(truth_table)
     model.mean.scaler.fit(batch.context)
-    closed_loop_loss(model, batch, horizon=10, every=10).backward()
+    closed_loop_loss(model, batch, horizon=10, every=10, residual=residual).backward()
     grads = {n: p.grad for n, p in model.named_parameters()}
     assert grads["mean.body.0.weight"] is not None and grads["mean.body.0.weight"].abs().sum() > 0
     assert grads["raw_sigma_0"] is None                     # the nugget is the likelihood's alone
@@ -120,6 +157,12 @@ def test_closed_loop_fit_records_its_objective(truth_table, tmp_path):
 
     saved = json.loads((tmp_path / "fit.json").read_text())
     assert saved["inference_spec"]["map"]["objective"] == "closed_loop"
+    assert saved["inference_spec"]["map"]["rollout_residual"] == "zero"
+    # with residual draws: recorded, and the same seed gives the same fit
+    drawn = replace(inf, map=replace(inf.map, rollout_residual="draws"))
+    runs = [fit_map(load_model_spec(MODELS / "mlp-se.toml"), drawn, truth_table, seed=0, quiet=True) for _ in range(2)]
+    assert runs[0].history[-1]["train_rollout"] == runs[1].history[-1]["train_rollout"]
+    assert runs[0].history[-1]["train_rollout"] != rec["train_rollout"]
     # the paper's objective has no such term
     plain = fit_map(load_model_spec(MODELS / "mlp-se.toml"), replace(inf, map=replace(inf.map, objective="likelihood")),
                     truth_table, seed=0, quiet=True)
@@ -133,4 +176,7 @@ def test_objective_keys_are_checked(tmp_path):
         load_inference_spec(f)
     f.write_text('method = "map"\n[map]\nobjective = "closed_loop"\nrollout_horizon = 0.0\n')
     with pytest.raises(SpecError, match="rollout_horizon"):
+        load_inference_spec(f)
+    f.write_text('method = "map"\n[map]\nobjective = "closed_loop"\nrollout_residual = "noise"\n')
+    with pytest.raises(SpecError, match="map.rollout_residual"):
         load_inference_spec(f)

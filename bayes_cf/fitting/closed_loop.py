@@ -21,18 +21,34 @@ over every simulated step ``j`` of every start, with the scales ``c_v`` (``rollo
 update) into the mean's weights. The residual and noise parameters get no gradient from it: it changes
 what the mean must explain, not the GP. This is a regulariser, not a likelihood: the fit is no longer the
 posterior mode of the paper's model, and every output records which objective ran.
+
+``rollout_residual = "draws"`` drives each rollout with one draw of the residual added to the mean's
+acceleration instead of zero, the way a simulation drives the model: a path of the fitted GP over the
+rollout's steps (unconditioned; the Gibbs residual's ``l(t)``, ``sigma(t)`` are those of the recorded span),
+reparameterised as ``L z`` with fixed, detached factors. The term is then the expected error under the
+residual's perturbations, which the mean can only lower by feeding back: braking when a draw has closed the
+gap, speeding up when it has opened it, as a driver does. Without draws, a mean is never asked what to do
+off the recorded path (the perturbations of disturbance injection in imitation learning). Training draws
+come from the fit's seeded generator; validation uses the same draws every epoch (a fixed seed), so the
+early-stopping criterion stays comparable between epochs.
 """
 
 from __future__ import annotations
 
 import torch
 
+from bayes_cf import settings
+from bayes_cf.linalg import psd_cholesky
+from bayes_cf.means import MeanOutput
 from bayes_cf.model.batch import ModelBatch
 
-__all__ = ["OBJECTIVES", "closed_loop_loss", "rollout_starts"]
+__all__ = ["OBJECTIVES", "ROLLOUT_RESIDUALS", "closed_loop_loss", "residual_paths", "rollout_starts"]
 
 #: ``"likelihood"``: the paper's teacher-forced one-step likelihood; ``"closed_loop"``: plus the free-running term.
 OBJECTIVES = ("likelihood", "closed_loop")
+#: What drives the rollouts of the free-running term besides the mean: ``"zero"`` (the residual at its
+#: unconditional mean) or ``"draws"`` (one reparameterised draw of the fitted residual per rollout).
+ROLLOUT_RESIDUALS = ("zero", "draws")
 #: Gaps fed to the mean are kept at least this (m): the IDM's desired-gap term is singular at zero.
 MIN_GAP = 0.1
 
@@ -44,8 +60,34 @@ def rollout_starts(length: int, horizon: int, every: int) -> list[int]:
     return list(range(0, length - horizon, max(1, every)))
 
 
+def residual_paths(model, batch: ModelBatch, starts: list[int], horizon: int,
+                   generator: torch.Generator | None = None) -> torch.Tensor:
+    """One draw of the fitted residual over span steps ``k .. k + horizon - 1`` for each start ``k`` and
+    segment, ``(len(starts) * n, horizon)`` start-major, detached (no gradient reaches the GP).
+
+    The covariance is the residual's over the span's times; with context scales (Gibbs) it uses the ``l(t)``,
+    ``sigma(t)`` the mean gives on the recorded context.
+    """
+    with torch.no_grad():
+        out = model.mean_outputs(batch)
+        win = torch.tensor(starts)[:, None] + torch.arange(horizon)        # (K, H)
+
+        def take(x):  # (n, L) -> (K * n, H), start-major
+            return None if x is None else x[:, win].permute(1, 0, 2).reshape(-1, horizon)
+
+        gp = settings.gp_dtype.value()
+        mo = MeanOutput(take(out.a), take(out.l), take(out.sigma))
+        K = model.covariance(take(batch.t).to(gp), mo).to_dense().to(gp)
+        scale = K.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)   # a smooth kernel is near singular
+        K = K + settings.simulation_jitter.value() * scale[:, None, None] * torch.eye(horizon, dtype=gp)
+        L = psd_cholesky(K, "closed-loop residual covariance")
+        z = torch.randn(K.shape[0], horizon, 1, generator=generator, dtype=gp)
+        return (L @ z)[..., 0]
+
+
 def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale: float = 1.0,
-                     s_scale: float = 2.0) -> torch.Tensor | None:
+                     s_scale: float = 2.0, residual: str = "zero",
+                     generator: torch.Generator | None = None) -> torch.Tensor | None:
     """The free-running term of one batch (a scalar tensor), or ``None`` when no span is long enough.
 
     Parameters
@@ -57,7 +99,13 @@ def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale
         Steps of each rollout and between starts.
     v_scale, s_scale : float
         The speed (m/s) and gap (m) errors that count as one unit of loss.
+    residual : str
+        :data:`ROLLOUT_RESIDUALS`: ``"zero"``, or ``"draws"`` (one draw of the residual per rollout, from
+        ``generator``; see the module).
+    generator : torch.Generator, optional
     """
+    if residual not in ROLLOUT_RESIDUALS:
+        raise ValueError(f"residual must be one of {', '.join(ROLLOUT_RESIDUALS)}, got {residual!r}")
     starts = rollout_starts(batch.length, horizon, every)
     if not starts:
         return None
@@ -77,13 +125,14 @@ def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale
     def at(x, j):  # values at span step start + j for every rollout, start-major
         return x[:, idx + j].T.reshape(-1)
 
+    draws = residual_paths(model, batch, starts, horizon, generator).to(dtype) if residual == "draws" else None
     p, v = at(p_rec, 0), at(v_rec, 0)
     s, dv = at(s_rec, 0), at(dv_rec, 0)
     err_v, err_s = [], []
     for j in range(1, horizon + 1):
         x = torch.stack([s.clamp_min(MIN_GAP), dv, v], -1).to(ctx.dtype)
         out, state = mean.step(x, state)
-        a = out.a.to(dtype)
+        a = out.a.to(dtype) if draws is None else out.a.to(dtype) + draws[:, j - 1]
         v_new = v + a * dt
         p = p + 0.5 * (v + v_new) * dt
         v = v_new

@@ -42,10 +42,12 @@ from bayes_cf.model.car_following import nugget_treatment
 from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.runfolder import RunFolder
-from bayes_cf.specs import InferenceSpec, ModelSpec
+from bayes_cf.specs import IDM_MEANS, InferenceSpec, ModelSpec
 
 __all__ = ["FitResult", "fit_map", "guard_run_folder", "load_fitted", "save_fitted", "segment_for"]
 FORMAT = 1
+#: Seed of the residual draws of the closed-loop term on the validation pairs (the same draws every epoch)
+VALIDATION_DRAWS_SEED = 0
 
 
 @dataclass
@@ -122,13 +124,14 @@ def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> flo
     return total / max(steps, 1)
 
 
-def _rollout_term(model: CarFollowingModel, batch, ms, dt: float):
-    """The closed-loop objective's free-running term of a batch (``None`` if off or no span is long enough)."""
+def _rollout_term(model: CarFollowingModel, batch, ms, dt: float, gen: torch.Generator | None = None):
+    """The closed-loop objective's free-running term of a batch (``None`` if off or no span is long enough);
+    residual draws, where the spec asks for them, come from ``gen``."""
     if ms.objective != "closed_loop":
         return None
     return closed_loop_loss(model, batch, horizon=max(1, round(ms.rollout_horizon / dt)),
                             every=max(1, round(ms.rollout_every / dt)), v_scale=ms.rollout_v_scale,
-                            s_scale=ms.rollout_s_scale)
+                            s_scale=ms.rollout_s_scale, residual=ms.rollout_residual, generator=gen)
 
 
 def evaluate_rollout(model: CarFollowingModel, groups, ms, dt: float, batch_size: int = 256) -> float | None:
@@ -136,8 +139,9 @@ def evaluate_rollout(model: CarFollowingModel, groups, ms, dt: float, batch_size
     if ms.objective != "closed_loop":
         return None
     total, count = 0.0, 0
+    gen = torch.Generator().manual_seed(VALIDATION_DRAWS_SEED)  # the same residual draws every epoch
     for b in _eval_batches(model, groups, batch_size):
-        term = _rollout_term(model, b, ms, dt)
+        term = _rollout_term(model, b, ms, dt, gen)
         if term is not None:
             total += float(term) * b.n_segments
             count += b.n_segments
@@ -333,7 +337,7 @@ def _train_epoch(model, opt, train, ms, gen, dt: float, name: str, epoch: int) -
         opt.zero_grad(set_to_none=True)
         nll, n = _score(model, batch)
         loss = nll / n
-        term = _rollout_term(model, batch, ms, dt)
+        term = _rollout_term(model, batch, ms, dt, gen)
         if term is not None:
             loss = loss + ms.rollout_weight * term
             roll_total += term.detach().item()
@@ -500,7 +504,7 @@ def _fitted_parameters(model: CarFollowingModel) -> dict:
     out = {"sigma_0": float(model.sigma_0)}
     if model.spec.likelihood == "multistate":
         out["sigma_v"], out["sigma_p"] = (float(x) for x in model.noise_std[1:])
-    if model.spec.mean == "idm":
+    if model.spec.mean in IDM_MEANS:
         out.update({k: float(v) for k, v in model.mean.params().items()})
     if not model.mean.uses_scales:
         out.update(model.residual.own_scales())
