@@ -3,9 +3,9 @@
 On ``fhwa-hv`` (split by pair with the paper's protocol): the twelve MAP fits (DeepAR, MLP, IDM x Gibbs,
 Matérn-5/2, SE, white) under the paper's objective, DeepAR + Gibbs, MLP + Gibbs and IDM + SE again under the
 closed-loop objective (the shipped ``map-closed-loop`` spec) beside the IDM with a bounded MLP correction
-(``hybrid-gibbs``, :class:`~bayes_cf.means.HybridMean`) under the same objective, the pooled Bayesian IDM by NUTS with the SE and
-the Gibbs residual, IDM + SE by SVI with the mean-field, low-rank and full-rank guides, the evaluation
-protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a platoon per model, and the report
+(``hybrid-gibbs``, :class:`~bayes_cf.means.HybridMean`) under the same objective, the pooled Bayesian IDM by
+NUTS with the SE and the Gibbs residual, IDM + SE by SVI with the mean-field, low-rank and full-rank guides,
+the evaluation protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), a platoon per model, and the report
 (``report.html``, self-contained, and ``report.md``). It is an ablation grid of twenty-one cells run on a Dask
 ``LocalCluster`` (:func:`~bayes_cf.experiment.run_grid`), so an interrupted demo resumes: finished cells
 are skipped, an interrupted MAP fit continues from its checkpoint.
@@ -39,7 +39,8 @@ SPLIT = {"n_test": 10, "min_test_duration": 50.0, "val_fraction": 0.3}
 
 def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
     """The demo's twenty-one cells: twelve MAP fits, four closed-loop MAP fits (DeepAR + Gibbs, MLP + Gibbs,
-    IDM + SE, IDM + MLP correction with Gibbs), the pooled Bayesian IDM by NUTS (SE, Gibbs) and IDM + SE by SVI with three guides."""
+    IDM + SE, IDM + MLP correction with Gibbs), the pooled Bayesian IDM by NUTS (SE, Gibbs) and IDM + SE by
+    SVI with three guides."""
     models_dir, inf_dir = MODELS_DIR, INFERENCE_DIR
     map_spec = load_inference_spec(inf_dir / "map.toml")
     map_spec = replace(map_spec, split=replace(map_spec.split, **SPLIT))
@@ -56,7 +57,8 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
                             bayes=replace(nuts_spec.bayes, n_segments=6, segment_length=30,
                                           posterior_predictive_draws=10),
                             map=replace(nuts_spec.map, max_epochs=3, patience=3, batch_size=8))
-    cells = [Cell(load_model_spec(models_dir / f"{m}-{r}.toml"), map_spec, seed, "map") for m in PAPER_MEANS for r in RESIDUALS]
+    cells = [Cell(load_model_spec(models_dir / f"{m}-{r}.toml"), map_spec, seed, "map")
+             for m in PAPER_MEANS for r in RESIDUALS]
     cells += [Cell(load_model_spec(models_dir / f"{m}.toml"), closed, seed, "map-closed-loop")
               for m in ("deepar-gibbs", "mlp-gibbs", "idm-se", "hybrid-gibbs")]
     cells += [Cell(load_model_spec(models_dir / f"idm-{r}.toml"), nuts_spec, seed, "nuts") for r in ("se", "gibbs")]

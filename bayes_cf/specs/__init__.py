@@ -56,8 +56,9 @@ from pathlib import Path
 
 from bayes_cf.errors import SpecError
 
-__all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR", "ModelSpec",
-           "PRIOR_NAMES", "Prior", "RESIDUALS", "load_inference_spec", "load_model_spec", "shipped_specs", "spec_path"]
+__all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR",
+           "ModelSpec", "PRIOR_NAMES", "Prior", "RESIDUALS", "load_inference_spec", "load_model_spec", "shipped_specs",
+           "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm", "hybrid")
 #: The means with the IDM's five parameters (``[priors]`` can fix them; the fit reports them).
@@ -202,7 +203,7 @@ class MapSpec:
     rollout_every: float = 5.0     # closed_loop: seconds between rollout starts in a span
     rollout_v_scale: float = 1.0   # closed_loop: speed error (m/s) that counts one unit
     rollout_s_scale: float = 2.0   # closed_loop: gap error (m) that counts one unit
-    rollout_residual: str = "zero"  # closed_loop: what drives the rollouts besides the mean: zero | draws (of the residual)
+    rollout_residual: str = "zero"  # closed_loop: what drives the rollouts besides the mean: zero | draws
 
 
 @dataclass(frozen=True)
@@ -428,7 +429,8 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
         if not v > 0:
             raise SpecError(origin, f"must be positive, got {v}", key=key)
     if not opts.get("correction_bound", 1.0) > 0:
-        raise SpecError(origin, f"must be positive, got {opts['correction_bound']}", key="mean_options.correction_bound")
+        raise SpecError(origin, f"must be positive, got {opts['correction_bound']}",
+                        key="mean_options.correction_bound")
     if not opts.get("delta", 4.0) > 0:
         raise SpecError(origin, f"must be positive, got {opts['delta']}", key="mean_options.delta")
     priors = _priors(t.get("priors"), origin)
