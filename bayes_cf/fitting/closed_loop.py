@@ -65,18 +65,20 @@ def residual_paths(model, batch: ModelBatch, starts: list[int], horizon: int,
     """One draw of the fitted residual over span steps ``k .. k + horizon - 1`` for each start ``k`` and
     segment, ``(len(starts) * n, horizon)`` start-major, detached (no gradient reaches the GP).
 
-    The covariance is the residual's over the span's times; with context scales (Gibbs) it uses the ``l(t)``,
-    ``sigma(t)`` the mean gives on the recorded context.
+    The covariance is the residual's over the span's times; where the mean gives the residual its scales
+    (Gibbs, or a network's heads) it uses the ``l(t)``, ``sigma(t)`` the mean gives on the recorded context.
     """
     with torch.no_grad():
-        out = model.mean_outputs(batch)
         win = torch.tensor(starts)[:, None] + torch.arange(horizon)        # (K, H)
 
         def take(x):  # (n, L) -> (K * n, H), start-major
             return None if x is None else x[:, win].permute(1, 0, 2).reshape(-1, horizon)
 
+        mo = None
+        if model.mean.uses_scales:  # otherwise the residual's own scales: no pass of the mean needed
+            out = model.mean_outputs(batch)
+            mo = MeanOutput(take(out.a), take(out.l), take(out.sigma))
         gp = settings.gp_dtype.value()
-        mo = MeanOutput(take(out.a), take(out.l), take(out.sigma))
         K = model.covariance(take(batch.t).to(gp), mo).to_dense().to(gp)
         scale = K.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)   # a smooth kernel is near singular
         K = K + settings.simulation_jitter.value() * scale[:, None, None] * torch.eye(horizon, dtype=gp)

@@ -26,9 +26,8 @@ from __future__ import annotations
 
 import torch
 
-from bayes_cf.dynamics.idm import idm_acceleration
 from bayes_cf.means.base import MeanOutput
-from bayes_cf.means.idm_mean import IDM_PARAMS, IDMMean
+from bayes_cf.means.idm_mean import IDMMean
 from bayes_cf.means.mlp_mean import MLPMean
 
 __all__ = ["HybridMean"]
@@ -69,13 +68,10 @@ class HybridMean(IDMMean):
         return self.bound * torch.tanh(f.double() / self.bound), l, s
 
     def forward(self, context: torch.Tensor, warmup: int = 0, params: dict | None = None) -> MeanOutput:
-        x = context[:, warmup:].double()
-        p = params if params is not None else self.params()
-        a_idm = idm_acceleration(x[..., 0], x[..., 1], x[..., 2], *(p[n] for n in IDM_PARAMS), delta=self.delta)
         c, l, s = self.correction(context, warmup)
         if not self.uses_scales:
             l = s = None
-        return MeanOutput(a_idm + c, l, s)
+        return MeanOutput(self.idm(context, warmup, params) + c, l, s)
 
     def prime(self, context: torch.Tensor, params: dict | None = None):
         """Outputs at the steps of ``context`` ``(n, W, 3)`` with a full delay window, and the state for

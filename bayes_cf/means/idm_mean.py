@@ -81,13 +81,18 @@ class IDMMean(nn.Module):
         """The five IDM parameters as tensors."""
         return {n: self.param(n) for n in IDM_PARAMS}
 
-    def forward(self, context: torch.Tensor, warmup: int = 0, params: dict | None = None) -> MeanOutput:
+    def idm(self, context: torch.Tensor, warmup: int = 0, params: dict | None = None) -> torch.Tensor:
+        """The IDM's acceleration ``(n, L)`` (float64) over the span of ``context``, at ``params`` or its own."""
         x = context[:, warmup:].double()
         p = params if params is not None else self.params()
-        a = idm_acceleration(x[..., 0], x[..., 1], x[..., 2], *(p[n] for n in IDM_PARAMS), delta=self.delta)
+        return idm_acceleration(x[..., 0], x[..., 1], x[..., 2], *(p[n] for n in IDM_PARAMS), delta=self.delta)
+
+    def forward(self, context: torch.Tensor, warmup: int = 0, params: dict | None = None) -> MeanOutput:
+        a = self.idm(context, warmup, params)
         if not self.uses_scales:
             return MeanOutput(a, None, None)
         if self.truth is not None:
+            x = context[:, warmup:].double()
             l_fn, s_fn = self.truth
             return MeanOutput(a, l_fn(x[..., 0], x[..., 1], x[..., 2]), s_fn(x[..., 0], x[..., 1], x[..., 2]))
         _, l, s = self.heads(self.context(self.scaler(context[:, warmup:])))
