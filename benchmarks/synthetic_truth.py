@@ -50,8 +50,9 @@ def main() -> None:
                          "shipped specs' multi-state one)")
     ap.add_argument("--max-epochs", type=int, default=None)
     ap.add_argument("--rollout-horizon", type=float, default=None, help="closed_loop: seconds per rollout")
-    ap.add_argument("--rollout-residual", default="zero", choices=["zero", "draws"],
-                    help="closed_loop: what drives the rollouts besides the mean (draws: one residual draw each)")
+    ap.add_argument("--rollout-residual", default="draws", choices=["draws", "zero"],
+                    help="closed_loop: what drives the rollouts besides the mean (draws, the default: one residual "
+                         "draw each; zero: the mean alone)")
     ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
                     help="a learning curve: shares of the training pairs' driving time")
     ap.add_argument("--workers", type=int, default=None)
@@ -77,8 +78,8 @@ def main() -> None:
             extra["rollout_residual"] = args.rollout_residual
         inf = replace(base, map=replace(base.map, objective=obj, **extra))
         label = "map" if obj == "likelihood" else "map-closed-loop"
-        if obj == "closed_loop" and args.rollout_residual == "draws":
-            label += "-draws"
+        if obj == "closed_loop" and args.rollout_residual == "zero":
+            label += "-zero"
         specs = [load_model_spec(MODELS_DIR / f"{m}.toml") for m in models]
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
         if args.both_likelihoods:

@@ -157,12 +157,15 @@ def test_closed_loop_fit_records_its_objective(truth_table, tmp_path):
 
     saved = json.loads((tmp_path / "fit.json").read_text())
     assert saved["inference_spec"]["map"]["objective"] == "closed_loop"
-    assert saved["inference_spec"]["map"]["rollout_residual"] == "zero"
-    # with residual draws: recorded, and the same seed gives the same fit
-    drawn = replace(inf, map=replace(inf.map, rollout_residual="draws"))
-    runs = [fit_map(load_model_spec(MODELS / "mlp-se.toml"), drawn, truth_table, seed=0, quiet=True) for _ in range(2)]
-    assert runs[0].history[-1]["train_rollout"] == runs[1].history[-1]["train_rollout"]
-    assert runs[0].history[-1]["train_rollout"] != rec["train_rollout"]
+    assert saved["inference_spec"]["map"]["rollout_residual"] == "draws"  # the default
+    # the same seed gives the same fit with draws; without them (the mean alone) another one, recorded
+    again = fit_map(load_model_spec(MODELS / "mlp-se.toml"), inf, truth_table, seed=0, quiet=True)
+    assert again.history[-1]["train_rollout"] == rec["train_rollout"]
+    alone = replace(inf, map=replace(inf.map, rollout_residual="zero"))
+    zero = fit_map(load_model_spec(MODELS / "mlp-se.toml"), alone, truth_table, out_dir=tmp_path / "zero", seed=0,
+                   quiet=True)
+    assert zero.history[-1]["train_rollout"] != rec["train_rollout"]
+    assert json.loads((tmp_path / "zero" / "fit.json").read_text())["inference_spec"]["map"]["rollout_residual"] == "zero"
     # the paper's objective has no such term
     plain = fit_map(load_model_spec(MODELS / "mlp-se.toml"), replace(inf, map=replace(inf.map, objective="likelihood")),
                     truth_table, seed=0, quiet=True)

@@ -7,10 +7,10 @@ does, so the network never needs to learn a response (measured on ``fhwa-hv``; s
 closed loop nothing then keeps a follower behind its leader.
 
 ``objective = "closed_loop"`` (``[map]`` of the inference spec) adds, to the likelihood per observed step,
-``rollout_weight`` times the free-running error of the mean alone: from starts every ``rollout_every``
-seconds of each span (the model's state read off the recorded context before the start, as in simulation),
-the mean model drives for ``rollout_horizon`` seconds behind the recorded leader with its own simulated
-context ``(s, dv, v)`` as input and the residual at its unconditional mean, zero; the term is
+``rollout_weight`` times the free-running error of the model: from starts every ``rollout_every`` seconds
+of each span (the model's state read off the recorded context before the start, as in simulation), the
+mean model drives for ``rollout_horizon`` seconds behind the recorded leader with its own simulated context
+``(s, dv, v)`` as input, its acceleration perturbed by a draw of the residual (below); the term is
 
 .. math::
 
@@ -22,15 +22,16 @@ update) into the mean's weights. The residual and noise parameters get no gradie
 what the mean must explain, not the GP. This is a regulariser, not a likelihood: the fit is no longer the
 posterior mode of the paper's model, and every output records which objective ran.
 
-``rollout_residual = "draws"`` drives each rollout with one draw of the residual added to the mean's
-acceleration instead of zero, the way a simulation drives the model: a path of the fitted GP over the
+``rollout_residual = "draws"`` (the default) drives each rollout with one draw of the residual added to the
+mean's acceleration, the way a simulation drives the model: a path of the fitted GP over the
 rollout's steps (unconditioned; the Gibbs residual's ``l(t)``, ``sigma(t)`` are those of the recorded span),
 reparameterised as ``L z`` with fixed, detached factors. The term is then the expected error under the
 residual's perturbations, which the mean can only lower by feeding back: braking when a draw has closed the
 gap, speeding up when it has opened it, as a driver does. Without draws, a mean is never asked what to do
 off the recorded path (the perturbations of disturbance injection in imitation learning). Training draws
 come from the fit's seeded generator; validation uses the same draws every epoch (a fixed seed), so the
-early-stopping criterion stays comparable between epochs.
+early-stopping criterion stays comparable between epochs. ``rollout_residual = "zero"`` holds the residual
+at its unconditional mean, zero: the mean drives alone (what this term did before draws existed).
 """
 
 from __future__ import annotations

@@ -203,7 +203,7 @@ class MapSpec:
     rollout_every: float = 5.0     # closed_loop: seconds between rollout starts in a span
     rollout_v_scale: float = 1.0   # closed_loop: speed error (m/s) that counts one unit
     rollout_s_scale: float = 2.0   # closed_loop: gap error (m) that counts one unit
-    rollout_residual: str = "zero"  # closed_loop: what drives the rollouts besides the mean: zero | draws
+    rollout_residual: str = "draws"  # closed_loop: what drives the rollouts besides the mean: draws | zero
 
 
 @dataclass(frozen=True)
