@@ -330,11 +330,12 @@ def _report_parser(sub) -> None:
 def _demo_parser(sub) -> None:
     """``bayes-cf demo``."""
     demo = sub.add_parser("demo", help="run the demo study on the bundled data",
-                          description="The demo study on the bundled fhwa-hv pairs: the twelve MAP fits, three "
+                          description="The demo study on the bundled fhwa-hv pairs: the twelve MAP fits, four "
                                       "closed-loop MAP fits, the pooled Bayesian IDM by NUTS with the SE and Gibbs "
                                       "residuals and by SVI with three guides, the evaluation protocol, a platoon per "
-                                      "model, and the report (report.html, report.md), as a grid of twenty-one cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a "
-                                      "cell failed (its error is in the report and in cells/<cell>/cell.log).")
+                                      "model, and the report (report.html, report.md), as a grid of twenty-one cells "
+                                      "on a Dask LocalCluster. Reruns resume. Exit status 1 when a cell failed (its "
+                                      "error is in the report and in cells/<cell>/cell.log).")
     demo.add_argument("--seed", type=_rule("seed"), default=0,
                       help="seed of the split, the fits and the rollouts (default 0)")
     demo.add_argument("--quick", action="store_true", help="a small, fast version (for tests and CI)")
