@@ -14,7 +14,8 @@ of the context). :func:`mean_diagnostics` measures, on recorded pairs:
   brakes harder when closer and when closing faster: ``da/ds > 0``, ``da/d(dv) < 0``);
 - on a synthetic table (``info["truth"]``), **agreement with the true IDM** (:func:`truth_agreement`);
 - a **degenerate** flag, raised when the explained variance is below :data:`MIN_EXPLAINED` or the mean's
-  spread is below :data:`MIN_SPREAD` of the data's, with the reason in words.
+  spread is below :data:`MIN_SPREAD` of the data's, with the reason in words: nearly constant, or varying
+  (its spread and closing-speed slope given) without tracking the recorded accelerations.
 """
 
 from __future__ import annotations
@@ -111,9 +112,13 @@ def mean_diagnostics(model, table) -> dict:
     reasons = []
     if explained < MIN_EXPLAINED:
         reasons.append(f"explains {explained:.1%} of the acceleration variance (< {MIN_EXPLAINED:.0%})")
+    resp = response_curves(model, table)
     if spread < MIN_SPREAD:
         reasons.append(f"its output varies {spread:.1%} as much as the data (< {MIN_SPREAD:.0%}): nearly constant")
-    resp = response_curves(model, table)
+    elif reasons:  # it varies, but not with the recorded accelerations: say how, so it is not read as constant
+        reasons.append(f"it is not constant (output spread {spread:.2f} of the data's, closing-speed slope "
+                       f"{resp['closing_speed']['slope']:+.2f} 1/s) but teacher-forced tracks the record only with "
+                       f"correlation {corr:.2f} (rescaled it would explain at most {max(corr, 0.0) ** 2:.1%})")
     truth = (table.info or {}).get("truth")
     extra = {"truth": truth_agreement(f, ctx, resp, truth)} if truth and truth.get("idm") else {}
     return {**extra, "steps": int(f.size), "rmse": float(np.sqrt(np.mean((a - f) ** 2))), "data_sd": float(a.std()),
