@@ -55,6 +55,8 @@ def main() -> None:
                          "draw each; zero: the mean alone)")
     ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
                     help="a learning curve: shares of the training pairs' driving time")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="seeds of the split, the fits and the rollouts (each with its own oracle); default 0")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--vehicles", type=int, default=100)
     ap.add_argument("--observation-noise", type=float, default=0.0,
@@ -88,20 +90,21 @@ def main() -> None:
         for f in args.train_fractions or [1.0]:
             lab = label if not args.train_fractions else f"{label}-f{f:g}"
             sp = replace(inf, split=replace(inf.split, train_fraction=f))
-            cells += [Cell(ms, sp, 0, lab) for ms in specs]
+            cells += [Cell(ms, sp, seed, lab) for seed in args.seeds for ms in specs]
     protocol = Protocol(samples=200, platoon_vehicles=args.vehicles, platoon_duration=1000.0, decompose=False)
     out = Path(args.out or ROOT / "reports" / f"synthetic-{args.truth}")
     res = run_grid(cells, table, out, protocol, workers=args.workers, quiet=True)
     crps = res.scores[(res.scores["metric"] == "CRPS") & (res.scores.get("mode", "conditioned") == "conditioned")]
     by_cell = crps.groupby(["cell", "state"])["value"].mean()
     recs = {r["key"]: r for r in res.records if r.get("status") == "done"}
-    oracle = next((k for k, r in recs.items() if r.get("method") == "oracle"), None)
+    oracles = {r["seed"]: k for k, r in recs.items() if r.get("method") == "oracle"}
     for key, r in recs.items():
+        oracle = oracles.get(r["seed"])
         test = (r.get("mean_diagnostics") or {}).get("test", {})
         truth = test.get("truth", {})
         plat = r.get("platoon") or {}
         row = {"bench": "synthetic_truth", "truth": args.truth, "hours": args.hours, "cell": r["name"],
-               "train_hours": r.get("train_hours"),
+               "seed": r["seed"], "train_hours": r.get("train_hours"),
                "crps_v": round(by_cell.get((key, "v"), float("nan")), 4),
                "crps_s": round(by_cell.get((key, "s"), float("nan")), 4)}
         if oracle:
