@@ -199,6 +199,7 @@ def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):
     r = fit_map(spec, inf, fhwa, out_dir=tmp_path / "run", seed=0, quiet=False)
     d = json.loads((tmp_path / "run" / "fit.json").read_text())["mean_diagnostics"]
     assert d["validation"]["degenerate"] is True and "nearly constant" in d["validation"]["reason"]
+    assert d["validation"]["degenerate_kind"] == "constant"
     assert d["validation"]["spread_ratio"] < 0.1 and abs(d["validation"]["explained_variance"]) < 0.05
     assert "the fitted mean is degenerate" in (tmp_path / "run" / "fit.log").read_text()
     assert "the fitted mean is degenerate" in capsys.readouterr().err
@@ -212,4 +213,5 @@ def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):
     # ... and on these records it predicts the next acceleration worse than a constant: flagged, as varying
     assert md["explained_variance"] < 0.05 and md["degenerate"] is True
     assert "nearly constant" not in md["reason"] and "it is not constant" in md["reason"]
+    assert md["degenerate_kind"] == "uninformative"
     assert len(md["response"]["gap"]["x"]) == len(md["response"]["gap"]["a"]) == 25

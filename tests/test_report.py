@@ -183,3 +183,26 @@ def test_report_puts_svi_guides_beside_nuts(tmp_path):
     assert "SVI against NUTS" in rep["sections"]
     md = Path(rep["markdown"]).read_text()
     assert "mean shift (NUTS sd)" in md and "lowrank (idm-se-svi-lowrank-s0)" in md and "normal (idm-se-svi-normal-s0)" in md
+
+
+def test_the_report_tells_a_constant_mean_from_an_uninformative_one():
+    """A mean that hardly varies and one that varies without tracking the record get different warnings."""
+    from bayes_cf.report.build import Report, _means_section
+
+    def diag(ev, spread, kind="absent"):
+        d = {"rmse": 0.8, "explained_variance": ev, "spread_ratio": spread, "correlation": 0.2, "slope_gap": 0.01,
+             "slope_closing_speed": -0.3, "degenerate": ev < 0.05 or spread < 0.1}
+        if kind != "absent":
+            d["degenerate_kind"] = kind
+        return d
+
+    rep = Report("t")
+    rows = [("flat", diag(0.001, 0.004, "constant")), ("wiggly", diag(-0.14, 0.67, "uninformative")),
+            ("good", diag(0.6, 0.8, None)), ("old-flat", diag(0.0, 0.002)), ("old-wiggly", diag(-0.1, 0.5))]
+    _means_section(rep, rows)
+    md, _ = rep.markdown("files")
+    assert "**Warning: 2 constant means** (flat, old-flat)" in md
+    assert "**Warning: 2 uninformative means** (wiggly, old-wiggly)" in md
+    table = md.split("teacher-forced mean diagnostics")[1]
+    assert "| flat |" in table and "**constant**" in table and "**uninformative**" in table
+    assert re.search(r"\| good \|.*\| no \|", table)

@@ -14,8 +14,9 @@ of the context). :func:`mean_diagnostics` measures, on recorded pairs:
   brakes harder when closer and when closing faster: ``da/ds > 0``, ``da/d(dv) < 0``);
 - on a synthetic table (``info["truth"]``), **agreement with the true IDM** (:func:`truth_agreement`);
 - a **degenerate** flag, raised when the explained variance is below :data:`MIN_EXPLAINED` or the mean's
-  spread is below :data:`MIN_SPREAD` of the data's, with the reason in words: nearly constant, or varying
-  (its spread and closing-speed slope given) without tracking the recorded accelerations.
+  spread is below :data:`MIN_SPREAD` of the data's, with the reason in words and its kind
+  (:func:`degenerate_kind`): nearly constant, or varying (its spread and closing-speed slope given) without
+  tracking the recorded accelerations.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ import torch
 
 from bayes_cf.model.batch import to_batch
 
-__all__ = ["MIN_EXPLAINED", "MIN_SPREAD", "mean_diagnostics", "response_curves", "truth_agreement"]
+__all__ = ["MIN_EXPLAINED", "MIN_SPREAD", "degenerate_kind", "mean_diagnostics", "response_curves",
+           "truth_agreement"]
 
 #: A mean explaining less than this share of the acceleration variance is flagged as degenerate.
 MIN_EXPLAINED = 0.05
@@ -125,4 +127,13 @@ def mean_diagnostics(model, table) -> dict:
             "mean_sd": float(f.std()), "explained_variance": explained, "spread_ratio": spread,
             "correlation": corr, "slope_gap": resp["gap"]["slope"],
             "slope_closing_speed": resp["closing_speed"]["slope"], "response": resp,
-            "degenerate": bool(reasons), "reason": "; ".join(reasons)}
+            "degenerate": bool(reasons), "degenerate_kind": degenerate_kind(bool(reasons), spread),
+            "reason": "; ".join(reasons)}
+
+
+def degenerate_kind(degenerate: bool | None, spread: float | None) -> str | None:
+    """``"constant"`` (its output varies less than :data:`MIN_SPREAD` of the data's), ``"uninformative"`` (it
+    varies, but explains less than :data:`MIN_EXPLAINED` teacher-forced) or ``None`` (not degenerate)."""
+    if not degenerate:
+        return None
+    return "constant" if spread is None or not spread >= MIN_SPREAD else "uninformative"

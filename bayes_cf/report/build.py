@@ -234,6 +234,13 @@ def _feature(records: list) -> dict | None:
     return done[0] if done else None
 
 
+def _kind(diag: dict) -> str | None:
+    """A degenerate mean's kind; records written before kinds existed are judged by their spread."""
+    from bayes_cf.model.diagnostics import degenerate_kind
+
+    return diag.get("degenerate_kind") or degenerate_kind(diag.get("degenerate"), diag.get("spread_ratio"))
+
+
 def _means_section(rep: Report, rows: list):
     """What every mean learned: ``rows`` of ``(name, diagnostics)`` (the test pairs' where known)."""
     from bayes_cf.report.figures import response_figure
@@ -242,12 +249,19 @@ def _means_section(rep: Report, rows: list):
     if not rows:
         return
     rep.h("What the mean models learned")
-    bad = [n for n, d in rows if d.get("degenerate")]
-    if bad:
-        rep.p(f"**Warning: {len(bad)} degenerate mean{'s' if len(bad) > 1 else ''}** ({', '.join(bad)}): nearly "
-              "constant or explaining almost none of the acceleration variance, so the residual GP does the work "
-              "and their columns in the tables above describe a Gaussian process with a (nearly) constant mean, "
-              "not the mean model.")
+    kinds = {n: _kind(d) for n, d in rows}
+    constant = [n for n, k in kinds.items() if k == "constant"]
+    uninformative = [n for n, k in kinds.items() if k == "uninformative"]
+    if constant:
+        rep.p(f"**Warning: {len(constant)} constant mean{'s' if len(constant) > 1 else ''}** ({', '.join(constant)}): "
+              "the output hardly varies with the context, so the residual GP does the work and their columns in "
+              "the tables above describe a Gaussian process with a (nearly) constant mean, not the mean model.")
+    if uninformative:
+        rep.p(f"**Warning: {len(uninformative)} uninformative mean{'s' if len(uninformative) > 1 else ''}** "
+              f"({', '.join(uninformative)}): the output varies with the context (see its spread and slopes) but, "
+              "fed the recorded context, predicts the recorded accelerations hardly better than their average, or "
+              "worse: either the context says little about the next acceleration on these records, or the mean "
+              "was trained for something else (the closed-loop objective, in the cells table).")
     rep.p("The teacher-forced mean (fed the recorded context, as in training) against the recorded acceleration: "
           "its RMSE, the share of the acceleration variance it explains, its spread relative to the data's, and "
           "the slopes of its response to the gap (positive: brakes harder when closer) and to the closing speed "
@@ -255,7 +269,7 @@ def _means_section(rep: Report, rows: list):
     table = pd.DataFrame([{"model": n, "RMSE": d.get("rmse"), "explained variance": d.get("explained_variance"),
                            "spread ratio": d.get("spread_ratio"), "correlation": d.get("correlation"),
                            "da/ds": d.get("slope_gap"), "da/d(dv)": d.get("slope_closing_speed"),
-                           "degenerate": "**yes**" if d.get("degenerate") else "no",
+                           "degenerate": f"**{kinds[n]}**" if kinds[n] else "no",
                            **({"explained true mean": d["truth"].get("explained_true_mean"),
                                "gap response RMSE": d["truth"].get("gap_response_rmse"),
                                "dv response RMSE": d["truth"].get("closing_speed_response_rmse")}
