@@ -165,7 +165,8 @@ def test_closed_loop_fit_records_its_objective(truth_table, tmp_path):
     zero = fit_map(load_model_spec(MODELS / "mlp-se.toml"), alone, truth_table, out_dir=tmp_path / "zero", seed=0,
                    quiet=True)
     assert zero.history[-1]["train_rollout"] != rec["train_rollout"]
-    assert json.loads((tmp_path / "zero" / "fit.json").read_text())["inference_spec"]["map"]["rollout_residual"] == "zero"
+    zero_spec = json.loads((tmp_path / "zero" / "fit.json").read_text())["inference_spec"]
+    assert zero_spec["map"]["rollout_residual"] == "zero"
     # the paper's objective has no such term
     plain = fit_map(load_model_spec(MODELS / "mlp-se.toml"), replace(inf, map=replace(inf.map, objective="likelihood")),
                     truth_table, seed=0, quiet=True)
