@@ -50,9 +50,9 @@ def main() -> None:
                          "shipped specs' multi-state one)")
     ap.add_argument("--max-epochs", type=int, default=None)
     ap.add_argument("--rollout-horizon", type=float, default=None, help="closed_loop: seconds per rollout")
-    ap.add_argument("--rollout-residual", default="draws", choices=["draws", "zero"],
+    ap.add_argument("--rollout-residual", nargs="+", default=["draws"], choices=["draws", "zero"],
                     help="closed_loop: what drives the rollouts besides the mean (draws, the default: one residual "
-                         "draw each; zero: the mean alone)")
+                         "draw each; zero: the mean alone); both values give both cells in one grid")
     ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
                     help="a learning curve: shares of the training pairs' driving time")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
@@ -72,15 +72,18 @@ def main() -> None:
     idm_objectives = args.idm_objectives or args.objectives
     other = {"multistate": "accel", "accel": "multistate"}
     cells = []
-    for obj in dict.fromkeys(args.objectives + idm_objectives):
+    variants = [(obj, None) for obj in dict.fromkeys(args.objectives + idm_objectives) if obj == "likelihood"]
+    if "closed_loop" in args.objectives + idm_objectives:
+        variants += [("closed_loop", rr) for rr in dict.fromkeys(args.rollout_residual)]
+    for obj, residual in variants:
         extra = {"max_epochs": args.max_epochs} if args.max_epochs else {}
         if args.rollout_horizon:
             extra["rollout_horizon"] = args.rollout_horizon
         if obj == "closed_loop":
-            extra["rollout_residual"] = args.rollout_residual
+            extra["rollout_residual"] = residual
         inf = replace(base, map=replace(base.map, objective=obj, **extra))
         label = "map" if obj == "likelihood" else "map-closed-loop"
-        if obj == "closed_loop" and args.rollout_residual == "zero":
+        if residual == "zero":
             label += "-zero"
         specs = [load_model_spec(MODELS_DIR / f"{m}.toml") for m in models]
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
@@ -91,6 +94,7 @@ def main() -> None:
             lab = label if not args.train_fractions else f"{label}-f{f:g}"
             sp = replace(inf, split=replace(inf.split, train_fraction=f))
             cells += [Cell(ms, sp, seed, lab) for seed in args.seeds for ms in specs]
+    cells.sort(key=lambda c: -c.inference.split.train_fraction)  # the longest fits first: workers finish together
     protocol = Protocol(samples=200, platoon_vehicles=args.vehicles, platoon_duration=1000.0, decompose=False)
     out = Path(args.out or ROOT / "reports" / f"synthetic-{args.truth}")
     res = run_grid(cells, table, out, protocol, workers=args.workers, quiet=True)
