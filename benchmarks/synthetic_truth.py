@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from bayes_cf.data import load  # noqa: E402
 from bayes_cf.experiment.grid import Cell, Protocol, run_grid  # noqa: E402
-from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR, load_inference_spec, load_model_spec  # noqa: E402
+from bayes_cf.specs import INFERENCE_DIR, load_inference_spec, load_model_spec  # noqa: E402
 
 KERNEL = {"idm-se": "se", "idm-gibbs": "gibbs"}
 
@@ -43,8 +43,8 @@ def main() -> None:
     ap.add_argument("--objectives", nargs="+", default=["likelihood"], choices=["likelihood", "closed_loop"])
     ap.add_argument("--idm-objectives", nargs="+", default=None, choices=["likelihood", "closed_loop"],
                     help="the IDM's objectives, when they differ from the neural means' (default: --objectives)")
-    ap.add_argument("--models", nargs="+", default=None, help="model spec stems (default: the IDM with the "
-                    "truth's kernel, deepar-gibbs, mlp-gibbs)")
+    ap.add_argument("--models", nargs="+", default=None, help="model specs, shipped names or files (default: the "
+                    "IDM with the truth's kernel, deepar-gibbs, mlp-gibbs)")
     ap.add_argument("--both-likelihoods", action="store_true",
                     help="fit the IDM under the other likelihood too (the paper's acceleration-only one beside the "
                          "shipped specs' multi-state one)")
@@ -85,7 +85,7 @@ def main() -> None:
         label = "map" if obj == "likelihood" else "map-closed-loop"
         if residual == "zero":
             label += "-zero"
-        specs = [load_model_spec(MODELS_DIR / f"{m}.toml") for m in models]
+        specs = [load_model_spec(m) for m in models]  # a shipped name or a spec file
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
         if args.both_likelihoods:
             specs += [replace(ms, name=f"{ms.name}-{other[ms.likelihood]}", likelihood=other[ms.likelihood])
