@@ -4,6 +4,7 @@ pushes forward as hard as it may (where a plain network mean that does the same 
 
 import io
 
+import numpy as np
 import pytest
 import torch
 
@@ -22,9 +23,10 @@ def _context(n=4, steps=40, seed=0):
     return (lo + span * torch.rand(n, steps, 3, generator=g)).float()
 
 
-def _hybrid(residual="se", **options):
+def _hybrid(residual="se", seed=0, **options):
     spec = ModelSpec.from_dict({"name": f"hybrid-{residual}", "mean": "hybrid", "residual": residual,
                                 "mean_options": options})
+    torch.manual_seed(seed)  # the network's initial weights
     return CarFollowingModel(spec, DT).eval()
 
 
@@ -46,16 +48,20 @@ def test_the_correction_never_exceeds_its_bound():
     assert out.l is None and out.sigma is None     # a stationary residual uses its own scales
 
 
-def test_near_zero_the_correction_is_the_network_itself():
-    m = _hybrid(correction_bound=2.0)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_near_zero_the_correction_is_the_network_itself(seed):
+    m = _hybrid(correction_bound=2.0, seed=seed)
     ctx = _context()
     with torch.no_grad():
-        corr = m.mean(ctx, 9).a - _idm_part(m, ctx, 9)
+        idm = _idm_part(m, ctx, 9)
+        corr = m.mean(ctx, 9).a - idm
         f, _, _ = m.mean.net(ctx, 9)
     f = f.double()
     assert f.abs().max() < 0.5                      # the heads start small
-    # c tanh(f / c) = f - f^3 / (3 c^2) + ...: the network's own output up to the cubic term
-    assert ((corr - f).abs() <= f.abs() ** 3 / (3 * 2.0 ** 2) + 1e-7).all()
+    # c tanh(f / c) = f - f^3 / (3 c^2) + ...: the network's own output up to the cubic term, and the float32
+    # rounding of the sum (the IDM part reaches hundreds of m/s^2 at the context's shortest gaps)
+    rounding = 4 * torch.finfo(torch.float32).eps * (idm.abs() + f.abs()) + 1e-7
+    assert ((corr - f).abs() <= f.abs() ** 3 / (3 * 2.0 ** 2) + rounding).all()
 
 
 def test_steps_reproduce_the_teacher_forced_forward():
@@ -127,3 +133,14 @@ def test_in_closed_loop_the_idm_brakes_through_a_network_pushing_forward():
         mlp.residual.sigma = 0.05
     crash = simulate_platoon(mlp, n_vehicles=8, duration=200.0, leader=leader, seed=0)
     assert crash.safety()["collisions"] > 0
+
+
+@pytest.mark.parametrize("mean", ["mlp", "hybrid"])
+def test_a_platoon_primes_a_delay_embedding_whose_warmup_is_the_least_allowed(mean):
+    """A spec may give a delay embedding of ``d`` steps a warm-up of ``d - 1``; the platoon still starts."""
+    spec = ModelSpec.from_dict({"name": f"{mean}-se", "mean": mean, "residual": "se",
+                                "mean_options": {"delay": 12}, "segments": {"warmup": 11}})
+    model = CarFollowingModel(spec, DT).eval()
+    leader = TrapezoidLeader(v_high=15.0, v_low=10.0, t_start=5.0, ramp_down=5.0, hold=5.0, ramp_up=5.0)
+    pl = simulate_platoon(model, n_vehicles=3, duration=30.0, leader=leader, seed=0)
+    assert pl.v.shape == (4, 151) and np.isfinite(pl.v).all()

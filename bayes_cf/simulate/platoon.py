@@ -182,7 +182,8 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
     dt, N = model.dt, int(n_vehicles)
     K = int(round(duration / dt))
     t = np.arange(K + 1) * dt
-    warm = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1) - 1, 1)
+    # priming a delay embedding needs one full window: delay steps (a spec may give it delay - 1 of warm-up)
+    warm = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1), 1)
     with torch.no_grad():
         v_start = float(leader.speed(0.0))
         s_eq = _equilibrium_gap(model, v_start, warm)
