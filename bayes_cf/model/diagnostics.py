@@ -136,4 +136,4 @@ def degenerate_kind(degenerate: bool | None, spread: float | None) -> str | None
     varies, but explains less than :data:`MIN_EXPLAINED` teacher-forced) or ``None`` (not degenerate)."""
     if not degenerate:
         return None
-    return "constant" if spread is None or not spread >= MIN_SPREAD else "uninformative"
+    return "constant" if spread is None or spread < MIN_SPREAD else "uninformative"  # as mean_diagnostics judges
