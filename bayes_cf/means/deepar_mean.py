@@ -31,6 +31,8 @@ class DeepARMean(nn.Module):
     """
 
     uses_scales = True
+    #: The least warm-up :meth:`forward` accepts (the LSTM's state starts at zero, so any).
+    min_warmup = 0
 
     def __init__(self, hidden: int = 64, layers: int = 1, dropout: float = 0.1, head_hidden: int = 32,
                  init_lengthscale: float = 1.0, init_sigma: float = 0.3):

@@ -62,6 +62,11 @@ class HybridMean(IDMMean):
         del self.scaler
         self.scaler = self.net.scaler   # one set of training statistics (and range) for the whole mean
 
+    @property
+    def min_warmup(self) -> int:
+        """The least warm-up :meth:`forward` accepts: the correction network's, ``delay - 1``."""
+        return self.net.min_warmup
+
     def correction(self, context: torch.Tensor, warmup: int = 0):
         """The bounded correction ``c tanh(F / c)`` over the span ``(n, L)`` and the network's ``l``, ``sigma``."""
         f, l, s = self.net(context, warmup)

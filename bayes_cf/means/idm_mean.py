@@ -41,6 +41,8 @@ class IDMMean(nn.Module):
 
     #: The parameters a spec can give priors or fix (``model.spec.priors``).
     IDM_NAMES = IDM_PARAMS
+    #: The least warm-up :meth:`forward` accepts: the IDM reads the current context only.
+    min_warmup = 0
 
     def __init__(self, v0=30.0, T=1.2, s0=2.0, a=1.0, b=1.5, delta: float = 4.0, context_net: bool = False,
                  context_hidden: int = 16, init_lengthscale: float = 1.0, init_sigma: float = 0.3,

@@ -38,6 +38,11 @@ class MLPMean(nn.Module):
         self.body = nn.Sequential(*layers)
         self.heads = AccelScaleHeads(width, head_hidden, init_lengthscale, init_sigma)
 
+    @property
+    def min_warmup(self) -> int:
+        """The least warm-up :meth:`forward` accepts: ``delay - 1`` steps complete the first step's window."""
+        return self.delay - 1
+
     def embed(self, context: torch.Tensor, warmup: int) -> torch.Tensor:
         """``(n, L, 3 * delay)``: for each span step, the flattened last ``delay`` context rows."""
         if warmup < self.delay - 1:

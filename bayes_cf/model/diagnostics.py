@@ -39,7 +39,7 @@ def _teacher_forced(model, table, with_context: bool = False):
     from bayes_cf.data.segments import segment
 
     s = model.spec.segments
-    segs = segment(table, length=s.length, warmup=max(s.warmup, getattr(model.mean, "delay", 1) - 1),
+    segs = segment(table, length=s.length, warmup=max(s.warmup, model.mean.min_warmup),
                    min_span=min(s.min_span, s.length), lengths="pow2")
     pred, obs, ctx = [], [], []
     with torch.no_grad():
@@ -88,7 +88,7 @@ def response_curves(model, table, points: int = 25) -> dict:
     s_med, v_med = float(q[1, 0]), float(q[1, 2])
     gaps = np.linspace(max(q[0, 0], 0.5), q[2, 0], points)
     dvs = np.linspace(q[0, 1], q[2, 1], points)
-    warm = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1) - 1, 1)
+    warm = max(model.spec.segments.warmup, model.mean.min_warmup, 1)
     ctx_s = np.stack([gaps, np.zeros(points), np.full(points, v_med)], -1)
     ctx_dv = np.stack([np.full(points, s_med), dvs, np.full(points, v_med)], -1)
     out = {}

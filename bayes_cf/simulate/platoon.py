@@ -21,7 +21,7 @@ import torch
 
 from bayes_cf import settings
 from bayes_cf.likelihoods import SlidingConditioner, unobserved_variance
-from bayes_cf.means import MeanOutput
+from bayes_cf.means import MeanOutput, priming_steps
 from bayes_cf.simulate.physics import PhysicalLimits, outside_training
 from bayes_cf.simulate.rollout import GAP_FLOOR, advance, default_history
 
@@ -182,8 +182,7 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
     dt, N = model.dt, int(n_vehicles)
     K = int(round(duration / dt))
     t = np.arange(K + 1) * dt
-    # priming a delay embedding needs one full window: delay steps (a spec may give it delay - 1 of warm-up)
-    warm = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1), 1)
+    warm = priming_steps(model.mean, model.spec.segments.warmup)  # a delay embedding: one full window
     with torch.no_grad():
         v_start = float(leader.speed(0.0))
         s_eq = _equilibrium_gap(model, v_start, warm)

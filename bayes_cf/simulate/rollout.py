@@ -234,7 +234,7 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     draws = {k: np.asarray(v, dtype=float).reshape(M) for k, v in (draws or {}).items()}
     with torch.no_grad():
         history = _own_history(model, draws) if history is None else history
-        W = max(model.spec.segments.warmup, getattr(model.mean, "delay", 1) - 1) + (history or 50)
+        W = max(model.spec.segments.warmup, model.mean.min_warmup) + (history or 50)
         if starts is None:
             starts = forecast_starts(table, max(int(round(first_start / dt)), W), every, horizon)
         _check_starts(table, starts, W, horizon)
