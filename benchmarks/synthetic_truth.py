@@ -53,6 +53,9 @@ def main() -> None:
     ap.add_argument("--rollout-residual", nargs="+", default=["draws"], choices=["draws", "zero"],
                     help="closed_loop: what drives the rollouts besides the mean (draws, the default: one residual "
                          "draw each; zero: the mean alone); both values give both cells in one grid")
+    ap.add_argument("--rollout-dropout", nargs="+", default=["off"], choices=["off", "on"],
+                    help="closed_loop: the networks' dropout while they drive the rollouts (off, the default, as "
+                         "in a simulation; on: training mode); both values give both cells")
     ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
                     help="a learning curve: shares of the training pairs' driving time")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
@@ -74,17 +77,18 @@ def main() -> None:
     cells = []
     variants = [(obj, None) for obj in dict.fromkeys(args.objectives + idm_objectives) if obj == "likelihood"]
     if "closed_loop" in args.objectives + idm_objectives:
-        variants += [("closed_loop", rr) for rr in dict.fromkeys(args.rollout_residual)]
-    for obj, residual in variants:
+        variants += [("closed_loop", (rr, rd)) for rr in dict.fromkeys(args.rollout_residual)
+                     for rd in dict.fromkeys(args.rollout_dropout)]
+    for obj, rollout in variants:
         extra = {"max_epochs": args.max_epochs} if args.max_epochs else {}
         if args.rollout_horizon:
             extra["rollout_horizon"] = args.rollout_horizon
-        if obj == "closed_loop":
-            extra["rollout_residual"] = residual
-        inf = replace(base, map=replace(base.map, objective=obj, **extra))
         label = "map" if obj == "likelihood" else "map-closed-loop"
-        if residual == "zero":
-            label += "-zero"
+        if obj == "closed_loop":
+            extra["rollout_residual"], dropout = rollout
+            extra["rollout_dropout"] = dropout == "on"
+            label += "-zero" * (rollout[0] == "zero") + "-dropout" * (dropout == "on")
+        inf = replace(base, map=replace(base.map, objective=obj, **extra))
         specs = [load_model_spec(m) for m in models]  # a shipped name or a spec file
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
         if args.both_likelihoods:

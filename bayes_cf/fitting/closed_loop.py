@@ -32,9 +32,19 @@ off the recorded path (the perturbations of disturbance injection in imitation l
 come from the fit's seeded generator; validation uses the same draws every epoch (a fixed seed), so the
 early-stopping criterion stays comparable between epochs. ``rollout_residual = "zero"`` holds the residual
 at its unconditional mean, zero: the mean drives alone (what this term did before draws existed).
+
+The networks drive the rollouts with dropout off (``rollout_dropout = false``, the default), as they
+drive a simulation after the fit: dropout stays the teacher-forced term's regulariser, but in the
+free-running term it would add a random perturbation of the mean at every step that no simulation has,
+and the term would train the mean of a noisier controller than the one that drives. Gradients are the
+same either way (evaluation mode switches dropout off, nothing else in these networks).
+``rollout_dropout = true`` keeps the networks in training mode in the rollouts (what ran before the
+option existed).
 """
 
 from __future__ import annotations
+
+from contextlib import contextmanager
 
 import torch
 
@@ -88,9 +98,22 @@ def residual_paths(model, batch: ModelBatch, starts: list[int], horizon: int,
         return (L @ z)[..., 0]
 
 
+@contextmanager
+def _dropout(module: torch.nn.Module, on: bool):
+    """Run the block with ``module`` in training mode (``on``) or evaluation mode, then restore every
+    submodule's own mode."""
+    modes = [(m, m.training) for m in module.modules()]
+    module.train(on)
+    try:
+        yield
+    finally:
+        for m, mode in modes:
+            m.training = mode
+
+
 def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale: float = 1.0,
                      s_scale: float = 2.0, residual: str = "zero",
-                     generator: torch.Generator | None = None) -> torch.Tensor | None:
+                     generator: torch.Generator | None = None, dropout: bool = False) -> torch.Tensor | None:
     """The free-running term of one batch (a scalar tensor), or ``None`` when no span is long enough.
 
     Parameters
@@ -106,15 +129,22 @@ def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale
         :data:`ROLLOUT_RESIDUALS`: ``"zero"``, or ``"draws"`` (one draw of the residual per rollout, from
         ``generator``; see the module).
     generator : torch.Generator, optional
+    dropout : bool
+        Keep the networks' dropout on while they drive (training mode); off by default (see the module).
     """
     if residual not in ROLLOUT_RESIDUALS:
         raise ValueError(f"residual must be one of {', '.join(ROLLOUT_RESIDUALS)}, got {residual!r}")
     starts = rollout_starts(batch.length, horizon, every)
     if not starts:
         return None
-    W, dt = batch.warmup, batch.dt
-    if W < 1:
+    if batch.warmup < 1:
         raise ValueError("the closed-loop objective needs a warm-up of at least one step")
+    with _dropout(model.mean, dropout and model.mean.training):
+        return _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generator)
+
+
+def _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generator) -> torch.Tensor:
+    W, dt = batch.warmup, batch.dt
     mean = model.mean
     ctx = batch.context                                      # (n, W + L, 3) float32
     dtype = batch.v.dtype

@@ -131,7 +131,8 @@ def _rollout_term(model: CarFollowingModel, batch, ms, dt: float, gen: torch.Gen
         return None
     return closed_loop_loss(model, batch, horizon=max(1, round(ms.rollout_horizon / dt)),
                             every=max(1, round(ms.rollout_every / dt)), v_scale=ms.rollout_v_scale,
-                            s_scale=ms.rollout_s_scale, residual=ms.rollout_residual, generator=gen)
+                            s_scale=ms.rollout_s_scale, residual=ms.rollout_residual, generator=gen,
+                            dropout=ms.rollout_dropout)
 
 
 def evaluate_rollout(model: CarFollowingModel, groups, ms, dt: float, batch_size: int = 256) -> float | None:
