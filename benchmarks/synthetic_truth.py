@@ -53,9 +53,9 @@ def main() -> None:
     ap.add_argument("--rollout-residual", nargs="+", default=["draws"], choices=["draws", "zero"],
                     help="closed_loop: what drives the rollouts besides the mean (draws, the default: one residual "
                          "draw each; zero: the mean alone); both values give both cells in one grid")
-    ap.add_argument("--rollout-dropout", nargs="+", default=["off"], choices=["off", "on"],
-                    help="closed_loop: the networks' dropout while they drive the rollouts (off, the default, as "
-                         "in a simulation; on: training mode); both values give both cells")
+    ap.add_argument("--rollout-dropout", nargs="+", default=["on"], choices=["on", "off"],
+                    help="closed_loop: the networks' dropout while they drive the rollouts (on, the default: "
+                         "training mode; off: as in a simulation); both values give both cells")
     ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
                     help="a learning curve: shares of the training pairs' driving time")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
@@ -87,7 +87,7 @@ def main() -> None:
         if obj == "closed_loop":
             extra["rollout_residual"], dropout = rollout
             extra["rollout_dropout"] = dropout == "on"
-            label += "-zero" * (rollout[0] == "zero") + "-dropout" * (dropout == "on")
+            label += "-zero" * (rollout[0] == "zero") + "-evalmode" * (dropout == "off")
         inf = replace(base, map=replace(base.map, objective=obj, **extra))
         specs = [load_model_spec(m) for m in models]  # a shipped name or a spec file
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]

@@ -96,9 +96,9 @@ def test_with_residual_draws_the_loss_is_the_reference_driven_by_the_same_draws(
 
 
 @pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-gibbs"])
-def test_the_networks_drive_the_rollouts_with_dropout_off_unless_asked(truth_table, name):
-    """By default a network in training mode drives the rollouts as in evaluation mode (dropout off, as a
-    simulation drives it) and is left in training mode; ``dropout=True`` keeps dropout on while it drives."""
+def test_the_networks_drive_the_rollouts_with_dropout_off_when_asked(truth_table, name):
+    """With ``dropout=False`` a network in training mode drives the rollouts as in evaluation mode (dropout
+    off, as a simulation drives it) and is left in training mode; by default dropout stays on."""
     torch.manual_seed(0)
     spec = load_model_spec(MODELS / f"{name}.toml")
     spec = replace(spec, mean_options={**spec.mean_options, "dropout": 0.5})
@@ -109,9 +109,9 @@ def test_the_networks_drive_the_rollouts_with_dropout_off_unless_asked(truth_tab
         model.eval()
         want = closed_loop_loss(model, batch, 25, 20)
         model.train()
-        off = [closed_loop_loss(model, batch, 25, 20) for _ in range(2)]
+        off = [closed_loop_loss(model, batch, 25, 20, dropout=False) for _ in range(2)]
         assert model.training and all(m.training for m in model.mean.modules())
-        on = [float(closed_loop_loss(model, batch, 25, 20, dropout=True)) for _ in range(3)]
+        on = [float(closed_loop_loss(model, batch, 25, 20)) for _ in range(3)]
         assert model.training and all(m.training for m in model.mean.modules())
     torch.testing.assert_close(off[0], want, rtol=0, atol=0)
     torch.testing.assert_close(off[1], want, rtol=0, atol=0)
@@ -181,7 +181,7 @@ def test_closed_loop_fit_records_its_objective(truth_table, tmp_path):
     saved = json.loads((tmp_path / "fit.json").read_text())
     assert saved["inference_spec"]["map"]["objective"] == "closed_loop"
     assert saved["inference_spec"]["map"]["rollout_residual"] == "draws"  # the default
-    assert saved["inference_spec"]["map"]["rollout_dropout"] is False  # the networks drive with dropout off
+    assert saved["inference_spec"]["map"]["rollout_dropout"] is True  # the networks drive in training mode
     # the same seed gives the same fit with draws; without them (the mean alone) another one, recorded
     again = fit_map(load_model_spec(MODELS / "mlp-se.toml"), inf, truth_table, seed=0, quiet=True)
     assert again.history[-1]["train_rollout"] == rec["train_rollout"]

@@ -33,13 +33,13 @@ come from the fit's seeded generator; validation uses the same draws every epoch
 early-stopping criterion stays comparable between epochs. ``rollout_residual = "zero"`` holds the residual
 at its unconditional mean, zero: the mean drives alone (what this term did before draws existed).
 
-The networks drive the rollouts with dropout off (``rollout_dropout = false``, the default), as they
-drive a simulation after the fit: dropout stays the teacher-forced term's regulariser, but in the
-free-running term it would add a random perturbation of the mean at every step that no simulation has,
-and the term would train the mean of a noisier controller than the one that drives. Gradients are the
-same either way (evaluation mode switches dropout off, nothing else in these networks).
-``rollout_dropout = true`` keeps the networks in training mode in the rollouts (what ran before the
-option existed).
+The networks drive the rollouts in training mode, dropout on (``rollout_dropout = true``, the default).
+``rollout_dropout = false`` switches dropout off while they drive, as they drive a simulation after the
+fit (evaluation mode switches dropout off, nothing else in these networks), so the term trains the
+controller that will drive rather than a randomly perturbed one. Measured on 5.3-5.9 hours of the
+IDM + Gibbs truth (two seeds, the README), it is no better: DeepAR + Gibbs and MLP + Gibbs move by as much
+as between seeds, and the MLP's platoon collided more on one seed. What helps is a network trained
+without dropout altogether (``[mean_options] dropout = 0``).
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def _dropout(module: torch.nn.Module, on: bool):
 
 def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale: float = 1.0,
                      s_scale: float = 2.0, residual: str = "zero",
-                     generator: torch.Generator | None = None, dropout: bool = False) -> torch.Tensor | None:
+                     generator: torch.Generator | None = None, dropout: bool = True) -> torch.Tensor | None:
     """The free-running term of one batch (a scalar tensor), or ``None`` when no span is long enough.
 
     Parameters
@@ -130,7 +130,8 @@ def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale
         ``generator``; see the module).
     generator : torch.Generator, optional
     dropout : bool
-        Keep the networks' dropout on while they drive (training mode); off by default (see the module).
+        Keep the networks' dropout on while they drive (in training mode, the default); ``False`` drives
+        them in evaluation mode (see the module).
     """
     if residual not in ROLLOUT_RESIDUALS:
         raise ValueError(f"residual must be one of {', '.join(ROLLOUT_RESIDUALS)}, got {residual!r}")

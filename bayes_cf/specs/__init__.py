@@ -204,7 +204,7 @@ class MapSpec:
     rollout_v_scale: float = 1.0   # closed_loop: speed error (m/s) that counts one unit
     rollout_s_scale: float = 2.0   # closed_loop: gap error (m) that counts one unit
     rollout_residual: str = "draws"  # closed_loop: what drives the rollouts besides the mean: draws | zero
-    rollout_dropout: bool = False    # closed_loop: the networks' dropout on while they drive the rollouts
+    rollout_dropout: bool = True     # closed_loop: the networks' dropout on while they drive the rollouts
 
 
 @dataclass(frozen=True)
