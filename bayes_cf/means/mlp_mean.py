@@ -20,13 +20,15 @@ class MLPMean(nn.Module):
     hidden, depth : int
         Width and number of SiLU hidden layers.
     dropout : float
+        After each hidden layer (default 0: the paper gives dropout for DeepAR only, and an MLP trained with
+        0.1 drove its platoon into collisions more often under the closed-loop objective; README).
     head_hidden : int
     init_lengthscale, init_sigma : float
     """
 
     uses_scales = True
 
-    def __init__(self, delay: int = 10, hidden: int = 64, depth: int = 2, dropout: float = 0.1,
+    def __init__(self, delay: int = 10, hidden: int = 64, depth: int = 2, dropout: float = 0.0,
                  head_hidden: int = 32, init_lengthscale: float = 1.0, init_sigma: float = 0.3):
         super().__init__()
         self.delay = int(delay)

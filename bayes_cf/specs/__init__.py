@@ -79,7 +79,7 @@ METHODS = ("map", "nuts", "svi", "oracle")
 #: Hyperparameters each mean accepts, with defaults (the paper's where it gives them).
 MEAN_KEYS = {
     "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "head_hidden": 32},
-    "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.1, "head_hidden": 32},
+    "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.0, "head_hidden": 32},
     "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "delta": 4.0, "context_hidden": 16,
             "scales": "network"},
     # the IDM plus an MLP correction bounded by correction_bound (m/s^2): bayes_cf/means/hybrid_mean.py
