@@ -50,6 +50,8 @@ def main() -> None:
                          "shipped specs' multi-state one)")
     ap.add_argument("--max-epochs", type=int, default=None)
     ap.add_argument("--rollout-horizon", type=float, default=None, help="closed_loop: seconds per rollout")
+    ap.add_argument("--rollout-s-scale", type=float, default=None,
+                    help="closed_loop: the gap error (m) that counts one unit (the spec's 2 m by default)")
     ap.add_argument("--rollout-residual", nargs="+", default=["draws"], choices=["draws", "zero"],
                     help="closed_loop: what drives the rollouts besides the mean (draws, the default: one residual "
                          "draw each; zero: the mean alone); both values give both cells in one grid")
@@ -83,6 +85,8 @@ def main() -> None:
         extra = {"max_epochs": args.max_epochs} if args.max_epochs else {}
         if args.rollout_horizon:
             extra["rollout_horizon"] = args.rollout_horizon
+        if args.rollout_s_scale:
+            extra["rollout_s_scale"] = args.rollout_s_scale
         label = "map" if obj == "likelihood" else "map-closed-loop"
         if obj == "closed_loop":
             extra["rollout_residual"], dropout = rollout
