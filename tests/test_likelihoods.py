@@ -185,6 +185,51 @@ def test_sliding_conditioner_agrees_with_scratch(name, rule):
         assert cond.P.shape[0] == 1            # stayed shared
 
 
+
+def _walking_scales_window(refresh, N=16, H=10, steps=1000):
+    """Push ``steps`` draws into a Gibbs window whose l(t), sigma(t) random-walk (as a network's heads do along
+    a simulated path, from 0.08 to 2.7 s and 0.37 to 13 m/s^2); the largest relative error of the window's
+    inverse against a from-scratch one, checked every 100 pushes between refreshes."""
+    from bayes_cf import settings
+    from bayes_cf.likelihoods import unobserved_variance
+    from bayes_cf.likelihoods.conditioning import _kernel_dense
+
+    k = make_residual("gibbs")
+    g = torch.Generator().manual_seed(0)
+    walk = torch.zeros(N, 2, dtype=D)
+    lo, hi = torch.tensor([-2.5, -1.0], dtype=D), torch.tensor([1.0, 2.6], dtype=D)
+
+    def inputs(i):
+        nonlocal walk
+        walk = torch.minimum(torch.maximum(walk + torch.randn(N, 2, generator=g, dtype=D) * torch.tensor(
+            [0.05, 0.1], dtype=D), lo), hi)
+        return torch.cat([torch.full((N, 1), i * 0.2, dtype=D), walk.exp()], -1)[:, None]
+
+    X = torch.cat([inputs(i) for i in range(-H, 0)], 1)
+    worst = 0.0
+    with torch.no_grad():
+        cond = SlidingConditioner(k, X, torch.zeros(N, H, dtype=D), 0.1, refresh=refresh,
+                                  history_var=unobserved_variance(k.forward(X, X, diag=True)))
+        for i in range(steps):
+            xn = inputs(i)
+            m, v = cond.predict(xn)
+            cond.push(xn, m + v.sqrt() * torch.randn(N, generator=g, dtype=D))
+            if i % 100 == 94:   # mid-way between refreshes
+                K = _kernel_dense(k, cond.X, cond.X)
+                kss = K.diagonal(dim1=-2, dim2=-1)
+                exact = torch.linalg.inv(K + torch.diag_embed(settings.simulation_jitter.value() * kss))
+                err = (cond.P - exact).abs().amax((-2, -1)) / exact.abs().amax((-2, -1))
+                worst = max(worst, float(err.max()))
+    return worst
+
+
+def test_refreshing_keeps_a_long_sliding_window_exact():
+    """On an ill-conditioned window (condition numbers ~1e7) the rank-one updates drift over a thousand
+    pushes to a relative error of percents; refactored every ``H`` pushes it stays under 1e-3."""
+    assert _walking_scales_window(refresh=None) > 1e-2
+    assert _walking_scales_window(refresh=10) < 1e-3
+
+
 def test_paper_rule_is_the_nugget_on_every_slot():
     """conditioning="paper" is exactly the old rule: scratch conditioning with sigma_0 on every slot."""
     N, H, steps = 3, 10, 25

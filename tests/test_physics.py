@@ -140,3 +140,28 @@ def test_old_checkpoints_without_the_training_range_still_load(tmp_path):
     m2 = _idm()
     m2.load_state_dict(state)
     assert torch.isnan(m2.mean.scaler.quantiles).all()
+
+
+
+def test_a_platoon_refactors_its_residual_window():
+    """The platoon's sliding window is refactored every ``H`` steps (its rank-one updates drift over
+    thousands of steps: ``test_likelihoods.py::test_refreshing_keeps_a_long_sliding_window_exact``), and
+    after a run it is still the window's own inverse."""
+    import bayes_cf.simulate.platoon as platoon_module
+    from bayes_cf import settings
+    from bayes_cf.likelihoods.conditioning import _kernel_dense
+
+    model = _idm(residual="gibbs")
+    made = []
+    start = platoon_module._start_conditioner
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(platoon_module, "_start_conditioner", lambda *a, **k: made.append(start(*a, **k)) or made[-1])
+        pl = simulate_platoon(model, n_vehicles=4, duration=300.0, seed=1)
+    cond = made[0]
+    assert np.isfinite(pl.a).all() and cond.refresh == cond.H == pl.info["history"]
+    with torch.no_grad():  # every slot was pushed by the simulation: the jitter of its prior variance
+        K = _kernel_dense(cond.kernel, cond.X, cond.X, **cond.kernel_params)
+        kss = K.diagonal(dim1=-2, dim2=-1)
+        scratch = torch.linalg.inv(K + torch.diag_embed(settings.simulation_jitter.value() * kss))
+    err = (cond.P - scratch).abs().amax((-2, -1)) / scratch.abs().amax((-2, -1))
+    assert float(err.max()) < 1e-3

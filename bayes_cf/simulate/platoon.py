@@ -217,7 +217,14 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
 
 def _start_conditioner(model, out_h: MeanOutput, N: int, H: int, conditioning: str) -> SlidingConditioner:
     """The residual's window of ``H`` steps before the start: zeros that carry no information (``exact``), at
-    the scales of the equilibrium the platoon starts from."""
+    the scales of the equilibrium the platoon starts from.
+
+    The window's inverse is refactored from scratch every ``H`` pushes. Its rank-one updates drift: the
+    window is ill-conditioned (a smooth kernel with near-noise-free simulated slots, condition numbers of
+    1e7 to 1e8), and over the thousands of steps of a platoon the round-off grew to a relative error of 14 %
+    after 1,500 steps and to a NaN acceleration after 3,600 (an MLP + Gibbs platoon of the demo); refactored
+    every ``H`` steps it stays under 1e-4, as over a rollout's 50 steps without a refactor (5e-5), at the
+    cost of one factorisation per ``H`` steps."""
     gp = settings.gp_dtype.value()
     residual = model.residual
     t_hist = (torch.arange(-H, 0, dtype=gp) * model.dt)[None]
@@ -230,7 +237,7 @@ def _start_conditioner(model, out_h: MeanOutput, N: int, H: int, conditioning: s
     hist_var = None
     if conditioning == "exact":  # no recorded history: the window's initial slots carry no information
         hist_var = unobserved_variance(residual.forward(X, X, diag=True, **kp))
-    return SlidingConditioner(residual, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp),
+    return SlidingConditioner(residual, X, torch.zeros(N, H, dtype=gp), model.sigma_0.to(gp), refresh=H,
                               conditioning=conditioning, history_var=hist_var, **kp)
 
 
