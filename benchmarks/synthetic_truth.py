@@ -89,9 +89,9 @@ def main() -> None:
             extra["rollout_s_scale"] = args.rollout_s_scale
         label = "map" if obj == "likelihood" else "map-closed-loop"
         if obj == "closed_loop":
-            extra["rollout_residual"], dropout = rollout
-            extra["rollout_dropout"] = dropout == "on"
-            label += "-zero" * (rollout[0] == "zero") + "-evalmode" * (dropout == "off")
+            residual, dropout = rollout
+            extra.update(rollout_residual=residual, rollout_dropout=dropout == "on")
+            label += "-zero" * (residual == "zero") + "-evalmode" * (dropout == "off")
         inf = replace(base, map=replace(base.map, objective=obj, **extra))
         specs = [load_model_spec(m) for m in models]  # a shipped name or a spec file
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
