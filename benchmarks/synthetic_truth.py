@@ -36,6 +36,28 @@ from bayes_cf.specs import INFERENCE_DIR, load_inference_spec, load_model_spec  
 KERNEL = {"idm-se": "se", "idm-gibbs": "gibbs"}
 
 
+def _map_settings(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings as a dict of ``[map]`` settings, each value parsed as TOML (never evaluated)."""
+    import tomllib
+    from dataclasses import fields
+
+    from bayes_cf.specs import MapSpec
+
+    known = {f.name for f in fields(MapSpec)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            sys.exit(f"--map-set: {item!r} is not KEY=VALUE")
+        if key.strip() not in known:
+            sys.exit(f"--map-set: {key.strip()!r} is not a [map] setting ({', '.join(sorted(known))})")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            sys.exit(f"--map-set: {value!r} (for {key}) is not a TOML value")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--truth", default="idm-se", choices=sorted(KERNEL))
@@ -58,6 +80,9 @@ def main() -> None:
     ap.add_argument("--rollout-dropout", nargs="+", default=["on"], choices=["on", "off"],
                     help="closed_loop: the networks' dropout while they drive the rollouts (on, the default: "
                          "training mode; off: as in a simulation); both values give both cells")
+    ap.add_argument("--map-set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="other [map] settings of every cell, as TOML values (lr_decay=0.5 lr_patience=5); "
+                         "the cells' label says them")
     ap.add_argument("--train-fractions", type=float, nargs="+", default=None,
                     help="a learning curve: shares of the training pairs' driving time")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
@@ -69,6 +94,7 @@ def main() -> None:
                          "multi-state likelihood needs (default 0: positions integrate speeds exactly)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    settings = _map_settings(args.map_set)
     noise = args.observation_noise
     query = f"&sigma_v={noise:g}&sigma_p={noise:g}" if noise > 0 else ""
     table = load(f"synthetic:{args.truth}?hours={args.hours:g}{query}")
@@ -87,7 +113,10 @@ def main() -> None:
             extra["rollout_horizon"] = args.rollout_horizon
         if args.rollout_s_scale:
             extra["rollout_s_scale"] = args.rollout_s_scale
+        extra.update(settings)
         label = "map" if obj == "likelihood" else "map-closed-loop"
+        label += "".join(f"-{k.replace('_', '')}{v:g}" if isinstance(v, float) else f"-{k.replace('_', '')}{v}"
+                         for k, v in settings.items())
         if obj == "closed_loop":
             residual, dropout = rollout
             extra.update(rollout_residual=residual, rollout_dropout=dropout == "on")

@@ -48,9 +48,10 @@ def _states_equal(a, b):
         assert torch.equal(a[k], b[k]), k
 
 
-def test_resume_ends_with_the_same_parameters(fhwa, tmp_path):
+@pytest.mark.parametrize("lr_decay", [1.0, 0.5])
+def test_resume_ends_with_the_same_parameters(fhwa, tmp_path, lr_decay):
     spec = load_model_spec(MODELS_DIR / "deepar-gibbs.toml")
-    inf = replace(QUICK, map=replace(QUICK.map, max_epochs=4))
+    inf = replace(QUICK, map=replace(QUICK.map, max_epochs=4, lr_decay=lr_decay, lr_patience=1))
     straight = fit_map(spec, inf, fhwa, out_dir=tmp_path / "a", seed=3, quiet=True)
 
     class Stop(Exception):
@@ -65,6 +66,7 @@ def test_resume_ends_with_the_same_parameters(fhwa, tmp_path):
     assert not (tmp_path / "b" / "model.pt").exists()
     resumed = fit_map(spec, inf, fhwa, out_dir=tmp_path / "b", seed=3, quiet=True)
     assert [h["train_nll"] for h in resumed.history] == [h["train_nll"] for h in straight.history]
+    assert [h["lr"] for h in resumed.history] == [h["lr"] for h in straight.history]
     _states_equal(straight.model.state_dict(), resumed.model.state_dict())
     # a different seed in the same folder is refused, not silently mixed
     from bayes_cf.runfolder import OverwriteError
@@ -188,6 +190,31 @@ def test_training_unit_min_steps_and_step_counts(fhwa, tmp_path):
     early = replace(inf, map=replace(inf.map, min_steps=1))
     r2 = fit_map(spec, early, fhwa, seed=0, quiet=True)
     assert r2.stopped == "early stopping" or len(r2.history) == 6
+
+
+def test_learning_rates_fall_on_plateaus(fhwa):
+    """lr_decay lowers the learning rates after every lr_patience epochs without a better validation NLL,
+    down to min_lr_factor of the start; the default (the paper) keeps them constant."""
+    spec = load_model_spec(MODELS_DIR / "idm-white.toml")
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"lr": 1e-3, "physical_lr": 0.3, "max_epochs": 8,
+                                                            "patience": 50, "batch_size": 4, "lr_decay": 0.5,
+                                                            "lr_patience": 1, "min_lr_factor": 0.2},
+                                   "split": {"n_test": 10}})
+    r = fit_map(spec, inf, fhwa, seed=0, quiet=True)
+    lrs = [h["lr"] for h in r.history]
+    best, scale, expected = float("inf"), 1.0, []
+    for h in r.history:     # the schedule, replayed from the recorded criterion
+        expected.append(1e-3 * scale)
+        if h["val_nll"] < best:
+            best = h["val_nll"]
+        else:
+            scale = max(scale * 0.5, 0.2)
+    assert lrs == pytest.approx(expected, rel=1e-12)
+    assert min(lrs) < 1e-3, "no plateau in 8 epochs at physical_lr 0.3: the test does not exercise the decay"
+    constant = fit_map(spec, replace(inf, map=replace(inf.map, lr_decay=1.0)), fhwa, seed=0, quiet=True)
+    assert {h["lr"] for h in constant.history} == {1e-3}
+    with pytest.raises(SpecError, match="lr_decay"):
+        InferenceSpec.from_dict({"method": "map", "map": {"lr_decay": 1.5}})
 
 
 def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):

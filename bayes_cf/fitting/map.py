@@ -9,6 +9,11 @@ by default, the paper's unit (several spans per step divide the number of steps 
 small data the networks then never leave their initialisation). Early stopping cannot end a fit before
 ``min_steps`` optimiser steps; the log records the steps of every epoch and in total.
 
+``lr_decay < 1`` lowers every learning rate by that factor each time ``lr_patience`` epochs have passed
+without a better criterion (a plateau schedule, as GluonTS's trainer and Keras's ``ReduceLROnPlateau``
+have it), never below ``min_lr_factor`` of the starting rates; the paper keeps its rate constant, which is
+the default (``lr_decay = 1``). Every epoch's record carries the networks' learning rate.
+
 After the fit, :func:`~bayes_cf.model.diagnostics.mean_diagnostics` checks what the mean learned (its
 teacher-forced explained variance and its response to the gap and closing speed) on the training and
 validation pairs; ``fit.json`` keeps the figures, and a degenerate mean (nearly constant, or explaining
@@ -257,6 +262,7 @@ class _TrainState:
     bad: int = 0          # epochs since the best
     epoch: int = 0
     opt_steps: int = 0
+    lr_scale: float = 1.0  # the learning rates' share of their starting values (lr_decay)
 
     def stopped_early(self, ms) -> bool:
         """Patience used up, and the networks have had their minimum of optimiser steps."""
@@ -270,11 +276,25 @@ class _TrainState:
         else:
             self.bad += 1
 
+    def decay(self, ms, opt) -> None:
+        """Lower the learning rates after every ``lr_patience`` epochs without a better criterion."""
+        if ms.lr_decay >= 1 or self.bad == 0 or self.bad % ms.lr_patience:
+            return
+        self.lr_scale = max(self.lr_scale * ms.lr_decay, ms.min_lr_factor)
+        for group, lr in zip(opt.param_groups, _start_lrs(ms)):
+            group["lr"] = lr * self.lr_scale
+
     def checkpoint(self, model, opt, gen, identity: dict) -> dict:
         return {"format": FORMAT, "epoch": self.epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
                 "best_state": self.best_state, "best_val": self.best_val, "best_epoch": self.best_epoch,
                 "bad_epochs": self.bad, "history": self.history, "torch_rng": torch.get_rng_state(),
-                "shuffle_rng": gen.get_state(), "optimizer_steps": self.opt_steps, **identity}
+                "shuffle_rng": gen.get_state(), "optimizer_steps": self.opt_steps, "lr_scale": self.lr_scale,
+                **identity}
+
+
+def _start_lrs(ms) -> tuple[float, float]:
+    """The starting learning rates of the optimiser's two groups: the networks', the physical parameters'."""
+    return ms.lr, ms.physical_lr
 
 
 def _settings(inference_spec: InferenceSpec, max_epochs):
@@ -301,9 +321,10 @@ def _model_and_optimiser(model_spec: ModelSpec, ms, train, dt: float):
     """A fresh model scaled to the training contexts, and Adam with weight decay on the networks only."""
     model = CarFollowingModel(model_spec, dt)
     model.mean.scaler.fit(_normalisation_rows(train))
-    groups = [{"params": model.network_parameters(), "weight_decay": ms.weight_decay},
-              {"params": model.physical_parameters(), "weight_decay": 0.0, "lr": ms.physical_lr}]
-    return model, torch.optim.Adam(groups, lr=ms.lr)
+    nets, physical = _start_lrs(ms)
+    groups = [{"params": model.network_parameters(), "weight_decay": ms.weight_decay, "lr": nets},
+              {"params": model.physical_parameters(), "weight_decay": 0.0, "lr": physical}]
+    return model, torch.optim.Adam(groups, lr=nets)
 
 
 def _resume(ck_path: Path, model, opt, gen, identity: dict, log) -> _TrainState:
@@ -324,7 +345,8 @@ def _resume(ck_path: Path, model, opt, gen, identity: dict, log) -> _TrainState:
     history = list(ck["history"])
     state = _TrainState(best_state=ck["best_state"], history=history, best_val=ck["best_val"],
                         best_epoch=ck["best_epoch"], bad=ck["bad_epochs"], epoch=ck["epoch"],
-                        opt_steps=int(ck.get("optimizer_steps", sum(r.get("optimizer_steps", 0) for r in history))))
+                        opt_steps=int(ck.get("optimizer_steps", sum(r.get("optimizer_steps", 0) for r in history))),
+                        lr_scale=float(ck.get("lr_scale", 1.0)))
     _log(log, f"resumed from {ck_path} after epoch {state.epoch}")
     return state
 
@@ -364,10 +386,12 @@ def _epoch(model, opt, train, val, ms, gen, dt: float, name: str, state: _TrainS
     val_nll = evaluate_nll(model, val)
     val_roll = evaluate_rollout(model, val, ms, dt)
     criterion = val_nll + (ms.rollout_weight * val_roll if val_roll is not None else 0.0)
+    lr = opt.param_groups[0]["lr"]  # the rate this epoch trained with
     state.judge(criterion, model)
+    state.decay(ms, opt)
     record = {"epoch": state.epoch, "train_nll": trained["train_nll"], "val_nll": val_nll,
               "seconds": time.perf_counter() - t0, "steps": trained["steps"],
-              "optimizer_steps": trained["optimizer_steps"], "optimizer_steps_total": state.opt_steps}
+              "optimizer_steps": trained["optimizer_steps"], "optimizer_steps_total": state.opt_steps, "lr": lr}
     if ms.objective == "closed_loop":
         record.update(train_rollout=trained["train_rollout"], val_rollout=val_roll, val_objective=criterion)
     state.history.append(record)

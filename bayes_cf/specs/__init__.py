@@ -39,7 +39,8 @@ Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.tom
 
     method = "map"               # map | nuts | svi | oracle (the truth of a synthetic source)
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
-                                 # min_steps, objective (likelihood | closed_loop), rollout_* (closed_loop)
+                                 # min_steps, objective (likelihood | closed_loop), rollout_* (closed_loop),
+                                 # lr_decay, lr_patience, min_lr_factor (learning rates that fall on plateaus)
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest),
                                  # train_fraction
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
@@ -205,6 +206,9 @@ class MapSpec:
     rollout_s_scale: float = 2.0   # closed_loop: gap error (m) that counts one unit
     rollout_residual: str = "draws"  # closed_loop: what drives the rollouts besides the mean: draws | zero
     rollout_dropout: bool = True     # closed_loop: the networks' dropout on while they drive the rollouts
+    lr_decay: float = 1.0    # multiply every learning rate by this after lr_patience epochs without a better
+    lr_patience: int = 5     # criterion (and again after each further lr_patience); 1.0: constant (the paper)
+    min_lr_factor: float = 0.01  # the learning rates never fall below this share of their starting values
 
 
 @dataclass(frozen=True)
@@ -540,8 +544,12 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
     for k in ("rollout_horizon", "rollout_every", "rollout_v_scale", "rollout_s_scale"):
         if not getattr(spec.map, k) > 0:
             raise SpecError(origin, f"must be positive, got {getattr(spec.map, k)}", key=f"map.{k}")
-    if spec.map.batch_size < 1 or spec.map.max_epochs < 1 or spec.map.patience < 1:
-        raise SpecError(origin, "batch_size, max_epochs and patience must be at least 1", key="map")
+    if spec.map.batch_size < 1 or spec.map.max_epochs < 1 or spec.map.patience < 1 or spec.map.lr_patience < 1:
+        raise SpecError(origin, "batch_size, max_epochs, patience and lr_patience must be at least 1", key="map")
+    if not 0 < spec.map.lr_decay <= 1:
+        raise SpecError(origin, f"must be in (0, 1], got {spec.map.lr_decay}", key="map.lr_decay")
+    if not 0 < spec.map.min_lr_factor <= 1:
+        raise SpecError(origin, f"must be in (0, 1], got {spec.map.min_lr_factor}", key="map.min_lr_factor")
     return spec
 
 
