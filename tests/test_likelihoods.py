@@ -167,7 +167,7 @@ def test_sliding_conditioner_agrees_with_scratch(name, rule):
         xx = x[:1, :, :1]                      # one shared time grid for all rollouts
     r = torch.randn(N, H + steps, dtype=D) * 0.2
     z = torch.randn(N, steps, dtype=D)
-    tol = 1e-10 if rule == "paper" else 1e-7
+    tol = 1e-10 if rule == "paper" else 1e-4
     cond = SlidingConditioner(k, xx[:, :H], r[:, :H], 0.05, conditioning=rule)
     with torch.no_grad():
         prior = k.forward(xx, xx, diag=True).expand(N, H + steps)
@@ -177,7 +177,9 @@ def test_sliding_conditioner_agrees_with_scratch(name, rule):
         xn = xx[:, H + i:H + i + 1]
         m1, v1 = cond.predict(xn)
         m2, v2 = predict_next(k, xx[:, i:H + i], r[:, i:H + i], xn, noise_var=noise[:, i:H + i])
-        # near-noise-free slots make the window ill-conditioned (~1e6): both ways agree to ~1e-8 of 0.09
+        # near-noise-free slots make the window ill-conditioned (condition numbers ~6e7): the two ways agree to
+        # ~1e-8 of 0.09 on one machine and to 7e-6 on another (its BLAS rounds otherwise); that is round-off,
+        # not drift (refactoring every 5 pushes leaves it as large), and a wrong update would be off by ~1e-2
         assert torch.allclose(m1, m2, atol=tol) and torch.allclose(v1, v2, atol=tol), i
         r[:, H + i] = m1 + v1.sqrt() * z[:, i]   # what a rollout pushes: a draw of the process
         cond.push(xn, r[:, H + i])
@@ -190,9 +192,7 @@ def _walking_scales_window(refresh, N=16, H=10, steps=1000):
     """Push ``steps`` draws into a Gibbs window whose l(t), sigma(t) random-walk (as a network's heads do along
     a simulated path, from 0.08 to 2.7 s and 0.37 to 13 m/s^2); the largest relative error of the window's
     inverse against a from-scratch one, checked every 100 pushes between refreshes."""
-    from bayes_cf import settings
     from bayes_cf.likelihoods import unobserved_variance
-    from bayes_cf.likelihoods.conditioning import _kernel_dense
 
     k = make_residual("gibbs")
     g = torch.Generator().manual_seed(0)
@@ -215,11 +215,7 @@ def _walking_scales_window(refresh, N=16, H=10, steps=1000):
             m, v = cond.predict(xn)
             cond.push(xn, m + v.sqrt() * torch.randn(N, generator=g, dtype=D))
             if i % 100 == 94:   # mid-way between refreshes
-                K = _kernel_dense(k, cond.X, cond.X)
-                kss = K.diagonal(dim1=-2, dim2=-1)
-                exact = torch.linalg.inv(K + torch.diag_embed(settings.simulation_jitter.value() * kss))
-                err = (cond.P - exact).abs().amax((-2, -1)) / exact.abs().amax((-2, -1))
-                worst = max(worst, float(err.max()))
+                worst = max(worst, cond.inverse_error())
     return worst
 
 

@@ -148,8 +148,6 @@ def test_a_platoon_refactors_its_residual_window():
     thousands of steps: ``test_likelihoods.py::test_refreshing_keeps_a_long_sliding_window_exact``), and
     after a run it is still the window's own inverse."""
     import bayes_cf.simulate.platoon as platoon_module
-    from bayes_cf import settings
-    from bayes_cf.likelihoods.conditioning import _kernel_dense
 
     model = _idm(residual="gibbs")
     made = []
@@ -159,9 +157,4 @@ def test_a_platoon_refactors_its_residual_window():
         pl = simulate_platoon(model, n_vehicles=4, duration=300.0, seed=1)
     cond = made[0]
     assert np.isfinite(pl.a).all() and cond.refresh == cond.H == pl.info["history"]
-    with torch.no_grad():  # every slot was pushed by the simulation: the jitter of its prior variance
-        K = _kernel_dense(cond.kernel, cond.X, cond.X, **cond.kernel_params)
-        kss = K.diagonal(dim1=-2, dim2=-1)
-        scratch = torch.linalg.inv(K + torch.diag_embed(settings.simulation_jitter.value() * kss))
-    err = (cond.P - scratch).abs().amax((-2, -1)) / scratch.abs().amax((-2, -1))
-    assert float(err.max()) < 1e-3
+    assert cond.inverse_error() < 1e-3

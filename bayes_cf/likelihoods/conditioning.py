@@ -130,7 +130,9 @@ class SlidingConditioner:
     sigma_0 : float or torch.Tensor
         Nugget standard deviation of a recorded residual (``(N,)`` for one per rollout).
     refresh : int, optional
-        Recompute ``P`` from scratch every ``refresh`` pushes (bounds round-off drift; off by default).
+        Recompute ``P`` from scratch every ``refresh`` pushes (bounds round-off drift; off by default: a
+        rollout's 50 steps drift to about 5e-5, a platoon's thousands to percents, so the platoon sets
+        ``refresh = H``). :meth:`inverse_error` measures the drift.
     conditioning : {"exact", "paper"}
         The noise of the slots the simulation pushes: a jitter of ``settings.simulation_jitter`` times
         the slot's prior variance (``exact``, the default), or ``sigma_0^2`` (``paper``).
@@ -167,11 +169,23 @@ class SlidingConditioner:
         """The slot holding the oldest step (the next push overwrites it)."""
         return self._pushes % self.H
 
-    def _refactor(self):
+    def _scratch_inverse(self) -> torch.Tensor:
+        """``(K + N)^{-1}`` of the current window by one Cholesky factorisation."""
         K = _kernel_dense(self.kernel, self.X, self.X, **self.kernel_params)
         noise = self.noise.expand(*torch.broadcast_shapes(K.shape[:-2], self.noise.shape[:-1]), self.H)
-        L = psd_cholesky(K + torch.diag_embed(noise), "window covariance")
-        self.P = torch.cholesky_inverse(L).contiguous()  # row-major, so in-place updates are fast
+        return torch.cholesky_inverse(psd_cholesky(K + torch.diag_embed(noise), "window covariance"))
+
+    def _refactor(self):
+        self.P = self._scratch_inverse().contiguous()  # row-major, so in-place updates are fast
+
+    def inverse_error(self) -> float:
+        """The largest relative error of the running ``P`` against the window's inverse computed from
+        scratch (``max |P - (K + N)^{-1}| / max |(K + N)^{-1}|`` over rollouts): the round-off the rank-two
+        updates have gathered since the last refactor."""
+        with torch.no_grad():
+            exact = self._scratch_inverse()
+            err = (self.P - exact).abs().amax((-2, -1)) / exact.abs().amax((-2, -1))
+        return float(err.max())
 
     def predict(self, x_next: torch.Tensor):
         """Mean and variance ``(N,)`` of the next residual at inputs ``x_next`` ``(N, 1, d)``."""
@@ -224,12 +238,11 @@ class SlidingConditioner:
                                    *self.X.shape[-2:]).clone()
         self.X[..., j, :] = x_next[..., 0, :]
         self.R[..., j] = r_next
-        if self.refresh:  # the slots' noise is only needed to refactor from scratch
-            n_new = torch.as_tensor(n_new, dtype=var.dtype).expand_as(var)
-            if self.noise.shape[:-1] != n_new.shape:
-                self.noise = self.noise.expand(*torch.broadcast_shapes(self.noise.shape[:-1], n_new.shape),
-                                               self.H).clone()
-            self.noise[..., j] = n_new
+        n_new = torch.as_tensor(n_new, dtype=var.dtype).expand_as(var)  # kept for refactoring from scratch
+        if self.noise.shape[:-1] != n_new.shape:
+            self.noise = self.noise.expand(*torch.broadcast_shapes(self.noise.shape[:-1], n_new.shape),
+                                           self.H).clone()
+        self.noise[..., j] = n_new
         self._pushes += 1
         if self.refresh and self._pushes % self.refresh == 0:
             self._refactor()
