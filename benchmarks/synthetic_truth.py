@@ -100,6 +100,7 @@ def main() -> None:
     table = load(f"synthetic:{args.truth}?hours={args.hours:g}{query}")
     models = args.models or [f"idm-{KERNEL[args.truth]}", "deepar-gibbs", "mlp-gibbs"]
     base = load_inference_spec(INFERENCE_DIR / "map.toml")
+    closed = load_inference_spec(INFERENCE_DIR / "map-closed-loop.toml")  # the shipped closed-loop settings
     idm_objectives = args.idm_objectives or args.objectives
     other = {"multistate": "accel", "accel": "multistate"}
     cells = []
@@ -121,7 +122,8 @@ def main() -> None:
             residual, dropout = rollout
             extra.update(rollout_residual=residual, rollout_dropout=dropout == "on")
             label += "-zero" * (residual == "zero") + "-evalmode" * (dropout == "off")
-        inf = replace(base, map=replace(base.map, objective=obj, **extra))
+        spec = closed if obj == "closed_loop" else base
+        inf = replace(spec, map=replace(spec.map, objective=obj, **extra))
         specs = [load_model_spec(m) for m in models]  # a shipped name or a spec file
         specs = [ms for ms in specs if obj in (idm_objectives if ms.mean == "idm" else args.objectives)]
         if args.both_likelihoods:

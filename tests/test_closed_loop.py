@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,7 +14,7 @@ from bayes_cf.data.segments import segment
 from bayes_cf.dynamics import simulate_truth
 from bayes_cf.dynamics.synthetic import Residual
 from bayes_cf.errors import SpecError
-from bayes_cf.fitting.closed_loop import closed_loop_loss, residual_paths, rollout_starts
+from bayes_cf.fitting.closed_loop import closed_loop_loss, residual_paths, rollout_crps, rollout_starts
 from bayes_cf.fitting.map import fit_map
 from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.specs import InferenceSpec, MODELS_DIR, SplitSpec, load_inference_spec, load_model_spec
@@ -33,13 +34,14 @@ def _batch(table, warmup=10, length=128):
     return to_batch(segs.batches[0], table.dt)
 
 
-def _reference(model, batch, horizon, every, v_scale, s_scale, draws=None):
+def _reference_paths(model, batch, horizon, every, draws=None):
     """One start at a time: the mean primed on the recorded prefix, then stepped on its own context (plus
-    the residual ``draws``, ``(starts * n, horizon)`` start-major, when given)."""
+    the residual ``draws``, ``(starts * n, horizon)`` start-major, when given). Simulated and recorded
+    speeds and gaps, ``(starts * horizon, n)`` each."""
     W, dt = batch.warmup, batch.dt
     ctx = batch.context
     n = batch.n_segments
-    ev, es = [], []
+    sv, ss, rv, rs = [], [], [], []
     for i, k in enumerate(rollout_starts(batch.length, horizon, every)):
         if model.spec.mean in ("mlp", "hybrid"):
             d = model.mean.delay - 1
@@ -59,10 +61,16 @@ def _reference(model, batch, horizon, every, v_scale, s_scale, draws=None):
             rear = batch.p[:, k + j] + ctx[:, W + k + j, 0].double()
             s = rear - p
             dv = v - (batch.v[:, k + j] - ctx[:, W + k + j, 1].double())
-            ev.append(v - batch.v[:, k + j])
-            es.append(s - ctx[:, W + k + j, 0].double())
-    ev, es = torch.stack(ev), torch.stack(es)
-    return (ev / v_scale).pow(2).mean() + (es / s_scale).pow(2).mean()
+            sv.append(v)
+            ss.append(s)
+            rv.append(batch.v[:, k + j])
+            rs.append(ctx[:, W + k + j, 0].double())
+    return torch.stack(sv), torch.stack(ss), torch.stack(rv), torch.stack(rs)
+
+
+def _reference(model, batch, horizon, every, v_scale, s_scale, draws=None):
+    v, s, v_rec, s_rec = _reference_paths(model, batch, horizon, every, draws)
+    return ((v - v_rec) / v_scale).pow(2).mean() + ((s - s_rec) / s_scale).pow(2).mean()
 
 
 @pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-se", "idm-se", "hybrid-gibbs"])
@@ -93,6 +101,34 @@ def test_with_residual_draws_the_loss_is_the_reference_driven_by_the_same_draws(
         zero = closed_loop_loss(model, batch, 25, 20)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
     assert float(got) == float(again) and float(got) != float(zero)     # seeded, and the draws drive it
+
+
+@pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-gibbs"])
+def test_the_selection_crps_is_the_fair_crps_of_reference_rollouts(truth_table, name):
+    """rollout_crps drives each start with ``draws`` residual draws and scores speed and gap by the fair CRPS
+    of those samples: the per-start reference driven by the same draws, scored by scoringrules."""
+    import scoringrules as sr
+
+    torch.manual_seed(0)
+    model = CarFollowingModel(load_model_spec(MODELS / f"{name}.toml"), truth_table.dt).eval()
+    batch = _batch(truth_table)
+    model.mean.scaler.fit(batch.context)
+    starts = rollout_starts(batch.length, 25, 20)
+    total, count = rollout_crps(model, batch, 25, 20, draws=4, v_scale=1.0, s_scale=2.0,
+                                generator=torch.Generator().manual_seed(3))
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        paths = [_reference_paths(model, batch, 25, 20, residual_paths(model, batch, starts, 25, gen))
+                 for _ in range(4)]
+    v = np.stack([x[0].numpy() for x in paths], -1)
+    s = np.stack([x[1].numpy() for x in paths], -1)
+    want = (sr.crps_ensemble(paths[0][2].numpy(), v, estimator="fair")
+            + sr.crps_ensemble(paths[0][3].numpy(), s, estimator="fair") / 2.0)
+    assert count == want.size == len(starts) * 25 * batch.n_segments
+    assert total == pytest.approx(float(want.sum()), rel=1e-6)
+    assert np.std(v, -1).max() > 0                        # the draws spread the rollouts
+    with pytest.raises(ValueError, match="two draws"):
+        rollout_crps(model, batch, 25, 20, draws=1)
 
 
 @pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-gibbs"])
@@ -174,14 +210,21 @@ def test_closed_loop_fit_records_its_objective(truth_table, tmp_path):
     inf = replace(inf, map=replace(inf.map, objective="closed_loop", max_epochs=2, min_steps=1, batch_size=4))
     res = fit_map(load_model_spec(MODELS / "mlp-se.toml"), inf, truth_table, out_dir=tmp_path, seed=0, quiet=True)
     rec = res.history[-1]
-    assert rec["train_rollout"] > 0 and rec["val_rollout"] > 0
-    assert rec["val_objective"] == pytest.approx(rec["val_nll"] + inf.map.rollout_weight * rec["val_rollout"])
+    assert rec["train_rollout"] > 0 and rec["val_rollout"] > 0 and rec["val_crps"] > 0
+    # early stopping watches the validation CRPS of free-running draws by default, the training term by name
+    assert rec["val_objective"] == pytest.approx(rec["val_nll"] + inf.map.rollout_weight * rec["val_crps"])
+    objective = replace(inf, map=replace(inf.map, selection="objective"))
+    by_term = fit_map(load_model_spec(MODELS / "mlp-se.toml"), objective, truth_table, seed=0, quiet=True).history[-1]
+    assert by_term["val_crps"] is None
+    watched = by_term["val_nll"] + inf.map.rollout_weight * by_term["val_rollout"]
+    assert by_term["val_objective"] == pytest.approx(watched)
     import json
 
     saved = json.loads((tmp_path / "fit.json").read_text())
     assert saved["inference_spec"]["map"]["objective"] == "closed_loop"
     assert saved["inference_spec"]["map"]["rollout_residual"] == "draws"  # the default
     assert saved["inference_spec"]["map"]["rollout_dropout"] is True  # the networks drive in training mode
+    assert saved["inference_spec"]["map"]["selection"] == "crps"
     # the same seed gives the same fit with draws; without them (the mean alone) another one, recorded
     again = fit_map(load_model_spec(MODELS / "mlp-se.toml"), inf, truth_table, seed=0, quiet=True)
     assert again.history[-1]["train_rollout"] == rec["train_rollout"]

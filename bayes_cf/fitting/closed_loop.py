@@ -53,13 +53,18 @@ from bayes_cf.linalg import psd_cholesky
 from bayes_cf.means import MeanOutput
 from bayes_cf.model.batch import ModelBatch
 
-__all__ = ["OBJECTIVES", "ROLLOUT_RESIDUALS", "closed_loop_loss", "residual_paths", "rollout_starts"]
+__all__ = ["OBJECTIVES", "ROLLOUT_RESIDUALS", "SELECTIONS", "closed_loop_loss", "residual_paths", "rollout_crps",
+           "rollout_starts"]
 
 #: ``"likelihood"``: the paper's teacher-forced one-step likelihood; ``"closed_loop"``: plus the free-running term.
 OBJECTIVES = ("likelihood", "closed_loop")
 #: What drives the rollouts of the free-running term besides the mean: ``"zero"`` (the residual at its
 #: unconditional mean) or ``"draws"`` (one reparameterised draw of the fitted residual per rollout).
 ROLLOUT_RESIDUALS = ("zero", "draws")
+#: What early stopping watches under the closed-loop objective, besides the validation NLL: ``"crps"`` (the
+#: CRPS of free-running speed and gap over several residual draws, :func:`rollout_crps`) or ``"objective"``
+#: (the training term itself, :func:`closed_loop_loss`).
+SELECTIONS = ("crps", "objective")
 #: Gaps fed to the mean are kept at least this (m): the IDM's desired-gap term is singular at zero.
 MIN_GAP = 0.1
 
@@ -144,7 +149,9 @@ def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale
         return _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generator)
 
 
-def _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generator) -> torch.Tensor:
+def _drive(model, batch, starts, horizon, draws):
+    """Free-running paths from every start: simulated and recorded speeds and gaps, ``(horizon, K * n)`` each
+    (steps by rollouts, start-major); ``draws`` ``(K * n, horizon)`` or ``None`` is added to the mean."""
     W, dt = batch.warmup, batch.dt
     mean = model.mean
     ctx = batch.context                                      # (n, W + L, 3) float32
@@ -159,10 +166,9 @@ def _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generat
     def at(x, j):  # values at span step start + j for every rollout, start-major
         return x[:, idx + j].T.reshape(-1)
 
-    draws = residual_paths(model, batch, starts, horizon, generator).to(dtype) if residual == "draws" else None
     p, v = at(p_rec, 0), at(v_rec, 0)
     s, dv = at(s_rec, 0), at(dv_rec, 0)
-    err_v, err_s = [], []
+    sim_v, sim_s, rec_v, rec_s = [], [], [], []
     for j in range(1, horizon + 1):
         x = torch.stack([s.clamp_min(MIN_GAP), dv, v], -1).to(ctx.dtype)
         out, state = mean.step(x, state)
@@ -172,7 +178,53 @@ def _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generat
         v = v_new
         s = at(rear, j) - p
         dv = v - at(v_lead, j)
-        err_v.append(v - at(v_rec, j))
-        err_s.append(s - at(s_rec, j))
-    ev, es = torch.stack(err_v), torch.stack(err_s)
-    return (ev / v_scale).pow(2).mean() + (es / s_scale).pow(2).mean()
+        sim_v.append(v)
+        sim_s.append(s)
+        rec_v.append(at(v_rec, j))
+        rec_s.append(at(s_rec, j))
+    return torch.stack(sim_v), torch.stack(sim_s), torch.stack(rec_v), torch.stack(rec_s)
+
+
+def _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generator) -> torch.Tensor:
+    draws = (residual_paths(model, batch, starts, horizon, generator).to(batch.v.dtype)
+             if residual == "draws" else None)
+    v, s, v_rec, s_rec = _drive(model, batch, starts, horizon, draws)
+    return ((v - v_rec) / v_scale).pow(2).mean() + ((s - s_rec) / s_scale).pow(2).mean()
+
+
+def _fair_crps(samples: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The unbiased (fair) CRPS of ``m`` samples ``(m, ...)`` against ``y`` ``(...)``, elementwise:
+    ``mean |X_i - y| - sum_{i,j} |X_i - X_j| / (2 m (m - 1))``."""
+    m = samples.shape[0]
+    spread = (samples[:, None] - samples[None]).abs().sum((0, 1)) / (2 * m * (m - 1))
+    return (samples - y).abs().mean(0) - spread
+
+
+def rollout_crps(model, batch: ModelBatch, horizon: int, every: int, draws: int, v_scale: float = 1.0,
+                 s_scale: float = 2.0, generator: torch.Generator | None = None) -> tuple[float, int] | None:
+    """The CRPS of the free-running speed and gap, ``CRPS(v) / c_v + CRPS(s) / c_s``, summed over every
+    simulated step of every start, and the number of those steps; ``None`` when no span is long enough.
+
+    Each start is driven ``draws`` times, each with its own draw of the fitted residual (as the ``"draws"``
+    term drives it), without gradients; the CRPS is the fair estimator of those samples. It is a proper
+    score of the simulated distribution: unlike the squared error of single draws, which a model lowers by
+    damping the residual's perturbations (the expected squared error is the squared bias plus the spread),
+    it rewards a spread that matches the record. It is what early stopping watches under the closed-loop
+    objective (``[map] selection = "crps"``; see :mod:`bayes_cf.fitting.map`).
+    """
+    if draws < 2:
+        raise ValueError(f"the CRPS needs at least two draws per start, got {draws}")
+    starts = rollout_starts(batch.length, horizon, every)
+    if not starts:
+        return None
+    if batch.warmup < 1:
+        raise ValueError("the closed-loop objective needs a warm-up of at least one step")
+    with torch.no_grad():
+        paths = [_drive(model, batch, starts, horizon,
+                        residual_paths(model, batch, starts, horizon, generator).to(batch.v.dtype))
+                 for _ in range(draws)]
+        v = torch.stack([x[0] for x in paths])
+        s = torch.stack([x[1] for x in paths])
+        v_rec, s_rec = paths[0][2], paths[0][3]
+        score = _fair_crps(v, v_rec) / v_scale + _fair_crps(s, s_rec) / s_scale
+    return float(score.sum()), score.numel()

@@ -14,6 +14,14 @@ without a better criterion (a plateau schedule, as GluonTS's trainer and Keras's
 have it), never below ``min_lr_factor`` of the starting rates; the paper keeps its rate constant, which is
 the default (``lr_decay = 1``). Every epoch's record carries the networks' learning rate.
 
+Early stopping watches the validation NLL per step; under the closed-loop objective it adds
+``rollout_weight`` times, by default (``selection = "crps"``), the CRPS of the free-running speed and gap
+over ``selection_draws`` residual draws per start (``val_crps`` in the record), a proper score of what a
+simulation of the model gives, or (``selection = "objective"``) the training term itself (``val_rollout``).
+Measured on the IDM + Gibbs truth, the squared error of single draws preferred an early epoch that was
+behind later ones on the test pairs by 6 % and 8 % in CRPS(v) and CRPS(s); the CRPS ranked them as the
+test pairs do (the README).
+
 After the fit, :func:`~bayes_cf.model.diagnostics.mean_diagnostics` checks what the mean learned (its
 teacher-forced explained variance and its response to the gap and closing speed) on the training and
 validation pairs; ``fit.json`` keeps the figures, and a degenerate mean (nearly constant, or explaining
@@ -40,7 +48,7 @@ from bayes_cf.data.segments import Segments, segment
 from bayes_cf.data.split import split_pairs
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, NumericalError, SpecError
-from bayes_cf.fitting.closed_loop import closed_loop_loss
+from bayes_cf.fitting.closed_loop import closed_loop_loss, rollout_crps
 from bayes_cf.fitting.data_checks import describe, kinematics_check
 from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.model.car_following import nugget_treatment
@@ -151,6 +159,23 @@ def evaluate_rollout(model: CarFollowingModel, groups, ms, dt: float, batch_size
         if term is not None:
             total += float(term) * b.n_segments
             count += b.n_segments
+    return total / count if count else None
+
+
+def evaluate_rollout_crps(model: CarFollowingModel, groups, ms, dt: float, batch_size: int = 256) -> float | None:
+    """``CRPS(v) / c_v + CRPS(s) / c_s`` of free-running rollouts per simulated step, ``selection_draws`` residual
+    draws per start (eval mode; :func:`~bayes_cf.fitting.closed_loop.rollout_crps`), or ``None``."""
+    if ms.objective != "closed_loop":
+        return None
+    total, count = 0.0, 0
+    gen = torch.Generator().manual_seed(VALIDATION_DRAWS_SEED)  # the same residual draws every epoch
+    for b in _eval_batches(model, groups, batch_size):
+        got = rollout_crps(model, b, horizon=max(1, round(ms.rollout_horizon / dt)),
+                           every=max(1, round(ms.rollout_every / dt)), draws=ms.selection_draws,
+                           v_scale=ms.rollout_v_scale, s_scale=ms.rollout_s_scale, generator=gen)
+        if got is not None:
+            total += got[0]
+            count += got[1]
     return total / count if count else None
 
 
@@ -385,7 +410,9 @@ def _epoch(model, opt, train, val, ms, gen, dt: float, name: str, state: _TrainS
     state.opt_steps += trained["optimizer_steps"]
     val_nll = evaluate_nll(model, val)
     val_roll = evaluate_rollout(model, val, ms, dt)
-    criterion = val_nll + (ms.rollout_weight * val_roll if val_roll is not None else 0.0)
+    val_crps = evaluate_rollout_crps(model, val, ms, dt) if ms.selection == "crps" else None
+    watched = val_crps if ms.selection == "crps" else val_roll
+    criterion = val_nll + (ms.rollout_weight * watched if watched is not None else 0.0)
     lr = opt.param_groups[0]["lr"]  # the rate this epoch trained with
     state.judge(criterion, model)
     state.decay(ms, opt)
@@ -393,7 +420,8 @@ def _epoch(model, opt, train, val, ms, gen, dt: float, name: str, state: _TrainS
               "seconds": time.perf_counter() - t0, "steps": trained["steps"],
               "optimizer_steps": trained["optimizer_steps"], "optimizer_steps_total": state.opt_steps, "lr": lr}
     if ms.objective == "closed_loop":
-        record.update(train_rollout=trained["train_rollout"], val_rollout=val_roll, val_objective=criterion)
+        record.update(train_rollout=trained["train_rollout"], val_rollout=val_roll, val_crps=val_crps,
+                      val_objective=criterion)
     state.history.append(record)
     return record
 

@@ -39,7 +39,8 @@ Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.tom
 
     method = "map"               # map | nuts | svi | oracle (the truth of a synthetic source)
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
-                                 # min_steps, objective (likelihood | closed_loop), rollout_* (closed_loop),
+                                 # min_steps, objective (likelihood | closed_loop), rollout_*, selection
+                                 # (crps | objective), selection_draws (closed_loop),
                                  # lr_decay, lr_patience, min_lr_factor (learning rates that fall on plateaus)
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest),
                                  # train_fraction
@@ -206,6 +207,10 @@ class MapSpec:
     rollout_s_scale: float = 2.0   # closed_loop: gap error (m) that counts one unit
     rollout_residual: str = "draws"  # closed_loop: what drives the rollouts besides the mean: draws | zero
     rollout_dropout: bool = True     # closed_loop: the networks' dropout on while they drive the rollouts
+    selection: str = "crps"  # closed_loop: early stopping watches the validation NLL plus rollout_weight x the
+    #                          CRPS of free-running v and s over selection_draws residual draws (crps), or plus
+    #                          the training term itself (objective)
+    selection_draws: int = 8
     lr_decay: float = 1.0    # multiply every learning rate by this after lr_patience epochs without a better
     lr_patience: int = 5     # criterion (and again after each further lr_patience); 1.0: constant (the paper)
     min_lr_factor: float = 0.01  # the learning rates never fall below this share of their starting values
@@ -541,6 +546,10 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be one of likelihood, closed_loop", key="map.objective")
     if spec.map.rollout_residual not in ("zero", "draws"):
         raise SpecError(origin, "must be one of zero, draws", key="map.rollout_residual")
+    if spec.map.selection not in ("crps", "objective"):
+        raise SpecError(origin, "must be one of crps, objective", key="map.selection")
+    if spec.map.selection_draws < 2:
+        raise SpecError(origin, f"must be at least 2, got {spec.map.selection_draws}", key="map.selection_draws")
     for k in ("rollout_horizon", "rollout_every", "rollout_v_scale", "rollout_s_scale"):
         if not getattr(spec.map, k) > 0:
             raise SpecError(origin, f"must be positive, got {getattr(spec.map, k)}", key=f"map.{k}")
