@@ -40,6 +40,16 @@ controller that will drive rather than a randomly perturbed one. Measured on 5.3
 IDM + Gibbs truth (two seeds, the README), it is no better: DeepAR + Gibbs and MLP + Gibbs move by as much
 as between seeds, and the MLP's platoon collided more on one seed. What helps is a network trained
 without dropout altogether (``[mean_options] dropout = 0``).
+
+Which epoch to keep is another question than what to train on. The squared error of single draws is
+the squared bias plus the spread of the simulated paths, so a model that damps the residual's
+perturbations lowers it even when its simulations are then too narrow. Early stopping therefore watches,
+by default, :func:`rollout_crps`: the CRPS of the free-running speed and gap over several residual draws
+per start, a proper score of the simulated distribution (``[map] selection = "crps"``, with
+``selection_draws`` draws; ``"objective"`` watches the training term). On 5.26 hours of the IDM + Gibbs
+truth the training term preferred epoch 5 over epoch 25 on the validation pairs (0.324 against 0.346,
+on each of six draw seeds), the CRPS preferred epoch 25 (0.248 against 0.258), and on the test pairs
+epoch 25's CRPS(v) and CRPS(s) were 5.6 % and 7.4 % lower.
 """
 
 from __future__ import annotations
@@ -103,6 +113,15 @@ def residual_paths(model, batch: ModelBatch, starts: list[int], horizon: int,
         return (L @ z)[..., 0]
 
 
+def _batch_starts(batch: ModelBatch, horizon: int, every: int) -> list[int]:
+    """The rollout starts of a batch's spans (empty when they are too short); its warm-up must be at least
+    one step, since a mean's state is read off the context before a start."""
+    starts = rollout_starts(batch.length, horizon, every)
+    if starts and batch.warmup < 1:
+        raise ValueError("the closed-loop objective needs a warm-up of at least one step")
+    return starts
+
+
 @contextmanager
 def _dropout(module: torch.nn.Module, on: bool):
     """Run the block with ``module`` in training mode (``on``) or evaluation mode, then restore every
@@ -140,11 +159,9 @@ def closed_loop_loss(model, batch: ModelBatch, horizon: int, every: int, v_scale
     """
     if residual not in ROLLOUT_RESIDUALS:
         raise ValueError(f"residual must be one of {', '.join(ROLLOUT_RESIDUALS)}, got {residual!r}")
-    starts = rollout_starts(batch.length, horizon, every)
+    starts = _batch_starts(batch, horizon, every)
     if not starts:
         return None
-    if batch.warmup < 1:
-        raise ValueError("the closed-loop objective needs a warm-up of at least one step")
     with _dropout(model.mean, dropout and model.mean.training):
         return _free_run(model, batch, starts, horizon, v_scale, s_scale, residual, generator)
 
@@ -214,11 +231,9 @@ def rollout_crps(model, batch: ModelBatch, horizon: int, every: int, draws: int,
     """
     if draws < 2:
         raise ValueError(f"the CRPS needs at least two draws per start, got {draws}")
-    starts = rollout_starts(batch.length, horizon, every)
+    starts = _batch_starts(batch, horizon, every)
     if not starts:
         return None
-    if batch.warmup < 1:
-        raise ValueError("the closed-loop objective needs a warm-up of at least one step")
     with torch.no_grad():
         paths = [_drive(model, batch, starts, horizon,
                         residual_paths(model, batch, starts, horizon, generator).to(batch.v.dtype))

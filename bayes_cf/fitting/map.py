@@ -18,9 +18,9 @@ Early stopping watches the validation NLL per step; under the closed-loop object
 ``rollout_weight`` times, by default (``selection = "crps"``), the CRPS of the free-running speed and gap
 over ``selection_draws`` residual draws per start (``val_crps`` in the record), a proper score of what a
 simulation of the model gives, or (``selection = "objective"``) the training term itself (``val_rollout``).
-Measured on the IDM + Gibbs truth, the squared error of single draws preferred an early epoch that was
-behind later ones on the test pairs by 6 % and 8 % in CRPS(v) and CRPS(s); the CRPS ranked them as the
-test pairs do (the README).
+Measured on the IDM + Gibbs truth, the squared error of single draws preferred an early epoch whose
+CRPS(v) and CRPS(s) on the test pairs were 5.6 % and 7.4 % above a later one's; the CRPS ranked the two as
+the test pairs do (:mod:`bayes_cf.fitting.closed_loop`).
 
 After the fit, :func:`~bayes_cf.model.diagnostics.mean_diagnostics` checks what the mean learned (its
 teacher-forced explained variance and its response to the gap and closing speed) on the training and
