@@ -102,8 +102,11 @@ def test_nuts_flags_divergences_in_a_funnel():
         U = y * y / 18.0 + 0.5 * np.sum(x * x) * math.exp(-y) + 0.5 * len(x) * y
         g = np.concatenate([[y / 9.0 - 0.5 * np.sum(x * x) * math.exp(-y) + 0.5 * len(x)], x * math.exp(-y)])
         return U, g
-    _, stats, _ = nuts_chain(funnel, np.zeros(6), 200, 300, seed=0, max_tree_depth=6)
-    assert stats["diverging"].sum() > 0
+    # whether one chain of 300 draws enters the neck depends on the seed and on the machine's rounding (seed 0
+    # diverged on one machine, not on another): four chains, of which at least one must be flagged
+    flagged = [int(nuts_chain(funnel, np.zeros(6), 200, 300, seed=seed, max_tree_depth=6)[1]["diverging"].sum())
+               for seed in range(4)]
+    assert sum(flagged) > 0, flagged
 
 
 @pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])
