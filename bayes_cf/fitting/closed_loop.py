@@ -87,9 +87,11 @@ def rollout_starts(length: int, horizon: int, every: int) -> list[int]:
 
 
 def residual_paths(model, batch: ModelBatch, starts: list[int], horizon: int,
-                   generator: torch.Generator | None = None) -> torch.Tensor:
+                   generator: torch.Generator | None = None, draws: int | None = None) -> torch.Tensor:
     """One draw of the fitted residual over span steps ``k .. k + horizon - 1`` for each start ``k`` and
-    segment, ``(len(starts) * n, horizon)`` start-major, detached (no gradient reaches the GP).
+    segment, ``(len(starts) * n, horizon)`` start-major, detached (no gradient reaches the GP); with
+    ``draws``, that many such draws ``(draws, len(starts) * n, horizon)`` of one factorised covariance
+    (the same numbers as ``draws`` calls one after another).
 
     The covariance is the residual's over the span's times; where the mean gives the residual its scales
     (Gibbs, or a network's heads) it uses the ``l(t)``, ``sigma(t)`` the mean gives on the recorded context.
@@ -109,8 +111,11 @@ def residual_paths(model, batch: ModelBatch, starts: list[int], horizon: int,
         scale = K.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)   # a smooth kernel is near singular
         K = K + settings.simulation_jitter.value() * scale[:, None, None] * torch.eye(horizon, dtype=gp)
         L = psd_cholesky(K, "closed-loop residual covariance")
-        z = torch.randn(K.shape[0], horizon, 1, generator=generator, dtype=gp)
-        return (L @ z)[..., 0]
+
+        def one():
+            return (L @ torch.randn(K.shape[0], horizon, 1, generator=generator, dtype=gp))[..., 0]
+
+        return one() if draws is None else torch.stack([one() for _ in range(draws)])
 
 
 def _batch_starts(batch: ModelBatch, horizon: int, every: int) -> list[int]:
@@ -234,10 +239,9 @@ def rollout_crps(model, batch: ModelBatch, horizon: int, every: int, draws: int,
     starts = _batch_starts(batch, horizon, every)
     if not starts:
         return None
-    with torch.no_grad():
-        paths = [_drive(model, batch, starts, horizon,
-                        residual_paths(model, batch, starts, horizon, generator).to(batch.v.dtype))
-                 for _ in range(draws)]
+    with torch.no_grad():  # one mean pass and one factorisation for all the draws
+        paths = [_drive(model, batch, starts, horizon, d.to(batch.v.dtype))
+                 for d in residual_paths(model, batch, starts, horizon, generator, draws=draws)]
         v = torch.stack([x[0] for x in paths])
         s = torch.stack([x[1] for x in paths])
         v_rec, s_rec = paths[0][2], paths[0][3]

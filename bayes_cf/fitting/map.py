@@ -137,13 +137,18 @@ def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> flo
     return total / max(steps, 1)
 
 
+def _rollout_steps(ms, dt: float) -> tuple[int, int]:
+    """The closed-loop rollouts' horizon and the steps between their starts, from seconds."""
+    return max(1, round(ms.rollout_horizon / dt)), max(1, round(ms.rollout_every / dt))
+
+
 def _rollout_term(model: CarFollowingModel, batch, ms, dt: float, gen: torch.Generator | None = None):
     """The closed-loop objective's free-running term of a batch (``None`` if off or no span is long enough);
     residual draws, where the spec asks for them, come from ``gen``."""
     if ms.objective != "closed_loop":
         return None
-    return closed_loop_loss(model, batch, horizon=max(1, round(ms.rollout_horizon / dt)),
-                            every=max(1, round(ms.rollout_every / dt)), v_scale=ms.rollout_v_scale,
+    horizon, every = _rollout_steps(ms, dt)
+    return closed_loop_loss(model, batch, horizon=horizon, every=every, v_scale=ms.rollout_v_scale,
                             s_scale=ms.rollout_s_scale, residual=ms.rollout_residual, generator=gen,
                             dropout=ms.rollout_dropout)
 
@@ -170,8 +175,7 @@ def evaluate_rollout_crps(model: CarFollowingModel, groups, ms, dt: float, batch
     total, count = 0.0, 0
     gen = torch.Generator().manual_seed(VALIDATION_DRAWS_SEED)  # the same residual draws every epoch
     for b in _eval_batches(model, groups, batch_size):
-        got = rollout_crps(model, b, horizon=max(1, round(ms.rollout_horizon / dt)),
-                           every=max(1, round(ms.rollout_every / dt)), draws=ms.selection_draws,
+        got = rollout_crps(model, b, *_rollout_steps(ms, dt), draws=ms.selection_draws,
                            v_scale=ms.rollout_v_scale, s_scale=ms.rollout_s_scale, generator=gen)
         if got is not None:
             total += got[0]
