@@ -166,8 +166,9 @@ def test_nuts_recovers_the_truth_and_svi_agrees():
     # estimate of the IDM's a is pulled low when the residual is smooth (see the README's notes)
     data = simulate_truth(n_pairs=40, duration=80, idm=TRUTH, residual=Residual("se", 0.4, 0.1), nugget=0.05, seed=0)
     bayes = {"n_segments": 20, "segment_length": 50, "prior_predictive": False, "posterior_predictive_draws": 10}
-    # the spec's own 4 x 500 + 500: R-hat's own noise with 300 draws a chain is close to the 0.01 it is held to
-    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 4, "warmup": 500, "draws": 500},
+    # the spec's own 4 x 500 + 500 (two at a time in worker processes, the same draws): R-hat's own noise with
+    # 300 draws a chain is close to the 0.01 it is held to
+    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 4, "warmup": 500, "draws": 500, "workers": 2},
                                    "split": {"n_test": 0}, "bayes": bayes})
     r = fit_bayes(_spec(), inf, data, seed=0, quiet=True)
     s = az.summary(r.idata, var_names=NAMES, hdi_prob=0.9, round_to="none")
@@ -184,12 +185,13 @@ def test_nuts_recovers_the_truth_and_svi_agrees():
         assert abs(m[k] - s.loc[k, "mean"]) <= 0.05 * abs(s.loc[k, "mean"]), (k, m[k], s.loc[k, "mean"])
 
 
-@pytest.mark.slow
-def test_simulation_based_calibration_of_the_pooled_model():
-    """Draw parameters from the prior, observations from the model given them, fit by NUTS, and rank the
-    truth among the posterior draws: over replications the ranks are uniform (Talts et al. 2018)."""
-    from scipy import stats
+_SBC_NAMES = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma"]
 
+
+def _sbc_replication(rep: int, draws: int, thin: int) -> dict:
+    """One replication of the calibration below: parameters from the prior, observations from the model given
+    them, NUTS on those, and the rank of the truth among every ``thin``-th draw (seeded by ``rep`` alone, so
+    the same in any process)."""
     from bayes_cf.fitting.samplers import bayes_model, run_nuts
     from bayes_cf.model.priors import Priors
     from bayes_cf.specs import NutsSpec
@@ -199,27 +201,38 @@ def test_simulation_based_calibration_of_the_pooled_model():
     model = bayes_mod.CarFollowingModel(_spec("white"), data.dt)
     priors = Priors(model.spec)
     bm = bayes_model(model, priors)
-    ns = NutsSpec(chains=1, warmup=100, draws=150, max_tree_depth=6)
-    names = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma"]
-    ranks = {k: [] for k in names}
-    reps, thin = 30, 10  # thirty replications: the KS test below still sees a rank bias of a few draws
-    for rep in range(reps):
-        pyro.set_rng_seed(1000 + rep)
-        with torch.no_grad():
-            tr = pyro.poutine.trace(bm).get_trace(batch, obs=None)
-        truth = {k: float(tr.nodes[k]["value"]) for k in names}
-        fake = replace(batch, a=tr.nodes[model.site]["value"])
-        post, _, errors = run_nuts(model, priors, fake, ns, seed=rep, quiet=True)
-        assert not errors
-        for k in names:
-            draws = post[k][0, ::thin]
-            ranks[k].append(int((draws < truth[k]).sum()))
-    n_draws = len(range(0, ns.draws, thin))
-    for k in names:
+    pyro.set_rng_seed(1000 + rep)
+    with torch.no_grad():
+        tr = pyro.poutine.trace(bm).get_trace(batch, obs=None)
+    truth = {k: float(tr.nodes[k]["value"]) for k in _SBC_NAMES}
+    fake = replace(batch, a=tr.nodes[model.site]["value"])
+    post, _, errors = run_nuts(model, priors, fake, NutsSpec(chains=1, warmup=100, draws=draws, max_tree_depth=6),
+                               seed=rep, quiet=True)
+    assert not errors
+    return {k: int((post[k][0, ::thin] < truth[k]).sum()) for k in _SBC_NAMES}
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration_of_the_pooled_model():
+    """Draw parameters from the prior, observations from the model given them, fit by NUTS, and rank the
+    truth among the posterior draws: over replications the ranks are uniform (Talts et al. 2018)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
+
+    from scipy import stats
+
+    reps, thin, draws = 30, 10, 150  # thirty replications: the KS test below still sees a rank bias of a few draws
+    # two processes, each replication seeded by its number alone: the ranks one process would give
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
+        results = list(ex.map(partial(_sbc_replication, draws=draws, thin=thin), range(reps)))
+    n_draws = len(range(0, draws, thin))
+    for k in _SBC_NAMES:
+        ranks = [r[k] for r in results]
         # the rank of the truth among n_draws thinned draws is uniform on 0..n_draws
-        u = (np.array(ranks[k]) + 0.5) / (n_draws + 1)
+        u = (np.array(ranks) + 0.5) / (n_draws + 1)
         p = stats.kstest(u, "uniform").pvalue
-        assert p > 0.001, (k, ranks[k], p)
+        assert p > 0.001, (k, ranks, p)
 
 
 @pytest.mark.slow
@@ -247,8 +260,8 @@ def test_hierarchical_nuts_recovers_each_drivers_parameters():
     with torch.no_grad():
         tr = pyro.poutine.trace(pyro.poutine.condition(bm, data=truth)).get_trace(batch, obs=None)
     fake = replace(batch, a=tr.nodes[model.site]["value"])
-    post, sstats, errors = run_nuts(model, priors, fake, NutsSpec(chains=2, warmup=200, draws=150, max_tree_depth=7), seed=0,
-                                     quiet=True)
+    ns = NutsSpec(chains=2, warmup=200, draws=150, max_tree_depth=7, workers=2)  # the chains in two processes
+    post, sstats, errors = run_nuts(model, priors, fake, ns, seed=0, quiet=True)
     assert not errors
     assert sstats["diverging"].mean() < 0.02
     # each driver's log-parameters z_pop + tau * L e_d, from the draws and the truth

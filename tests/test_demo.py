@@ -1,13 +1,11 @@
 """The main job, small: every piece runs, the report holds the paper's table, the diagnostics and the
-provenance, and a rerun resumes."""
+provenance, and a rerun (by an installed wheel's command line) resumes."""
 
 import json
 import subprocess
 import sys
 
 import pandas as pd
-
-from bayes_cf.demo import run_demo
 
 
 def test_quick_demo_writes_the_study(quick_demo):
@@ -39,25 +37,46 @@ def test_quick_demo_writes_the_study(quick_demo):
     assert demo["platoon"]["vehicles"] == 10
 
 
-def test_quick_demo_rerun_resumes(quick_demo):
-    out, summary = quick_demo
+def test_an_installed_wheel_runs_the_demo_command_from_any_folder(quick_demo, tmp_path):
+    """The specs and the bundled data are package data: a wheel, unpacked away from the checkout, finds them by
+    name. Its command line, given a copy of the finished quick demo, resumes it: the same specs, so no cell runs
+    again and the scores stay, and it writes the report and prints the summary."""
+    import os
+    import shutil
+    import zipfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    src, wheels = tmp_path / "src", tmp_path / "wheels"  # built from a copy: no build folder in the checkout
+    shutil.copytree(root / "bayes_cf", src / "bayes_cf", ignore=shutil.ignore_patterns("__pycache__"))
+    for f in ("pyproject.toml", "README.md"):
+        shutil.copy(root / f, src / f)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                    str(wheels), str(src)], check=True, capture_output=True, timeout=300)
+    site = tmp_path / "site"
+    with zipfile.ZipFile(next(wheels.glob("bayes_cf-*.whl"))) as z:
+        z.extractall(site)
+    assert (site / "bayes_cf" / "specs" / "models" / "idm-se.toml").is_file()
+    away = tmp_path / "elsewhere"
+    away.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(PYTHONPATH=str(site), BAYES_CF_CACHE=str(tmp_path / "cache"))
+    where = subprocess.run([sys.executable, "-c", "import bayes_cf; print(bayes_cf.__file__)"], cwd=away, env=env,
+                           capture_output=True, text=True, check=True)
+    assert where.stdout.strip().startswith(str(site))        # the unpacked wheel, not the checkout
+    out, _ = quick_demo
+    shutil.copytree(out, away / "demo")  # the finished cells: the command resumes, reports and prints
     scores = pd.read_parquet(out / "scores.parquet")
     attempts = {p.parent.name: json.loads(p.read_text())["attempts"] for p in (out / "cells").glob("*/cell.json")}
-    run_demo(out=out, quick=True, seed=0, quiet=True)
-    assert pd.read_parquet(out / "scores.parquet").equals(scores)
-    assert "21 finished before, 0 to run" in (out / "grid.log").read_text()
+    for f in ("report.html", "grid.log"):    # what the command must write again
+        (away / "demo" / f).unlink()
+    proc = subprocess.run([sys.executable, "-m", "bayes_cf", "demo", "--quick", "--quiet", "--out", "demo"], cwd=away,
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "21 finished before, 0 to run" in (away / "demo" / "grid.log").read_text()
+    assert pd.read_parquet(away / "demo" / "scores.parquet").equals(scores)
     # no cell ran again (its record is the first attempt's)
     assert attempts == {p.parent.name: json.loads(p.read_text())["attempts"]
-                        for p in (out / "cells").glob("*/cell.json")}
-
-
-def test_demo_command_line(quick_demo, tmp_path):
-    import shutil
-
-    out, _ = quick_demo
-    shutil.copytree(out, tmp_path / "d")  # the finished cells: the command resumes, reports and prints
-    proc = subprocess.run([sys.executable, "-m", "bayes_cf", "demo", "--quick", "--quiet", "--out",
-                           str(tmp_path / "d")], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    assert "RMSE(a)" in proc.stdout and (tmp_path / "d" / "report.html").exists()
+                        for p in (away / "demo" / "cells").glob("*/cell.json")}
+    assert "RMSE(a)" in proc.stdout and (away / "demo" / "report.html").is_file()
     assert json.loads(proc.stdout.strip().splitlines()[-1])["failed_cells"] == 0

@@ -9,6 +9,9 @@ deviations and the standard deviations within 15 %, for the white, SE and Matér
 from __future__ import annotations
 
 import math
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 
 import numpy as np
 import pytest
@@ -57,6 +60,12 @@ def numpyro_model(s, dv, v, t, y, residual, white_nugget):
     numpyro.sample("obs", nd.MultivariateNormal(mean, covariance_matrix=cov).to_event(1), obs=y)
 
 
+def _our_chain(pot, chain: int) -> np.ndarray:
+    """One chain of the project's lean NUTS: 400 warm-up iterations, 1,000 draws."""
+    q0 = np.random.default_rng(chain).uniform(-0.5, 0.5, pot.dim)
+    return nuts_chain(pot, q0, 400, 1000, seed=chain)[0]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("residual", ["white", "se", "matern52"])
 def test_posterior_agrees_with_numpyro(residual):
@@ -69,20 +78,16 @@ def test_posterior_agrees_with_numpyro(residual):
     torch.manual_seed(0)
     model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt).eval()
     pot = potential_for(model, Priors(model.spec), batch)
-    ours = []
-    for c in range(2):
-        rng = np.random.default_rng(c)
-        q0 = rng.uniform(-0.5, 0.5, pot.dim)
-        draws, _, _ = nuts_chain(pot, q0, 400, 1000, seed=c)
-        ours.append(draws)
-    z = np.concatenate(ours)
+    # two chains in two processes, each seeded by its number alone (the draws of one after the other)
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
+        z = np.concatenate(list(ex.map(partial(_our_chain, pot), range(2))))
     sites = list(IDM) + list(KERNEL_SITES[residual])
     theta_ours = {n: DEFAULT_PRIORS[n][0] * np.exp(DEFAULT_PRIORS[n][1] * z[:, i]) for i, n in enumerate(sites)}
 
     x = batch.context[:, batch.warmup:].double().numpy()
     args = dict(s=x[..., 0], dv=x[..., 1], v=x[..., 2], t=batch.t[0].double().numpy(),
                 y=batch.a.double().numpy(), residual=residual, white_nugget=float(model.spec.noise.sigma_0))
-    mcmc = MCMC(NUTS(numpyro_model), num_warmup=500, num_samples=1500, num_chains=2, chain_method="sequential",
+    mcmc = MCMC(NUTS(numpyro_model), num_warmup=500, num_samples=1500, num_chains=2, chain_method="vectorized",
                 progress_bar=False)
     mcmc.run(jax.random.PRNGKey(0), **args)
     theirs = {n: np.asarray(v) for n, v in mcmc.get_samples().items() if n in sites}

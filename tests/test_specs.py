@@ -150,35 +150,3 @@ def test_bad_inference_spec_and_invalid_toml(tmp_path):
     f.write_text('method = "map"\n[map\n')
     with pytest.raises(SpecError, match="not valid TOML"):
         load_inference_spec(f)
-
-
-@pytest.mark.slow
-def test_an_installed_wheel_runs_the_quick_demo_from_any_folder(tmp_path):
-    """The specs are package data: a wheel, unpacked away from the checkout, finds them by name."""
-    import subprocess
-    import sys
-    import zipfile
-
-    import shutil
-
-    src, wheels = tmp_path / "src", tmp_path / "wheels"  # built from a copy: no build folder in the checkout
-    shutil.copytree(ROOT / "bayes_cf", src / "bayes_cf", ignore=shutil.ignore_patterns("__pycache__"))
-    for f in ("pyproject.toml", "README.md"):
-        shutil.copy(ROOT / f, src / f)
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                    str(wheels), str(src)], check=True, capture_output=True, timeout=300)
-    site = tmp_path / "site"
-    with zipfile.ZipFile(next(wheels.glob("bayes_cf-*.whl"))) as z:
-        z.extractall(site)
-    assert (site / "bayes_cf" / "specs" / "models" / "idm-se.toml").is_file()
-    away = tmp_path / "elsewhere"
-    away.mkdir()
-    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
-    env.update(PYTHONPATH=str(site), BAYES_CF_CACHE=str(tmp_path / "cache"))
-    where = subprocess.run([sys.executable, "-c", "import bayes_cf; print(bayes_cf.__file__)"], cwd=away, env=env,
-                           capture_output=True, text=True, check=True)
-    assert where.stdout.strip().startswith(str(site))        # the unpacked wheel, not the checkout
-    proc = subprocess.run([sys.executable, "-m", "bayes_cf", "demo", "--quick", "--quiet", "--out", "demo"], cwd=away,
-                          env=env, capture_output=True, text=True, timeout=1500)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert (away / "demo" / "report.html").is_file()

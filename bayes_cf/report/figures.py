@@ -83,7 +83,7 @@ def context_scales_figure(cs: pd.DataFrame, title: str, max_points: int = 20000,
                 ax.set_axis_off()
                 continue
             if i == j:
-                ax.hist(df[ci].to_numpy(), bins=40, color="#1b9e77", alpha=0.8)
+                ax.hist(df[ci].to_numpy(), bins=40, histtype="stepfilled", color="#1b9e77", alpha=0.8)
             else:
                 x, y = df[cj].to_numpy(), df[ci].to_numpy()
                 ax.hist2d(x, y, bins=40, cmap="viridis", cmin=1)
@@ -285,7 +285,7 @@ def pit_figure(cal: pd.DataFrame) -> Figure:
                     & ((cal["method"] == key[1]) if len(key) > 1 else True)]
             counts = g[bins].sum().to_numpy(float)
             dens = counts / max(counts.sum(), 1) / width
-            ax.bar(np.arange(len(bins)) * width, dens, width=width, align="edge", color="#7570b3", alpha=0.8)
+            ax.stairs(dens, np.arange(len(bins) + 1) * width, fill=True, color="#7570b3", alpha=0.8)
             ax.axhline(1.0, color="k", ls="--", lw=0.7)
             ax.set_yticks([])
             if i == 0:
@@ -364,7 +364,7 @@ def pair_figure(idata, names: list, title: str, max_points: int = 1000) -> Figur
                 ax.set_axis_off()
                 continue
             if i == j:
-                ax.hist(flat[ni], bins=30, color="#1b9e77", alpha=0.8)
+                ax.hist(flat[ni], bins=30, histtype="stepfilled", color="#1b9e77", alpha=0.8)
                 ax.set_yticks([])
                 ax.set_title(ni, fontsize=8)
             else:
@@ -405,8 +405,9 @@ def prior_posterior_figure(idata, names: list, title: str) -> Figure:
         po = np.asarray(idata.posterior[n].values, float).reshape(-1)
         lo, hi = np.quantile(np.r_[np.quantile(pr, [0.01, 0.99]), po], [0.0, 1.0])
         bins = np.linspace(lo, hi, 60)
-        ax.hist(np.clip(pr, lo, hi), bins=bins, density=True, color="0.6", alpha=0.6, label="prior")
-        ax.hist(po, bins=bins, density=True, color="#1b9e77", alpha=0.8, label="posterior")
+        ax.hist(np.clip(pr, lo, hi), bins=bins, density=True, histtype="stepfilled", color="0.6", alpha=0.6,
+                label="prior")
+        ax.hist(po, bins=bins, density=True, histtype="stepfilled", color="#1b9e77", alpha=0.8, label="posterior")
         ax.set_title(n, fontsize=9)
         ax.set_yticks([])
         ax.tick_params(labelsize=7)
