@@ -346,3 +346,20 @@ def _traced_ll(model, spec, data, post):
             tr = pyro.poutine.trace(pyro.poutine.condition(fn, data=cond)).get_trace(batch, obs=True)
         out.append(tr.nodes["avp"]["fn"].log_prob(model.observations(batch, "multistate")).numpy())
     return np.stack(out)
+
+
+def test_svi_draws_say_nothing_of_the_expected_jitter():
+    """Drawing the guide runs the model forward, observation site included: on a smooth kernel over 50 steps
+    its covariance needs a jitter of 1e-10 at most draws, which is expected and not the user's business (it
+    printed one warning per draw)."""
+    from bayes_cf.data import load
+    from bayes_cf.linalg import JitterWarning
+    from bayes_cf.specs import MODELS_DIR, load_model_spec
+
+    inf = InferenceSpec.from_dict({"method": "svi", "svi": {"steps": 30, "draws": 50}, "split": {"n_test": 0},
+                                   "bayes": {"n_segments": 8, "segment_length": 50, "prior_predictive": False,
+                                             "posterior_predictive_draws": 5}})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", JitterWarning)
+        fit_bayes(load_model_spec(MODELS_DIR / "idm-se.toml"), inf, load("fhwa-hv"), seed=0, quiet=True)
+    assert not [w for w in caught if issubclass(w.category, JitterWarning)]

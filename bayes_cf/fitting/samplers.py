@@ -181,7 +181,10 @@ def run_svi(model: CarFollowingModel, priors: Priors, batch: ModelBatch, ss, see
     if bar is not None:
         bar.close()
     n = 1 if ss.guide == "delta" else ss.draws
-    with torch.no_grad():
+    # Predictive runs the model forward at each guide draw, observation site included: a jitter of 1e-10 on a
+    # smooth kernel there is expected (as in the chains and in the scoring of the draws), not the user's business
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", JitterWarning)
         samples = pyro.infer.Predictive(fn, guide=guide, num_samples=n, return_sites=None)(batch, obs=None)
     post = {k: v.detach().numpy()[None] for k, v in samples.items() if is_latent(k)}
     return post, {"elbo": np.array(losses)}, []
