@@ -218,6 +218,9 @@ def test_closed_loop_fit_records_its_objective(truth_table, tmp_path):
     assert by_term["val_crps"] is None
     watched = by_term["val_nll"] + inf.map.rollout_weight * by_term["val_rollout"]
     assert by_term["val_objective"] == pytest.approx(watched)
+    alone = replace(inf, map=replace(inf.map, selection_nll_weight=0.0))   # the rollouts' CRPS alone
+    crps = fit_map(load_model_spec(MODELS / "mlp-se.toml"), alone, truth_table, seed=0, quiet=True).history[-1]
+    assert crps["val_objective"] == pytest.approx(inf.map.rollout_weight * crps["val_crps"])
     import json
 
     saved = json.loads((tmp_path / "fit.json").read_text())

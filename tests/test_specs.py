@@ -150,3 +150,6 @@ def test_bad_inference_spec_and_invalid_toml(tmp_path):
     f.write_text('method = "map"\n[map\n')
     with pytest.raises(SpecError, match="not valid TOML"):
         load_inference_spec(f)
+    f.write_text('method = "map"\n[map]\nselection_nll_weight = -1.0\n')
+    with pytest.raises(SpecError, match="map.selection_nll_weight"):
+        load_inference_spec(f)

@@ -17,7 +17,8 @@ the default (``lr_decay = 1``). Every epoch's record carries the networks' learn
 Early stopping watches the validation NLL per step; under the closed-loop objective it adds
 ``rollout_weight`` times, by default (``selection = "crps"``), the CRPS of the free-running speed and gap
 over ``selection_draws`` residual draws per start (``val_crps`` in the record), a proper score of what a
-simulation of the model gives, or (``selection = "objective"``) the training term itself (``val_rollout``).
+simulation of the model gives, or (``selection = "objective"``) the training term itself (``val_rollout``);
+``selection_nll_weight`` (1) weighs the validation NLL in that sum (0: the rollouts' score alone).
 Measured on the IDM + Gibbs truth, the squared error of single draws preferred an early epoch whose
 CRPS(v) and CRPS(s) on the test pairs were 5.6 % and 7.4 % above a later one's; the CRPS ranked the two as
 the test pairs do (:mod:`bayes_cf.fitting.closed_loop`).
@@ -416,7 +417,8 @@ def _epoch(model, opt, train, val, ms, gen, dt: float, name: str, state: _TrainS
     val_roll = evaluate_rollout(model, val, ms, dt)
     val_crps = evaluate_rollout_crps(model, val, ms, dt) if ms.selection == "crps" else None
     watched = val_crps if ms.selection == "crps" else val_roll
-    criterion = val_nll + (ms.rollout_weight * watched if watched is not None else 0.0)
+    criterion = ((ms.selection_nll_weight * val_nll + ms.rollout_weight * watched) if watched is not None
+                 else val_nll)
     lr = opt.param_groups[0]["lr"]  # the rate this epoch trained with
     state.judge(criterion, model)
     state.decay(ms, opt)

@@ -40,7 +40,7 @@ Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.tom
     method = "map"               # map | nuts | svi | oracle (the truth of a synthetic source)
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
                                  # min_steps, objective (likelihood | closed_loop), rollout_*, selection
-                                 # (crps | objective), selection_draws (closed_loop),
+                                 # (crps | objective), selection_draws, selection_nll_weight (closed_loop),
                                  # lr_decay, lr_patience, min_lr_factor (learning rates that fall on plateaus)
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest),
                                  # train_fraction
@@ -211,6 +211,8 @@ class MapSpec:
     #                          CRPS of free-running v and s over selection_draws residual draws (crps), or plus
     #                          the training term itself (objective)
     selection_draws: int = 8
+    selection_nll_weight: float = 1.0  # closed_loop: the validation NLL's weight in that criterion (0: the
+    #                                    rollouts' score alone)
     lr_decay: float = 1.0    # multiply every learning rate by this after lr_patience epochs without a better
     lr_patience: int = 5     # criterion (and again after each further lr_patience); 1.0: constant (the paper)
     min_lr_factor: float = 0.01  # the learning rates never fall below this share of their starting values
@@ -548,6 +550,9 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be one of zero, draws", key="map.rollout_residual")
     if spec.map.selection not in ("crps", "objective"):
         raise SpecError(origin, "must be one of crps, objective", key="map.selection")
+    if not spec.map.selection_nll_weight >= 0:
+        raise SpecError(origin, f"must be at least 0, got {spec.map.selection_nll_weight}",
+                        key="map.selection_nll_weight")
     if spec.map.selection_draws < 2:
         raise SpecError(origin, f"must be at least 2, got {spec.map.selection_draws}", key="map.selection_draws")
     for k in ("rollout_horizon", "rollout_every", "rollout_v_scale", "rollout_s_scale"):
