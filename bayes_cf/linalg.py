@@ -10,17 +10,27 @@ inf in the matrix is an error at once, never a NaN loss.
 from __future__ import annotations
 
 import warnings
+from contextlib import contextmanager
 
 import torch
 
 from bayes_cf import settings
 from bayes_cf.errors import NumericalError
 
-__all__ = ["JitterWarning", "check_finite", "gaussian_core", "psd_cholesky"]
+__all__ = ["JitterWarning", "check_finite", "gaussian_core", "psd_cholesky", "quiet_jitter"]
 
 
 class JitterWarning(UserWarning):
     """Jitter was added to a covariance matrix to factorise it."""
+
+
+@contextmanager
+def quiet_jitter():
+    """Silence :class:`JitterWarning` inside the block: for work over many parameter draws (chains, guide
+    draws, the scoring of draws), where a jitter of 1e-10 on a smooth kernel at some draw is expected."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", JitterWarning)
+        yield
 
 
 def check_finite(name: str, *tensors) -> None:

@@ -19,7 +19,6 @@ and what is read from it).
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -36,7 +35,7 @@ from bayes_cf.fitting.inference_data import (compare_fits, diagnostics, inferenc
                                              write_netcdf)
 from bayes_cf.fitting.samplers import lean, run_nuts, run_svi
 from bayes_cf.kernels import residual_class
-from bayes_cf.linalg import JitterWarning
+from bayes_cf.linalg import quiet_jitter
 from bayes_cf.means import IDM_PARAMS
 from bayes_cf.model import CarFollowingModel, ModelBatch, to_batch
 from bayes_cf.model.car_following import nugget_treatment
@@ -202,8 +201,7 @@ def _sample(model, priors: Priors, batch, inference_spec, seed: int, quiet: bool
         post, sstats, errors = run_nuts(model, priors, batch, inference_spec.nuts, seed, quiet)
     else:
         post, sstats, errors = run_svi(model, priors, batch, inference_spec.svi, seed, quiet)
-    with warnings.catch_warnings():  # a jitter of 1e-10 on a smooth kernel at a prior's or a chain's draw
-        warnings.simplefilter("ignore", JitterWarning)  # is expected, as it is in the chains themselves
+    with quiet_jitter():  # a jitter of 1e-10 on a smooth kernel at a prior's or a chain's draw is expected
         shapes = site_shapes(model, priors, batch)
         post = match_shapes(post, shapes)
         ll, pred, obs = pointwise(model, priors, batch, post, bs.posterior_predictive_draws, seed)

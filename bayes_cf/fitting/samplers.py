@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import sys
-import warnings
 
 import numpy as np
 import pyro
@@ -20,7 +19,7 @@ from pyro.infer import MCMC
 
 from bayes_cf.fitting.nuts import RecordingNUTS, nuts_chain
 from bayes_cf.fitting.potentials import potential_for, supports
-from bayes_cf.linalg import JitterWarning
+from bayes_cf.linalg import quiet_jitter
 from bayes_cf.model import CarFollowingModel, ModelBatch
 from bayes_cf.model.priors import HIERARCHY_SITES, Priors
 
@@ -137,8 +136,7 @@ def _traced_chains(model, priors, batch, ns, seed, quiet):
         mcmc = MCMC(kernel, num_samples=ns.draws, warmup_steps=ns.warmup, num_chains=1,
                     disable_progbar=quiet or not _tty())
         try:
-            with warnings.catch_warnings():  # jitter on extreme warm-up proposals is expected
-                warnings.simplefilter("ignore", JitterWarning)
+            with quiet_jitter():  # jitter on extreme warm-up proposals is expected
                 mcmc.run(batch)
         except Exception as exc:  # one failing chain does not lose the others' draws
             errors.append({"chain": c, "error": f"{type(exc).__name__}: {exc}"})
@@ -183,8 +181,7 @@ def run_svi(model: CarFollowingModel, priors: Priors, batch: ModelBatch, ss, see
     n = 1 if ss.guide == "delta" else ss.draws
     # Predictive runs the model forward at each guide draw, observation site included: a jitter of 1e-10 on a
     # smooth kernel there is expected (as in the chains and in the scoring of the draws), not the user's business
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", JitterWarning)
+    with torch.no_grad(), quiet_jitter():
         samples = pyro.infer.Predictive(fn, guide=guide, num_samples=n, return_sites=None)(batch, obs=None)
     post = {k: v.detach().numpy()[None] for k, v in samples.items() if is_latent(k)}
     return post, {"elbo": np.array(losses)}, []
