@@ -550,9 +550,6 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be one of zero, draws", key="map.rollout_residual")
     if spec.map.selection not in ("crps", "objective"):
         raise SpecError(origin, "must be one of crps, objective", key="map.selection")
-    if not spec.map.selection_nll_weight >= 0:
-        raise SpecError(origin, f"must be at least 0, got {spec.map.selection_nll_weight}",
-                        key="map.selection_nll_weight")
     if spec.map.selection_draws < 2:
         raise SpecError(origin, f"must be at least 2, got {spec.map.selection_draws}", key="map.selection_draws")
     for k in ("rollout_horizon", "rollout_every", "rollout_v_scale", "rollout_s_scale"):
