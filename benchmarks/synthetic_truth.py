@@ -158,6 +158,11 @@ def main() -> None:
                    gap_response_rmse=_r(truth.get("gap_response_rmse")),
                    gap_response_median_abs=_r(truth.get("gap_response_median_abs")),
                    closing_speed_response_rmse=_r(truth.get("closing_speed_response_rmse")),
+                   partial_gap=_r(test.get("partial_gap"), 4), partial_gap_true=_r(truth.get("gap_partial_true"), 4),
+                   partial_gap_median_abs=_r(truth.get("gap_partial_median_abs"), 4),
+                   partial_dv=_r(test.get("partial_closing_speed")),
+                   partial_dv_true=_r(truth.get("closing_speed_partial_true")),
+                   partial_dv_median_abs=_r(truth.get("closing_speed_partial_median_abs")),
                    collisions=plat.get("collisions"), vehicles_collided=plat.get("vehicles_collided"),
                    amplification=_r(plat.get("last_vehicle_amplification")),
                    wall_seconds=(r.get("wall_seconds") or {}).get("total"))

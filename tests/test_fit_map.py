@@ -242,3 +242,24 @@ def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):
     assert "nearly constant" not in md["reason"] and "it is not constant" in md["reason"]
     assert md["degenerate_kind"] == "uninformative"
     assert len(md["response"]["gap"]["x"]) == len(md["response"]["gap"]["a"]) == 25
+    assert md["partial_gap"] > 0 > md["partial_closing_speed"]  # at the recorded contexts too
+
+
+def test_the_partial_derivatives_are_the_idms_own():
+    """The central differences of the mean diagnostics give the IDM's analytic derivatives:
+    ``da/ds = 2 a s*^2 / s^3`` and ``da/d(dv) = -a s* v / (s^2 sqrt(a b))`` where ``s* > s0``."""
+    from bayes_cf.dynamics.idm import idm_acceleration
+    from bayes_cf.model.diagnostics import _central_difference
+
+    rng = np.random.default_rng(0)
+    ctx = np.stack([rng.uniform(5, 60, 200), rng.uniform(-3, 3, 200), rng.uniform(2, 25, 200)], -1)
+    prm = dict(v0=30.0, T=1.2, s0=2.0, a=1.0, b=1.5)
+    s, dv, v = ctx.T
+    s_star = prm["s0"] + np.maximum(v * prm["T"] + v * dv / (2 * np.sqrt(prm["a"] * prm["b"])), 0)
+    dads = 2 * prm["a"] * s_star ** 2 / s ** 3
+    dadv = -prm["a"] * s_star * v / (s ** 2 * np.sqrt(prm["a"] * prm["b"]))
+    f = lambda c: idm_acceleration(c[:, 0], c[:, 1], c[:, 2], **prm)  # noqa: E731
+    # the differences' truncation error: 2 (h / s)^2 of the gap's derivative, at most 0.5 % for h = 0.25, s >= 5
+    np.testing.assert_allclose(_central_difference(f, ctx, 0), dads, rtol=6e-3)
+    away = np.abs(v * prm["T"] + v * dv / (2 * np.sqrt(prm["a"] * prm["b"]))) > 0.2 * v  # off the kink at s* = s0
+    np.testing.assert_allclose(_central_difference(f, ctx, 1)[away], dadv[away], rtol=2e-3)

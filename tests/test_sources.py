@@ -114,6 +114,9 @@ def test_gibbs_oracle_is_the_truth_itself(gibbs_table):
     truth = res.mean_diagnostics["train"]["truth"]
     assert truth["rmse_to_true_mean"] < 1e-4 and truth["explained_true_mean"] > 0.9999
     assert truth["gap_response_rmse"] < 1e-4 and truth["closing_speed_response_rmse"] < 1e-4
+    # its partial derivatives at the recorded contexts are the true IDM's (the IDM brakes harder when closer)
+    assert truth["gap_partial_median_abs"] < 1e-3 and truth["closing_speed_partial_median_abs"] < 1e-3
+    assert truth["gap_partial_true"] > 0 > truth["closing_speed_partial_true"]
 
 
 def test_oracle_run_folder_loads_and_shares_the_fit_split(gibbs_table, tmp_path):

@@ -264,11 +264,15 @@ def _means_section(rep: Report, rows: list):
               "was trained for something else (the closed-loop objective, in the cells table).")
     rep.p("The teacher-forced mean (fed the recorded context, as in training) against the recorded acceleration: "
           "its RMSE, the share of the acceleration variance it explains, its spread relative to the data's, and "
-          "the slopes of its response to the gap (positive: brakes harder when closer) and to the closing speed "
-          "(negative: brakes harder when closing faster), as the IDM does.")
+          "the slopes of its response curves to the gap (positive: brakes harder when closer) and to the closing "
+          "speed (negative: brakes harder when closing faster), as the IDM does. The curves run at the median "
+          "speed over each variable's whole range, so they also cross combinations the records never reach; the "
+          "medians of its partial derivatives at the recorded contexts (∂a/∂s in 1/s², ∂a/∂dv in 1/s) are its "
+          "typical response where the data are.")
     table = pd.DataFrame([{"model": n, "RMSE": d.get("rmse"), "explained variance": d.get("explained_variance"),
                            "spread ratio": d.get("spread_ratio"), "correlation": d.get("correlation"),
                            "da/ds": d.get("slope_gap"), "da/d(dv)": d.get("slope_closing_speed"),
+                           "median ∂a/∂s": d.get("partial_gap"), "median ∂a/∂dv": d.get("partial_closing_speed"),
                            "degenerate": f"**{kinds[n]}**" if kinds[n] else "no",
                            **({"explained true mean": d["truth"].get("explained_true_mean"),
                                "gap response RMSE": d["truth"].get("gap_response_rmse"),
@@ -562,15 +566,20 @@ def _oracle_section(rep: Report, scores: pd.DataFrame, records: list):
                      "explained true mean": truth.get("explained_true_mean"),
                      "gap response RMSE": truth.get("gap_response_rmse"),
                      "gap response median |diff|": truth.get("gap_response_median_abs"),
-                     "dv response RMSE": truth.get("closing_speed_response_rmse")})
+                     "dv response RMSE": truth.get("closing_speed_response_rmse"),
+                     "∂a/∂s median |diff|": truth.get("gap_partial_median_abs"),
+                     "∂a/∂dv median |diff|": truth.get("closing_speed_partial_median_abs")})
     if not rows:
         return
     rep.h("Against the oracle (synthetic truth)")
     rep.p("The data are a synthetic truth, so the true process itself was rolled out from the same starts by the "
           "same protocol (the *oracle* row of the summary table). Below, each model's CRPS of speed and gap over "
           "the oracle's (1 is as good as the truth), and on the test pairs how close its mean is to the true IDM: "
-          "the share of the true mean's variance its teacher-forced output explains, and the RMS difference "
-          "(m/s²) of its gap and closing-speed response curves from the true IDM's.")
+          "the share of the true mean's variance its teacher-forced output explains, the RMS and median "
+          "differences (m/s²) of its gap and closing-speed response curves from the true IDM's (at the median "
+          "speed over each variable's range, where the RMS is dominated by small gaps the records rarely reach at "
+          "that speed), and the median absolute difference of its partial derivatives from the true IDM's at the "
+          "recorded contexts (1/s² and 1/s; the true medians are in the cell records).")
     rep.table(pd.DataFrame(rows).set_index("cell").map(_fmt), "CRPS relative to the oracle and agreement with the "
                                                                 "true mean")
 
