@@ -64,6 +64,12 @@ def test_map_spec_has_the_papers_settings():
     assert InferenceSpec.from_dict(s.to_dict()) == s
 
 
+def test_the_shipped_closed_loop_spec_selects_the_epoch_by_the_rollouts_crps_alone():
+    s = load_inference_spec("map-closed-loop")
+    assert s.map.objective == "closed_loop" and s.map.selection == "crps" and s.map.selection_nll_weight == 0.0
+    assert InferenceSpec().map.selection_nll_weight == 1.0   # [map]'s own default adds the validation NLL
+
+
 @pytest.mark.parametrize("text,key,words", [
     ('name="x"\nmean="idm"\nresidual="se"\nfoo=1\n', "foo", "unknown key"),
     ('mean="idm"\nresidual="se"\n', "name", "required field is missing"),

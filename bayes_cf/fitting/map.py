@@ -18,7 +18,8 @@ Early stopping watches the validation NLL per step; under the closed-loop object
 ``rollout_weight`` times, by default (``selection = "crps"``), the CRPS of the free-running speed and gap
 over ``selection_draws`` residual draws per start (``val_crps`` in the record), a proper score of what a
 simulation of the model gives, or (``selection = "objective"``) the training term itself (``val_rollout``);
-``selection_nll_weight`` (1) weighs the validation NLL in that sum (0: the rollouts' score alone).
+``selection_nll_weight`` (1) weighs the validation NLL in that sum (0: the rollouts' score alone, as the
+shipped ``map-closed-loop`` spec has it).
 Measured on the IDM + Gibbs truth, the squared error of single draws preferred an early epoch whose
 CRPS(v) and CRPS(s) on the test pairs were 5.6 % and 7.4 % above a later one's; the CRPS ranked the two as
 the test pairs do (:mod:`bayes_cf.fitting.closed_loop`).
