@@ -108,6 +108,23 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
         best = float(re.search(r"\*\*(\d+\.\d+)", row).group(1))
         assert best == min(nums)
     assert "git commit" in md and "fhwa-hv" in md and "package versions" in md
+    assert "| rollout CRPS |" in md and "| validation NLL |" in md  # what chose each MAP fit's epoch
+
+
+def test_the_cells_table_says_what_chose_the_epoch():
+    from bayes_cf.report.build import _selection
+
+    def rec(**m):
+        return {"method": "map", "inference_spec": {"method": "map", "map": m}}
+
+    assert _selection(rec(objective="likelihood")) == "validation NLL"
+    assert _selection(rec(objective="closed_loop", selection="crps", selection_nll_weight=0.0)) == "rollout CRPS"
+    assert (_selection(rec(objective="closed_loop", selection="crps", selection_nll_weight=1.0))
+            == "validation NLL + rollout CRPS")
+    assert (_selection(rec(objective="closed_loop", selection="objective", selection_nll_weight=0.5,
+                           rollout_weight=2.0)) == "0.5 x validation NLL + 2 x rollout term")
+    assert _selection(rec(objective="closed_loop")) == "validation NLL + rollout term"  # a fit from before the keys
+    assert _selection({"method": "nuts", "inference_spec": {"method": "nuts"}}) == "-"
 
 
 def test_report_of_a_single_map_fit(tmp_path):

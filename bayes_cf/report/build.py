@@ -271,7 +271,8 @@ def _means_section(rep: Report, rows: list):
           "typical response where the data are.")
     table = pd.DataFrame([{"model": n, "RMSE": d.get("rmse"), "explained variance": d.get("explained_variance"),
                            "spread ratio": d.get("spread_ratio"), "correlation": d.get("correlation"),
-                           "da/ds": d.get("slope_gap"), "da/d(dv)": d.get("slope_closing_speed"),
+                           "curve slope da/ds": d.get("slope_gap"),
+                           "curve slope da/d(dv)": d.get("slope_closing_speed"),
                            "median ∂a/∂s": d.get("partial_gap"), "median ∂a/∂dv": d.get("partial_closing_speed"),
                            "degenerate": f"**{kinds[n]}**" if kinds[n] else "no",
                            **({"explained true mean": d["truth"].get("explained_true_mean"),
@@ -529,6 +530,22 @@ def _objective(record: dict) -> str:
     return str((inf.get("map") or {}).get("objective", "likelihood"))
 
 
+def _selection(record: dict) -> str:
+    """What chose a MAP fit's epoch: the validation NLL, or under the closed-loop objective the rollouts' CRPS
+    (or the training term, ``selection = "objective"``) plus ``selection_nll_weight`` times the NLL."""
+    inf = record.get("inference_spec") or {}
+    if inf.get("method", record.get("method")) != "map":
+        return "-"
+    m = inf.get("map") or {}
+    if m.get("objective", "likelihood") != "closed_loop":
+        return "validation NLL"
+    watched = "rollout CRPS" if m.get("selection", "objective") == "crps" else "rollout term"  # absent: older fits
+    rw = float(m.get("rollout_weight", 1.0))
+    watched = watched if rw == 1 else f"{rw:g} x {watched}"
+    w = float(m.get("selection_nll_weight", 1.0))
+    return watched if w == 0 else f"{'' if w == 1 else f'{w:g} x '}validation NLL + {watched}"
+
+
 def _likelihood(record: dict) -> str:
     """The likelihood a cell's model was fitted under (``multistate`` or the paper's ``accel``; ``-`` for the oracle,
     which is not fitted)."""
@@ -619,7 +636,7 @@ def _cells_section(rep: Report, records: list, skipped: list):
     for r in records:
         w = r.get("wall_seconds", {})
         rows.append({"cell": r.get("name"), "status": r.get("status"), "attempts": r.get("attempts"),
-                     "objective": _objective(r), "likelihood": _likelihood(r),
+                     "objective": _objective(r), "epoch chosen by": _selection(r), "likelihood": _likelihood(r),
                      "training data (h)": _fmt(r.get("train_hours")),
                      "fit (s)": _fmt(w.get("fit")), "evaluate (s)": _fmt(w.get("evaluate")),
                      "figures + platoon (s)": _fmt(w.get("figures_and_platoon")), "total (s)": _fmt(w.get("total")),
