@@ -42,9 +42,9 @@ MIN_SPREAD = 0.1
 PARTIAL_STEPS = (0.25, 0.1)
 
 
-def _teacher_forced(model, table, with_context: bool = False):
-    """The teacher-forced mean and the recorded acceleration over ``table``'s spans (flat arrays); with
-    ``with_context`` also the contexts ``(n, 3)`` and the mean's partial derivatives ``(n, 2)`` there."""
+def _teacher_forced(model, table):
+    """The teacher-forced mean, the recorded acceleration (flat arrays), the contexts ``(n, 3)`` and the mean's
+    partial derivatives ``(n, 2)`` there, over ``table``'s spans."""
     from bayes_cf.data.segments import segment
 
     s = model.spec.segments
@@ -57,14 +57,11 @@ def _teacher_forced(model, table, with_context: bool = False):
             pred.append(model.mean_outputs(b).a.double().reshape(-1).numpy())
             obs.append(b.a.reshape(-1).numpy())
             ctx.append(sb.context[:, sb.warmup:].reshape(-1, 3))
-            if with_context:
-                partials.append(np.stack([_central_difference(lambda c: model.mean(c, b.warmup).a, b.context, k)
-                                          .double().reshape(-1).numpy() for k in range(2)], -1))
+            partials.append(np.stack([_central_difference(lambda c: model.mean(c, b.warmup).a, b.context, k)
+                                      .double().reshape(-1).numpy() for k in range(2)], -1))
     if not pred:
-        out = np.array([]), np.array([])
-        return (*out, np.zeros((0, 3)), np.zeros((0, 2))) if with_context else out
-    out = np.concatenate(pred), np.concatenate(obs)
-    return (*out, np.concatenate(ctx), np.concatenate(partials)) if with_context else out
+        return np.array([]), np.array([]), np.zeros((0, 3)), np.zeros((0, 2))
+    return np.concatenate(pred), np.concatenate(obs), np.concatenate(ctx), np.concatenate(partials)
 
 
 def _central_difference(f, x, k: int):
@@ -144,7 +141,7 @@ def response_curves(model, table, points: int = 25) -> dict:
 def mean_diagnostics(model, table) -> dict:
     """Teacher-forced fit, response curves and a degenerate flag of ``model``'s mean on ``table``'s pairs."""
     model.eval()
-    f, a, ctx, partials = _teacher_forced(model, table, with_context=True)
+    f, a, ctx, partials = _teacher_forced(model, table)
     if f.size < 2:
         return {"steps": int(f.size), "degenerate": None, "reason": "too few steps to judge the mean"}
     var_a = float(a.var())
