@@ -85,12 +85,13 @@ def _cmd_data_info(args) -> int:
 
 
 def _cmd_fit(args) -> int:
-    from bayes_cf.fitting import fit_bayes, fit_map
     from bayes_cf.specs import InferenceSpec, load_inference_spec, load_model_spec
 
+    # the specs and the data first: a bad one is refused before torch and the fitters are imported
     model_spec = load_model_spec(args.model_spec)
     inference_spec = load_inference_spec(args.inference) if args.inference else InferenceSpec()
     table = _load_source(args)
+    from bayes_cf.fitting import fit_bayes, fit_map
     if inference_spec.method == "oracle":
         from bayes_cf.fitting import fit_oracle
 
@@ -122,9 +123,9 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
+    table = _load_source(args)  # bad data is refused before torch and the simulator are imported
     from bayes_cf.evaluate import evaluate_run, summary_table
 
-    table = _load_source(args)
     scores, ro, which = evaluate_run(args.run_dir, table, args.out, samples=args.samples, horizon=args.horizon,
                                      seed=args.seed, conditioning=args.conditioning, decompose=args.decompose,
                                      overwrite=args.overwrite)

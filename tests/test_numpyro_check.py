@@ -3,7 +3,9 @@ sampled by NumPyro's NUTS on the same segments, against the project's lean sampl
 
 Nothing is shared but the data and the numbers of the priors: the IDM, the kernels, the Gaussian likelihood
 and the sampler are NumPyro's and JAX's own. Posterior means must agree within 0.2 posterior standard
-deviations and the standard deviations within 15 %, for the white, SE and Matérn-5/2 residuals.
+deviations and the standard deviations within 15 %, for the white and Matérn-5/2 residuals. The SE residual
+differs from the Matérn-5/2 only in the kernel's formula, which ``test_nuts.py`` checks exactly against the Pyro
+model's potential and its gradient; a third run of both samplers (80 s on a 2-core machine) would add nothing.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ def _our_chain(pot, chain: int) -> np.ndarray:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("residual", ["white", "se", "matern52"])
+@pytest.mark.parametrize("residual", ["white", "matern52"])
 def test_posterior_agrees_with_numpyro(residual):
     from numpyro.infer import MCMC, NUTS
 

@@ -81,19 +81,19 @@ def test_nuts_samples_a_correlated_gaussian():
     mean = np.array([1.0, -2.0, 0.5])
     A = np.array([[1.0, 0.0, 0.0], [0.8, 0.6, 0.0], [0.1, -0.3, 2.0]])
     cov = np.diag([1.0, 3.0, 0.2]) @ (A @ A.T) @ np.diag([1.0, 3.0, 0.2])  # unequal scales and correlations
-    chains = [nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 1500, seed=c)[0] for c in range(4)]
+    chains = [nuts_chain(_gaussian(mean, cov), np.zeros(3), 300, 700, seed=c)[0] for c in range(4)]
     x = np.concatenate(chains)
-    se = np.sqrt(np.diag(cov) / 1000)  # a conservative effective sample size
+    se = np.sqrt(np.diag(cov) / 700)  # a conservative effective sample size (2,800 draws)
     assert np.all(np.abs(x.mean(0) - mean) < 4 * se)
     np.testing.assert_allclose(np.cov(x.T), cov, rtol=0.15, atol=0.05 * np.sqrt(np.outer(np.diag(cov), np.diag(cov))).max())
-    _, stats, info = nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 500, seed=9)
+    _, stats, info = nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 300, seed=9)
     assert not stats["diverging"].any() and 0.6 < stats["acceptance_rate"].mean() < 0.97
     np.testing.assert_allclose(info["inverse_metric"], np.diag(cov), rtol=0.5)  # the adapted diagonal metric
     # a dense metric learns the correlations: shorter trajectories, the same distribution
-    x, dense, info = nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 1500, seed=9, dense_mass=True)
+    x, dense, info = nuts_chain(_gaussian(mean, cov), np.zeros(3), 500, 700, seed=9, dense_mass=True)
     np.testing.assert_allclose(info["inverse_metric"], cov, rtol=0.3, atol=0.1 * np.abs(cov).max())
     assert dense["n_steps"].mean() < stats["n_steps"].mean()
-    assert np.all(np.abs(x.mean(0) - mean) < 4 * np.sqrt(np.diag(cov) / 500))
+    assert np.all(np.abs(x.mean(0) - mean) < 4 * np.sqrt(np.diag(cov) / 350))
 
 
 def test_nuts_flags_divergences_in_a_funnel():

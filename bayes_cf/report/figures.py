@@ -24,7 +24,9 @@ STATE_LABEL = {"a": "acceleration (m/s²)", "v": "speed (m/s)", "s": "gap (m)"}
 def png(fig: Figure, dpi: int = 90) -> bytes:
     """The figure as PNG bytes."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    # a constrained layout already fits every label inside the canvas; "tight" would draw the figure twice
+    tight = None if fig.get_layout_engine() is not None else "tight"
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches=tight)
     return buf.getvalue()
 
 
