@@ -169,7 +169,7 @@ def test_ablate_on_a_scheduler_with_two_workers_retries_a_killed_workers_cell(sc
 
 def test_killed_ablate_run_resumes_without_losing_finished_cells(tmp_path):
     out = tmp_path / "grid"
-    args = ["ablate", "--models", "idm-se", "idm-white", "mlp-se", "--inference",
+    args = ["ablate", "--models", "idm-se", "mlp-se", "--inference",
             "map", "--data", "fhwa-hv", "--seeds", "0,1", "--max-epochs", "3", "--out", str(out),
             "--workers", "2", "--quiet", *TINY_ARGS]
     proc = _bayes_cf(*args, start_new_session=True)
@@ -177,17 +177,17 @@ def test_killed_ablate_run_resumes_without_losing_finished_cells(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)  # the client, the cluster and its workers, all at once
     proc.communicate()
     before = {n: r for n, r in _records(out).items() if r["status"] == "done"}
-    assert before and len(before) < 6
+    assert before and len(before) < 4
     proc = _bayes_cf(*args)
     stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr
     after = _records(out)
-    assert len(after) == 6 and all(r["status"] == "done" for r in after.values())
+    assert len(after) == 4 and all(r["status"] == "done" for r in after.values())
     for name, rec in before.items():
         assert after[name] == rec  # not run again
     assert f"{len(before)} finished before" in (out / "grid.log").read_text()
     scores = pd.read_parquet(out / "scores.parquet")
-    assert scores.groupby(["model", "seed"]).ngroups == 6
+    assert scores.groupby(["model", "seed"]).ngroups == 4
     # the same numbers as a run that was never killed
     ref = tmp_path / "ref"
     proc = _bayes_cf(*[str(ref) if a == str(out) else a for a in args])

@@ -284,8 +284,11 @@ def _wait_for(pred, timeout, proc):
 
 
 def _popen(*args):
+    # SIGINT back to its default in the child: a suite started as a background job of a non-interactive shell
+    # inherits SIGINT ignored, and the interrupted fit below would then finish instead of stopping
     return subprocess.Popen([sys.executable, "-m", "bayes_cf", *map(str, args)], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def test_two_writers_one_folder_and_a_killed_writers_lock(tmp_path):
