@@ -50,3 +50,23 @@ def quick_demo(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("quick-demo") / "demo"
     return out, run_demo(out=out, quick=True, seed=0, quiet=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's ``--dist loadgroup`` every test of the session's quick demo runs on one worker, so
+    the demo is built once; the other tests are spread one by one."""
+    for item in items:
+        if "quick_demo" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("quick_demo"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _one_torch_thread_per_worker():
+    """Two pytest-xdist workers on two cores: one torch thread each, not two (oversubscribed, each would spin)."""
+    import os
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
+    yield
