@@ -91,10 +91,9 @@ def _cmd_fit(args) -> int:
     model_spec = load_model_spec(args.model_spec)
     inference_spec = load_inference_spec(args.inference) if args.inference else InferenceSpec()
     table = _load_source(args)
-    from bayes_cf.fitting import fit_bayes, fit_map
-    if inference_spec.method == "oracle":
-        from bayes_cf.fitting import fit_oracle
+    from bayes_cf.fitting import fit_bayes, fit_map, fit_oracle
 
+    if inference_spec.method == "oracle":
         res = fit_oracle(inference_spec, table, out_dir=args.out, seed=args.seed, overwrite=args.overwrite)
         md = res.mean_diagnostics.get("validation", res.mean_diagnostics.get("train", {}))
         print(json.dumps({"model": res.model.spec.name, "method": "oracle", "out": str(args.out),
