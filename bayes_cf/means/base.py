@@ -8,7 +8,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-__all__ = ["MeanOutput", "ContextScaler", "AccelScaleHeads", "QUANTILE_LEVELS", "inverse_softplus", "L_MIN", "SIGMA_MIN"]
+__all__ = ["MeanOutput", "ContextScaler", "GAP_INPUTS", "LOG_GAP_FLOOR", "AccelScaleHeads", "QUANTILE_LEVELS", "inverse_softplus", "L_MIN", "SIGMA_MIN"]
 
 #: Floors added after the softplus of the lengthscale (s) and scale (m/s^2) heads, so that a kernel
 #: matrix never degenerates numerically; both are far below the values the data support.
@@ -37,21 +37,42 @@ def inverse_softplus(y: float) -> float:
 QUANTILE_LEVELS = (0.01, 0.1, 0.5, 0.9, 0.99)
 
 
+#: Gap inputs of the networks: ``"linear"`` (the gap itself, standardised; the paper) or ``"log"`` (the log of
+#: the gap, floored at :data:`LOG_GAP_FLOOR` m, standardised).
+GAP_INPUTS = ("linear", "log")
+#: Gaps below this (m) enter the log-gap input as this.
+LOG_GAP_FLOOR = 0.1
+
+
 class ContextScaler(nn.Module):
     """Standardises ``(s, dv, v)`` with statistics of the training split (saved as buffers), and keeps the
-    training contexts' quantiles at :data:`QUANTILE_LEVELS` (``quantiles``, ``(5, 3)``; NaN until fitted)."""
+    training contexts' quantiles at :data:`QUANTILE_LEVELS` (``quantiles``, ``(5, 3)``; NaN until fitted).
 
-    def __init__(self):
+    With ``gap_input = "log"`` the first input is ``log(max(s, 0.1 m))`` before standardising: a network's
+    response to the gap is then as easy to express at a few metres, where the IDM's braking grows like
+    ``1 / s^2``, as at a hundred (the quantiles stay those of the raw gap)."""
+
+    def __init__(self, gap_input: str = "linear"):
         super().__init__()
+        if gap_input not in GAP_INPUTS:
+            raise ValueError(f"gap_input must be one of {', '.join(GAP_INPUTS)}, got {gap_input!r}")
+        self.log_gap = gap_input == "log"
         self.register_buffer("loc", torch.zeros(3))
         self.register_buffer("scale", torch.ones(3))
         self.register_buffer("quantiles", torch.full((len(QUANTILE_LEVELS), 3), float("nan")))
 
+    def features(self, context: torch.Tensor) -> torch.Tensor:
+        """The inputs before standardising: ``context`` ``(..., 3)``, the gap replaced by its log if asked."""
+        if not self.log_gap:
+            return context
+        return torch.cat([context[..., :1].clamp_min(LOG_GAP_FLOOR).log(), context[..., 1:]], -1)
+
     def fit(self, context: torch.Tensor) -> "ContextScaler":
         """Set the statistics from rows ``(..., 3)`` of training context."""
         flat = context.reshape(-1, 3).double()
-        self.loc.copy_(flat.mean(0))
-        self.scale.copy_(flat.std(0).clamp_min(1e-6))
+        x = self.features(flat)
+        self.loc.copy_(x.mean(0))
+        self.scale.copy_(x.std(0).clamp_min(1e-6))
         levels = torch.tensor(QUANTILE_LEVELS, dtype=flat.dtype)
         self.quantiles.copy_(torch.quantile(flat[:: max(1, flat.shape[0] // 200_000)], levels, dim=0))
         return self
@@ -62,7 +83,7 @@ class ContextScaler(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, context: torch.Tensor) -> torch.Tensor:
-        return (context - self.loc.to(context)) / self.scale.to(context)
+        return (self.features(context) - self.loc.to(context)) / self.scale.to(context)
 
 
 class AccelScaleHeads(nn.Module):

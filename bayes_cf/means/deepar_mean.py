@@ -26,6 +26,8 @@ class DeepARMean(nn.Module):
         Dropout on the LSTM output (the paper: 0.1).
     head_hidden : int
         Hidden units of each head.
+    gap_input : {"linear", "log"}
+        The gap as input: standardised (the paper) or its log standardised (:class:`ContextScaler`).
     init_lengthscale, init_sigma : float
         Starting values of the lengthscale (s) and scale (m/s^2) heads.
     """
@@ -35,9 +37,9 @@ class DeepARMean(nn.Module):
     min_warmup = 0
 
     def __init__(self, hidden: int = 64, layers: int = 1, dropout: float = 0.1, head_hidden: int = 32,
-                 init_lengthscale: float = 1.0, init_sigma: float = 0.3):
+                 gap_input: str = "linear", init_lengthscale: float = 1.0, init_sigma: float = 0.3):
         super().__init__()
-        self.scaler = ContextScaler()
+        self.scaler = ContextScaler(gap_input)
         self.lstm = nn.LSTM(3, hidden, layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
         self.drop = nn.Dropout(dropout)
         self.heads = AccelScaleHeads(hidden, head_hidden, init_lengthscale, init_sigma)

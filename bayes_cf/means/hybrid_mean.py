@@ -57,7 +57,8 @@ class HybridMean(IDMMean):
             raise ValueError(f"correction_bound must be positive, got {correction_bound}")
         self.uses_scales = bool(context_net)
         self.bound = float(correction_bound)
-        self.net = MLPMean(delay, hidden, depth, dropout, head_hidden, init_lengthscale, init_sigma)
+        self.net = MLPMean(delay, hidden, depth, dropout, head_hidden, init_lengthscale=init_lengthscale,
+                           init_sigma=init_sigma)
         self.delay = self.net.delay
         del self.scaler
         self.scaler = self.net.scaler   # one set of training statistics (and range) for the whole mean

@@ -23,16 +23,19 @@ class MLPMean(nn.Module):
         After each hidden layer (default 0: the paper gives dropout for DeepAR only, and an MLP trained with
         0.1 drove its platoon into collisions more often under the closed-loop objective; README).
     head_hidden : int
+    gap_input : {"linear", "log"}
+        The gap as input: standardised (the paper) or its log standardised (:class:`ContextScaler`).
     init_lengthscale, init_sigma : float
     """
 
     uses_scales = True
 
     def __init__(self, delay: int = 10, hidden: int = 64, depth: int = 2, dropout: float = 0.0,
-                 head_hidden: int = 32, init_lengthscale: float = 1.0, init_sigma: float = 0.3):
+                 head_hidden: int = 32, gap_input: str = "linear", init_lengthscale: float = 1.0,
+                 init_sigma: float = 0.3):
         super().__init__()
         self.delay = int(delay)
-        self.scaler = ContextScaler()
+        self.scaler = ContextScaler(gap_input)
         layers, width = [], 3 * self.delay
         for _ in range(depth):
             layers += [nn.Linear(width, hidden), nn.SiLU(), nn.Dropout(dropout)]

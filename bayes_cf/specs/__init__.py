@@ -80,8 +80,8 @@ METHODS = ("map", "nuts", "svi", "oracle")
 
 #: Hyperparameters each mean accepts, with defaults (the paper's where it gives them).
 MEAN_KEYS = {
-    "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "head_hidden": 32},
-    "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.0, "head_hidden": 32},
+    "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "head_hidden": 32, "gap_input": "linear"},
+    "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.0, "head_hidden": 32, "gap_input": "linear"},
     "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "delta": 4.0, "context_hidden": 16,
             "scales": "network"},
     # the IDM plus an MLP correction bounded by correction_bound (m/s^2): bayes_cf/means/hybrid_mean.py
@@ -417,6 +417,8 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
             raise SpecError(origin, f"unknown key for the {mean} mean (known: {', '.join(defaults)})",
                             key=f"mean_options.{k}")
         opts[k] = _typed(v, defaults[k], origin, f"mean_options.{k}")
+    if opts.get("gap_input", "linear") not in ("linear", "log"):
+        raise SpecError(origin, f"must be one of linear, log, got {opts['gap_input']!r}", key="mean_options.gap_input")
     if "dropout" in opts and not 0 <= opts["dropout"] < 1:
         raise SpecError(origin, f"must be in [0, 1), got {opts['dropout']}", key="mean_options.dropout")
     for k in SIZE_KEYS:
