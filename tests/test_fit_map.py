@@ -217,6 +217,32 @@ def test_learning_rates_fall_on_plateaus(fhwa):
         InferenceSpec.from_dict({"method": "map", "map": {"lr_decay": 1.5}})
 
 
+@pytest.mark.parametrize("base", ["deepar-gibbs", "mlp-gibbs"])
+def test_a_log_gap_input_trains_and_saves(base, fhwa, tmp_path):
+    """gap_input = "log": the networks read the standardised log of the gap (floored at 0.1 m), the training
+    range keeps the raw gap's quantiles, the fit trains and the saved model reads its gap the same way."""
+    d = load_model_spec(base).to_dict()
+    d["name"], d["mean_options"]["gap_input"] = f"{base}-log", "log"
+    spec = ModelSpec.from_dict(d)
+    inf = replace(QUICK, map=replace(QUICK.map, max_epochs=2))
+    r = fit_map(spec, inf, fhwa, out_dir=tmp_path, seed=0, quiet=True)
+    assert all(np.isfinite(h["train_nll"]) for h in r.history)
+    scaler = r.model.mean.scaler
+    ctx = torch.tensor([[0.0, 1.0, 10.0], [0.05, 1.0, 10.0], [20.0, -2.0, 25.0]])
+    x = scaler(ctx)
+    expected = (torch.log(torch.tensor([0.1, 0.1, 20.0])) - scaler.loc[0]) / scaler.scale[0]
+    assert torch.allclose(x[:, 0], expected.to(x))
+    assert torch.allclose(x[:, 1:], ((ctx - scaler.loc) / scaler.scale)[:, 1:])
+    rows = torch.tensor(fhwa.frame[["s", "dv", "v"]].to_numpy(), dtype=torch.float64)
+    assert float(scaler.quantiles[2, 0]) == pytest.approx(float(rows[:, 0].median()), rel=0.3)  # raw gap, metres
+    loaded = load_fitted(tmp_path)
+    assert loaded.mean.scaler.log_gap and torch.equal(loaded.mean.scaler(ctx), x)
+    linear = load_model_spec(base)
+    assert linear.mean_options["gap_input"] == "linear"  # the paper's input by default
+    with pytest.raises(SpecError, match="gap_input"):
+        ModelSpec.from_dict({**d, "mean_options": {**d["mean_options"], "gap_input": "inverse"}})
+
+
 def test_a_degenerate_mean_is_flagged(fhwa, tmp_path, capsys):
     """An untrained DeepAR (one tiny epoch) outputs nearly a constant: fit.json, fit.log and the console say so;
     the IDM's mean responds to the gap and the closing speed with the IDM's signs."""

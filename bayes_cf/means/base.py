@@ -8,7 +8,8 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-__all__ = ["MeanOutput", "ContextScaler", "GAP_INPUTS", "LOG_GAP_FLOOR", "AccelScaleHeads", "QUANTILE_LEVELS", "inverse_softplus", "L_MIN", "SIGMA_MIN"]
+__all__ = ["MeanOutput", "ContextScaler", "GAP_INPUTS", "LOG_GAP_FLOOR", "AccelScaleHeads", "QUANTILE_LEVELS",
+           "inverse_softplus", "L_MIN", "SIGMA_MIN"]
 
 #: Floors added after the softplus of the lengthscale (s) and scale (m/s^2) heads, so that a kernel
 #: matrix never degenerates numerically; both are far below the values the data support.
