@@ -10,7 +10,7 @@ platoons with a contact, the contacts and followers in contact per seed, the sma
 follower's speed amplification over the seeds::
 
     cd benchmarks && ../.venv/bin/python platoon_seeds.py ../runs/synthetic-idm-gibbs --seeds 10
-    ../.venv/bin/python platoon_seeds.py ../runs/demo --cells closed-loop idm-se-map --seeds 10
+    ../.venv/bin/python platoon_seeds.py ../reports/demo --cells closed-loop idm-se-map --seeds 10
 
 Seed ``k`` of a cell is the platoon ``cell seed + k`` (seed 0 is the grid's own platoon, reproduced).
 """
