@@ -28,7 +28,7 @@ from common import emit
 def _cells(folder: Path, patterns: list[str]) -> list[Path]:
     """The cell folders under ``folder`` (a grid's output or a single cell) whose name holds one of
     ``patterns`` (all when none), the oracle's first."""
-    cells = [folder] if (folder / "cell.json").exists() else sorted(p.parent for p in folder.glob("cells/*/cell.json"))
+    cells = [folder] if (folder / "cell.json").exists() else [p.parent for p in folder.glob("cells/*/cell.json")]
     cells = [c for c in cells if not patterns or any(p in c.name for p in patterns)]
     return sorted(cells, key=lambda c: (not c.name.startswith("oracle"), c.name))
 

@@ -417,8 +417,12 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
             raise SpecError(origin, f"unknown key for the {mean} mean (known: {', '.join(defaults)})",
                             key=f"mean_options.{k}")
         opts[k] = _typed(v, defaults[k], origin, f"mean_options.{k}")
-    if opts.get("gap_input", "linear") not in ("linear", "log"):
-        raise SpecError(origin, f"must be one of linear, log, got {opts['gap_input']!r}", key="mean_options.gap_input")
+    if "gap_input" in opts:
+        from bayes_cf.means.base import GAP_INPUTS
+
+        if opts["gap_input"] not in GAP_INPUTS:
+            raise SpecError(origin, f"must be one of {', '.join(GAP_INPUTS)}, got {opts['gap_input']!r}",
+                            key="mean_options.gap_input")
     if "dropout" in opts and not 0 <= opts["dropout"] < 1:
         raise SpecError(origin, f"must be in [0, 1), got {opts['dropout']}", key="mean_options.dropout")
     for k in SIZE_KEYS:
