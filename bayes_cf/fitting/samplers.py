@@ -17,6 +17,7 @@ import pyro
 import torch
 from pyro.infer import MCMC
 
+from bayes_cf import settings
 from bayes_cf.fitting.nuts import RecordingNUTS, nuts_chain
 from bayes_cf.fitting.potentials import potential_for, supports
 from bayes_cf.linalg import quiet_jitter
@@ -91,12 +92,13 @@ def _lean_chain(pot, ns, seed: int, chain: int, progress: bool):
 
 
 def _chain_task(args):
-    """A chain in a worker process (BLAS on one thread there too)."""
+    """A chain in a worker process (BLAS on one thread there too), under the caller's
+    :func:`bayes_cf.settings.snapshot`."""
     from threadpoolctl import threadpool_limits
 
-    pot, ns, seed, chain = args
+    pot, ns, seed, chain, snap = args
     torch.set_num_threads(1)
-    with threadpool_limits(limits=1, user_api="blas"):
+    with threadpool_limits(limits=1, user_api="blas"), settings.applied(snap):
         return _lean_chain(pot, ns, seed, chain, False)
 
 
@@ -109,13 +111,19 @@ def _parallel_ok(ns) -> bool:
 
 
 def _lean_chains(model, priors, batch, ns, seed, quiet):
-    pot = potential_for(model, priors, batch)
+    return _potential_chains(potential_for(model, priors, batch), ns, seed, quiet)
+
+
+def _potential_chains(pot, ns, seed, quiet):
+    """The chains on a closed-form potential ``pot``, in worker processes where :func:`_parallel_ok`:
+    ``(draws, stats, errors)``."""
     if _parallel_ok(ns):
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(min(ns.workers, ns.chains), mp_context=multiprocessing.get_context("spawn")) as ex:
-            results = list(ex.map(_chain_task, [(pot, ns, seed, c) for c in range(ns.chains)]))
+            snap = settings.snapshot()
+            results = list(ex.map(_chain_task, [(pot, ns, seed, c, snap) for c in range(ns.chains)]))
     else:
         results = [_lean_chain(pot, ns, seed, c, not quiet and _tty()) for c in range(ns.chains)]
     chains = [r for r, _ in results if r is not None]

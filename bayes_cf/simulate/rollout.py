@@ -326,7 +326,8 @@ class _RolloutArrays:
 
 def _run_chunks(work, spans: list, workers: int | None) -> None:
     """``work(span)`` for every chunk, on ``workers`` threads (default two where torch has two or more); chunks
-    are independent and their random numbers drawn up front, so the result does not depend on it."""
+    are independent and their random numbers drawn up front, so the result does not depend on it. Each chunk
+    runs in a copy of the caller's context, so :mod:`bayes_cf.settings` blocks hold in the pool's threads."""
     if workers is None:
         workers = 2 if torch.get_num_threads() >= 2 else 1
     n_workers = max(1, min(int(workers), len(spans)))
@@ -334,12 +335,16 @@ def _run_chunks(work, spans: list, workers: int | None) -> None:
         for span in spans:
             work(span)
         return
+    import contextvars
     from concurrent.futures import ThreadPoolExecutor
 
     threads = torch.get_num_threads()
     try:
         with ThreadPoolExecutor(n_workers) as pool:
-            list(pool.map(lambda span: work(span, one_thread=True), spans))
+            # one copy per chunk: a context can be entered by one thread at a time
+            futures = [pool.submit(contextvars.copy_context().run, work, span, one_thread=True) for span in spans]
+            for f in futures:
+                f.result()
     finally:
         torch.set_num_threads(threads)
 
