@@ -219,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     _data_parser(sub, common)
+    _spec_parser(sub, common)
     _fit_parser(sub)
     _evaluate_parser(sub)
     _ablate_parser(sub)
@@ -237,6 +238,47 @@ def _data_parser(sub, common) -> None:
                                            "duration, dt, sources and the pairs dropped by filters.")
     _add_source_options(info)
     info.set_defaults(func=_cmd_data_info)
+
+
+def _cmd_spec_list(args) -> int:
+    from bayes_cf.specs.catalog import spec_catalogue
+
+    rows = spec_catalogue()
+    width = max(len(r["name"]) for r in rows)
+    for kind in ("model", "inference"):
+        print(f"{kind} specs:")
+        for r in (r for r in rows if r["kind"] == kind):
+            base = f" (base: {r['base']})" if r["base"] else ""
+            print(f"  {r['name']:<{width}}  {r['about']}{base}")
+    print("'bayes-cf spec show NAME' prints one composed, with every default, ready to save and edit")
+    return 0
+
+
+def _cmd_spec_show(args) -> int:
+    from bayes_cf.specs.catalog import composed_toml
+
+    sys.stdout.write(composed_toml(args.name, args.kind))
+    return 0
+
+
+def _spec_parser(sub, common) -> None:
+    """``bayes-cf spec list`` and ``bayes-cf spec show``."""
+    spec = sub.add_parser("spec", help="list the shipped specs, or print one composed",
+                          description="The shipped model and inference specs.")
+    spec_sub = spec.add_subparsers(dest="spec_command", metavar="ACTION")
+    spec_sub.required = True
+    ls = spec_sub.add_parser("list", parents=[common], help="list the shipped specs",
+                             description="List the shipped model and inference specs with what each one is.")
+    ls.set_defaults(func=_cmd_spec_list)
+    show = spec_sub.add_parser("show", parents=[common], help="print a spec composed, with every default",
+                               description="Print the spec NAME (a shipped name or a spec file) with its bases "
+                                           "applied and every default written out, as TOML that parses back to "
+                                           "the same spec: save it, edit it, and pass the file where a spec "
+                                           "name goes.")
+    show.add_argument("name", metavar="NAME", help="a shipped spec's name (e.g. idm-se, nuts) or a spec file")
+    show.add_argument("--kind", choices=("model", "inference"),
+                      help="the kind of spec (found from NAME when omitted)")
+    show.set_defaults(func=_cmd_spec_show)
 
 
 def _fit_parser(sub) -> None:
