@@ -268,3 +268,35 @@ TestGPyTorchCaseSE = _gpytorch_case(SEResidual, ard=True)
 TestGPyTorchCaseMatern52 = _gpytorch_case(Matern52Residual, ard=True)
 TestGPyTorchCaseWhite = _gpytorch_case(WhiteResidual, ard=False)
 
+
+
+def _gibbs_rows(*shape, seed=0):
+    """Rows ``[t, l, sigma]`` of shape ``(*shape, 3)`` with random times and positive scales."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(*shape, 3, generator=g, dtype=torch.get_default_dtype())
+    return torch.stack([4.0 * u[..., 0], 0.3 + 2.0 * u[..., 1], 0.1 + 0.5 * u[..., 2]], -1)
+
+
+class TestGPyTorchCaseGibbs(BaseKernelTestCase, unittest.TestCase):
+    """GPyTorch's kernel checks on rows ``[t, l(t), sigma(t)]``; the active-dims checks select 4 and 6 of ten
+    columns, which is not a Gibbs input (it takes exactly three), so they do not apply."""
+
+    def create_kernel_no_ard(self, **kwargs):
+        return GibbsKernel(**kwargs)
+
+    def create_data_no_batch(self):
+        return _gibbs_rows(50)
+
+    def create_data_single_batch(self):
+        return _gibbs_rows(2, 3, seed=1)
+
+    def create_data_double_batch(self):
+        return _gibbs_rows(3, 2, 50, seed=2)
+
+    @unittest.skip("a Gibbs row has exactly three columns [t, l, sigma]")
+    def test_active_dims_list(self):
+        pass
+
+    @unittest.skip("a Gibbs row has exactly three columns [t, l, sigma]")
+    def test_active_dims_range(self):
+        pass

@@ -121,6 +121,10 @@ class GibbsKernel(Kernel):
     parameters of its own. With constant ``l`` and ``sigma`` it equals the squared exponential
     (:class:`~bayes_cf.kernels.SEResidual`).
 
+    A zero buffer of shape ``(*batch_shape, 1, 1)`` (not part of the state dict) carries the kernel's
+    ``dtype`` and ``device`` and its batch shape through GPyTorch's ``kernel[i]`` and ``expand_batch``;
+    a kernel with a batch shape broadcasts its output over it, as GPyTorch's kernels do.
+
     Examples
     --------
     >>> import torch
@@ -131,7 +135,32 @@ class GibbsKernel(Kernel):
 
     has_lengthscale = False
 
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.register_buffer("anchor", torch.zeros(*self.batch_shape, 1, 1), persistent=False)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        dtypes = {self.anchor.dtype} | {p.dtype for p in self.parameters()}
+        if len(dtypes) > 1:
+            raise RuntimeError(f"The kernel's parameters have multiple dtypes: {dtypes}.")
+        return dtypes.pop()
+
+    @property
+    def device(self) -> torch.device:
+        devices = {self.anchor.device} | {p.device for p in self.parameters()}
+        if len(devices) > 1:
+            raise RuntimeError(f"The kernel's parameters are on multiple devices: {devices}.")
+        return devices.pop()
+
     def forward(self, x1, x2, diag: bool = False, last_dim_is_batch: bool = False, **params):
+        K = self._covariance(x1, x2, diag, last_dim_is_batch)
+        if not self.batch_shape:
+            return K
+        core = K.shape[-1:] if diag else K.shape[-2:]
+        return K.expand(*torch.broadcast_shapes(self.batch_shape, K.shape[:-len(core)]), *core)
+
+    def _covariance(self, x1, x2, diag: bool, last_dim_is_batch: bool) -> torch.Tensor:
         if last_dim_is_batch:
             raise NotImplementedError("residual kernels act on time; last_dim_is_batch is not supported")
         if x1.shape[-1] != 3 or x2.shape[-1] != 3:
