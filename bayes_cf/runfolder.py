@@ -14,26 +14,43 @@ A run folder (``bayes-cf fit``), an evaluation folder (``bayes-cf evaluate``) an
   ones.
 - :func:`read_json` and :func:`torch_load` read a run folder's files with ``torch.load(weights_only=True)``
   and turn a truncated, damaged or foreign file into :class:`~bayes_cf.errors.DataError`, one line naming
-  the file and what to do (never advice to load it unsafely).
+  the file and what to do (never advice to load it unsafely). :func:`read_record` also checks a record
+  against its schema (:data:`FIT_SCHEMA`, :data:`SUMMARY_SCHEMA`): the keys it must have, their types, and
+  the format version.
+- Files are written atomically through :func:`atomic_file` and :func:`atomic_path`: into a temporary
+  ``.bayes_cf-tmp-<host>-<pid>-<random>-NAME`` beside the target, renamed into place when complete. The
+  temporary's name records who wrote it, so a run that takes over a dead writer's lock removes exactly the
+  temporaries that the dead process on this host left behind (:func:`remove_partial_writes`) and nothing
+  else: a user's own files, hidden or not, are never touched.
+- :func:`locked` refuses a folder that already holds files but nothing of the kind it is to become (no
+  record, model, checkpoint or lock of bayes_cf's): a user's project folder never silently becomes a run
+  folder (:class:`ForeignFolderError`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
+import re
 import shutil
 import socket
+import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
 from bayes_cf.errors import BayesCFError, DataError
 
-__all__ = ["CellFolder", "EvalFolder", "FolderBusyError", "GridFolder", "LOCK", "OverwriteError", "ReportFolder",
-           "RunFolder", "check_identity", "clear", "ensure_folder", "locked",
-           "read_json", "torch_load"]
+__all__ = ["CellFolder", "EvalFolder", "FIT_FORMAT", "FIT_SCHEMA", "FolderBusyError", "ForeignFolderError",
+           "GridFolder", "LOCK", "OverwriteError", "ReportFolder", "RunFolder", "SUMMARY_SCHEMA", "TEMP_PREFIX",
+           "atomic_file", "atomic_path", "check_identity", "check_schema", "clear", "ensure_folder", "is_temporary",
+           "locked", "read_json", "read_record", "remove_partial_writes", "torch_load"]
 
 LOCK = ".bayes_cf.lock"
+#: The start of every temporary file's name (see :func:`atomic_path`).
+TEMP_PREFIX = ".bayes_cf-tmp-"
 
 
 class FolderBusyError(BayesCFError):
@@ -42,6 +59,86 @@ class FolderBusyError(BayesCFError):
 
 class OverwriteError(BayesCFError):
     """The folder holds a finished result of something else."""
+
+
+class ForeignFolderError(BayesCFError):
+    """The folder holds files that bayes_cf did not write and is not a folder of the kind asked for."""
+
+
+# ---------------------------------------------------------------------- atomic writes and their temporaries
+def _host_tag(host: str | None = None) -> str:
+    """Eight hex digits naming the host (a temporary's name records where its writer ran)."""
+    return hashlib.sha256((host or socket.gethostname()).encode()).hexdigest()[:8]
+
+
+#: ``.bayes_cf-tmp-<host>-<pid>-<random>-NAME``: mkstemp's random part is eight characters of [a-z0-9_].
+_TEMP = re.compile(re.escape(TEMP_PREFIX) + r"(?P<host>[0-9a-f]{8})-(?P<pid>[0-9]+)-[a-z0-9_]{8}-.+\Z", re.S)
+
+
+def is_temporary(name: str) -> bool:
+    """Whether ``name`` is the name of one of bayes_cf's temporary files."""
+    return _TEMP.match(name) is not None
+
+
+@contextmanager
+def atomic_path(path, suffix: str = ""):
+    """Yield the name of a new, empty temporary file beside ``path``; when the block ends normally the
+    temporary replaces ``path`` in one rename, else it is removed. For writers that take a file name."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{_host_tag()}-{os.getpid()}-",
+                               suffix=f"-{path.name[-80:]}{suffix}", dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the mode open() would
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+@contextmanager
+def atomic_file(path):
+    """Yield a binary file open for writing; when the block ends normally its bytes are flushed to disk and
+    the file replaces ``path`` in one rename (see :func:`atomic_path`), else nothing of it is left."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
+def remove_partial_writes(folder, depth: int = 3) -> list[Path]:
+    """Remove the temporaries (:func:`atomic_path`) that dead writers on this host left in ``folder`` and in
+    its folders up to ``depth`` levels below (symbolic links are not followed); returns what was removed.
+
+    A file is removed only when its name has the temporaries' exact form, records this host, and records
+    a process that no longer runs: a live writer's temporary, another host's, and every other file stay.
+    """
+    folder, me, removed = Path(folder), _host_tag(), []
+    for root, dirs, files in os.walk(folder):
+        if len(Path(root).relative_to(folder).parts) >= depth:
+            dirs[:] = []
+        for name in files:
+            m = _TEMP.match(name)
+            if m is None or m["host"] != me or _alive(int(m["pid"])):
+                continue
+            p = Path(root) / name
+            if p.is_file() and not p.is_symlink():
+                p.unlink(missing_ok=True)
+                removed.append(p)
+    return removed
 
 
 def ensure_folder(path) -> Path:
@@ -64,9 +161,11 @@ def ensure_folder(path) -> Path:
 
 
 def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except (ProcessLookupError, OverflowError, ValueError):
         return False
     except PermissionError:  # it exists, under another user
         return True
@@ -83,9 +182,15 @@ def _holder(lock: Path) -> dict:
 @contextmanager
 def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
     """Hold the folder's lock while the block writes there (see the module's notes). A folder this call
-    created is removed again if the block leaves it empty (a fit that failed before writing anything)."""
+    created is removed again if the block leaves it empty (a fit that failed before writing anything).
+
+    ``what`` names the folder's kind in messages (``"run folder"``, ``"evaluation folder"``, ``"grid
+    folder"``); an existing folder that holds files but none of that kind's (:func:`check_not_foreign`) is
+    refused with :class:`ForeignFolderError`."""
     created = not Path(folder).exists()
     folder = ensure_folder(folder)
+    if not created:
+        check_not_foreign(folder, what)
     lock = folder / LOCK
     me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
           "time": time.time()}
@@ -110,7 +215,7 @@ def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
                 (folder / f"{LOCK}.stale-{os.getpid()}").unlink(missing_ok=True)
             except FileNotFoundError:
                 continue
-            _remove_partial_writes(folder)
+            remove_partial_writes(folder)
             continue
         except PermissionError:
             raise DataError(folder, "this folder is not writable: permission denied") from None
@@ -134,12 +239,23 @@ def _remove_if_empty(folder: Path) -> None:
         pass
 
 
-def _remove_partial_writes(folder: Path) -> None:
-    """Temporary files a killed writer left behind (``.NAME.XXXXXXXX`` of the atomic writes), in ``folder`` and
-    one level below it; the finished files they were to replace are untouched."""
-    for p in [*folder.glob(".*.*"), *folder.glob("*/.*.*")]:
-        if p.is_file() and not p.name.startswith(LOCK):
-            p.unlink(missing_ok=True)
+def check_not_foreign(folder, what: str = "run folder") -> None:
+    """Refuse (:class:`ForeignFolderError`) an existing folder that holds something while nothing in it is of
+    the kind ``what`` names (its records, model, checkpoint, lock or temporaries): bayes_cf writes into an
+    empty folder, or into one of its own."""
+    folder = Path(folder)
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return  # not listable: the write itself reports the problem
+    if not names:
+        return
+    ours = _MARKERS.get(what, _ALL_MARKERS)
+    if any(n in ours or n.startswith(LOCK) or is_temporary(n) for n in names):
+        return
+    shown = ", ".join(repr(n) for n in names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+    raise ForeignFolderError(f"{folder}: holds files that bayes_cf did not write ({shown}) and is not a {what}; "
+                             "nothing was written: give --out a new or empty folder")
 
 
 def read_json(path, what: str = "file") -> dict:
@@ -180,17 +296,157 @@ def torch_load(path, what: str = "file", required: tuple = ()) -> dict:
     return blob
 
 
+# ---------------------------------------------------------------------- what the records must hold
+#: The format of ``fit.json`` this version writes and reads (a record without the key is of format 1).
+FIT_FORMAT = 1
+
+
+class Key:
+    """One key of a record's schema: the JSON types its value may have, whether it must be there, whether
+    ``null`` is allowed, and the schema of the table it holds (``keys``) or of its list's items (``items``)."""
+
+    def __init__(self, *types, required: bool = True, null: bool = False, keys: dict | None = None,
+                 items: tuple = ()):
+        self.types, self.required, self.null, self.keys, self.items = types, required, null, keys, items
+
+
+def _optional(*types, **kw) -> Key:
+    return Key(*types, required=False, **kw)
+
+
+_TYPE_NAMES = {dict: "table", list: "list", str: "string", int: "integer", float: "number", bool: "true/false"}
+
+
+def _json_type(value) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true/false"
+    for t in (dict, list, str, int, float):
+        if isinstance(value, t):
+            return _TYPE_NAMES[t]
+    return type(value).__name__
+
+
+def _is(value, types) -> bool:
+    if isinstance(value, bool):   # JSON true/false is not a number
+        return bool in types
+    if isinstance(value, float) and float in types:
+        return math.isfinite(value)
+    if isinstance(value, int) and (int in types or float in types):
+        return True
+    return any(t not in (int, float, bool) and isinstance(value, t) for t in types)
+
+
+_SPEC = {"name": Key(str), "mean": Key(str), "residual": Key(str), "likelihood": _optional(str)}
+#: ``fit.json`` of a run folder (``bayes-cf fit``, the grid's cells).
+FIT_SCHEMA = {
+    "format": _optional(int),
+    "model_spec": Key(dict, keys=_SPEC),
+    "inference_spec": Key(dict, keys={"method": Key(str)}),
+    "seed": Key(int),
+    "data": Key(dict, keys={"name": Key(str), "hash": Key(str), "dt": Key(float), "pairs": Key(int)}),
+    "split": Key(dict, keys={"train": Key(list, items=(str,)), "val": _optional(list, items=(str,)),
+                             "test": Key(list, items=(str,))}),
+    "parameters": Key(dict),
+    "segments": _optional(dict),
+    "best_epoch": _optional(int),
+    "stopped": _optional(str, null=True),
+    "history": _optional(list, items=(dict,)),
+    "nugget": _optional(str),
+    "mean_diagnostics": _optional(dict),
+    "data_checks": _optional(dict),
+    "diagnostics": _optional(dict),
+    "provenance": _optional(dict),
+}
+#: ``summary.json`` of an evaluation folder (``bayes-cf evaluate``, the grid's cells).
+SUMMARY_SCHEMA = {
+    "model": _optional(str),
+    "run": _optional(str),
+    "pairs": _optional(str),
+    "rollouts": _optional(dict),
+    "conditioning": _optional(str),
+    "decompose": _optional(bool),
+    "protocol": _optional(dict),
+    "mean_diagnostics": _optional(dict),
+    "calibration": _optional(list, items=(dict,)),
+    "by_model": Key(list, items=(dict,)),
+}
+
+
+def check_schema(obj, schema: dict, path, what: str = "record", remedy: str = "refit into a new folder",
+                 _at: str = "") -> dict:
+    """``obj`` if it holds what ``schema`` asks (:class:`Key` by key), else
+    :class:`~bayes_cf.errors.DataError` naming the file and the first missing or wrong key (dotted within
+    tables, ``[i]`` within lists)."""
+    def bad(key, problem):
+        raise DataError(path, f"key '{key}' {problem}: this {what} is damaged or not bayes_cf's; {remedy}")
+
+    if not isinstance(obj, dict):
+        bad(_at.rstrip(".") or "(top)", f"is a {_json_type(obj)}, not a table")
+    for name, key in schema.items():
+        full = f"{_at}{name}"
+        if name not in obj:
+            if key.required:
+                bad(full, "is missing")
+            continue
+        value = obj[name]
+        if value is None:
+            if key.null:
+                continue
+            bad(full, f"is null, not a{'n' if key.types[0] is int else ''} {_TYPE_NAMES[key.types[0]]}")
+        if not _is(value, key.types):
+            want = " or ".join(_TYPE_NAMES[t] for t in key.types)
+            shown = f" ({value!r})" if isinstance(value, float) else ""
+            bad(full, f"is a {_json_type(value)}{shown}, not a{'n' if key.types[0] is int else ''} {want}")
+        if key.keys is not None:
+            check_schema(value, key.keys, path, what, remedy, f"{full}.")
+        if key.items and isinstance(value, list):
+            for i, item in enumerate(value):
+                if not _is(item, key.items):
+                    bad(f"{full}[{i}]", f"is a {_json_type(item)}, not a "
+                                        f"{' or '.join(_TYPE_NAMES[t] for t in key.items)}")
+    return obj
+
+
+#: The schema of each record by file name, with what it is called and what to do about a damaged one.
+_RECORDS = {"fit.json": (FIT_SCHEMA, "fit record", "refit into a new folder"),
+            "summary.json": (SUMMARY_SCHEMA, "evaluation summary", "evaluate again into a new folder")}
+
+
+def read_record(path, what: str | None = None) -> dict:
+    """A run folder's ``fit.json`` or an evaluation's ``summary.json``, checked against its schema
+    (:data:`FIT_SCHEMA`, :data:`SUMMARY_SCHEMA`) and format version; anything else is
+    :class:`~bayes_cf.errors.DataError`, one line naming the file and the key."""
+    path = Path(path)
+    schema, name, remedy = _RECORDS[path.name]
+    what = what or name
+    obj = read_json(path, what)
+    if path.name == "fit.json":
+        fmt = obj.get("format", FIT_FORMAT)
+        if fmt != FIT_FORMAT:
+            raise DataError(path, f"key 'format' is {fmt!r}: this {what} was written by another version of "
+                                  f"bayes_cf (this one reads format {FIT_FORMAT}); {remedy}")
+    return check_schema(obj, schema, path, what, remedy)
+
+
 def check_identity(folder, record: str, want: dict, overwrite: bool, what: str) -> bool:
     """Whether ``folder`` already holds a finished result in ``record`` (``fit.json``, ``summary.json``).
 
     ``want`` maps keys of that file to the values this run will write; a finished result whose values
-    differ is refused (:class:`OverwriteError`) unless ``overwrite``. Returns True when a finished result
-    of something else is there (and ``overwrite`` allows replacing it).
+    differ is refused (:class:`OverwriteError`) unless ``overwrite``, and so is a record that fails its
+    schema (:func:`read_record`). Returns True when a finished result of something else, or a damaged one,
+    is there (and ``overwrite`` allows replacing it).
     """
     path = Path(folder) / record
     if not path.exists():
         return False
-    old = read_json(path, record)
+    try:
+        old = read_record(path) if record in _RECORDS else read_json(path, record)
+    except DataError:
+        if not overwrite:
+            raise
+        return True     # a damaged record is replaced when asked
     differ = [k for k, v in want.items() if old.get(k) != v]
     if not differ:
         return False
@@ -277,7 +533,8 @@ class EvalFolder(_Folder):
     calibration = _File(CALIBRATION)
 
     def read_summary(self) -> dict:
-        return read_json(self.summary, "evaluation summary")
+        """``summary.json``, checked against :data:`SUMMARY_SCHEMA`."""
+        return read_record(self.summary, "evaluation summary")
 
 
 class RunFolder(_Folder):
@@ -308,14 +565,12 @@ class RunFolder(_Folder):
         return self.posterior.exists()
 
     def read_fit(self, tables: tuple = ()) -> dict:
-        """The fit record; ``tables`` are keys that must hold tables (a record without them is damaged)."""
+        """The fit record, checked against :data:`FIT_SCHEMA` (a folder without one is not a run folder);
+        ``tables`` are further keys that must hold tables."""
         if not self.fit.exists():
             raise DataError(self.path, f"not a run folder (no {self.FIT}): fit a model there first")
-        rec = read_json(self.fit, "fit record")
-        for key in tables:
-            if not isinstance(rec.get(key), dict):
-                raise DataError(self.fit, f"this fit record has no '{key}' table: it is damaged or not "
-                                          "bayes_cf's; refit into a new folder")
+        rec = read_record(self.fit, "fit record")
+        check_schema(rec, {key: Key(dict) for key in tables}, self.fit, "fit record")
         return rec
 
 
@@ -383,3 +638,14 @@ class GridFolder(_Folder):
 
     def cell_folders(self) -> list[CellFolder]:
         return [CellFolder(p) for p in sorted(self.cells.glob("*")) if p.is_dir()] if self.cells.is_dir() else []
+
+
+#: The names that make a folder one of the kind (what :func:`check_not_foreign` looks for).
+_MARKERS = {
+    "run folder": {RunFolder.MODEL, RunFolder.FIT, RunFolder.CHECKPOINT, RunFolder.LOG, RunFolder.POSTERIOR,
+                   RunFolder.DIAGNOSTICS},
+    "evaluation folder": set(EvalFolder.OUTPUTS),
+    "grid folder": {GridFolder.CELLS, GridFolder.GRID, GridFolder.LOG, GridFolder.DEMO, GridFolder.SCORES,
+                    GridFolder.SUMMARY},
+}
+_ALL_MARKERS = set().union(*_MARKERS.values())

@@ -182,7 +182,7 @@ def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(tmp_path, monke
     real_fsync = os.fsync
 
     def fsync(fd):
-        if ".fit.json." in os.readlink(f"/proc/self/fd/{fd}"):
+        if os.readlink(f"/proc/self/fd/{fd}").endswith("-fit.json"):
             raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "r" / "fit.json"))
         return real_fsync(fd)
 
@@ -191,7 +191,7 @@ def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(tmp_path, monke
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "No space left on device" in err
     assert not (tmp_path / "r" / "fit.json").exists()
-    assert not [p for p in (tmp_path / "r").iterdir() if p.name.startswith(".fit.json.")]   # no temporary left
+    assert not [p for p in (tmp_path / "r").iterdir() if p.name.startswith(".")]   # no temporary left
 
 
 # -- damaged run folders ---------------------------------------------------------------------------------------
@@ -211,7 +211,7 @@ def _copy(run, dst):
 
 
 @pytest.mark.parametrize("name,content,words", [
-    ("fit.json", "{}", ["fit.json", "no 'data'"]),
+    ("fit.json", "{}", ["fit.json", "key 'model_spec' is missing"]),
     ("fit.json", "{broken", ["fit.json", "damaged"]),
     ("fit.json", "[]", ["fit.json", "not bayes_cf's"]),
     ("model.pt", b"\x00\x01garbage" * 50, ["model.pt", "damaged"]),
@@ -363,20 +363,93 @@ def test_a_killed_evaluation_reruns_to_the_uninterrupted_result(finished_run, tm
     assert not [p for p in out.iterdir() if p.name.startswith(".") and p.name != ".bayes_cf.lock"]
 
 
-def test_a_stale_lock_takeover_removes_partial_writes(tmp_path):
+def _temporary(folder, pid, name="model.pt", host=None):
+    """A temporary of the atomic writer's form, as process ``pid`` on ``host`` (this one) would leave it."""
+    import hashlib
+    import socket
+
+    tag = hashlib.sha256((host or socket.gethostname()).encode()).hexdigest()[:8]
+    path = Path(folder) / f".bayes_cf-tmp-{tag}-{pid}-abcd_123-{name}"
+    path.write_bytes(b"half written")
+    return path
+
+
+USERS_FILES = {".my.notes.txt": "notes", ".env.local": "KEY=1", ".pre-commit-config.yaml": "repos: []",
+               "sub/.keep.json": "{}", "sub/deeper/.eslintrc.json": "{}", "eval/.plot.cfg": "[plot]",
+               ".fit.json.abc123xy": "a user's file named like an old temporary", "notes.md": "# mine"}
+
+
+def _users_files(folder):
+    for name, text in USERS_FILES.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(text)
+
+
+def _users_files_intact(folder):
+    for name, text in USERS_FILES.items():
+        assert (folder / name).read_text() == text, name
+
+
+def _dead_pid():
+    return int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout)
+
+
+def test_a_stale_lock_takeover_removes_only_a_dead_writers_temporaries(tmp_path):
     from bayes_cf.runfolder import LOCK, locked
 
     folder = tmp_path / "run"
     folder.mkdir()
     (folder / "fit.json").write_text("{}")                   # finished: kept
-    (folder / ".fit.json.abc123xy").write_text("{half")     # a killed writer's temporary: removed
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    (folder / LOCK).write_text(json.dumps({"pid": int(dead.stdout), "host": __import__("socket").gethostname(),
+    _users_files(folder)
+    dead = _dead_pid()
+    gone = [_temporary(folder, dead, "fit.json"), _temporary(folder / "eval", dead, "summary.json")]
+    kept = [_temporary(folder, os.getpid(), "model.pt"),               # a live writer's
+            _temporary(folder, dead, "model.pt", host="another-host")]  # another host's: its pid means nothing here
+    (folder / LOCK).write_text(json.dumps({"pid": dead, "host": __import__("socket").gethostname(),
                                            "since": "earlier", "time": 0}))
     with locked(folder):
         assert json.loads((folder / LOCK).read_text())["pid"] == os.getpid()
-    assert (folder / "fit.json").exists() and not (folder / ".fit.json.abc123xy").exists()
+    assert (folder / "fit.json").exists() and not any(p.exists() for p in gone)
+    assert all(p.exists() for p in kept)
+    _users_files_intact(folder)
     assert not (folder / LOCK).exists()
+
+
+def test_a_rerun_after_a_kill_keeps_the_users_files(tmp_path):
+    """SIGKILL of a fit after its first checkpoint, the user's files (hidden ones too, in the folder and below
+    it) added beside the run: the rerun takes the dead writer's lock over, removes the temporary the dead
+    writer left and nothing else, and finishes."""
+    run = tmp_path / "run"
+    args = ["fit", IDM, "--data", "fhwa-hv", "--out", run, "--max-epochs", "40", "--quiet"]
+    first = _popen(*args)
+    _wait_for(lambda: (run / "checkpoint.pt").exists(), 300, first)
+    _users_files(run)
+    left = _temporary(run, first.pid, "checkpoint.pt")      # what a write cut off by the kill leaves
+    first.send_signal(signal.SIGKILL)
+    first.communicate()
+    assert (run / ".bayes_cf.lock").exists()
+    again = cli(*args[:6], "--max-epochs", "2", "--quiet")
+    assert again.returncode == 0, again.stderr
+    assert (run / "model.pt").exists() and not left.exists() and not (run / ".bayes_cf.lock").exists()
+    _users_files_intact(run)
+
+
+@pytest.mark.parametrize("command", ["fit", "evaluate", "ablate"])
+def test_a_folder_of_the_users_does_not_become_an_output_folder(finished_run, tmp_path, command):
+    project = tmp_path / "project"
+    project.mkdir()
+    _users_files(project)
+    (project / "src").mkdir()
+    (project / "src" / ".eslintrc.json").write_text("{}")
+    before = sorted(p.relative_to(project) for p in project.rglob("*"))
+    args = {"fit": ["fit", IDM, "--data", "fhwa-hv", "--out", project, "--max-epochs", "1"],
+            "evaluate": ["evaluate", finished_run, "--data", "fhwa-hv", "--out", project, "--samples", "4"],
+            "ablate": ["ablate", "--models", IDM, "--inference", "map", "--data", "fhwa-hv", "--out", project,
+                       "--max-epochs", "1", "--samples", "4"]}[command]
+    refused(cli(*args), str(project), "did not write", "new or empty folder")
+    assert sorted(p.relative_to(project) for p in project.rglob("*")) == before
+    _users_files_intact(project)
 
 
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0 or not __import__("shutil").which("setpriv"),

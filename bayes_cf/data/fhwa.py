@@ -69,12 +69,11 @@ def convert_source(src_dir, out_file) -> Path:
     table = pd.concat(parts, ignore_index=True)
     buf = io.StringIO()
     table.to_csv(buf, index=False, float_format="%.10g", lineterminator="\n")
-    out_file.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_file.with_suffix(out_file.suffix + ".tmp")
-    with open(tmp, "wb") as raw, gzip.GzipFile(filename="", fileobj=raw, mode="wb", mtime=0,
-                                               compresslevel=9) as fh:  # no name, no time: byte-reproducible
+    from bayes_cf.runfolder import atomic_file
+
+    with atomic_file(out_file) as raw, gzip.GzipFile(filename="", fileobj=raw, mode="wb", mtime=0,
+                                                     compresslevel=9) as fh:  # no name, no time: reproducible
         fh.write(buf.getvalue().encode())
-    tmp.replace(out_file)
     return out_file
 
 

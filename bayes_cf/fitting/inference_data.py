@@ -8,8 +8,6 @@ posterior.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -234,14 +232,9 @@ def loo_by_group(idata, by: str = "segment"):
 
 
 def write_netcdf(idata, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".nc", dir=path.parent)
-    os.close(fd)
-    try:
+    from bayes_cf.runfolder import atomic_path
+
+    with atomic_path(path) as tmp:   # a temporary beside ``path``, renamed into place when written
         idata.to_netcdf(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
