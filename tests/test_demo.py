@@ -64,6 +64,12 @@ def test_an_installed_wheel_runs_the_demo_command_from_any_folder(quick_demo, tm
     where = subprocess.run([sys.executable, "-c", "import bayes_cf; print(bayes_cf.__file__)"], cwd=away, env=env,
                            capture_output=True, text=True, check=True)
     assert where.stdout.strip().startswith(str(site))        # the unpacked wheel, not the checkout
+    listed = subprocess.run([sys.executable, "-m", "bayes_cf", "spec", "list"], cwd=away, env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert listed.returncode == 0 and "idm-white" in listed.stdout and "map-closed-loop" in listed.stdout
+    shown = subprocess.run([sys.executable, "-m", "bayes_cf", "spec", "show", "idm-white"], cwd=away, env=env,
+                           capture_output=True, text=True, timeout=120)   # a variant: its base is found in the wheel
+    assert shown.returncode == 0 and 'residual = "white"' in shown.stdout and "v0 = 30.0" in shown.stdout
     out, _ = quick_demo
     shutil.copytree(out, away / "demo")  # the finished cells: the command resumes, reports and prints
     scores = pd.read_parquet(out / "scores.parquet")
