@@ -1,14 +1,17 @@
 #!/usr/bin/env python3
-"""Bootstrap and run bayes_cf's two entry points with nothing but Python 3.11 and git.
+"""Bootstrap and run bayes_cf's entry points with nothing but Python 3.11 and git.
 
     python3 tasks.py demo [ARGS...]   # the demo study on the bundled data (``bayes-cf demo ARGS``)
-    python3 tasks.py test [ARGS...]   # the whole test suite (``pytest ARGS``)
+    python3 tasks.py test [ARGS...]   # the whole test suite (``pytest ARGS``), the docs build included
+    python3 tasks.py docs [ARGS...]   # the documentation site into docs/_build/html (``sphinx-build ARGS``)
 
-Both create (or reuse) a virtual environment in ``.venv`` beside this file, install ``torch==2.13.0``
-first when torch is absent (any other torch request would pull a multi-GB CUDA build), then install
-this project with its test extras. The install is skipped when ``pyproject.toml`` has not changed since
-the last one. ``test`` also installs Debian's chromium, when it is missing and this runs as root, for the
-report's browser test. Only the standard library is used here.
+Each creates (or reuses) a virtual environment in ``.venv`` beside this file, installs ``torch==2.13.0``
+first when torch is absent (any other torch request would pull a multi-GB CUDA build), then installs
+this project with its ``test`` and ``docs`` extras (one environment for all three: the test suite builds
+the documentation too, in ``tests/test_docs.py``). The install is skipped when ``pyproject.toml`` has not
+changed since the last one. ``test`` also installs Debian's chromium, when it is missing and this runs as
+root, for the report's browser test. ``docs`` builds offline with warnings as errors. Only the standard
+library is used here.
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 TORCH = "torch==2.13.0"
+EXTRAS = "test,docs"
+#: ``python3 tasks.py docs``: the same build as ``tests/test_docs.py``, warnings as errors
+DOCS = ["-m", "sphinx", "-W", "--keep-going", "-b", "html", "docs", "docs/_build/html"]
 
 
 def _venv_python() -> Path:
@@ -49,8 +55,8 @@ def _ensure_env() -> Path:
         print(f"[tasks] installing {TORCH} (CPU build)", flush=True)
         if _run(pip + [TORCH]) != 0:
             sys.exit(f"[tasks] could not install {TORCH}")
-    print("[tasks] installing bayes_cf and its test extras", flush=True)
-    if _run(pip + ["-e", f"{ROOT}[test]"]) != 0:
+    print(f"[tasks] installing bayes_cf and its extras ({EXTRAS})", flush=True)
+    if _run(pip + ["-e", f"{ROOT}[{EXTRAS}]"]) != 0:
         sys.exit("[tasks] could not install bayes_cf")
     stamp.write_text(want)
     return py
@@ -76,13 +82,19 @@ def _ensure_browser() -> None:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in {"demo", "test"}:
+    if not argv or argv[0] not in {"demo", "test", "docs"}:
         print(__doc__.strip())
         return 2
     task, rest = argv[0], argv[1:]
     py = _ensure_env()
     if task == "demo":
         return _run([py, "-m", "bayes_cf", "demo", *rest], cwd=ROOT)
+    if task == "docs":
+        rc = _run([py, *DOCS, *rest], cwd=ROOT)
+        if rc == 0:
+            print(f"[tasks] the documentation is in {(ROOT / 'docs' / '_build' / 'html').relative_to(ROOT)}/index.html",
+                  flush=True)
+        return rc
     _ensure_browser()
     return _run([py, "-m", "pytest", *rest], cwd=ROOT)
 
