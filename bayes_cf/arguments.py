@@ -9,8 +9,9 @@ one-line usage error, exit status 2).
 from __future__ import annotations
 
 import math
+import os
 
-__all__ = ["RULES", "check"]
+__all__ = ["RULES", "bound_workers", "check", "usable_cores"]
 
 #: Largest seed: NumPy's and torch's generators take seeds below 2^32 here.
 MAX_SEED = 2 ** 32 - 1
@@ -67,3 +68,29 @@ RULES = {
 def check(name: str, value):
     """``value`` checked and converted by the rule ``name`` (see :data:`RULES`)."""
     return RULES[name](value)
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the platform has one, else the machine's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def bound_workers(workers, force: bool = False, flag: str = "--workers") -> int:
+    """``workers`` (local worker processes) checked by the ``workers`` rule and bounded by
+    :func:`usable_cores`: more processes than cores only slow the work down and can exhaust the machine's
+    processes and memory, so a larger count needs ``force``. Raises
+    :class:`~bayes_cf.errors.BayesCFError`."""
+    from bayes_cf.errors import BayesCFError
+
+    try:
+        n = RULES["workers"](workers)
+    except ValueError as exc:
+        raise BayesCFError(f"{flag}: {exc}") from None
+    cores = usable_cores()
+    if n > cores and not force:
+        raise BayesCFError(f"{flag} {n}: this machine gives this process {cores} core{'s' if cores > 1 else ''}, so "
+                           f"at most {cores} worker processes; use --force to start more anyway")
+    return n

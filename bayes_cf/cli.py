@@ -161,7 +161,7 @@ def _cmd_ablate(args) -> int:
                         platoon_duration=args.platoon_duration, conditioning=args.conditioning,
                         decompose=args.decompose)
     result = run_grid(cells, table, args.out, protocol, scheduler=args.scheduler, workers=args.workers,
-                      quiet=args.quiet, skipped=skipped)
+                      quiet=args.quiet, skipped=skipped, overwrite=args.overwrite, force=args.force)
     if len(result.scores):
         print(result.summary().to_string())
     print(json.dumps({"out": str(args.out), "cells": len(result.records), "failed": len(result.failed),
@@ -338,7 +338,11 @@ def _ablate_parser(sub) -> None:
     ab.add_argument("--scheduler", metavar="ADDRESS",
                     help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a LocalCluster)")
     ab.add_argument("--workers", type=_rule("workers"), metavar="N",
-                    help="LocalCluster worker processes (default: one per core)")
+                    help="LocalCluster worker processes (default: one per core; at most the cores unless --force)")
+    ab.add_argument("--force", action="store_true", help="allow more --workers than this machine has cores")
+    ab.add_argument("--overwrite", action="store_true",
+                    help="recompute the finished cells that other code or settings computed (without it such cells "
+                         "are refused)")
     ab.add_argument("--max-epochs", type=_rule("epochs"), metavar="N", help="cap every MAP fit at N epochs")
     ab.add_argument("--train-fractions", type=_rule("fraction"), nargs="+", metavar="F",
                     help="a learning curve: run every cell once per share of the training pairs' driving time, "

@@ -159,3 +159,23 @@ def test_bad_inference_spec_and_invalid_toml(tmp_path):
     f.write_text('method = "map"\n[map]\nselection_nll_weight = -1.0\n')
     with pytest.raises(SpecError, match="map.selection_nll_weight"):
         load_inference_spec(f)
+
+
+@pytest.mark.parametrize("name", ["../../../escaped", "a/b", "a\\\\b", "..", "a..b", ".hidden", "-dash", "x" * 101,
+                                  "tab\\tname", "space name", "nul\\u0000"])
+def test_a_name_that_would_escape_or_break_a_folder_is_refused(tmp_path, name):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(f'name = "{name}"\nmean = "idm"\nresidual = "se"\n')
+    with pytest.raises(SpecError, match="key 'name'.*cannot name a folder") as err:
+        load_model_spec(spec)
+    assert str(spec) in str(err.value) and len(str(err.value).splitlines()) == 1
+
+
+def test_safe_names_pass_and_a_variants_file_stem_is_checked_as_its_name(tmp_path):
+    for name in ("idm-se", "IDM_se.2", "a" * 100, "0x"):
+        (tmp_path / "ok.toml").write_text(f'name = "{name}"\nmean = "idm"\nresidual = "se"\n')
+        assert load_model_spec(tmp_path / "ok.toml").name == name
+    variant = tmp_path / "my variant.toml"               # no name: the stem names it, and has a space
+    variant.write_text('base = "idm-se"\n')
+    with pytest.raises(SpecError, match="my variant.toml, key 'name'"):
+        load_model_spec(variant)

@@ -74,6 +74,12 @@ class Residual:
         if self.kind == "gibbs":
             out.update(lengthscale_fn=getattr(self.lengthscale_fn, "__name__", repr(self.lengthscale_fn)),
                        sigma_fn=getattr(self.sigma_fn, "__name__", repr(self.sigma_fn)))
+            from bayes_cf.dynamics.sources import GIBBS_FUNCTIONS
+
+            # the name of the registered pair these functions are, so that a model can use them (the oracle)
+            named = [k for k, (lf, sf) in GIBBS_FUNCTIONS.items() if lf is self.lengthscale_fn and sf is self.sigma_fn]
+            if named:
+                out["scales"] = named[0]
         else:
             out.update(lengthscale=float(self.lengthscale), sigma=float(self.sigma))
         return out

@@ -3,7 +3,12 @@
 A cell's folder is named after the cell and keyed by a hash of its model spec, inference spec, seed, the
 data's content hash and the evaluation protocol, so that
 
-* a rerun skips the cells whose folder already says ``done``,
+* a rerun skips the cells whose folder already says ``done``, provided they were computed by the same code
+  and settings: each cell records what it depends on besides its key (``depends_on``: the package's version,
+  git commit and source hash, the values of :mod:`bayes_cf.settings`, the torch threads;
+  :mod:`bayes_cf.experiment.identity`), and a finished cell of other code or settings is refused
+  (:class:`~bayes_cf.runfolder.OverwriteError`) unless ``overwrite=True`` recomputes it; an unfinished one
+  is started afresh rather than resumed from the other code's checkpoint,
 * a cell whose worker died is run again by the scheduler (Dask reschedules the tasks of a lost worker up
   to ``distributed.scheduler.allowed-failures`` times), and a MAP fit continues from its last checkpoint,
 * a cell that raises records the error in its ``cell.json`` and ``cell.log``, and the grid goes on,
@@ -37,10 +42,12 @@ from pathlib import Path
 import pandas as pd
 
 from bayes_cf.data.table import PairTable
-from bayes_cf.errors import SpecError
+from bayes_cf.errors import BayesCFError, SpecError
+from bayes_cf.experiment import files
+from bayes_cf.experiment.identity import depends_on, differences
 from bayes_cf.provenance import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, provenance
-from bayes_cf.runfolder import CellFolder, GridFolder, RunFolder, ensure_folder, locked
-from bayes_cf.specs import InferenceSpec, ModelSpec, load_inference_spec, load_model_spec
+from bayes_cf.runfolder import CellFolder, GridFolder, OverwriteError, RunFolder, clear, ensure_folder, locked
+from bayes_cf.specs import InferenceSpec, ModelSpec, check_name, load_inference_spec, load_model_spec
 
 __all__ = ["Cell", "GridResult", "Protocol", "collect", "grid_cells", "oracle_cells", "run_cell", "run_grid"]
 
@@ -118,7 +125,14 @@ class Cell:
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def folder(self, out, data_hash: str, protocol: Protocol) -> Path:
-        return GridFolder(out).cell(f"{self.name}-{self.key(data_hash, protocol)[:10]}").path
+        """``out/cells/<name>-<key>``; a name that is not a safe folder name, or a folder that would resolve
+        outside ``out/cells`` (through a link), is :class:`~bayes_cf.errors.BayesCFError`."""
+        check_name(self.model.name, f"model spec {self.model.name!r}")
+        check_name(self.label, f"inference spec {self.label!r}", key="label")
+        gf = GridFolder(out)
+        path = gf.cell(f"{self.name}-{self.key(data_hash, protocol)[:10]}").path
+        files.inside(path, gf.cells, path, "name")
+        return path
 
 
 def _specs_from(items, loader, kind: str):
@@ -169,6 +183,8 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
             raise SpecError("--train-fractions", f"each must be in (0, 1], got {fractions}")
         inf_specs = [(replace(inf, split=replace(inf.split, train_fraction=f)), f"{label}-f{f:g}")
                      for inf, label in inf_specs for f in fractions]
+    for _, label in inf_specs:
+        check_name(label, f"inference spec {label!r}", key="label")
     cells, skipped = [], []
     for inf, label in inf_specs:
         if max_epochs is not None:
@@ -195,8 +211,10 @@ THREADS_ENV = "BAYES_CF_TORCH_THREADS"
 
 def _worker_threads() -> int:
     """Torch threads for a cell: what the grid's worker plugin set, else the cores over the worker's threads."""
-    if os.environ.get(THREADS_ENV, "").isdigit():
-        return max(1, int(os.environ[THREADS_ENV]))
+    from bayes_cf.arguments import usable_cores
+
+    if os.environ.get(THREADS_ENV, "").isdigit():  # bounded by the cores: more threads only oversubscribe them
+        return max(1, min(int(os.environ[THREADS_ENV]), usable_cores()))
     try:
         from distributed import get_worker
 
@@ -248,14 +266,14 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
 
     cf = CellFolder(folder)
     cf.path.mkdir(parents=True, exist_ok=True)
-    record = _cell_record(cell, table, protocol, cf.read_record())
+    threads = threads or _worker_threads()
+    record = _cell_record(cell, table, protocol, cf.read_record(), threads)
     atomic_write_json(cf.record, record)
 
     def note(line: str) -> None:
         with open(cf.log, "a") as fh:
             fh.write(f"{time.strftime('%H:%M:%S')} {line}\n")
 
-    threads = threads or _worker_threads()
     old_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     t_cell = time.perf_counter()
@@ -282,7 +300,7 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
     return record
 
 
-def _cell_record(cell: Cell, table: PairTable, protocol: Protocol, prev: dict) -> dict:
+def _cell_record(cell: Cell, table: PairTable, protocol: Protocol, prev: dict, threads: int | None = None) -> dict:
     data_hash = table.content_hash()
     return {"format": CELL_FORMAT, "name": cell.name, "key": cell.key(data_hash, protocol),
             "model": cell.model.name, "mean": cell.model.mean, "residual": cell.model.residual,
@@ -291,7 +309,7 @@ def _cell_record(cell: Cell, table: PairTable, protocol: Protocol, prev: dict) -
             "model_spec": cell.model.to_dict(), "inference_spec": cell.inference.to_dict(),
             "protocol": protocol.to_dict(), "attempts": int(prev.get("attempts", 0)) + 1,
             "status": "running", "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "host": socket.gethostname(), "pid": os.getpid(), "wall_seconds": {}}
+            "host": socket.gethostname(), "pid": os.getpid(), "depends_on": depends_on(threads), "wall_seconds": {}}
 
 
 def _timed(record: dict, step: str, note, work):
@@ -398,7 +416,9 @@ def _client(scheduler: str | None, workers: int | None, quiet: bool):
 
     if scheduler:
         return Client(scheduler, timeout="30s"), None
-    n = int(workers or os.cpu_count() or 1)
+    from bayes_cf.arguments import usable_cores
+
+    n = int(workers or usable_cores())
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.CRITICAL)  # a cell's errors go to its record; Dask's own
     # shutdown chatter (a worker's last heartbeat to a closed scheduler) is not the user's business
@@ -407,17 +427,25 @@ def _client(scheduler: str | None, workers: int | None, quiet: bool):
 
 def oracle_cells(cells: list[Cell], data: PairTable) -> list[Cell]:
     """One oracle cell per split spec and seed of ``cells`` when ``data`` has a synthetic truth with an oracle
-    (:func:`~bayes_cf.fitting.fit_oracle`), so the truth is a row of the summary beside the fitted models."""
+    (:func:`~bayes_cf.fitting.fit_oracle`), so the truth is a row of the summary beside the fitted models.
+    :func:`oracle_status` also says why there is none."""
+    return oracle_status(cells, data)[0]
+
+
+def oracle_status(cells: list[Cell], data: PairTable) -> tuple[list[Cell], str | None]:
+    """``(oracle cells, note)``: the cells of :func:`oracle_cells`, and for a synthetic truth why it has no
+    oracle, or what its oracle's likelihood leaves out (``None`` when there is nothing to say: not a synthetic
+    truth, oracle cells given, or an oracle with the truth's own likelihood)."""
     from bayes_cf.errors import DataError
-    from bayes_cf.fitting import oracle_spec
+    from bayes_cf.fitting.oracle import oracle_likelihood_note, oracle_spec
 
     truth = data.info.get("truth")
     if not truth or any(c.inference.method == "oracle" for c in cells):
-        return []
+        return [], None
     try:
         spec = oracle_spec(truth, data.name)
-    except DataError:
-        return []
+    except DataError as exc:
+        return [], f"no oracle row: {exc.problem}"
     splits = []
     for c in cells:  # the test pairs do not depend on the share of the training pairs used
         key = (replace(c.inference.split, train_fraction=1.0), c.seed)
@@ -425,12 +453,14 @@ def oracle_cells(cells: list[Cell], data: PairTable) -> list[Cell]:
             splits.append(key)
     distinct = list(dict.fromkeys(sp for sp, _ in splits))
     labels = {sp: "oracle" if len(distinct) == 1 else f"oracle{i + 1}" for i, sp in enumerate(distinct)}
-    return [Cell(spec, InferenceSpec(method="oracle", split=sp), seed, labels[sp]) for sp, seed in splits]
+    note = oracle_likelihood_note(truth)
+    return ([Cell(spec, InferenceSpec(method="oracle", split=sp), seed, labels[sp]) for sp, seed in splits],
+            f"oracle: {note}" if note else None)
 
 
 def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Protocol(), scheduler: str | None = None,
              workers: int | None = None, quiet: bool = False, skipped: list | None = None,
-             oracle: bool = True) -> GridResult:
+             oracle: bool = True, overwrite: bool = False, force: bool = False) -> GridResult:
     """Run the cells that are not finished on Dask and collect every cell's results in ``out``.
 
     Parameters
@@ -448,15 +478,32 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
     quiet : bool
         No progress output (``grid.log`` is always written).
     oracle : bool
-        When ``data`` is a synthetic truth, add its oracle (:func:`oracle_cells`) as cells of the grid.
+        When ``data`` is a synthetic truth, add its oracle (:func:`oracle_cells`) as cells of the grid; where
+        it has none, ``summary.md`` and ``grid.json`` (``oracle``) say why.
+    overwrite : bool
+        Recompute the finished cells that other code or settings computed (without it they are refused with
+        :class:`~bayes_cf.runfolder.OverwriteError`, naming the cell's folder and what differs).
+    force : bool
+        Allow more LocalCluster workers than this process has cores
+        (:func:`~bayes_cf.arguments.bound_workers`).
 
     The grid's folder is locked while the grid runs (a second grid on it gets
     :class:`~bayes_cf.runfolder.FolderBusyError`; a lock left by a killed run is taken over).
     """
+    from bayes_cf.arguments import bound_workers
+
+    if scheduler is None and workers is not None:
+        workers = bound_workers(workers, force)
+    if not cells:
+        reasons = "; ".join(f"{s['model']} x {s['inference']}: {s['reason']}" for s in (skipped or [])[:3])
+        raise SpecError("grid", "no cells to run" + (f" (every pair of specs was skipped: {reasons})" if reasons
+                                                     else ""))
+    note = None
     if oracle:
-        cells = oracle_cells(cells, data) + list(cells)
+        extra, note = oracle_status(cells, data)
+        cells = extra + list(cells)
     with locked(ensure_folder(out), "grid folder"):
-        return _run_grid(cells, data, Path(out), protocol, scheduler, workers, quiet, skipped)
+        return _run_grid(cells, data, Path(out), protocol, scheduler, workers, quiet, skipped, overwrite, note)
 
 
 class _GridLog:
@@ -476,13 +523,19 @@ class _GridLog:
             print(f"[grid] {line}", flush=True)
 
 
-def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped) -> GridResult:
+def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped, overwrite=False,
+              oracle_note=None) -> GridResult:
     data_hash = data.content_hash()
     folders = {c.name: c.folder(out, data_hash, protocol) for c in cells}
-    todo = [c for c in cells if not is_done(folders[c.name])]
     say = _GridLog(GridFolder(out).log, quiet)
+    from bayes_cf.arguments import usable_cores
+
+    _check_reuse(cells, folders, out, overwrite, say, None if scheduler else (workers or usable_cores()))
+    todo = [c for c in cells if not is_done(folders[c.name])]
     t_start = time.perf_counter()
     say(f"{len(cells)} cells, {len(cells) - len(todo)} finished before, {len(todo)} to run")
+    if oracle_note:
+        say(oracle_note)
     if todo:
         client, cluster = _client(scheduler, workers, quiet)
         try:
@@ -494,10 +547,66 @@ def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped) ->
             if cluster is not None:
                 cluster.close()
     result = collect(out, cells, data, protocol, skipped=skipped or [],
-                     wall_seconds=round(time.perf_counter() - t_start, 2), scheduler=scheduler)
+                     wall_seconds=round(time.perf_counter() - t_start, 2), scheduler=scheduler,
+                     oracle={"cells": sum(c.inference.method == "oracle" for c in cells), "note": oracle_note})
     say(f"collected {len(result.records) - len(result.failed)} finished cells, {len(result.failed)} failed; "
         f"{GridFolder(out).summary_md}")
     return result
+
+
+#: What a cell writes (removed together when the cell is recomputed); its log is kept and appended to.
+CELL_OUTPUTS = (CellFolder.RECORD, CellFolder.RUN, CellFolder.EVAL, CellFolder.SCORES, CellFolder.CALIBRATION,
+                CellFolder.EXAMPLES, CellFolder.PLATOON, CellFolder.STRING_STABILITY, CellFolder.CONTEXT_SCALES)
+
+
+def _check_done_files(cf: CellFolder) -> None:
+    """A finished cell's tables read back (a damaged one is refused before the grid starts a cluster)."""
+    files.read_table(cf.scores, "cell's scores table", files.SCORES_COLUMNS)
+    if cf.calibration.exists():
+        files.read_table(cf.calibration, "cell's calibration table", files.CALIBRATION_COLUMNS)
+
+
+def _check_reuse(cells, folders: dict, out: Path, overwrite: bool, say, local_workers) -> None:
+    """Whether the cells already in ``out`` can be reused by this code and these settings.
+
+    A finished cell that other code or settings computed is refused (one :class:`OverwriteError` naming the
+    first such cell's folder, what differs and how many more there are) unless ``overwrite``, which clears it
+    for recomputation; an unfinished one of other code is cleared and started afresh (its checkpoint is the
+    other code's). A finished cell reused with another torch thread count than this run gives its cells is
+    noted in ``grid.log``."""
+    current = depends_on()
+    stale, reused = [], []
+    for c in cells:
+        cf = CellFolder(folders[c.name])
+        rec = cf.read_record()
+        if not rec:
+            continue
+        files.check_cell_record(rec, cf.record)
+        diff = differences(rec.get("depends_on"), current)
+        if diff:
+            stale.append((c, cf, cf.done(), diff))
+        elif cf.done():
+            _check_done_files(cf)
+            reused.append(rec)
+    finished = [x for x in stale if x[2]]
+    if finished and not overwrite:
+        c, cf, _, diff = finished[0]
+        more = f" (and {len(finished) - 1} more cells)" if len(finished) > 1 else ""
+        raise OverwriteError(f"{cf.path}: a finished cell computed by other {'; other '.join(diff)}{more}; rerun with "
+                             "--overwrite to recompute it, or use another output folder")
+    for c, cf, done, diff in stale:
+        clear(cf.path, CELL_OUTPUTS)
+        with open(cf.log, "a") as fh:
+            fh.write(f"{time.strftime('%H:%M:%S')} cleared: computed by other {'; other '.join(diff)}\n")
+        say(f"{c.name}: {'recomputing' if done else 'starting afresh'}: computed by other {'; other '.join(diff)}")
+    if local_workers is None:  # a scheduler's workers: their shares are not known before they are asked
+        return
+    share = max(1, (os.cpu_count() or 1) // max(int(local_workers), 1))
+    other = [r["name"] for r in reused if (r.get("depends_on") or {}).get("torch_threads") not in (None, share)]
+    if other:
+        say(f"note: {len(other)} reused cells ran with another torch thread count than the {share} this run gives "
+            f"its cells (the order of floating-point sums differs, so a refit could differ in its last digits): "
+            f"{', '.join(other[:5])}{' ...' if len(other) > 5 else ''}")
 
 
 def _run_cells(client, todo: list, data, folders: dict, protocol, data_hash: str, say: _GridLog) -> None:
@@ -506,13 +615,16 @@ def _run_cells(client, todo: list, data, folders: dict, protocol, data_hash: str
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
 
+    from bayes_cf import settings
+
     [data_f] = client.scatter([data], broadcast=True)
+    task = settings.carried(run_cell)  # the caller's numerical knobs, applied on the worker around each cell
     slots = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
     pending = sorted(todo, key=_cost, reverse=True)
     futs = {}
 
     def submit(c):
-        fut = client.submit(run_cell, c, data_f, str(folders[c.name]), protocol, priority=_cost(c),
+        fut = client.submit(task, c, data_f, str(folders[c.name]), protocol, priority=_cost(c),
                             key=f"cell-{c.name}-{c.key(data_hash, protocol)}", pure=False)
         futs[fut] = c
         return fut
@@ -577,8 +689,11 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     """Gather the finished cells under ``out/cells`` into the grid's tables and ``grid.json``.
 
     With ``cells`` (and ``data``, ``protocol``) only those cells are collected; without, every cell
-    folder is.
+    folder is. Each cell's record and tables are checked as they are read (a damaged one is
+    :class:`~bayes_cf.errors.DataError` naming the file); ``grid.json`` records this process's code identity
+    (``code``) beside each cell's own ``depends_on``, and ``summary.md`` which code computed the cells.
     """
+    from bayes_cf.experiment.identity import code_identity
     from bayes_cf.evaluate import calibration_summary, decomposition_table, markdown_table, summary_table
 
     out = Path(out)
@@ -592,12 +707,13 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     for cf in folders:
         f = cf.path
         rec = cf.read_record() or {"name": f.name, "status": "not run"}
+        files.check_cell_record(rec, cf.record)
         rec["folder"] = str(f.relative_to(out)) if f.is_relative_to(out) else str(f)
         records.append(rec)
         if rec.get("status") == "done" and cf.scores.exists():
-            frames.append(pd.read_parquet(cf.scores))
+            frames.append(files.read_table(cf.scores, "cell's scores table", files.SCORES_COLUMNS))
             if cf.calibration.exists():
-                cals.append(pd.read_parquet(cf.calibration))
+                cals.append(files.read_table(cf.calibration, "cell's calibration table", files.CALIBRATION_COLUMNS))
     scores = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
         columns=["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric", "value", "seed",
                  "inference", "cell"])
@@ -610,7 +726,10 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
         note = (f"Cells: Gibbs / Matérn-5/2 / SE / white noise; mean over forecast starts, then over seeds "
                 f"{seeds}{' (± their standard deviation)' if len(seeds) > 1 else ''}; the best of each row in bold. "
                 f"Lower is better. Residual conditioning: {rule}.")
-        parts = [md, note]
+        parts = [md, note, _code_line(records)]
+        oracle_note = (extra.get("oracle") or {}).get("note")
+        if oracle_note:
+            parts.append(oracle_note[0].upper() + oracle_note[1:] + ".")
         if cals:
             cal = pd.concat(cals, ignore_index=True)
             atomic_write_parquet(gf.calibration, cal)
@@ -628,9 +747,31 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     grid = {"cells": records, "skipped": skipped or [], "data": {"name": data.name, "hash": data_hash,
                                                                  "pairs": len(data), "dt": data.dt} if data else None,
             "protocol": protocol.to_dict() if protocol else None, "provenance": provenance(),
-            "machine": machine(), **extra}
+            "code": code_identity(), "machine": machine(), **extra}
     atomic_write_json(gf.grid, grid)
     return GridResult(out, scores, records, skipped or [])
+
+
+def code_label(rec: dict) -> str:
+    """Which code computed a cell, in a few words: ``bayes_cf <version> <source hash, 12 digits>``, and the git
+    commit where it was recorded; ``not recorded`` for a cell that did not record it."""
+    code = (rec.get("depends_on") or {}).get("code") if isinstance(rec.get("depends_on"), dict) else None
+    if not isinstance(code, dict) or not code.get("sources"):
+        return "not recorded"
+    commit = str(code.get("git_commit") or "unknown")
+    commit = "" if commit == "unknown" else f", commit {commit[:12]}{'-dirty' if commit.endswith('-dirty') else ''}"
+    return f"bayes_cf {code.get('version')} sources {str(code['sources'])[:12]}{commit}"
+
+
+def _code_line(records: list) -> str:
+    labels = {}
+    for r in records:
+        if r.get("status") == "done":
+            labels.setdefault(code_label(r), []).append(r.get("name"))
+    if len(labels) <= 1:
+        return f"Code: {next(iter(labels), 'no finished cells')}."
+    return "Code (the cells were computed by different code): " + "; ".join(
+        f"{label}: {', '.join(map(str, names))}" for label, names in labels.items()) + "."
 
 
 def machine() -> dict:

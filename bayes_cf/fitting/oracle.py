@@ -3,8 +3,12 @@
 A table from :func:`bayes_cf.dynamics.simulate_truth` or a named synthetic source carries its truth in
 ``info["truth"]``. :func:`oracle_spec` writes that truth as a model spec (the IDM mean at the true
 parameters; the true residual: a stationary kernel at its true lengthscale and scale, or a Gibbs residual
-whose lengthscale and scale are the named truth's functions of the context; the nugget as ``sigma_0``), so
-the oracle is an ordinary :class:`~bayes_cf.model.CarFollowingModel` that nothing learned.
+whose lengthscale and scale are the truth's functions of the context, which must be a registered pair of
+:data:`~bayes_cf.dynamics.sources.GIBBS_FUNCTIONS`; the nugget as ``sigma_0``; and the truth's own
+likelihood: the multi-state (a, v, p) likelihood with the truth's speed and position noise as ``sigma_v``
+and ``sigma_p`` when the truth adds both, else the acceleration-only likelihood, which is the truth's when
+speeds and positions are the exact integrals of the accelerations), so the oracle is an ordinary
+:class:`~bayes_cf.model.CarFollowingModel` that nothing learned.
 :func:`fit_oracle` splits the data exactly as a fit with the same inference spec and seed does and saves
 the model, so that ``evaluate_run``, the grid and the report roll it out from the same starts by the same
 protocol as every fitted model: the row every other model is measured against.
@@ -20,7 +24,7 @@ from bayes_cf.model import CarFollowingModel
 from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
-__all__ = ["fit_oracle", "oracle_spec"]
+__all__ = ["fit_oracle", "oracle_likelihood_note", "oracle_spec"]
 
 
 def oracle_spec(truth: dict, origin: str = "synthetic truth") -> ModelSpec:
@@ -30,21 +34,40 @@ def oracle_spec(truth: dict, origin: str = "synthetic truth") -> ModelSpec:
     opts = {k: float(v) for k, v in (truth.get("idm") or {}).items()}
     init = {}
     if kind == "gibbs":
-        source = truth.get("source")
         from bayes_cf.dynamics.sources import GIBBS_FUNCTIONS
 
-        if source not in GIBBS_FUNCTIONS:
-            raise DataError(origin, "this Gibbs truth has no named lengthscale and scale functions, so it has no "
-                                    "oracle; use a named synthetic source (synthetic:idm-gibbs)")
-        opts["scales"] = source
+        scales = res.get("scales") or truth.get("source")
+        if scales not in GIBBS_FUNCTIONS:
+            raise DataError(origin, f"this Gibbs truth has no named lengthscale and scale functions "
+                                    f"({res.get('lengthscale_fn')} and {res.get('sigma_fn')} are not a registered "
+                                    f"pair of bayes_cf.dynamics.sources.GIBBS_FUNCTIONS: {', '.join(GIBBS_FUNCTIONS)}), "
+                                    "so no model can use them and it has no oracle")
+        opts["scales"] = scales
     elif kind in ("se", "matern52", "white"):
         init = {"lengthscale": float(res.get("lengthscale", 1.0)), "sigma": float(res["sigma"])}
     else:
         raise DataError(origin, f"no oracle for a truth with residual {kind!r}")
+    noise = {"sigma_0": float(truth["nugget"])}
+    obs = truth.get("observation_noise") or {}
+    sigma_v, sigma_p = float(obs.get("sigma_v", 0.0)), float(obs.get("sigma_p", 0.0))
+    likelihood = "multistate" if sigma_v > 0 and sigma_p > 0 else "accel"
+    if likelihood == "multistate":
+        noise.update(sigma_v=sigma_v, sigma_p=sigma_p)
     name = f"oracle-{truth.get('source') or 'idm-' + kind}"
-    return ModelSpec.from_dict({"name": name, "mean": "idm", "residual": kind, "likelihood": "accel",
-                                "mean_options": opts, "residual_init": init,
-                                "noise": {"sigma_0": float(truth["nugget"])}}, origin)
+    return ModelSpec.from_dict({"name": name, "mean": "idm", "residual": kind, "likelihood": likelihood,
+                                "mean_options": opts, "residual_init": init, "noise": noise}, origin)
+
+
+def oracle_likelihood_note(truth: dict) -> str | None:
+    """Why the oracle's likelihood is not quite the truth's, or ``None`` when it is: a truth that adds noise to
+    only one of speed and position has no multi-state likelihood (which needs both), so its oracle scores the
+    accelerations alone."""
+    obs = truth.get("observation_noise") or {}
+    sv, sp = float(obs.get("sigma_v", 0.0)), float(obs.get("sigma_p", 0.0))
+    if (sv > 0) != (sp > 0):
+        return (f"the truth adds {'speed' if sv > 0 else 'position'} noise only, which the multi-state likelihood "
+                "cannot express (it needs both), so the oracle uses the acceleration-only likelihood")
+    return None
 
 
 def fit_oracle(inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0, quiet: bool = True,

@@ -15,10 +15,12 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from bayes_cf.errors import DataError
+from bayes_cf.experiment.files import (CALIBRATION_COLUMNS, CONTEXT_SCALES_COLUMNS, EXAMPLES_ARRAYS, PLATOON_ARRAYS,
+                                       SCORES_COLUMNS, check_grid, read_arrays, read_table)
+from bayes_cf.experiment.grid import code_label
 from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
 from bayes_cf.runfolder import CellFolder, GridFolder, ReportFolder, RunFolder
 
@@ -300,7 +302,8 @@ def _cell_figures(rep: Report, root: Path, records: list):
             if r["model"] in seen or r.get("method") != "map":
                 continue
             seen.add(r["model"])
-            cs = pd.read_parquet(CellFolder(root / r["folder"]).context_scales)
+            cs = read_table(CellFolder(root / r["folder"]).context_scales, "cell's context scales",
+                            CONTEXT_SCALES_COLUMNS)
             rep.figure(f"fig2_{r['model']}", context_scales_figure(cs, r["model"]),
                        f"{r['model']} (seed {r.get('seed')}): the lengthscale its network predicts along the test "
                        "pairs against gap, closing speed, speed and acceleration; histograms on the diagonal, "
@@ -310,8 +313,7 @@ def _cell_figures(rep: Report, root: Path, records: list):
         return
     folder = CellFolder(root / feat["folder"])
     if folder.examples.exists():
-        with np.load(folder.examples, allow_pickle=False) as z:
-            ex = {k: z[k] for k in z.files}
+        ex = read_arrays(folder.examples, "cell's example rollouts", EXAMPLES_ARRAYS, allow_empty=True)
         if ex:
             rep.h("Example rollouts (Figure 4)")
             rep.figure("fig4_examples", example_pairs(ex, feat["name"]),
@@ -320,8 +322,7 @@ def _cell_figures(rep: Report, root: Path, records: list):
                        "l(t) and σ(t), and the residual kernel matrix K over the 10 s horizon at the first rollout's "
                        "scales.")
     if folder.platoon.exists():
-        with np.load(folder.platoon, allow_pickle=False) as z:
-            pl = {k: z[k] for k in z.files}
+        pl = read_arrays(folder.platoon, "cell's platoon", PLATOON_ARRAYS)
         info = feat.get("platoon", {})
         rep.h("Platoon (Figure 3)")
         rep.figure("fig3_platoon", platoon_figure(pl, feat["name"]),
@@ -640,8 +641,9 @@ def _cells_section(rep: Report, records: list, skipped: list):
                      "training data (h)": _fmt(r.get("train_hours")),
                      "fit (s)": _fmt(w.get("fit")), "evaluate (s)": _fmt(w.get("evaluate")),
                      "figures + platoon (s)": _fmt(w.get("figures_and_platoon")), "total (s)": _fmt(w.get("total")),
-                     "error": r.get("error", "")})
-    rep.table(pd.DataFrame(rows).set_index("cell"), "every cell: status, attempts and wall time")
+                     "code": code_label(r), "error": r.get("error", "")})
+    rep.table(pd.DataFrame(rows).set_index("cell"), "every cell: status, attempts, wall time and the code that "
+                                                    "computed it (bayes_cf version, source hash, git commit)")
     if skipped:
         rep.p("Not run: " + "; ".join(f"{s['model']} x {s['inference']} ({s['reason']})" for s in skipped) + ".")
     params = [{"cell": r["name"], **{k: _fmt(v) for k, v in (r.get("parameters") or {}).items()}}
@@ -671,9 +673,9 @@ def _provenance_section(rep: Report, prov: dict, machine: dict, data: dict | Non
 
 def _grid_report(root: Path, title: str | None) -> Report:
     gf = GridFolder(root)
-    grid = _read_json(gf.grid)
-    records = grid.get("cells", [])
-    scores = pd.read_parquet(gf.scores) if gf.scores.exists() else pd.DataFrame()
+    grid = check_grid(_read_json(gf.grid), gf.grid, root)
+    records = grid["cells"]
+    scores = read_table(gf.scores, "grid's scores table", SCORES_COLUMNS) if gf.scores.exists() else pd.DataFrame()
     data = grid.get("data") or {}
     rep = Report(title or f"bayes_cf report: {root.name}")
     done = [r for r in records if r.get("status") == "done"]
@@ -689,8 +691,10 @@ def _grid_report(root: Path, title: str | None) -> Report:
         _scores_section(rep, scores, "")
         _oracle_section(rep, scores, records)
         _learning_section(rep, scores, records)
+    if (grid.get("oracle") or {}).get("note"):
+        rep.p(grid["oracle"]["note"][0].upper() + grid["oracle"]["note"][1:] + ".")
     if gf.calibration.exists():
-        _calibration_section(rep, pd.read_parquet(gf.calibration))
+        _calibration_section(rep, read_table(gf.calibration, "grid's calibration table", CALIBRATION_COLUMNS))
     md_rows = []
     for r in sorted(done, key=lambda r: (r.get("seed", 0), r.get("name", ""))):
         md = r.get("mean_diagnostics") or {}
@@ -709,7 +713,7 @@ def _fit_report(root: Path, title: str | None) -> Report:
     from bayes_cf.report.figures import training_curve
 
     run = RunFolder(root)
-    fit = _read_json(run.fit)
+    fit = run.read_fit()   # checked against the run folder's schema: a damaged record is bad input
     spec, inf = fit.get("model_spec", {}), fit.get("inference_spec", {})
     name = spec.get("name", root.name)
     rep = Report(title or f"bayes_cf report: {name} ({inf.get('method', 'map').upper()})")
@@ -726,10 +730,11 @@ def _fit_report(root: Path, title: str | None) -> Report:
                    f"{name}: NLL per step by epoch (best epoch {fit.get('best_epoch')}, stopped: {fit.get('stopped')}).")
     ev = run.eval
     if ev.scores.exists():
-        _scores_section(rep, pd.read_parquet(ev.scores), "")
+        _scores_section(rep, read_table(ev.scores, "evaluation's scores table", SCORES_COLUMNS[:-3]), "")
     if ev.calibration.exists():
-        _calibration_section(rep, pd.read_parquet(ev.calibration))
-    md = _read_json(ev.summary).get("mean_diagnostics") or (
+        _calibration_section(rep, read_table(ev.calibration, "evaluation's calibration table",
+                                             CALIBRATION_COLUMNS[:-3]))
+    md = (ev.read_summary() if ev.summary.exists() else {}).get("mean_diagnostics") or (
         (fit.get("mean_diagnostics") or {}).get("validation") or (fit.get("mean_diagnostics") or {}).get("train"))
     _means_section(rep, [(name, md)])
     record = {"name": name, "folder": ".", "status": "done", "method": inf.get("method"), "seed": fit.get("seed"),

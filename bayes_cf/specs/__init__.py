@@ -52,6 +52,7 @@ Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.tom
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -59,7 +60,7 @@ from pathlib import Path
 from bayes_cf.errors import SpecError
 
 __all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR",
-           "ModelSpec", "PRIOR_NAMES", "Prior", "RESIDUALS", "load_inference_spec", "load_model_spec", "shipped_specs",
+           "ModelSpec", "NAME_RULE", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name", "load_inference_spec", "load_model_spec", "shipped_specs",
            "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm", "hybrid")
@@ -348,6 +349,21 @@ def _read(path, kind: str = "model", _chain: tuple = ()) -> tuple[dict, str]:
     return table, str(path)
 
 
+#: A name that becomes part of a folder's name (a model spec's ``name``, an inference spec's label): a letter or
+#: digit, then letters, digits, ``.``, ``_`` and ``-``; no ``..``; at most :data:`MAX_NAME` characters.
+NAME_RULE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+MAX_NAME = 100
+
+
+def check_name(name, origin, key: str = "name") -> str:
+    """``name`` if it is a safe folder name by :data:`NAME_RULE`, else :class:`SpecError` naming ``origin``
+    and ``key``."""
+    if not isinstance(name, str) or not NAME_RULE.fullmatch(name) or ".." in name or len(name) > MAX_NAME:
+        raise SpecError(origin, f"{name!r:.120} cannot name a folder: use at most {MAX_NAME} letters, digits, '.', "
+                                "'_' and '-', starting with a letter or digit, without '..'", key=key)
+    return name
+
+
 def _typed(value, default, origin, key):
     want = type(default)
     if want is float and isinstance(value, int) and not isinstance(value, bool):
@@ -402,6 +418,7 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
         raise SpecError(origin, "required field is missing", key="name")
     if not isinstance(t["name"], str) or not t["name"]:
         raise SpecError(origin, "must be a non-empty string", key="name")
+    check_name(t["name"], origin)
     mean = _choice(t, "mean", MEANS, origin)
     from bayes_cf.kernels import RESIDUALS as registered
 
