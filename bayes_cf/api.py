@@ -31,9 +31,20 @@ def load(source, **options) -> PairTable:
     """Load car-following pairs: a bundled set (``"fhwa-hv"``, ``"fhwa-acc"``), a synthetic truth
     (``"synthetic:idm-gibbs?hours=2&seed=1"``), a HighD folder, or a CSV/parquet file.
 
-    The keywords are those of :func:`bayes_cf.data.load` (``format``, ``units``, ``columns``, ``dt``,
-    ``resample``, ``min_duration``). Bad data raises :class:`~bayes_cf.errors.DataError` naming the file and
-    the column.
+    Parameters
+    ----------
+    source : str or Path
+        A bundled set's name, a synthetic truth, a HighD folder or a CSV/parquet file.
+    **options
+        Those of :func:`bayes_cf.data.load`: ``format``, ``units`` (``"si"`` or ``"ft"``), ``columns`` (canonical
+        name -> the file's column), ``dt`` (default 0.2 s; ``None`` keeps the source's step), ``resample``,
+        ``min_duration``.
+
+    Returns
+    -------
+    PairTable
+        The pairs in SI units at one step. Bad data raises :class:`~bayes_cf.errors.DataError` naming the file,
+        the column and the row.
 
     Examples
     --------
@@ -79,6 +90,13 @@ class Fit:
     Made by :func:`fit` or :func:`load_run`. The record (``fit.json``), the fitted model and, for NUTS or
     SVI, the posterior are read from the folder on first use. The data the model was fitted on is kept when
     it was given as a table, and reloaded by name (a bundled or synthetic source) when it is needed again.
+
+    Parameters
+    ----------
+    path : str or Path
+        The run folder.
+    data : PairTable, optional
+        The table it was fitted on.
 
     Attributes
     ----------
@@ -285,8 +303,15 @@ def fit(model, data=None, inference="map", out=None, seed: int = 0, max_epochs: 
         Caps a MAP fit's epochs.
     quiet : bool
         No progress output (default True; the command line shows progress).
+    overwrite : bool
+        Replace another fit's finished result in ``out``.
     **options
         Loading options for ``data`` given as a source (``units``, ``columns``, ``dt``, ...).
+
+    Returns
+    -------
+    Fit
+        The finished fit, with its run folder.
 
     Examples
     --------
@@ -314,9 +339,19 @@ def fit(model, data=None, inference="map", out=None, seed: int = 0, max_epochs: 
 
 
 def load_run(path, data: PairTable | None = None) -> Fit:
-    """The fit in a run folder (written by :func:`fit`, ``bayes-cf fit`` or a grid's cell), as a :class:`Fit`.
+    """Read the fit in a run folder (written by :func:`fit`, ``bayes-cf fit`` or a grid's cell).
 
-    A missing or damaged folder raises :class:`~bayes_cf.errors.DataError` here, not on first use.
+    Parameters
+    ----------
+    path : str or Path
+        The run folder.
+    data : PairTable, optional
+        The table it was fitted on, if at hand (else it is reloaded by name when needed).
+
+    Returns
+    -------
+    Fit
+        Read now: a missing or damaged folder raises :class:`~bayes_cf.errors.DataError` here, not on first use.
     """
     f = Fit(path, data=data)
     f._loaded()
@@ -328,7 +363,24 @@ def _as_fit(run) -> Fit:
 
 
 def evaluate(run, data=None, out=None, **kwargs):
-    """Score a fit (a :class:`Fit` or a run folder) on its test pairs; see :meth:`Fit.evaluate`."""
+    """Score a fit on its test pairs, as ``bayes-cf evaluate``.
+
+    Parameters
+    ----------
+    run : Fit or str or Path
+        A fit, or its run folder.
+    data : PairTable or str, optional
+        Default the data it was fitted on (its own test pairs); other data is scored on every pair.
+    out : path, optional
+        Where the scores go (default ``<run folder>/evaluation``).
+    **kwargs
+        ``samples``, ``horizon``, ``seed``, ``conditioning``, ``decompose``, ``overwrite``: see :meth:`Fit.evaluate`.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per model, start, state and metric.
+    """
     return _as_fit(run).evaluate(data=data, out=out, **kwargs)
 
 
@@ -346,13 +398,29 @@ def _model_and_draws(model, samples: int, seed: int, draws):
 
 
 def simulate_rollouts(model, table, samples: int = 200, seed: int = 0, draws: dict | None = None, **kwargs):
-    """Rollouts from starts along ``table``'s pairs, ``samples`` per start.
+    """Roll a fitted model forward from starts along ``table``'s pairs, ``samples`` rollouts per start.
 
-    ``model`` is a :class:`Fit`, a run folder, or a fitted :class:`~bayes_cf.model.CarFollowingModel`; a
-    Bayesian fit gives rollout ``m`` of every start posterior draw ``m``. ``table`` is a
-    :class:`~bayes_cf.data.PairTable` or a source for :func:`load`. The other keywords (``horizon``,
-    ``every``, ``conditioning``, ``residual``, ``limits``, ...) are those of
-    :func:`bayes_cf.simulate.simulate_rollouts`.
+    Parameters
+    ----------
+    model : Fit, str, Path or CarFollowingModel
+        A fit, its run folder, or a fitted model. A Bayesian fit gives rollout ``m`` of every start its
+        posterior draw ``m``.
+    table : PairTable or str
+        The pairs (recorded leaders and the truth), or a source for :func:`load`.
+    samples : int
+        Rollouts per start.
+    seed : int
+        Seeds the residual draws (and the choice of posterior draws).
+    draws : dict, optional
+        Explicit per-rollout parameter draws instead of the posterior's.
+    **kwargs
+        ``horizon``, ``every``, ``history``, ``starts``, ``conditioning``, ``residual``, ``limits``, ...: see
+        :func:`bayes_cf.simulate.simulate_rollouts`.
+
+    Returns
+    -------
+    Rollouts
+        The simulated states, the truth, and their ``summary()``.
     """
     from bayes_cf.simulate import simulate_rollouts as _simulate
 
@@ -361,11 +429,27 @@ def simulate_rollouts(model, table, samples: int = 200, seed: int = 0, draws: di
 
 
 def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, seed: int = 0, **kwargs):
-    """A platoon of ``n_vehicles`` followers behind a trapezoidal leader for ``duration`` seconds.
+    """Drive a platoon of ``n_vehicles`` followers behind a trapezoidal leader for ``duration`` seconds.
 
-    ``model`` is a :class:`Fit`, a run folder or a fitted model; a Bayesian fit drives at its posterior mean.
-    See :func:`bayes_cf.simulate.simulate_platoon` for the keywords; returns a
-    :class:`~bayes_cf.simulate.Platoon` (``.safety``, ``.string_stability()``, ``.time_space()``).
+    Parameters
+    ----------
+    model : Fit, str, Path or CarFollowingModel
+        A fit, its run folder, or a fitted model; a Bayesian fit drives at its posterior mean.
+    n_vehicles : int
+        Followers (the paper: 100).
+    duration : float
+        Seconds (the paper: 1,000).
+    seed : int
+        Seeds every follower's residual draws.
+    **kwargs
+        ``leader``, ``vehicle_length``, ``history``, ``conditioning``, ``limits``: see
+        :func:`bayes_cf.simulate.simulate_platoon`.
+
+    Returns
+    -------
+    Platoon
+        Positions, speeds and accelerations of every vehicle, contacts, ``safety()``,
+        ``string_stability()`` and ``time_space()``.
     """
     from bayes_cf.simulate import simulate_platoon as _platoon
 
@@ -386,6 +470,37 @@ def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epo
     or on the scheduler at ``scheduler``; a rerun skips finished cells. ``models`` and ``inferences`` are spec
     names, files, folders, spec objects or ``"all"``; ``protocol`` is a :class:`~bayes_cf.experiment.Protocol`
     (default the paper's: 200 rollouts per start, 10 s horizon) or a dict of its fields.
+
+    Parameters
+    ----------
+    models, inferences : spec, name, file, folder, or a list of them
+        The grid's axes (NUTS and SVI are paired with the IDM means only; the other pairs are skipped and
+        listed).
+    data : PairTable or str
+        The table every cell splits (by its seed), fits and is scored on.
+    out : path
+        The grid's folder.
+    seeds : sequence of int
+        One cell per seed.
+    max_epochs : int, optional
+        Caps every MAP fit.
+    train_fractions : sequence of float, optional
+        A learning curve: every cell once per share of the training pairs' driving time.
+    protocol : Protocol or dict, optional
+        What every cell does after its fit.
+    scheduler : str, optional
+        A running Dask scheduler's address (default a new ``LocalCluster``).
+    workers : int, optional
+        The ``LocalCluster``'s worker processes.
+    quiet : bool
+        No progress output.
+    **options
+        Loading options for ``data`` given as a source.
+
+    Returns
+    -------
+    GridResult
+        ``scores`` (every cell's), ``records``, ``failed`` and ``summary()``.
 
     Examples
     --------
@@ -410,8 +525,22 @@ def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epo
 
 
 def report(directory, out=None, title: str | None = None) -> dict:
-    """Write ``report.html``, ``report.md`` and ``report.json`` for a grid folder or a run folder; returns the
-    paths written (see :func:`bayes_cf.report.build_report`)."""
+    """Write the HTML report and its Markdown twin for a grid folder or a run folder, as ``bayes-cf report``.
+
+    Parameters
+    ----------
+    directory : str or Path
+        A grid's folder (``grid.json``: :func:`ablate`, the demo) or one fit's run folder (``fit.json``).
+    out : path, optional
+        Where the report goes (default ``directory``).
+    title : str, optional
+        The report's title.
+
+    Returns
+    -------
+    dict
+        The paths written (``html``, ``markdown``) and the manifest of figures and tables.
+    """
     from bayes_cf.report import build_report
 
     return build_report(directory, out=out, title=title)

@@ -40,9 +40,10 @@ exclude_patterns = ["_build", "jupyter_execute", "tutorials/reports", "**.ipynb_
 myst_enable_extensions = ["colon_fence", "deflist"]
 myst_heading_anchors = 3
 
-# myst-nb: every notebook is executed when the docs build (cached by its code cells' content), and a cell
-# that raises fails the build; each cell has ten minutes.
+# myst-nb: every notebook is executed when the docs build (cached by its code cells' content), in a temporary
+# folder, and a cell that raises fails the build; each cell has ten minutes.
 nb_execution_mode = "cache"
+nb_execution_in_temp = True   # each notebook runs in a fresh temporary folder: its fits never land in docs/
 nb_execution_raise_on_error = True
 nb_execution_timeout = 600
 nb_execution_show_tb = True
