@@ -109,6 +109,32 @@ def test_nuts_flags_divergences_in_a_funnel():
     assert sum(flagged) > 0, flagged
 
 
+def test_the_recorder_uses_only_public_pyro_api():
+    """The statistics come from Pyro's public extension points: no private method of Pyro's NUTS or mass matrix
+    is overridden, and the sampler modules read no private attribute, so the code holds across Pyro releases."""
+    import ast
+    import inspect
+
+    from pyro.infer import NUTS
+    from pyro.infer.mcmc.adaptation import BlockMassMatrix
+
+    from bayes_cf.fitting import nuts, samplers
+
+    def private(name):
+        return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+    def overridden(cls, base):  # private methods and properties of ``base`` that ``cls`` redefines
+        return [k for k, v in vars(cls).items() if private(k) and hasattr(base, k)
+                and (inspect.isfunction(v) or isinstance(v, property))]
+
+    assert overridden(nuts.RecordingNUTS, NUTS) == []
+    for module in (nuts, samplers):
+        tree = ast.parse(inspect.getsource(module))
+        assert sorted({n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and private(n.attr)}) == [], module
+    assert issubclass(nuts.RecordingMassMatrix, BlockMassMatrix)
+    assert overridden(nuts.RecordingMassMatrix, BlockMassMatrix) == []
+
+
 @pytest.mark.parametrize("residual", ["white", "se", "matern52", "gibbs"])
 def test_pointwise_log_likelihood_equals_the_pyro_models(residual):
     """The per-segment log-likelihood LOO uses (closed form, no trace per draw) is the Pyro model's, exactly."""

@@ -3,13 +3,11 @@
 :func:`nuts_chain` runs Pyro's ``NUTS(potential_fn=...)`` (multinomial NUTS, dual-averaging step size and
 windowed mass-matrix adaptation) on a NumPy potential ``U(q) -> (U, dU/dq)`` such as
 :class:`~bayes_cf.fitting.potentials.PooledIDMPotential`: the potential enters as a torch function whose
-gradient is the closed form, so no model is traced. The project had its own NumPy NUTS here; measured beside
-this one on the same potential (``benchmarks/nuts_pyro_potential.py``) it was 3-4x faster only on
-toy problems of 1,000-2,000 steps and no faster on data of realistic size, where the potential dominates,
-so Pyro's sampler runs it.
+gradient is the closed form, so no model is traced.
 
 :class:`RecordingNUTS` is Pyro's NUTS with per-iteration statistics (leapfrog steps, tree depth, acceptance,
-divergence, step size, energy), for ArviZ's ``sample_stats``.
+divergence, step size, energy), for ArviZ's ``sample_stats``, taken through Pyro's public hooks (the
+kernel's mass-matrix adapter and potential function, its step size and diagnostics).
 """
 
 from __future__ import annotations
@@ -19,41 +17,155 @@ import math
 import numpy as np
 import torch
 from pyro.infer import MCMC, NUTS
+from pyro.infer.mcmc.adaptation import BlockMassMatrix
 
-__all__ = ["RecordingNUTS", "nuts_chain"]
+__all__ = ["RecordingMassMatrix", "RecordingNUTS", "WatchedPotential", "nuts_chain"]
+
+
+def _kinetic(r_unscaled: dict) -> torch.Tensor:
+    """``|r|^2 / 2`` of an unscaled momentum, summed as Pyro's HMC sums it."""
+    energy = 0.0
+    for value in r_unscaled.values():
+        energy = energy + value.dot(value)
+    return 0.5 * energy
+
+
+class RecordingMassMatrix(BlockMassMatrix):
+    """Pyro's block mass matrix, reporting the kinetic energy of every momentum it scales (a momentum refresh)
+    and unscales (a leapfrog step) to ``kernel``'s :meth:`RecordingNUTS.refreshed` and
+    :meth:`RecordingNUTS.stepped`."""
+
+    def __init__(self, kernel: "RecordingNUTS"):
+        super().__init__()
+        self.kernel = kernel
+
+    def scale(self, r_unscaled, r_prototype):
+        self.kernel.refreshed(_kinetic(r_unscaled))
+        return super().scale(r_unscaled, r_prototype)
+
+    def unscale(self, r):
+        u = super().unscale(r)
+        self.kernel.stepped(_kinetic(u))
+        return u
+
+
+class WatchedPotential:
+    """A potential ``U(params)`` that reports each value it returns to ``kernel``'s :meth:`RecordingNUTS.evaluated`
+    (NaN when it raised)."""
+
+    def __init__(self, fn, kernel: "RecordingNUTS"):
+        self.fn, self.kernel = fn, kernel
+
+    def __call__(self, params):
+        self.kernel.evaluated(params, None)
+        pe = self.fn(params)
+        self.kernel.evaluated(params, pe)
+        return pe
+
+
+class _Iteration:
+    """What one NUTS transition did: the Hamiltonian at the refresh, and each leapfrog step's acceptance."""
+
+    def __init__(self, pe_start):
+        self.pe_start, self.kinetic, self.closed = pe_start, None, False
+        self.pe_last = None
+        self.points = []  # (params, U) of every potential evaluated in the transition
+        self.steps, self.accept = 0, 0.0
+
+    def energy(self):
+        return self.kinetic + self.pe_start  # the order of Pyro's NUTS: the same float
 
 
 class RecordingNUTS(NUTS):
     """Pyro's NUTS, recording per-iteration statistics: leapfrog steps, tree depth, mean acceptance,
-    divergence, step size and the Hamiltonian after the momentum refresh (for BFMI)."""
+    divergence, step size and the Hamiltonian after the momentum refresh (for BFMI).
+
+    It uses Pyro's public extension points only: the kernel's ``mass_matrix_adapter`` (a
+    :class:`RecordingMassMatrix` sees every momentum), its ``potential_fn`` (a :class:`WatchedPotential` sees
+    every potential energy), its ``step_size`` and ``diagnostics()``. A leapfrog step's acceptance is
+    ``min(1, exp(H_0 - H))`` from those, as the sampler computes it. ``stats`` holds one dict per iteration.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.mass_matrix_adapter = RecordingMassMatrix(self)
+        self.stats, self.now, self.pe_current = [], None, None
+        self.iteration, self.warmup, self.divergences_seen = 0, 0, 0
 
     def setup(self, warmup_steps, *args, **kwargs):
-        self.stats = []
+        self.stats, self.now, self.pe_current = [], None, None
+        self.iteration, self.warmup, self.divergences_seen = 0, int(warmup_steps), 0
+        if self.model is None:  # the setup's first evaluation is the start's potential
+            self.potential_fn = self.watched(self.potential_fn)
         super().setup(warmup_steps, *args, **kwargs)
+        if self.model is not None:  # the model's potential exists once set up
+            self.pe_current = self.potential_fn(self.initial_params).detach()
+            self.potential_fn = self.watched(self.potential_fn)
 
-    def _sample_r(self, name):
-        r, r_unscaled = super()._sample_r(name)
-        self._kinetic_now = float(self._kinetic_energy(r_unscaled))
-        return r, r_unscaled
+    def watched(self, fn):
+        return fn if isinstance(fn, WatchedPotential) else WatchedPotential(fn, self)
 
-    def _build_basetree(self, *args, **kwargs):
-        tree = super()._build_basetree(*args, **kwargs)
-        self._steps_now += 1
-        self._acc_now += float(tree.sum_accept_probs)
-        return tree
+    # -- what the hooks report
+    def evaluated(self, params, pe) -> None:
+        if self.now is None:
+            if pe is not None and self.pe_current is None:
+                self.pe_current = pe.detach()
+            return
+        if self.now.closed:
+            return
+        if pe is None:  # a potential that raises is NaN to the sampler
+            self.now.pe_last = float("nan")
+            return
+        pe = pe.detach()
+        self.now.pe_last = pe
+        self.now.points.append(({k: v.detach() for k, v in params.items()}, pe))
+
+    def refreshed(self, kinetic) -> None:
+        if self.now is None:
+            return
+        if self.now.kinetic is None:
+            self.now.kinetic = kinetic
+        else:  # a second refresh in a transition: the adaptation's step-size search, not the tree
+            self.now.closed = True
+
+    def stepped(self, kinetic) -> None:
+        now = self.now
+        if now is None or now.closed or now.kinetic is None:
+            return
+        energy_new = now.pe_last + kinetic
+        if bool(torch.isnan(energy_new)):  # as the sampler treats it: a divergent step
+            energy_new = torch.full_like(energy_new, float("inf"))
+        accept = (-(energy_new - now.energy())).exp().clamp(max=1.0)
+        now.steps += 1
+        now.accept += float(accept)
+
+    def potential_at(self, z, now: _Iteration):
+        """``U`` at the transition's result: a point it evaluated, or the start."""
+        for params, pe in reversed(now.points):
+            if params.keys() == z.keys() and all(torch.equal(params[k], z[k]) for k in z):
+                return pe
+        return now.pe_start
 
     def sample(self, params):
-        self._steps_now, self._acc_now, self._kinetic_now = 0, 0.0, float("nan")
-        _, pe, _ = self._fetch_from_cache()
-        n_div = len(self._divergences)
-        out = super().sample(params)
-        _, pe_new, _ = self._fetch_from_cache()
-        n = max(self._steps_now, 1)
+        now = self.now = _Iteration(self.pe_current)
+        try:
+            out = super().sample(params)
+        finally:
+            self.now = None
+        diverging = False
+        if self.iteration >= self.warmup:  # Pyro counts divergences after the warm-up only
+            n_div = len(self.diagnostics()["divergences"])
+            diverging, self.divergences_seen = n_div > self.divergences_seen, n_div
+        self.iteration += 1
+        pe_new = self.potential_at(out, now) if out else None
+        self.pe_current = pe_new
+        n = max(now.steps, 1)
+        pe, kin = now.pe_start, now.kinetic
         self.stats.append({
-            "n_steps": self._steps_now, "tree_depth": int(math.ceil(math.log2(n + 1))) if self._steps_now else 0,
-            "acceptance_rate": self._acc_now / n, "diverging": len(self._divergences) > n_div,
+            "n_steps": now.steps, "tree_depth": int(math.ceil(math.log2(n + 1))) if now.steps else 0,
+            "acceptance_rate": now.accept / n, "diverging": diverging,
             "step_size": float(self.step_size),
-            "energy": (float(pe) if pe is not None else float("nan")) + self._kinetic_now,
+            "energy": (float(pe) if pe is not None else float("nan")) + (float(kin) if kin is not None else float("nan")),
             "lp": -float(pe_new) if pe_new is not None else float("nan")})
         return out
 
