@@ -182,7 +182,7 @@ def _cmd_demo(args) -> int:
     from bayes_cf.demo import run_demo
 
     summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, quiet=args.quiet, workers=args.workers,
-                       scheduler=args.scheduler)
+                       scheduler=args.scheduler, overwrite=args.overwrite, force=args.force)
     result = summary["result"]
     if len(result.scores):
         print(result.summary().to_string())
@@ -389,6 +389,9 @@ def _demo_parser(sub) -> None:
     demo.add_argument("--workers", type=_rule("workers"), metavar="N",
                       help="LocalCluster worker processes (default: one per core)")
     demo.add_argument("--scheduler", metavar="ADDRESS", help="run the cells on this Dask scheduler instead")
+    demo.add_argument("--force", action="store_true", help="allow more --workers than this machine has cores")
+    demo.add_argument("--overwrite", action="store_true",
+                      help="recompute the finished cells that other code or settings computed")
     demo.set_defaults(func=_cmd_demo)
 
 

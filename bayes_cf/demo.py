@@ -79,13 +79,17 @@ def demo_protocol(quick: bool = False) -> Protocol:
 
 
 def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool = False,
-             workers: int | None = None, scheduler: str | None = None) -> dict:
-    """Run the demo study and write its report; returns its summary (also ``demo.json`` in ``out``)."""
+             workers: int | None = None, scheduler: str | None = None, overwrite: bool = False,
+             force: bool = False) -> dict:
+    """Run the demo study and write its report; returns its summary (also ``demo.json`` in ``out``).
+    ``overwrite`` recomputes the finished cells of ``out`` that other code or settings computed (see
+    :func:`~bayes_cf.experiment.run_grid`); ``force`` allows more ``workers`` than cores."""
     t_start = time.perf_counter()
     out = Path(out)
     table = load("fhwa-hv")
     cells = demo_cells(quick, seed)
-    result = run_grid(cells, table, out, demo_protocol(quick), scheduler=scheduler, workers=workers, quiet=quiet)
+    result = run_grid(cells, table, out, demo_protocol(quick), scheduler=scheduler, workers=workers, quiet=quiet,
+                      overwrite=overwrite, force=force)
     t0 = time.perf_counter()
     report = build_report(out, title="bayes_cf demo study: stochastic car-following on the bundled FHWA pairs")
     report_s = round(time.perf_counter() - t0, 2)

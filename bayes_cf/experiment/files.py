@@ -22,7 +22,7 @@ from pathlib import Path
 from bayes_cf.errors import DataError
 
 __all__ = ["CALIBRATION_COLUMNS", "CONTEXT_SCALES_COLUMNS", "EXAMPLES_ARRAYS", "PLATOON_ARRAYS", "SCORES_COLUMNS",
-           "check_cell_record", "check_grid", "read_arrays", "read_table"]
+           "check_cell_files", "check_cell_record", "check_grid", "read_arrays", "read_table"]
 
 #: The columns every reader of a scores table relies on.
 SCORES_COLUMNS = ("model", "mean", "residual", "method", "pair", "start", "state", "metric", "value", "seed",
@@ -99,6 +99,20 @@ def read_arrays(path, what: str, arrays: tuple = (), allow_empty: bool = False) 
         raise DataError(path, f"this {what} is not bayes_cf's: no array {', '.join(map(repr, missing))}; "
                               f"{_advice(path)}")
     return out
+
+
+def check_cell_files(folder) -> None:
+    """A finished cell's figure data read back (those that are there): its context scales, example rollouts and
+    platoon, so that a damaged one is refused before anything is built from the others."""
+    from bayes_cf.runfolder import CellFolder
+
+    cf = CellFolder(folder)
+    if cf.context_scales.exists():
+        read_table(cf.context_scales, "cell's context scales", CONTEXT_SCALES_COLUMNS)
+    if cf.examples.exists():
+        read_arrays(cf.examples, "cell's example rollouts", EXAMPLES_ARRAYS, allow_empty=True)
+    if cf.platoon.exists():
+        read_arrays(cf.platoon, "cell's platoon", PLATOON_ARRAYS)
 
 
 # ---------------------------------------------------------------------- grid.json and cell.json

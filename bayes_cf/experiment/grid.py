@@ -42,7 +42,7 @@ from pathlib import Path
 import pandas as pd
 
 from bayes_cf.data.table import PairTable
-from bayes_cf.errors import BayesCFError, SpecError
+from bayes_cf.errors import DataError, SpecError
 from bayes_cf.experiment import files
 from bayes_cf.experiment.identity import depends_on, differences
 from bayes_cf.provenance import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, provenance
@@ -436,7 +436,6 @@ def oracle_status(cells: list[Cell], data: PairTable) -> tuple[list[Cell], str |
     """``(oracle cells, note)``: the cells of :func:`oracle_cells`, and for a synthetic truth why it has no
     oracle, or what its oracle's likelihood leaves out (``None`` when there is nothing to say: not a synthetic
     truth, oracle cells given, or an oracle with the truth's own likelihood)."""
-    from bayes_cf.errors import DataError
     from bayes_cf.fitting.oracle import oracle_likelihood_note, oracle_spec
 
     truth = data.info.get("truth")
@@ -574,10 +573,15 @@ def _check_reuse(cells, folders: dict, out: Path, overwrite: bool, say, local_wo
     for recomputation; an unfinished one of other code is cleared and started afresh (its checkpoint is the
     other code's). A finished cell reused with another torch thread count than this run gives its cells is
     noted in ``grid.log``."""
+    cells_dir = GridFolder(out).cells
+    if cells_dir.exists() and not cells_dir.is_dir():
+        raise DataError(cells_dir, "is a file, not the grid's folder of cells: remove it or use another output folder")
     current = depends_on()
     stale, reused = [], []
     for c in cells:
         cf = CellFolder(folders[c.name])
+        if cf.path.exists() and not cf.path.is_dir():
+            raise DataError(cf.path, "is a file, not a cell's folder: remove it or use another output folder")
         rec = cf.read_record()
         if not rec:
             continue

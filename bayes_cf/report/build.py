@@ -19,7 +19,8 @@ import pandas as pd
 
 from bayes_cf.errors import DataError
 from bayes_cf.experiment.files import (CALIBRATION_COLUMNS, CONTEXT_SCALES_COLUMNS, EXAMPLES_ARRAYS, PLATOON_ARRAYS,
-                                       SCORES_COLUMNS, check_grid, read_arrays, read_table)
+                                       SCORES_COLUMNS, check_cell_files, check_grid, read_arrays,
+                                       read_table)
 from bayes_cf.experiment.grid import code_label
 from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
 from bayes_cf.runfolder import CellFolder, GridFolder, ReportFolder, RunFolder
@@ -675,6 +676,9 @@ def _grid_report(root: Path, title: str | None) -> Report:
     gf = GridFolder(root)
     grid = check_grid(_read_json(gf.grid), gf.grid, root)
     records = grid["cells"]
+    for r in records:  # every finished cell's figure data, before any figure is drawn
+        if r.get("status") == "done":
+            check_cell_files(root / r["folder"])
     scores = read_table(gf.scores, "grid's scores table", SCORES_COLUMNS) if gf.scores.exists() else pd.DataFrame()
     data = grid.get("data") or {}
     rep = Report(title or f"bayes_cf report: {root.name}")
