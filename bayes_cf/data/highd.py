@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bayes_cf.data.sniff import sniff
 from bayes_cf.data.table import COLUMNS, META_COLUMNS, PairTable, validate_frame
 from bayes_cf.provenance import publish_cache_folder
 from bayes_cf.errors import DataError
@@ -75,14 +76,15 @@ def _files(directory: Path, rid: str) -> dict[str, Path]:
 def _read(path: Path, cols) -> pd.DataFrame:
     if path.stat().st_size == 0:
         raise DataError(path, "the file is empty")
+    opts = sniff(path, "csv")   # binary junk is refused before pandas reads it
     try:
-        head = pd.read_csv(path, nrows=0)
+        head = pd.read_csv(path, nrows=0, **opts)
     except pd.errors.EmptyDataError:
         raise DataError(path, "the file is empty") from None
     missing = [c for c in cols if c not in head.columns]
     if missing:
         raise DataError(path, "required column is missing", column=missing[0])
-    df = pd.read_csv(path, usecols=list(cols), engine="c")
+    df = pd.read_csv(path, usecols=list(cols), engine="c", **opts)
     if len(df) == 0:
         raise DataError(path, "no data rows (the file has a header only)")
     for c in cols:

@@ -49,6 +49,23 @@ MAX_ACCEL = 30.0
 MAX_GAP = 1000.0
 #: Relative tolerance on the step inside and across pairs.
 DT_RTOL = 0.01
+#: Accelerations are compared with the change of speed over windows of about this many seconds.
+ACCEL_WINDOW = 1.0
+#: The accelerations' scale against the speeds' rate of change is accepted between these factors ...
+ACCEL_FACTOR = (0.5, 2.0)
+#: ... and only judged where the two agree in shape (correlation at least this, in magnitude) and the speeds
+#: change (root mean square change over a window at least this, m/s).
+ACCEL_MIN_CORRELATION = 0.5
+ACCEL_MIN_CHANGE = 0.05
+#: Factors of unit mistakes: what a recorded acceleration is in, if it is this many times m/s^2.
+ACCEL_UNITS = (
+    (1.0 / 9.80665, "recorded in g (standard gravities): multiply it by 9.81"),
+    (1.0 / 0.3048, "recorded in ft/s^2: convert it to m/s^2 (or pass units='ft', --units ft, if every length of "
+                   "the file is in feet)"),
+    (3.6, "recorded in km/h per second: divide it by 3.6"),
+    (0.3048, "in m/s^2 while the file was read as feet (units='ft' converted it): give every column in one unit"),
+    (-1.0, "recorded with the opposite sign (braking positive): flip its sign"),
+)
 
 
 @dataclass
@@ -201,8 +218,9 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
     Raises :class:`~bayes_cf.errors.DataError` naming the file, column and row of the first problem:
     NaN or inf, duplicated or decreasing time within a pair, a pair of one row, mixed steps within or
     across pairs, a gap that is not positive, negative speed, ``dv`` that is not ``v - v_leader``,
-    implausible magnitudes (a unit error), speeds that disagree with position differences (a unit
-    error), and positions that disagree with the gap.
+    implausible magnitudes (a unit error), positions that disagree with the gap, speeds that disagree with
+    position differences (a unit error), and accelerations that disagree in scale or sign with the change
+    of the speeds (a unit error, e.g. recorded in g).
 
     Parameters
     ----------
@@ -222,6 +240,7 @@ def validate_frame(frame: pd.DataFrame, origin: str, *, check_positions: bool = 
     if check_positions:
         _check_positions(frame, origin)
         _check_speed_units(frame, origin, pid, starts, same, np.diff(frame["t"].to_numpy(np.float64)))
+    _check_acceleration_units(frame, origin, starts, dt)   # against speeds that agree with the positions
     return dt
 
 
@@ -377,3 +396,59 @@ def _check_speed_units(frame, origin, pid, starts, same, dt_all):
                 guess = " (km/h read as m/s?)"
             raise DataError(origin, f"speed is {r:.2f} x the rate of change of {pcol} in pair {p0!r}: "
                             f"wrong unit{guess}", column=vcol, row=_line(frame, pos))
+
+
+def acceleration_factor(frame: pd.DataFrame, starts: np.ndarray, dt: float, acol: str = "a",
+                        vcol: str = "v") -> dict | None:
+    """How ``acol`` scales against the rate of change of ``vcol``: the least-squares factor ``f`` of
+    ``integral of a over a window ~ f * (change of v over the window)`` over every window of about
+    :data:`ACCEL_WINDOW` seconds within a pair (refitted without the 1 % largest residuals), the windows'
+    correlation, their number and length; ``None`` where the speeds hardly change or nothing is left to
+    compare. Integrating over a window rather than differencing one step keeps the speeds' measurement noise
+    from biasing the factor."""
+    n = len(frame)
+    sizes = np.diff(np.r_[starts, n])
+    m = max(1, int(round(ACCEL_WINDOW / dt)))
+    k = m if (sizes > m).any() else 1
+    group = np.repeat(np.arange(len(starts)), sizes)
+    t = frame["t"].to_numpy(np.float64)
+    a = frame[acol].to_numpy(np.float64)
+    v = frame[vcol].to_numpy(np.float64)
+    inc = 0.5 * (a[1:] + a[:-1]) * np.diff(t)
+    inc[group[1:] != group[:-1]] = 0.0
+    cum = np.r_[0.0, np.cumsum(inc)]
+    i = np.flatnonzero(group[:-k] == group[k:]) if n > k else np.array([], dtype=int)
+    if len(i) < 10:
+        return None
+    A, D = cum[i + k] - cum[i], v[i + k] - v[i]
+    if np.sqrt(np.mean(D ** 2)) < ACCEL_MIN_CHANGE or np.std(A) == 0.0:
+        return None
+    r = float(np.corrcoef(A, D)[0, 1])
+    f = float(A @ D / (D @ D))
+    res = np.abs(A - f * D)
+    keep = res <= np.quantile(res, 0.99)
+    if keep.sum() >= 10 and D[keep] @ D[keep] > 0:
+        f = float(A[keep] @ D[keep] / (D[keep] @ D[keep]))
+    return {"factor": f, "correlation": r, "windows": int(len(i)), "window_s": k * dt}
+
+
+def _check_acceleration_units(frame: pd.DataFrame, origin: str, starts: np.ndarray, dt: float) -> None:
+    """Accelerations agree with the speeds' rate of change in scale and sign (see :func:`acceleration_factor`):
+    a factor outside :data:`ACCEL_FACTOR` where the two agree in shape is a unit error, named if known."""
+    for acol, vcol in (("a", "v"), ("a_leader", "v_leader")):
+        found = acceleration_factor(frame, starts, dt, acol, vcol)
+        if found is None or abs(found["correlation"]) < ACCEL_MIN_CORRELATION:
+            continue
+        f = found["factor"]
+        lo, hi = ACCEL_FACTOR
+        if lo <= f <= hi:
+            continue
+        hint = "in no unit bayes_cf recognises: check how the column was made"
+        best = min(ACCEL_UNITS, key=lambda u: abs(np.log(abs(f) / abs(u[0]))) if f * u[0] > 0 else np.inf)
+        if f * best[0] > 0 and abs(np.log(abs(f) / abs(best[0]))) < np.log(1.15):
+            hint = best[1]
+        elif f < 0:
+            hint = "of the opposite sign (braking positive) and of another scale: check how the column was made"
+        raise DataError(origin, f"the accelerations are {f:.3g} x the rate of change of {vcol} (least squares "
+                                f"over {found['windows']} windows of {found['window_s']:g} s, correlation "
+                                f"{found['correlation']:.2f}): {hint}", column=acol)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bayes_cf.data.sniff import sniff
 from bayes_cf.data.table import COLUMNS, PairTable, check_number_kind, check_pair_ids, validate_frame
 from bayes_cf.errors import DataError
 
@@ -35,7 +36,8 @@ UNITS = {"si": 1.0, "ft": FT}
 
 
 def read_frame(path: Path, fmt: str | None = None) -> pd.DataFrame:
-    """Read a CSV or parquet file, with a clear error for an empty or unreadable one."""
+    """Read a CSV (plain or compressed) or parquet file, with a clear error for an empty or unreadable one, or
+    one that is something else (:func:`bayes_cf.data.sniff.sniff`)."""
     path = Path(path)
     if not path.exists():
         raise DataError(path, "no such file")
@@ -43,17 +45,18 @@ def read_frame(path: Path, fmt: str | None = None) -> pd.DataFrame:
     if fmt not in ("csv", "parquet"):
         raise DataError(path, f"unknown format {fmt!r} (csv or parquet)")
     try:
+        if path.is_file() and path.stat().st_size == 0:
+            raise DataError(path, "the file is empty")
+        opts = sniff(path, fmt)   # binary junk, or another format than fmt, is refused before pandas reads it
         if fmt == "parquet":
             return pd.read_parquet(path)
-        if path.stat().st_size == 0:
-            raise DataError(path, "the file is empty")
         # pandas renames a repeated column 'x' to 'x.1' and reads on: read the header as it is written
-        names = [str(c) for c in pd.read_csv(path, nrows=1, header=None).iloc[0].tolist()]
+        names = [str(c) for c in pd.read_csv(path, nrows=1, header=None, **opts).iloc[0].tolist()]
         dup = [c for c in dict.fromkeys(names) if names.count(c) > 1]
         if dup:
             raise DataError(path, f"the header names this column {names.count(dup[0])} times: keep one",
                             column=dup[0])
-        return pd.read_csv(path, dtype={"pair_id": str})
+        return pd.read_csv(path, dtype={"pair_id": str}, **opts)
     except DataError:
         raise
     except pd.errors.EmptyDataError:
