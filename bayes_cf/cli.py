@@ -323,7 +323,8 @@ def _ablate_parser(sub) -> None:
                                     "protocol (rollouts, RMSE/CRPS/energy score, a platoon), save. Cells run as "
                                     "tasks on a Dask LocalCluster (one worker per core), or on the scheduler at "
                                     "--scheduler, whose workers must see --out at the same path. A rerun skips "
-                                    "finished cells; a cell whose worker died is retried; a cell that fails "
+                                    "finished cells (those that other code or settings computed are refused, or "
+                                    "recomputed with --overwrite); a cell whose worker died is retried; a cell that fails "
                                     "records its error and the grid goes on. Writes cells/<cell>/, scores.csv, "
                                     "scores.parquet, summary.md (mean and spread across seeds), grid.json and "
                                     "grid.log to --out; `bayes-cf report DIR` turns them into a report.")

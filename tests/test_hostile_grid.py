@@ -6,6 +6,7 @@ advises loading a file unsafely."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -14,8 +15,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
-from bayes_cf.arguments import usable_cores
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--samples", "8", "--platoon-vehicles", "3", "--platoon-duration", "200", "--max-epochs", "1"]
@@ -171,7 +170,7 @@ def test_a_spec_name_that_would_leave_the_output_folder_is_refused(tmp_path, nam
 
 # -- resources ------------------------------------------------------------------------------------------------
 def test_more_workers_than_cores_are_refused_before_anything_starts(tmp_path):
-    n = usable_cores() + 1
+    n = len(os.sched_getaffinity(0)) + 1
     refused(ablate(tmp_path / "g", "--workers", n), f"--workers {n}", "cores", "--force")
     refused(ablate(tmp_path / "g", "--workers", "1000"), "--workers 1000", "cores")
     refused(ablate(tmp_path / "g", "--workers", "100000", "--force"), "--workers", "between 1 and 1,024")

@@ -179,3 +179,10 @@ def test_safe_names_pass_and_a_variants_file_stem_is_checked_as_its_name(tmp_pat
     variant.write_text('base = "idm-se"\n')
     with pytest.raises(SpecError, match="my variant.toml, key 'name'"):
         load_model_spec(variant)
+
+
+def test_nuts_worker_processes_are_bounded(tmp_path):
+    spec = tmp_path / "nuts.toml"
+    spec.write_text('method = "nuts"\n[nuts]\nworkers = 100000\n')
+    with pytest.raises(SpecError, match="nuts.workers.*between 1 and 1,024"):
+        load_inference_spec(spec)

@@ -60,14 +60,16 @@ from pathlib import Path
 from bayes_cf.errors import SpecError
 
 __all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR",
-           "ModelSpec", "NAME_RULE", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name", "load_inference_spec", "load_model_spec", "shipped_specs",
-           "spec_path"]
+           "ModelSpec", "NAME_RULE", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name", "load_inference_spec",
+           "load_model_spec", "shipped_specs", "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm", "hybrid")
 #: The means with the IDM's five parameters (``[priors]`` can fix them; the fit reports them).
 IDM_MEANS = ("idm", "hybrid")
 #: Integers above this in a spec are taken as typing errors (and would overflow torch's sizes).
 MAX_INT = 10 ** 7
+#: Most worker processes a spec may ask for (as the command line's --workers).
+MAX_WORKERS = 1024
 #: Network sizes that must be at least 1 (a zero-size network fits nothing).
 SIZE_KEYS = ("hidden", "layers", "head_hidden", "delay", "depth", "context_hidden")
 #: The paper's residual kernels (the demo's grid); a spec may name any registered one
@@ -557,8 +559,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, f"must be one of {', '.join(GUIDES)}", key="svi.guide")
     if spec.nuts.sampler not in ("lean", "pyro"):
         raise SpecError(origin, "must be one of lean, pyro", key="nuts.sampler")
-    if spec.nuts.workers < 1:
-        raise SpecError(origin, "must be at least 1", key="nuts.workers")
+    if not 1 <= spec.nuts.workers <= MAX_WORKERS:  # processes: the sampler also stays within the chains
+        raise SpecError(origin, f"must be between 1 and {MAX_WORKERS:,}, got {spec.nuts.workers}", key="nuts.workers")
     if spec.nuts.chains < 1 or spec.nuts.draws < 1 or not 0 < spec.nuts.target_accept < 1:
         raise SpecError(origin, "chains and draws must be at least 1 and target_accept in (0, 1)", key="nuts")
     if spec.split.test_selection not in ("random", "longest"):
