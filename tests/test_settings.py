@@ -133,3 +133,19 @@ def test_a_knob_holds_on_a_dask_worker_process():
     assert plain["simulation_jitter"] == 1e-6  # a worker does not share the caller's context
     assert carried == {"gp_dtype": "float64", "cholesky_jitter": 1e-10, "cholesky_max_tries": 6,
                        "simulation_jitter": 1e-3}
+
+
+def test_a_knob_holds_in_the_cells_of_a_grid_on_dask(tmp_path):
+    """The grid's workers compute (and record) each cell under the caller's knobs."""
+    from bayes_cf.data import load
+    from bayes_cf.experiment import Protocol, grid_cells, run_grid
+    from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR, load_model_spec
+
+    cells, _ = grid_cells([load_model_spec(MODELS_DIR / "idm-se.toml")], [INFERENCE_DIR / "map.toml"], seeds=[0],
+                          max_epochs=1)
+    tiny = Protocol(samples=4, platoon_vehicles=2, platoon_duration=60.0, example_rollouts=2)
+    with settings.cholesky_jitter(1e-9):
+        res = run_grid(cells, load("fhwa-hv"), tmp_path / "grid", tiny, workers=1, quiet=True)
+    [rec] = res.records
+    assert rec["status"] == "done", rec.get("error")
+    assert rec["depends_on"]["settings"]["cholesky_jitter"] == 1e-9
