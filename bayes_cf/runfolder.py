@@ -22,9 +22,9 @@ A run folder (``bayes-cf fit``), an evaluation folder (``bayes-cf evaluate``) an
   temporary's name records who wrote it, so a run that takes over a dead writer's lock removes exactly the
   temporaries that the dead process on this host left behind (:func:`remove_partial_writes`) and nothing
   else: a user's own files, hidden or not, are never touched.
-- :func:`locked` refuses a folder that already holds files but nothing of the kind it is to become (no
-  record, model, checkpoint or lock of bayes_cf's): a user's project folder never silently becomes a run
-  folder (:class:`ForeignFolderError`).
+- :func:`locked` refuses a folder that already holds files but nothing of bayes_cf's (no record, model,
+  checkpoint, log or lock): a user's project folder never silently becomes a run folder
+  (:class:`ForeignFolderError`).
 """
 
 from __future__ import annotations
@@ -185,7 +185,7 @@ def locked(folder, what: str = "run folder", stale_after: float = 24 * 3600.0):
     created is removed again if the block leaves it empty (a fit that failed before writing anything).
 
     ``what`` names the folder's kind in messages (``"run folder"``, ``"evaluation folder"``, ``"grid
-    folder"``); an existing folder that holds files but none of that kind's (:func:`check_not_foreign`) is
+    folder"``); an existing folder that holds files but none of bayes_cf's (:func:`check_not_foreign`) is
     refused with :class:`ForeignFolderError`."""
     created = not Path(folder).exists()
     folder = ensure_folder(folder)
@@ -240,9 +240,9 @@ def _remove_if_empty(folder: Path) -> None:
 
 
 def check_not_foreign(folder, what: str = "run folder") -> None:
-    """Refuse (:class:`ForeignFolderError`) an existing folder that holds something while nothing in it is of
-    the kind ``what`` names (its records, model, checkpoint, lock or temporaries): bayes_cf writes into an
-    empty folder, or into one of its own."""
+    """Refuse (:class:`ForeignFolderError`) an existing folder that holds something while nothing in it is
+    bayes_cf's (a run, evaluation or grid folder's records, model, checkpoint, log, lock or temporaries):
+    bayes_cf writes into an empty folder, or into one of its own. ``what`` names the kind in the message."""
     folder = Path(folder)
     try:
         names = sorted(os.listdir(folder))
@@ -250,8 +250,7 @@ def check_not_foreign(folder, what: str = "run folder") -> None:
         return  # not listable: the write itself reports the problem
     if not names:
         return
-    ours = _MARKERS.get(what, _ALL_MARKERS)
-    if any(n in ours or n.startswith(LOCK) or is_temporary(n) for n in names):
+    if any(n in _ALL_MARKERS or n.startswith(LOCK) or is_temporary(n) for n in names):
         return
     shown = ", ".join(repr(n) for n in names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
     raise ForeignFolderError(f"{folder}: holds files that bayes_cf did not write ({shown}) and is not a {what}; "
@@ -382,8 +381,11 @@ def check_schema(obj, schema: dict, path, what: str = "record", remedy: str = "r
     def bad(key, problem):
         raise DataError(path, f"key '{key}' {problem}: this {what} is damaged or not bayes_cf's; {remedy}")
 
+    def a(word: str) -> str:
+        return f"{'an' if word[0] in 'aeiou' else 'a'} {word}"
+
     if not isinstance(obj, dict):
-        bad(_at.rstrip(".") or "(top)", f"is a {_json_type(obj)}, not a table")
+        bad(_at.rstrip(".") or "(top)", f"is {a(_json_type(obj))}, not a table")
     for name, key in schema.items():
         full = f"{_at}{name}"
         if name not in obj:
@@ -391,21 +393,22 @@ def check_schema(obj, schema: dict, path, what: str = "record", remedy: str = "r
                 bad(full, "is missing")
             continue
         value = obj[name]
+        want = " or ".join(_TYPE_NAMES[t] for t in key.types)
         if value is None:
             if key.null:
                 continue
-            bad(full, f"is null, not a{'n' if key.types[0] is int else ''} {_TYPE_NAMES[key.types[0]]}")
+            bad(full, f"is null, not {a(want)}")
+        if isinstance(value, float) and not math.isfinite(value) and float in key.types:
+            bad(full, f"is not finite ({value})")
         if not _is(value, key.types):
-            want = " or ".join(_TYPE_NAMES[t] for t in key.types)
-            shown = f" ({value!r})" if isinstance(value, float) else ""
-            bad(full, f"is a {_json_type(value)}{shown}, not a{'n' if key.types[0] is int else ''} {want}")
+            bad(full, f"is {a(_json_type(value))}, not {a(want)}")
         if key.keys is not None:
             check_schema(value, key.keys, path, what, remedy, f"{full}.")
         if key.items and isinstance(value, list):
             for i, item in enumerate(value):
                 if not _is(item, key.items):
-                    bad(f"{full}[{i}]", f"is a {_json_type(item)}, not a "
-                                        f"{' or '.join(_TYPE_NAMES[t] for t in key.items)}")
+                    bad(f"{full}[{i}]", f"is {a(_json_type(item))}, not "
+                                        f"{a(' or '.join(_TYPE_NAMES[t] for t in key.items))}")
     return obj
 
 
@@ -640,7 +643,7 @@ class GridFolder(_Folder):
         return [CellFolder(p) for p in sorted(self.cells.glob("*")) if p.is_dir()] if self.cells.is_dir() else []
 
 
-#: The names that make a folder one of the kind (what :func:`check_not_foreign` looks for).
+#: The names that make a folder one of the kind (:func:`check_not_foreign` takes any of them as bayes_cf's).
 _MARKERS = {
     "run folder": {RunFolder.MODEL, RunFolder.FIT, RunFolder.CHECKPOINT, RunFolder.LOG, RunFolder.POSTERIOR,
                    RunFolder.DIAGNOSTICS},

@@ -487,3 +487,263 @@ def test_a_write_that_fails_leaves_no_empty_folder_behind(tmp_path):
                     (folder / "fit.log").write_text("epoch 1\n")
                 raise RuntimeError("later")
         assert folder.is_dir()
+
+
+# -- data that is wrong in a way that would fit silently ------------------------------------------------------
+@pytest.fixture(scope="module")
+def good_frame():
+    return canonical_frame(n_pairs=3, steps=200, dt=0.1)
+
+
+@pytest.mark.parametrize("column,factor,words", [
+    ("a", 1 / 9.81, ["0.102 x", "in g", "9.81"]),
+    ("a", 1 / 0.3048, ["3.28 x", "ft/s^2"]),
+    ("a", 3.6, ["3.6 x", "km/h per second"]),
+    ("a", -1.0, ["correlation -1.00", "opposite sign"]),
+    ("a", 6.0, ["6 x", "no unit"]),
+    ("a_leader", 1 / 9.81, ["'a_leader'", "in g"]),
+], ids=["g", "ft", "kmh", "sign", "unknown", "leader-g"])
+def test_accelerations_in_another_unit_than_the_speeds(good_frame, tmp_path, column, factor, words):
+    g = good_frame.copy()
+    g[column] = g[column] * factor
+    bad = tmp_path / "units.csv"
+    g.to_csv(bad, index=False)
+    refused(cli("data", "info", bad), "units.csv", f"'{column}'", "rate of change", *words)
+
+
+def test_accelerations_of_a_file_read_as_feet_whose_accelerations_are_metres(good_frame, tmp_path):
+    g = good_frame.copy()
+    for c in ("s", "dv", "v", "p", "p_leader", "v_leader", "a_leader", "leader_length"):
+        g[c] = g[c] / 0.3048                                # every length in feet but a
+    bad = tmp_path / "mixed.csv"
+    g.to_csv(bad, index=False)
+    refused(cli("data", "info", bad, "--units", "ft"), "mixed.csv", "'a'", "0.305 x", "read as feet")
+    g["a"] = g["a"] / 0.3048                                 # all in feet: accepted
+    g.to_csv(bad, index=False)
+    ok = cli("data", "info", bad, "--units", "ft")
+    assert ok.returncode == 0, ok.stderr
+
+
+@pytest.mark.parametrize("source", ["fhwa-hv", "fhwa-acc"])
+def test_the_bundled_accelerations_agree_with_their_speeds(source):
+    from bayes_cf.data import load
+    from bayes_cf.data.table import acceleration_factor
+
+    t = load(source, dt=None)
+    starts = t.frame.groupby("pair_id", sort=False).indices
+    first = sorted(int(v[0]) for v in starts.values())
+    import numpy as np
+
+    for acol, vcol in (("a", "v"), ("a_leader", "v_leader")):
+        found = acceleration_factor(t.frame, np.array(first), t.dt, acol, vcol)
+        assert 0.98 < found["factor"] < 1.02 and found["correlation"] > 0.99, (acol, found)
+
+
+@pytest.fixture(scope="module")
+def other_fit(tmp_path_factory):
+    """A second finished fit: the same spec and data, another seed."""
+    run = tmp_path_factory.mktemp("other") / "run"
+    proc = cli("fit", IDM, "--data", "fhwa-hv", "--out", run, "--max-epochs", "1", "--seed", "1", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    return run
+
+
+def _edit_model(target, edit):
+    blob = torch.load(target, weights_only=True)
+    edit(blob)
+    torch.save(blob, target)
+
+
+@pytest.mark.parametrize("change,words", [
+    ("OTHER_FIT", ["seed"]),
+    (lambda b: b.update(seed=5), ["seed differs"]),
+    (lambda b: b.update(data_hash="0" * 64), ["data differs"]),
+    (lambda b: b["inference_spec"]["map"].update(max_epochs=3), ["inference spec differs"]),
+    (lambda b: b["model_spec"].update(name="idm-other"), ["model spec differs"]),
+    (lambda b: b.update(dt=0.1), ["step differs"]),
+    (lambda b: b.update(format=2), ["another version of bayes_cf"]),
+], ids=["another-fit", "seed", "data", "inference", "spec-name", "step", "format"])
+def test_a_model_file_of_another_fit(finished_run, other_fit, tmp_path, change, words):
+    run = _copy(finished_run, tmp_path / "run")
+    if change == "OTHER_FIT":
+        import shutil
+
+        shutil.copy(other_fit / "model.pt", run / "model.pt")     # a valid model file, of another fit
+    else:
+        _edit_model(run / "model.pt", change)
+    refused(cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4"), "model.pt",
+            "another", *words)
+    assert not (tmp_path / "e").exists()
+
+
+def test_a_model_file_without_the_inference_spec_is_read_by_the_rule(finished_run, tmp_path):
+    """A model file that stores no inference spec (written before model files stored it) is compared on what
+    it stores: it evaluates."""
+    run = _copy(finished_run, tmp_path / "run")
+    _edit_model(run / "model.pt", lambda b: b.pop("inference_spec", None))
+    ok = cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4")
+    assert ok.returncode == 0, ok.stderr
+
+
+# -- files that are not what they claim to be -----------------------------------------------------------------
+def _peak_rss_mb(args, tmp_path):
+    """Run the CLI in a subprocess; its exit status, stderr and peak resident memory in MB (wait4's rusage of
+    that one child)."""
+    out, err = open(tmp_path / "out.txt", "w"), open(tmp_path / "err.txt", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "bayes_cf", *map(str, args)], cwd=ROOT, stdout=out, stderr=err)
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    out.close(), err.close()
+    proc.stderr = (tmp_path / "err.txt").read_text()
+    return proc, usage.ru_maxrss / 1024
+
+
+@pytest.mark.parametrize("name", ["zeros.csv", "zeros.parquet"])
+def test_a_large_file_of_nul_bytes_is_refused_at_once_in_bounded_memory(tmp_path, name):
+    junk = tmp_path / name
+    with open(junk, "wb") as fh:                           # 200 MB of NUL bytes (sparse: no disk is used)
+        fh.truncate(200 * 1024 * 1024)
+    proc, peak = _peak_rss_mb(["data", "info", junk], tmp_path)
+    refused(proc, name, "nul bytes")
+    assert peak < 400, f"peak memory {peak:.0f} MB for a 200 MB file"
+
+
+def _gzip(data: bytes) -> bytes:
+    import gzip
+
+    return gzip.compress(data, mtime=0)
+
+
+def _zip(members: dict) -> bytes:
+    import io
+    import zipfile
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for k, v in members.items():
+            zf.writestr(k, v)
+    return buf.getvalue()
+
+
+JUNK = [
+    ("picture.csv", lambda csv, pq: b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 10, ["a PNG image"]),
+    ("paper.csv", lambda csv, pq: b"%PDF-1.7\n%\xe2\xe3\xcf\xd3\n1 0 obj\n" + b"x" * 500, ["a PDF document"]),
+    ("table.csv", lambda csv, pq: pq, ["a parquet file", "--format parquet"]),
+    ("text.parquet", lambda csv, pq: csv, ["text", "not a parquet file", "--format csv"]),
+    ("noise.csv", lambda csv, pq: bytes((i * 7919) % 251 + 1 for i in range(20000)) + b"\x00", ["nul bytes"]),
+    ("zeros.csv.gz", lambda csv, pq: _gzip(b"\x00" * 10_000_000), ["nothing but nul bytes", "gzip"]),
+    ("broken.csv.gz", lambda csv, pq: _gzip(csv)[:40], ["gzip-compressed but damaged"]),
+    ("two.zip", lambda csv, pq: _zip({"a.csv": csv, "b.csv": csv}), ["zip archive of 2 files"]),
+    ("sheet.csv", lambda csv, pq: _zip({"[Content_Types].xml": b"<x/>", "xl/workbook.xml": b"<x/>"}),
+     ["excel workbook"]),
+    ("utf16.csv", lambda csv, pq: csv.decode().encode("utf-16"), ["utf-16", "utf-8"]),
+    ("latin1.csv", lambda csv, pq: csv.replace(b"pair_id", b"pair_id\xe9", 1), ["not utf-8", "0xe9"]),
+    ("oneline.csv", lambda csv, pq: b"a," * 1_500_000, ["no line break"]),
+    ("model.csv", lambda csv, pq: b"\x80\x02}q\x00(X\x05\x00\x00\x00state" + b"\x00" * 100, ["nul bytes"]),
+]
+
+
+@pytest.mark.parametrize("name,make,words", JUNK, ids=[j[0] for j in JUNK])
+def test_a_file_that_is_not_what_its_name_says(good_frame, tmp_path, name, make, words):
+    csv = good_frame.to_csv(index=False).encode()
+    good_frame.to_parquet(tmp_path / "_.parquet", index=False)
+    (tmp_path / name).write_bytes(make(csv, (tmp_path / "_.parquet").read_bytes()))
+    refused(cli("data", "info", tmp_path / name), name, *words)
+
+
+@pytest.mark.parametrize("name,pack", [("pairs.csv.gz", _gzip), ("pairs.csv", _gzip),
+                                       ("pairs.zip", lambda b: _zip({"pairs.csv": b})),
+                                       ("pairs.csv.gz", lambda b: b)],
+                         ids=["gzip", "gzip-named-csv", "zip", "plain-named-gz"])
+def test_a_compressed_csv_is_read_whatever_its_name(good_frame, tmp_path, name, pack):
+    (tmp_path / name).write_bytes(pack(good_frame.to_csv(index=False).encode()))
+    ok = cli("data", "info", tmp_path / name)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["pairs"] == 3
+
+
+def test_a_highd_folder_of_nul_files(tmp_path):
+    d = tmp_path / "highd"
+    d.mkdir()
+    for k in ("tracks", "tracksMeta", "recordingMeta"):
+        with open(d / f"01_{k}.csv", "wb") as fh:
+            fh.truncate(1024 * 1024)
+    refused(cli("data", "info", d), "01_", ".csv", "nul bytes")
+
+
+# -- damaged run folders, beyond broken files: records that parse but are not what bayes_cf wrote -------------
+def _set(path, value):
+    def edit(rec):
+        *head, last = path.split(".")
+        for k in head:
+            rec = rec[k]
+        if value is KeyError:
+            del rec[last]
+        else:
+            rec[last] = value
+    return edit
+
+
+FIT_DAMAGE = [
+    ("empty", lambda rec: rec.clear(), ["key 'model_spec' is missing"]),
+    ("seed-null", _set("seed", None), ["key 'seed' is null"]),
+    ("seed-text", _set("seed", "zero"), ["key 'seed' is a string, not an integer"]),
+    ("seed-bool", _set("seed", True), ["key 'seed' is a true/false"]),
+    ("data-list", _set("data", []), ["key 'data' is a list, not a table"]),
+    ("no-hash", _set("data.hash", KeyError), ["key 'data.hash' is missing"]),
+    ("dt-nan", _set("data.dt", float("nan")), ["key 'data.dt'", "not finite"]),
+    ("split-text", _set("split.test", "hv-1,hv-2"), ["key 'split.test' is a string, not a list"]),
+    ("split-ids", _set("split.train", [1, 2]), ["key 'split.train[0]' is an integer, not a string"]),
+    ("spec-no-mean", _set("model_spec.mean", KeyError), ["key 'model_spec.mean' is missing"]),
+    ("method-null", _set("inference_spec.method", None), ["key 'inference_spec.method' is null"]),
+    ("parameters-list", _set("parameters", [1.0]), ["key 'parameters' is a list"]),
+    ("history-numbers", _set("history", [1, 2]), ["key 'history[0]'"]),
+    ("format-2", _set("format", 2), ["another version of bayes_cf", "format"]),
+]
+
+
+def _damaged_fit_cases():
+    """Every damage through evaluate; four of them through report and fit, too."""
+    for name, edit, words in FIT_DAMAGE:
+        for command in ("evaluate", "report", "fit"):
+            if command == "evaluate" or name in ("empty", "seed-null", "data-list", "format-2"):
+                yield pytest.param(name, edit, words, command, id=f"{command}-{name}")
+
+
+@pytest.mark.parametrize("name,edit,words,command", list(_damaged_fit_cases()))
+def test_a_fit_record_that_is_not_bayes_cfs(finished_run, tmp_path, name, edit, words, command):
+    run = _copy(finished_run, tmp_path / "run")
+    rec = json.loads((run / "fit.json").read_text())
+    edit(rec)
+    (run / "fit.json").write_text(json.dumps(rec))
+    args = {"report": ["report", run],
+            "evaluate": ["evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4"],
+            "fit": ["fit", IDM, "--data", "fhwa-hv", "--out", run, "--max-epochs", "2"]}[command]
+    refused(cli(*args), "fit.json", *words)
+    assert not (run / "report.html").exists() and not (tmp_path / "e").exists()
+
+
+SUMMARY_DAMAGE = [
+    ("empty", "{}", ["key 'by_model' is missing"]),
+    ("by-model-table", '{"by_model": {}}', ["key 'by_model' is a table, not a list"]),
+    ("diagnostics-list", '{"by_model": [], "mean_diagnostics": [1]}', ["key 'mean_diagnostics' is a list"]),
+    ("run-number", '{"by_model": [], "run": 3}', ["key 'run' is an integer, not a string"]),
+]
+
+
+@pytest.mark.parametrize("name,text,words", SUMMARY_DAMAGE, ids=[d[0] for d in SUMMARY_DAMAGE])
+def test_an_evaluation_summary_that_is_not_bayes_cfs(finished_run, tmp_path, name, text, words):
+    run = _copy(finished_run, tmp_path / "run")
+    (run / "eval").mkdir()
+    (run / "eval" / "summary.json").write_text(text)
+    refused(cli("report", run), "summary.json", *words)
+    refused(cli("evaluate", run, "--data", "fhwa-hv", "--out", run / "eval", "--samples", "4"), "summary.json", *words)
+
+
+def test_a_damaged_evaluation_summary_is_replaced_when_asked(finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path / "run")
+    (run / "eval").mkdir()
+    (run / "eval" / "summary.json").write_text("{}")
+    ok = cli("evaluate", run, "--data", "fhwa-hv", "--out", run / "eval", "--samples", "4", "--overwrite")
+    assert ok.returncode == 0, ok.stderr
+    assert "by_model" in json.loads((run / "eval" / "summary.json").read_text())

@@ -128,14 +128,16 @@ def _check_text(path: Path, head: bytes, compressed: str | None, size: int) -> N
         if exc.start < len(text) - 3:  # not merely a character cut at the end of the sample
             raise DataError(path, f"is not UTF-8 text{inside} (byte 0x{text[exc.start]:02x} at offset "
                                   f"{exc.start}): save it as UTF-8") from None
-    if b"\n" not in head and b"\r" not in head and (compressed or size > len(head)):
-        if not compressed:
-            with open(path, "rb") as fh:
-                more = fh.read(MAX_LINE)
-            if b"\n" in more or b"\r" in more:
-                return
-        raise DataError(path, f"has no line break in its first {MAX_LINE // 1024 if not compressed else len(head) // 1024}"
-                              f" KB{inside}: not a CSV table")
+    if b"\n" in head or b"\r" in head or len(head) < HEAD_BYTES or (not compressed and size <= len(head)):
+        return
+    seen = len(head)
+    if not compressed:   # a long header: look further, within MAX_LINE
+        with open(path, "rb") as fh:
+            more = fh.read(MAX_LINE)
+        if b"\n" in more or b"\r" in more:
+            return
+        seen = len(more)
+    raise DataError(path, f"has no line break in its first {seen // 1024} KB{inside}: not a CSV table")
 
 
 def sniff(path, fmt: str = "csv") -> dict:

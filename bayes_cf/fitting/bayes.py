@@ -42,7 +42,7 @@ from bayes_cf.model.car_following import nugget_treatment
 from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.model.priors import Priors
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
-from bayes_cf.runfolder import RunFolder
+from bayes_cf.runfolder import FIT_FORMAT, RunFolder
 from bayes_cf.specs import InferenceSpec, ModelSpec
 
 __all__ = ["BayesResult", "compare_fits", "diagnostics", "fit_bayes", "loo_by_group", "posterior_draws",
@@ -240,10 +240,11 @@ def _write(out_dir: Path, model, idata, diag, model_spec, inference_spec, data, 
     write_netcdf(idata, run.posterior)
     atomic_write_json(run.diagnostics, diag)
     atomic_torch_save(run.model, {
-        "format": 1, "model_spec": model_spec.to_dict(), "dt": model.dt, "state": model.state_dict(),
-        "data_hash": data.content_hash(), "seed": seed, "best_epoch": 0})
+        "format": 1, "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),
+        "dt": model.dt, "state": model.state_dict(), "data_hash": data.content_hash(), "seed": seed, "best_epoch": 0})
     atomic_write_json(run.fit, {
-        "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": seed,
+        "format": FIT_FORMAT, "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),
+        "seed": seed,
         "data": {"name": data.name, "hash": data.content_hash(), "dt": data.dt, "pairs": len(data)},
         "split": split.ids(), "segments": {"n_segments": batch.n_segments, "segment_length": batch.length,
                                            "steps": batch.n_segments * batch.length,

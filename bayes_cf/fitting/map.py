@@ -56,7 +56,7 @@ from bayes_cf.model import CarFollowingModel, to_batch
 from bayes_cf.model.car_following import nugget_treatment
 from bayes_cf.model.diagnostics import mean_diagnostics
 from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
-from bayes_cf.runfolder import RunFolder
+from bayes_cf.runfolder import FIT_FORMAT, RunFolder
 from bayes_cf.specs import IDM_MEANS, InferenceSpec, ModelSpec
 
 __all__ = ["FitResult", "fit_map", "guard_run_folder", "load_fitted", "save_fitted", "segment_for"]
@@ -542,10 +542,11 @@ def save_fitted(result: FitResult, out_dir, inference_spec: InferenceSpec, data:
     out_dir = Path(out_dir)
     m = result.model
     atomic_torch_save(RunFolder(out_dir).model, {
-        "format": FORMAT, "model_spec": m.spec.to_dict(), "dt": m.dt, "state": m.state_dict(),
-        "data_hash": result.data_hash, "seed": result.seed, "best_epoch": result.best_epoch})
+        "format": FORMAT, "model_spec": m.spec.to_dict(), "inference_spec": inference_spec.to_dict(), "dt": m.dt,
+        "state": m.state_dict(), "data_hash": result.data_hash, "seed": result.seed, "best_epoch": result.best_epoch})
     atomic_write_json(RunFolder(out_dir).fit, {
-        "model_spec": m.spec.to_dict(), "inference_spec": inference_spec.to_dict(), "seed": result.seed,
+        "format": FIT_FORMAT, "model_spec": m.spec.to_dict(), "inference_spec": inference_spec.to_dict(),
+        "seed": result.seed,
         "data": {"name": data.name, "hash": result.data_hash, "dt": data.dt, "pairs": len(data)},
         "split": result.split, "segments": result.segments, "best_epoch": result.best_epoch,
         "stopped": result.stopped, "history": result.history, "parameters": fitted_parameters(m),
@@ -571,10 +572,12 @@ def _fitted_parameters(model: CarFollowingModel) -> dict:
     return out
 
 
-def load_fitted(path, spec: ModelSpec | None = None) -> CarFollowingModel:
+def load_fitted(path, spec: ModelSpec | None = None, record: dict | None = None) -> CarFollowingModel:
     """Load a fitted model from a run folder or a ``model.pt`` (with ``weights_only=True``).
 
-    Raises :class:`~bayes_cf.errors.SpecError` when ``spec`` is given and differs from the saved one.
+    Raises :class:`~bayes_cf.errors.SpecError` when ``spec`` is given and differs from the saved one, and
+    :class:`~bayes_cf.errors.DataError` when ``record`` (the run's ``fit.json``) is given and the model file
+    is of another fit (:func:`check_model_record`).
     """
     path = Path(path)
     if path.is_dir():
@@ -586,6 +589,11 @@ def load_fitted(path, spec: ModelSpec | None = None) -> CarFollowingModel:
     blob = torch_load(path, "fitted model", required=("model_spec", "dt", "state"))
     if not isinstance(blob["model_spec"], dict):
         raise DataError(path, "this fitted model is not bayes_cf's (its model_spec is not a table); refit")
+    if blob.get("format", FORMAT) != FORMAT:
+        raise DataError(path, f"this fitted model was written by another version of bayes_cf (format "
+                              f"{blob.get('format')!r}; this one reads format {FORMAT}); refit into a new folder")
+    if record is not None:
+        check_model_record(blob, record, path)
     saved = ModelSpec.from_dict(blob["model_spec"], str(path))
     if spec is not None and spec.to_dict() != saved.to_dict():
         diff = [k for k in spec.to_dict() if spec.to_dict()[k] != saved.to_dict().get(k)]
@@ -598,3 +606,41 @@ def load_fitted(path, spec: ModelSpec | None = None) -> CarFollowingModel:
                               f"bayes_cf, or damaged: {str(exc).splitlines()[0][:100]}); refit into a new folder") from None
     model.eval()
     return model
+
+
+def _plain(obj):
+    """``obj`` as it reads back from JSON (tuples as lists), so a model file's specs compare with fit.json's."""
+    import json
+
+    return json.loads(json.dumps(obj, default=str))
+
+
+def check_model_record(blob: dict, record: dict, path) -> None:
+    """Refuse (:class:`~bayes_cf.errors.DataError`) a model file whose fit is not the one ``record``
+    (``fit.json``) describes.
+
+    The model spec and the step are compared always; the inference spec, the seed, the data hash and the
+    best epoch where the model file stores them (a model file that stores no inference spec is compared on
+    the rest, and so loads as before).
+    """
+    data = record.get("data") or {}
+    pairs = [("model spec", _plain(blob["model_spec"]), record.get("model_spec"))]
+    if "inference_spec" in blob:
+        pairs.append(("inference spec", _plain(blob["inference_spec"]), record.get("inference_spec")))
+    if "seed" in blob:
+        pairs.append(("seed", blob["seed"], record.get("seed")))
+    if "data_hash" in blob:
+        pairs.append(("data", blob["data_hash"], data.get("hash")))
+    if "best_epoch" in blob and "best_epoch" in record:
+        pairs.append(("best epoch", blob["best_epoch"], record.get("best_epoch")))
+    differ = [what for what, mine, theirs in pairs if mine != theirs]
+    try:
+        if abs(float(blob["dt"]) - float(data.get("dt"))) > 1e-9:
+            differ.append("step")
+    except (TypeError, ValueError):
+        differ.append("step")
+    if differ:
+        name = blob["model_spec"].get("name", "?") if isinstance(blob["model_spec"], dict) else "?"
+        raise DataError(path, f"this fitted model ({name!r}) is of another fit than {RunFolder.FIT} describes (its "
+                              f"{', '.join(differ)} differ{'s' if len(differ) == 1 else ''}): put back this "
+                              "run's model.pt, or refit into a new folder")

@@ -36,9 +36,10 @@ def load_posterior(path):
 
 
 def load_run(path) -> FittedRun:
-    """Read a finished fit: its record (with its ``data`` and ``split`` tables), model and posterior."""
+    """Read a finished fit: its record (checked against :data:`~bayes_cf.runfolder.FIT_SCHEMA`), its model (which
+    must be of the fit the record describes) and its posterior."""
     run = RunFolder(path)
-    record = run.read_fit(tables=("data", "split"))
-    model = load_fitted(run.path)
+    record = run.read_fit()
+    model = load_fitted(run.path, record=record)   # a model.pt of another fit is refused
     posterior = load_posterior(run.posterior) if run.has_posterior() else None
     return FittedRun(run, record, model, posterior)
