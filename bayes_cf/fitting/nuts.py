@@ -99,14 +99,20 @@ class RecordingNUTS(NUTS):
             self.potential_fn = self.watched(self.potential_fn)
         super().setup(warmup_steps, *args, **kwargs)
         if self.model is not None:  # the model's potential exists once set up
-            self.pe_current = self.potential_fn(self.initial_params).detach()
+            try:
+                self.pe_current = self.potential_fn(self.initial_params).detach()
+            except Exception:  # the setup evaluated it already: Pyro's handlers made it NaN
+                self.pe_current = torch.tensor(float("nan"))
             self.potential_fn = self.watched(self.potential_fn)
 
     def watched(self, fn):
+        """``fn`` as a :class:`WatchedPotential` of this kernel (once)."""
         return fn if isinstance(fn, WatchedPotential) else WatchedPotential(fn, self)
 
     # -- what the hooks report
     def evaluated(self, params, pe) -> None:
+        """A potential evaluation: ``pe`` at ``params`` (``None`` just before, so that one that raises is NaN).
+        Outside a transition only the first (the start's, during :meth:`setup`) is kept."""
         if self.now is None:
             if pe is not None and self.pe_current is None:
                 self.pe_current = pe.detach()
@@ -121,6 +127,7 @@ class RecordingNUTS(NUTS):
         self.now.points.append(({k: v.detach() for k, v in params.items()}, pe))
 
     def refreshed(self, kinetic) -> None:
+        """A momentum refresh with this kinetic energy: the transition's first; a second one closes it."""
         if self.now is None:
             return
         if self.now.kinetic is None:
@@ -129,6 +136,8 @@ class RecordingNUTS(NUTS):
             self.now.closed = True
 
     def stepped(self, kinetic) -> None:
+        """A leapfrog step ending at this kinetic energy (and the potential evaluated last): its acceptance
+        ``min(1, exp(H_0 - H))``, with a NaN Hamiltonian as infinite."""
         now = self.now
         if now is None or now.closed or now.kinetic is None:
             return
@@ -147,6 +156,7 @@ class RecordingNUTS(NUTS):
         return now.pe_start
 
     def sample(self, params):
+        """Pyro's transition, then its statistics appended to :attr:`stats`."""
         now = self.now = _Iteration(self.pe_current)
         try:
             out = super().sample(params)
@@ -160,12 +170,12 @@ class RecordingNUTS(NUTS):
         pe_new = self.potential_at(out, now) if out else None
         self.pe_current = pe_new
         n = max(now.steps, 1)
-        pe, kin = now.pe_start, now.kinetic
+        pe = float(now.pe_start) if now.pe_start is not None else float("nan")
+        kin = float(now.kinetic) if now.kinetic is not None else float("nan")
         self.stats.append({
             "n_steps": now.steps, "tree_depth": int(math.ceil(math.log2(n + 1))) if now.steps else 0,
             "acceptance_rate": now.accept / n, "diverging": diverging,
-            "step_size": float(self.step_size),
-            "energy": (float(pe) if pe is not None else float("nan")) + (float(kin) if kin is not None else float("nan")),
+            "step_size": float(self.step_size), "energy": pe + kin,
             "lp": -float(pe_new) if pe_new is not None else float("nan")})
         return out
 
