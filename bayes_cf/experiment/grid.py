@@ -363,7 +363,8 @@ def _evaluate_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Proto
     test_md = cf.eval.read_summary().get("mean_diagnostics")
     if test_md:
         record["mean_diagnostics"]["test"] = test_md
-    return scores.assign(**tags), pd.read_parquet(cf.eval.calibration).assign(**tags)
+    cal = files.read_table(cf.eval.calibration, "evaluation's calibration table", files.CALIBRATION_COLUMNS[:-3])
+    return scores.assign(**tags), cal.assign(**tags)
 
 
 def _figures_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protocol, fitted, record: dict) -> None:
