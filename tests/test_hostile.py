@@ -416,6 +416,28 @@ def test_a_stale_lock_takeover_removes_only_a_dead_writers_temporaries(tmp_path)
     assert not (folder / LOCK).exists()
 
 
+def test_a_takeover_does_not_follow_links_out_of_the_folder(tmp_path):
+    """A symbolic link in the run folder to a folder elsewhere: nothing there is touched, not even a file of
+    the temporaries' form."""
+    from bayes_cf.runfolder import LOCK, locked
+
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    _users_files(elsewhere)
+    dead = _dead_pid()
+    theirs = _temporary(elsewhere, dead, "fit.json")
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "fit.log").write_text("epoch 1\n")
+    (folder / "linked").symlink_to(elsewhere, target_is_directory=True)
+    (folder / LOCK).write_text(json.dumps({"pid": dead, "host": __import__("socket").gethostname(),
+                                           "since": "earlier", "time": 0}))
+    with locked(folder):
+        pass
+    assert theirs.exists()
+    _users_files_intact(elsewhere)
+
+
 def test_a_rerun_after_a_kill_keeps_the_users_files(tmp_path):
     """SIGKILL of a fit after its first checkpoint, the user's files (hidden ones too, in the folder and below
     it) added beside the run: the rerun takes the dead writer's lock over, removes the temporary the dead
@@ -586,16 +608,21 @@ def test_a_model_file_without_the_inference_spec_is_read_by_the_rule(finished_ru
 
 
 # -- files that are not what they claim to be -----------------------------------------------------------------
+_MEASURE = ("import resource, subprocess, sys\n"
+            "proc = subprocess.run(sys.argv[2:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)\n"
+            "open(sys.argv[1], 'w').write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss))\n"
+            "sys.stderr.write(proc.stderr)\n"
+            "sys.exit(proc.returncode)\n")
+
+
 def _peak_rss_mb(args, tmp_path):
-    """Run the CLI in a subprocess; its exit status, stderr and peak resident memory in MB (wait4's rusage of
-    that one child)."""
-    out, err = open(tmp_path / "out.txt", "w"), open(tmp_path / "err.txt", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "bayes_cf", *map(str, args)], cwd=ROOT, stdout=out, stderr=err)
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    out.close(), err.close()
-    proc.stderr = (tmp_path / "err.txt").read_text()
-    return proc, usage.ru_maxrss / 1024
+    """Run the CLI in a subprocess; its exit status, stderr and peak resident memory in MB. The CLI is started
+    by a small Python process whose only child it is (getrusage(RUSAGE_CHILDREN) there), so that the memory
+    of this test process, which a forked child shares until it executes, is not counted."""
+    peak = tmp_path / "peak.txt"
+    proc = subprocess.run([sys.executable, "-c", _MEASURE, peak, sys.executable, "-m", "bayes_cf", *map(str, args)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    return proc, int(peak.read_text()) / 1024
 
 
 @pytest.mark.parametrize("name", ["zeros.csv", "zeros.parquet"])
@@ -604,8 +631,8 @@ def test_a_large_file_of_nul_bytes_is_refused_at_once_in_bounded_memory(tmp_path
     with open(junk, "wb") as fh:                           # 200 MB of NUL bytes (sparse: no disk is used)
         fh.truncate(200 * 1024 * 1024)
     proc, peak = _peak_rss_mb(["data", "info", junk], tmp_path)
-    refused(proc, name, "nul bytes")
     assert peak < 400, f"peak memory {peak:.0f} MB for a 200 MB file"
+    refused(proc, name, "nul bytes")
 
 
 def _gzip(data: bytes) -> bytes:
