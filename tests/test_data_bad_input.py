@@ -120,3 +120,21 @@ def test_too_short_pairs_are_counted_and_nothing_left_is_an_error(tmp_path):
     assert len(t) == 2 and t.dropped == {"shorter than 2 s": 1}
     with pytest.raises(DataError, match="no usable pair"):
         load(path, dt=None, min_duration=100.0)
+
+
+@pytest.mark.parametrize("compress", ["bz2", "xz"])
+def test_a_compressed_csv_is_read_by_its_content_not_its_name(tmp_path, compress):
+    import bz2
+    import lzma
+
+    from bayes_cf.data.tabular import load_table
+
+    f = canonical_frame(n_pairs=2, steps=100, dt=0.1)
+    raw = f.to_csv(index=False).encode()
+    path = tmp_path / "pairs.csv"
+    path.write_bytes(bz2.compress(raw) if compress == "bz2" else lzma.compress(raw))
+    t = load_table(path)
+    assert len(t) == 2 and len(t.frame) == len(f)
+    path.write_bytes((bz2.compress if compress == "bz2" else lzma.compress)(b"\x00" * 200_000))
+    with pytest.raises(DataError, match=f"nothing but NUL bytes.*inside its {compress} compression"):
+        load_table(path)
