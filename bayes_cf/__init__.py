@@ -5,7 +5,7 @@ Follower acceleration is modelled as a mean model of the driving context (gap ``
 i.i.d. noise. Data flow, one subpackage per layer (imports only go down)::
 
     data -> dynamics -> kernels -> likelihoods -> means -> model -> fitting
-         -> simulate -> evaluate -> experiment -> report -> cli
+         -> simulate -> evaluation -> experiment -> reporting -> api, demo -> cli
 
 The public interface (``import bayes_cf as bcf``: ``bcf.load``, ``bcf.fit``, ``bcf.evaluate``,
 ``bcf.simulate_rollouts``, ``bcf.simulate_platoon``, ``bcf.load_run``, ``bcf.ablate``, ``bcf.report``, the spec

@@ -2,8 +2,8 @@
 
 Everything here is reachable as ``bayes_cf.NAME`` (``import bayes_cf as bcf``), imported on first use so that
 ``import bayes_cf`` stays cheap. The functions wrap the layers below them (:mod:`bayes_cf.data`,
-:mod:`bayes_cf.fitting`, :mod:`bayes_cf.simulate`, :mod:`bayes_cf.evaluate`, :mod:`bayes_cf.experiment`,
-:mod:`bayes_cf.report`) with the command line's defaults, and accept spec names, spec files or spec objects
+:mod:`bayes_cf.fitting`, :mod:`bayes_cf.simulate`, :mod:`bayes_cf.evaluation`, :mod:`bayes_cf.experiment`,
+:mod:`bayes_cf.reporting`) with the command line's defaults, and accept spec names, spec files or spec objects
 wherever a spec is asked for.
 
 Examples
@@ -189,9 +189,9 @@ class Fit:
 
         As ``bayes-cf evaluate``: the fit's own test pairs when ``data`` is the data it was fitted on (the
         default), else every pair of ``data``. Writes ``scores.parquet``, ``summary.json`` and the calibration
-        to ``out`` (default ``<run folder>/evaluation``). See :func:`bayes_cf.evaluate.evaluate_run`.
+        to ``out`` (default ``<run folder>/evaluation``). See :func:`bayes_cf.evaluation.evaluate_run`.
         """
-        from bayes_cf.evaluate import evaluate_run
+        from bayes_cf.evaluation import evaluate_run
 
         table = self.data() if data is None else _table(data, options)
         out = self.path / "evaluation" if out is None else Path(out)
@@ -462,7 +462,7 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, see
 
 def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epochs: int | None = None,
            train_fractions=None, protocol=None, scheduler: str | None = None, workers: int | None = None,
-           quiet: bool = True, **options):
+           quiet: bool = True, overwrite: bool = False, force: bool = False, **options):
     """Run an ablation grid, every model spec x inference spec x seed, on Dask; returns its
     :class:`~bayes_cf.experiment.GridResult` (``.scores``, ``.summary()``, ``.records``).
 
@@ -494,6 +494,10 @@ def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epo
         The ``LocalCluster``'s worker processes.
     quiet : bool
         No progress output.
+    overwrite : bool
+        Recompute finished cells that other code or settings computed (without it they are refused).
+    force : bool
+        Allow more ``workers`` than the machine has cores.
     **options
         Loading options for ``data`` given as a source.
 
@@ -521,7 +525,8 @@ def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epo
         protocol = Protocol()
     elif isinstance(protocol, dict):
         protocol = Protocol(**protocol)
-    return run_grid(cells, table, out, protocol, scheduler=scheduler, workers=workers, quiet=quiet, skipped=skipped)
+    return run_grid(cells, table, out, protocol, scheduler=scheduler, workers=workers, quiet=quiet, skipped=skipped,
+                    overwrite=overwrite, force=force)
 
 
 def report(directory, out=None, title: str | None = None) -> dict:
@@ -541,6 +546,6 @@ def report(directory, out=None, title: str | None = None) -> dict:
     dict
         The paths written (``html``, ``markdown``) and the manifest of figures and tables.
     """
-    from bayes_cf.report import build_report
+    from bayes_cf.reporting import build_report
 
     return build_report(directory, out=out, title=title)

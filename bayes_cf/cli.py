@@ -123,7 +123,7 @@ def _cmd_fit(args) -> int:
 
 def _cmd_evaluate(args) -> int:
     table = _load_source(args)  # bad data is refused before torch and the simulator are imported
-    from bayes_cf.evaluate import evaluate_run, summary_table
+    from bayes_cf.evaluation import evaluate_run, summary_table
 
     scores, ro, which = evaluate_run(args.run_dir, table, args.out, samples=args.samples, horizon=args.horizon,
                                      seed=args.seed, conditioning=args.conditioning, decompose=args.decompose,
@@ -170,7 +170,7 @@ def _cmd_ablate(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from bayes_cf.report import build_report
+    from bayes_cf.reporting import build_report
 
     res = build_report(args.directory, out=args.out, title=args.title)
     print(json.dumps({"html": res["html"], "markdown": res["markdown"], "figures": len(res["figures"]),

@@ -25,7 +25,7 @@ from pathlib import Path
 from bayes_cf.data import load
 from bayes_cf.experiment.grid import Cell, Protocol, run_grid
 from bayes_cf.provenance import atomic_write_json, provenance
-from bayes_cf.report import build_report
+from bayes_cf.reporting import build_report
 from bayes_cf.runfolder import GridFolder
 from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR, RESIDUALS, load_inference_spec, load_model_spec
 

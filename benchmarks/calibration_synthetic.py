@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 from bayes_cf.dynamics import simulate_truth  # noqa: E402
 from bayes_cf.dynamics.synthetic import Residual  # noqa: E402
-from bayes_cf.evaluate import calibration_frame, calibration_summary  # noqa: E402
+from bayes_cf.evaluation import calibration_frame, calibration_summary  # noqa: E402
 from bayes_cf.fitting import fit_bayes, fit_map  # noqa: E402
 from bayes_cf.fitting.inference_data import posterior_draws  # noqa: E402
 from bayes_cf.fitting.map import fitted_parameters  # noqa: E402

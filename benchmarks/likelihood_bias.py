@@ -65,7 +65,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--save", metavar="JSON", help="also write the table (with its command and commit) here, e.g. "
-                                                    "../bayes_cf/report/likelihood_recovery.json for the report")
+                                                    "../bayes_cf/reporting/likelihood_recovery.json for the report")
     args = ap.parse_args()
     profiles = {}
     inf = load_inference_spec(INFERENCE_DIR / "map.toml")

@@ -111,3 +111,18 @@ def test_az_compare_takes_a_map_fit_beside_nuts(quick_demo):
     np.testing.assert_array_equal(point.observed_data[site].values, post.observed_data[site].values)
     table = az.compare({"map": point, "nuts": post}, ic="waic")
     assert set(table.index) == {"map", "nuts"} and table.loc["map", "p_waic"] == 0.0
+
+
+def test_ablate_and_report_from_python(tmp_path):
+    """A two-cell grid through ``bcf.ablate`` on twelve pairs (one epoch, few rollouts), then its report."""
+    full = bcf.load("fhwa-hv")
+    table = full.subset(full.durations().sort_values().index[-12:], name="fhwa-hv-12")
+    quick = bcf.InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 1, "batch_size": 8, "min_steps": 0},
+                                         "split": {"n_test": 2, "min_test_duration": 20.0}})
+    res = bcf.ablate(["idm-se", "idm-white"], [quick], data=table, out=tmp_path / "grid", workers=1,
+                     protocol={"samples": 5, "horizon": 2.0, "platoon_vehicles": 2, "platoon_duration": 20.0,
+                               "example_rollouts": 5})
+    assert not res.failed and len(res.records) == 2
+    assert set(res.scores["model"]) == {"idm-se", "idm-white"}
+    out = bcf.report(tmp_path / "grid")
+    assert Path(out["html"]).is_file() and Path(out["markdown"]).is_file()

@@ -8,7 +8,7 @@ import torch
 
 from bayes_cf.dynamics import simulate_truth
 from bayes_cf.dynamics.synthetic import Residual
-from bayes_cf.evaluate import calibration_frame, calibration_summary
+from bayes_cf.evaluation import calibration_frame, calibration_summary
 from bayes_cf.model import CarFollowingModel
 from bayes_cf.simulate import simulate_rollouts
 from bayes_cf.specs import ModelSpec

@@ -9,7 +9,7 @@ import pytest
 
 from bayes_cf.cli import main
 from bayes_cf.data import load
-from bayes_cf.evaluate import evaluate_model, summary_table
+from bayes_cf.evaluation import evaluate_model, summary_table
 from bayes_cf.fitting import fit_map
 from bayes_cf.simulate import TrapezoidLeader, simulate_platoon
 from bayes_cf.specs import InferenceSpec, MODELS_DIR, load_model_spec
@@ -117,7 +117,7 @@ def test_platoon_runs_and_reports_string_stability(fitted):
 def test_decomposition_modes(fitted, fhwa):
     """Off is the mean alone (no spread, one trajectory per start); unconditioned and conditioned differ
     only in the history the residual sees; the conditioned scores are the protocol's."""
-    from bayes_cf.evaluate import decomposition_table
+    from bayes_cf.evaluation import decomposition_table
 
     r = fitted["idm-se"]
     test = fhwa.subset(r.split["test"][:2])

@@ -48,7 +48,7 @@ def test_grid_cells_take_a_training_data_axis():
 
 
 def test_learning_curve_and_oracle_reach_the_report(synthetic, tmp_path):
-    from bayes_cf.report import build_report
+    from bayes_cf.reporting import build_report
 
     cells, _ = grid_cells([MODELS_DIR / "idm-se.toml"], [INFERENCE_DIR / "map.toml"], max_epochs=1,
                           train_fractions=[0.3, 1.0])

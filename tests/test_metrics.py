@@ -5,7 +5,7 @@ import properscoring
 import pytest
 import scoringrules as sr
 
-from bayes_cf.evaluate.metrics import crps, crps_per_step, energy_score, rmse
+from bayes_cf.evaluation.metrics import crps, crps_per_step, energy_score, rmse
 
 
 @pytest.fixture
@@ -54,7 +54,7 @@ def test_pit_against_scipy_ranks(ensemble):
     scipy's percentileofscore of y (kind 'mean') rescaled from M to M + 1 members."""
     from scipy.stats import percentileofscore
 
-    from bayes_cf.evaluate.metrics import pit
+    from bayes_cf.evaluation.metrics import pit
 
     X, y = ensemble
     M = X.shape[-2]
@@ -73,7 +73,7 @@ def test_interval_coverage_against_a_loop(ensemble):
     """Covered when y's (randomised) rank among the M + 1 values lies in the central interval."""
     from scipy.stats import percentileofscore
 
-    from bayes_cf.evaluate.metrics import interval_coverage
+    from bayes_cf.evaluation.metrics import interval_coverage
 
     X, y = ensemble
     M = X.shape[-2]
@@ -96,7 +96,7 @@ def test_calibration_of_an_exchangeable_truth():
     a too-narrow ensemble is caught by each of them."""
     from scipy.stats import chisquare
 
-    from bayes_cf.evaluate.metrics import interval_coverage, pit, spread_skill, spread_skill_ratio
+    from bayes_cf.evaluation.metrics import interval_coverage, pit, spread_skill, spread_skill_ratio
 
     rng = np.random.default_rng(1)
     n, M, S = 4000, 30, 3

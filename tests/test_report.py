@@ -13,9 +13,9 @@ import pandas as pd
 import pytest
 
 from bayes_cf.data import load
-from bayes_cf.evaluate import evaluate_run
+from bayes_cf.evaluation import evaluate_run
 from bayes_cf.fitting import fit_map
-from bayes_cf.report import build_report
+from bayes_cf.reporting import build_report
 from bayes_cf.specs import load_inference_spec, load_model_spec
 
 # run once the page has loaded: what the browser made of every image and table
@@ -112,7 +112,7 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
 
 
 def test_the_cells_table_says_what_chose_the_epoch():
-    from bayes_cf.report.build import _selection
+    from bayes_cf.reporting.build import _selection
 
     def rec(**m):
         return {"method": "map", "inference_spec": {"method": "map", "map": m}}
@@ -161,7 +161,7 @@ def test_report_of_a_single_nuts_fit(tmp_path):
     assert any("PSIS-LOO leaving out one segment and one pair" in t for t in res["tables"])
     md = (run / "report.md").read_text()
     assert "4 segments of 20 steps (80 steps), a seeded subsample" in md
-    from bayes_cf.evaluate import load_posterior
+    from bayes_cf.evaluation import load_posterior
     from bayes_cf.fitting.inference_data import loo_by_group
 
     idata = load_posterior(run / "posterior.nc")       # each segment's pair survives the netCDF round trip
@@ -204,7 +204,7 @@ def test_report_puts_svi_guides_beside_nuts(tmp_path):
 
 def test_the_report_tells_a_constant_mean_from_an_uninformative_one():
     """A mean that hardly varies and one that varies without tracking the record get different warnings."""
-    from bayes_cf.report.build import Report, _means_section
+    from bayes_cf.reporting.build import Report, _means_section
 
     def diag(ev, spread, kind="absent"):
         d = {"rmse": 0.8, "explained_variance": ev, "spread_ratio": spread, "correlation": 0.2, "slope_gap": 0.01,

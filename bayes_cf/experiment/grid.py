@@ -350,7 +350,7 @@ def _record_fit(record: dict, fit: dict, cell: Cell, table: PairTable) -> None:
 
 
 def _evaluate_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protocol, fitted, record: dict):
-    from bayes_cf.evaluate import evaluate_run
+    from bayes_cf.evaluation import evaluate_run
 
     scores, ro, _ = evaluate_run(cf.run.path, table, cf.eval.path, samples=protocol.samples,
                                  horizon=protocol.horizon, seed=cell.seed, workers=1,
@@ -405,7 +405,7 @@ class GridResult:
 
     def summary(self, mark: tuple[str, str] | None = None) -> pd.DataFrame:
         """The paper's summary table, means and spread across seeds."""
-        from bayes_cf.evaluate import summary_table
+        from bayes_cf.evaluation import summary_table
 
         return summary_table(self.scores, mark=mark)
 
@@ -699,7 +699,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     (``code``) beside each cell's own ``depends_on``, and ``summary.md`` which code computed the cells.
     """
     from bayes_cf.experiment.identity import code_identity
-    from bayes_cf.evaluate import calibration_summary, decomposition_table, markdown_table, summary_table
+    from bayes_cf.evaluation import calibration_summary, decomposition_table, markdown_table, summary_table
 
     out = Path(out)
     gf = GridFolder(out)

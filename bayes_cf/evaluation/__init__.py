@@ -1,9 +1,9 @@
 """Evaluation: the scores (RMSE, CRPS, energy score), calibration (PIT, coverage, spread-skill) and the
 paper's protocol."""
 
-from bayes_cf.evaluate.metrics import (crps, crps_per_step, energy_score, interval_coverage, pit, rmse, spread_skill,
+from bayes_cf.evaluation.metrics import (crps, crps_per_step, energy_score, interval_coverage, pit, rmse, spread_skill,
                                        spread_skill_ratio)
-from bayes_cf.evaluate.protocol import (METRICS, calibration_frame, calibration_summary, column_label,
+from bayes_cf.evaluation.protocol import (METRICS, calibration_frame, calibration_summary, column_label,
                                         decomposition_table, evaluate_model, evaluate_run, load_posterior, markdown_table,
                                         score_rollouts, summary_numbers, summary_table, write_scores)
 

@@ -28,7 +28,7 @@ import pandas as pd
 from bayes_cf.data.table import PairTable
 import numpy as np
 
-from bayes_cf.evaluate.metrics import (crps, energy_score, interval_coverage, pit, rmse, spread_skill,
+from bayes_cf.evaluation.metrics import (crps, energy_score, interval_coverage, pit, rmse, spread_skill,
                                        spread_skill_ratio)
 from bayes_cf.fitting.run import load_posterior
 from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text

@@ -32,7 +32,7 @@ def png(fig: Figure, dpi: int = 90) -> bytes:
 
 def error_distributions(scores: pd.DataFrame) -> Figure:
     """Box plots of the per-start scores, one panel per metric and state, one box per model (Figure 5)."""
-    from bayes_cf.evaluate.protocol import MEAN_ORDER, METRICS, RESIDUAL_ORDER, column_label
+    from bayes_cf.evaluation.protocol import MEAN_ORDER, METRICS, RESIDUAL_ORDER, column_label
 
     df = scores.copy()
     if "method" not in df:

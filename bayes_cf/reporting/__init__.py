@@ -4,7 +4,7 @@ __all__ = ["build_report"]
 
 
 def build_report(directory, out=None, title=None) -> dict:
-    """See :func:`bayes_cf.report.build.build_report`."""
-    from bayes_cf.report.build import build_report as _build
+    """See :func:`bayes_cf.reporting.build.build_report`."""
+    from bayes_cf.reporting.build import build_report as _build
 
     return _build(directory, out=out, title=title)

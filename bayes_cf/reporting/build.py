@@ -47,7 +47,7 @@ class Report:
         self.blocks.append(("table", df, caption))
 
     def figure(self, name: str, fig, caption: str):
-        from bayes_cf.report.figures import png
+        from bayes_cf.reporting.figures import png
 
         self.blocks.append(("figure", name, png(fig), caption))
 
@@ -63,7 +63,7 @@ class Report:
             elif b[0] == "p":
                 lines += [b[1], ""]
             elif b[0] == "table":
-                from bayes_cf.evaluate import markdown_table
+                from bayes_cf.evaluation import markdown_table
 
                 if b[2]:
                     lines += [f"*{b[2]}*", ""]
@@ -146,8 +146,8 @@ def _fmt(x, digits: int = 3):
 # -- sections ------------------------------------------------------------------------------------------
 
 def _scores_section(rep: Report, scores: pd.DataFrame, note: str):
-    from bayes_cf.evaluate import METRICS, summary_table
-    from bayes_cf.report.figures import error_distributions
+    from bayes_cf.evaluation import METRICS, summary_table
+    from bayes_cf.reporting.figures import error_distributions
 
     full = scores
     if "mode" in scores:
@@ -169,7 +169,7 @@ def _scores_section(rep: Report, scores: pd.DataFrame, note: str):
 
 
 def _decomposition_section(rep: Report, scores: pd.DataFrame):
-    from bayes_cf.evaluate import decomposition_table
+    from bayes_cf.evaluation import decomposition_table
 
     if "mode" not in scores or scores["mode"].nunique() < 2:
         return
@@ -204,8 +204,8 @@ def _likelihood_section(rep: Report, model_specs: list):
 
 
 def _calibration_section(rep: Report, cal: pd.DataFrame):
-    from bayes_cf.evaluate import calibration_summary
-    from bayes_cf.report.figures import coverage_figure, pit_figure
+    from bayes_cf.evaluation import calibration_summary
+    from bayes_cf.reporting.figures import coverage_figure, pit_figure
 
     if "mode" in cal:
         cal = cal[cal["mode"] == "conditioned"]
@@ -246,7 +246,7 @@ def _kind(diag: dict) -> str | None:
 
 def _means_section(rep: Report, rows: list):
     """What every mean learned: ``rows`` of ``(name, diagnostics)`` (the test pairs' where known)."""
-    from bayes_cf.report.figures import response_figure
+    from bayes_cf.reporting.figures import response_figure
 
     rows = [(n, d) for n, d in rows if d and d.get("degenerate") is not None]
     if not rows:
@@ -291,7 +291,7 @@ def _means_section(rep: Report, rows: list):
 
 
 def _cell_figures(rep: Report, root: Path, records: list):
-    from bayes_cf.report.figures import context_scales_figure, example_pairs, platoon_figure
+    from bayes_cf.reporting.figures import context_scales_figure, example_pairs, platoon_figure
 
     done = [r for r in records if r.get("status") == "done"]
     with_scales = [r for r in done if r.get("residual") == "gibbs"
@@ -359,7 +359,7 @@ def _posterior_shape(rep: Report, r: dict, idata, names: list, diag: dict):
     """What a statistician checks beyond R-hat: the data set by prior against posterior, the IDM parameters'
     correlations, the energy plot, and PSIS-LOO leaving out a segment and a pair, with Pareto k."""
     from bayes_cf.fitting.inference_data import loo_by_group
-    from bayes_cf.report.figures import energy_figure, khat_figure, pair_figure, prior_posterior_figure
+    from bayes_cf.reporting.figures import energy_figure, khat_figure, pair_figure, prior_posterior_figure
 
     name = r["name"]
     seg = (_read_json(RunFolder(r["_run"]).fit).get("segments") if r.get("_run") else None) or {}
@@ -466,7 +466,7 @@ def _bayes_fit(rep: Report, r: dict, run: RunFolder):
     import arviz as az
 
     from bayes_cf.fitting import load_posterior
-    from bayes_cf.report.figures import ppc_figure, rank_figure, trace_figure
+    from bayes_cf.reporting.figures import ppc_figure, rank_figure, trace_figure
 
     idata = load_posterior(run.posterior)
     diag = _read_json(run.diagnostics)
@@ -605,7 +605,7 @@ def _oracle_section(rep: Report, scores: pd.DataFrame, records: list):
 
 def _learning_section(rep: Report, scores: pd.DataFrame, records: list):
     """CRPS(v) and CRPS(s) against hours of training data, when the grid ran several training fractions."""
-    from bayes_cf.report.figures import learning_curve_figure
+    from bayes_cf.reporting.figures import learning_curve_figure
 
     done = [r for r in records if r.get("status") == "done" and "key" in r]
     if len({r.get("train_fraction") for r in done if r.get("method") != "oracle"}) < 2 or "cell" not in scores:
@@ -714,7 +714,7 @@ def _grid_report(root: Path, title: str | None) -> Report:
 
 
 def _fit_report(root: Path, title: str | None) -> Report:
-    from bayes_cf.report.figures import training_curve
+    from bayes_cf.reporting.figures import training_curve
 
     run = RunFolder(root)
     fit = run.read_fit()   # checked against the run folder's schema: a damaged record is bad input
