@@ -344,7 +344,7 @@ def load_run(path, data: PairTable | None = None) -> Fit:
     Parameters
     ----------
     path : str or Path
-        The run folder.
+        The run folder, or a grid cell's folder (its fit is the cell's ``run/``).
     data : PairTable, optional
         The table it was fitted on, if at hand (else it is reloaded by name when needed).
 
@@ -353,6 +353,11 @@ def load_run(path, data: PairTable | None = None) -> Fit:
     Fit
         Read now: a missing or damaged folder raises :class:`~bayes_cf.errors.DataError` here, not on first use.
     """
+    from bayes_cf.runfolder import CellFolder, RunFolder
+
+    path = Path(path)
+    if not (path / RunFolder.FIT).exists() and (path / CellFolder.RUN / RunFolder.FIT).exists():
+        path = path / CellFolder.RUN
     f = Fit(path, data=data)
     f._loaded()
     return f
