@@ -161,7 +161,7 @@ def test_report_of_a_single_nuts_fit(tmp_path):
     assert any("PSIS-LOO leaving out one segment and one pair" in t for t in res["tables"])
     md = (run / "report.md").read_text()
     assert "4 segments of 20 steps (80 steps), a seeded subsample" in md
-    from bayes_cf.evaluation import load_posterior
+    from bayes_cf.fitting import load_posterior
     from bayes_cf.fitting.inference_data import loo_by_group
 
     idata = load_posterior(run / "posterior.nc")       # each segment's pair survives the netCDF round trip

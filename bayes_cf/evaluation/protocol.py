@@ -30,13 +30,12 @@ import numpy as np
 
 from bayes_cf.evaluation.metrics import (crps, energy_score, interval_coverage, pit, rmse, spread_skill,
                                        spread_skill_ratio)
-from bayes_cf.fitting.run import load_posterior
 from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text
 from bayes_cf.runfolder import EvalFolder
 from bayes_cf.simulate.rollout import RESIDUAL_MODES, STATES, Rollouts, simulate_rollouts
 
 __all__ = ["EVAL_OUTPUTS", "METRICS", "PIT_BINS", "calibration_frame", "calibration_summary", "column_label",
-           "decomposition_table", "evaluate_model", "evaluate_run", "load_posterior", "markdown_table", "score_rollouts",
+           "decomposition_table", "evaluate_model", "evaluate_run", "markdown_table", "score_rollouts",
            "summary_numbers", "summary_table", "write_scores"]
 
 METRICS = {"RMSE": rmse, "CRPS": crps, "ES": energy_score}
