@@ -9,7 +9,7 @@ import torch
 from bayes_cf.data import PairTable
 from bayes_cf.model import CarFollowingModel
 from bayes_cf.simulate import PhysicalLimits, TrapezoidLeader, default_leader, simulate_platoon, simulate_rollouts
-from bayes_cf.simulate.physics import outside_training
+from bayes_cf.simulate.physics import outside_training, stop_behind, stop_behind_chain
 from bayes_cf.specs import ModelSpec
 
 DT = 0.2
@@ -74,6 +74,37 @@ def test_a_careful_model_does_not_collide_with_a_stopping_leader():
     ro = simulate_rollouts(m, table, samples=8, horizon=10.0, starts=starts, seed=0, residual="off")
     assert not ro.collided.any() and ro.summary()["collisions"] == 0
     assert (ro.sim["s"][..., -1] > 0.5).all() and (ro.sim["v"][..., -1] < 0.5).all()   # stopped behind
+
+
+def test_stop_behind_clamps_each_follower_at_its_own_leader():
+    p, v, contact, closing = stop_behind(torch.tensor([5.0, 9.0, 12.0]), torch.tensor([3.0, 4.0, 6.0]),
+                                         torch.tensor([10.0, 10.0, 10.0]), torch.tensor([2.0, 5.0, -1.0]))
+    assert contact.tolist() == [False, False, True]
+    assert p.tolist() == [5.0, 9.0, 10.0] and v.tolist() == [3.0, 4.0, 0.0]   # no faster than the leader, not below 0
+    assert closing.tolist() == [1.0, -1.0, 7.0]
+    p0, v0 = torch.tensor([1.0]), torch.tensor([2.0])
+    p, v, contact, closing = stop_behind(p0, v0, torch.tensor([3.0]), torch.tensor([1.0]))
+    assert p is p0 and v is v0 and not contact.any() and closing is None      # nothing touched: untouched
+
+
+def test_stop_behind_chain_stops_a_platoon_front_to_back():
+    # leader at 100 m, vehicles 5 m long: the first follower overshoots, and pushes the second back too
+    p = np.array([97.0, 91.0, 80.0])
+    v = np.array([9.0, 8.0, 7.0])
+    contact = stop_behind_chain(p, v, 100.0, 4.0, 5.0)
+    assert contact.tolist() == [True, True, False]
+    assert p.tolist() == [95.0, 90.0, 80.0] and v.tolist() == [4.0, 4.0, 7.0]
+    # a follower in contact but slower than the vehicle ahead keeps its speed
+    p, v = np.array([97.0]), np.array([2.0])
+    assert stop_behind_chain(p, v, 100.0, 4.0, 5.0).tolist() == [True] and p.tolist() == [95.0] and v.tolist() == [2.0]
+    # a leader's negative speed is read as 0
+    p, v = np.array([99.0, 94.5]), np.array([0.5, 3.0])
+    assert stop_behind_chain(p, v, 100.0, -0.2, 5.0).tolist() == [True, True]
+    assert p.tolist() == [95.0, 90.0] and v.tolist() == [0.0, 0.0]
+    # no contact: nothing moves (the offsets' round-off is not a contact)
+    p, v = np.array([0.1 + 0.2, -7.3]), np.array([1.0, 1.0])
+    assert not stop_behind_chain(p, v, 5.3 + 1e-12, 1.0, 5.0).any()
+    assert p.tolist() == [0.1 + 0.2, -7.3]
 
 
 def test_limits_are_validated():

@@ -10,7 +10,9 @@ simulators apply three stated rules after the model has spoken:
 2. **No passing through.** A follower whose integrated position would reach its leader's rear stops at a
    zero gap behind it, moving on at most at the leader's speed; the contact is an event, recorded with its
    time, vehicle and closing speed at impact, and counted as a collision. The residual window keeps the
-   residual the model drew: contact changes the state, not the model.
+   residual the model drew: contact changes the state, not the model. :func:`stop_behind` applies it to
+   followers that each drive behind their own recorded leader (rollouts), :func:`stop_behind_chain` to a
+   platoon, where a stopped vehicle can stop the one behind it.
 3. **Speeds do not turn negative** (clipped at 0, the applied acceleration then ``-v / dt``), counted.
 
 :func:`outside_training` measures the share of simulated contexts ``(s, dv, v)`` outside the central
@@ -22,9 +24,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 
-__all__ = ["PhysicalLimits", "bound_acceleration", "outside_training", "stop_behind"]
+__all__ = ["PhysicalLimits", "bound_acceleration", "outside_training", "stop_behind", "stop_behind_chain"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,31 @@ def stop_behind(p_new: torch.Tensor, v_new: torch.Tensor, rear: torch.Tensor, v_
     p = torch.where(contact, rear, p_new)
     v = torch.where(contact, torch.minimum(v_new, v_lead.clamp_min(0.0)), v_new)
     return p, v, contact, closing
+
+
+def stop_behind_chain(p: np.ndarray, v: np.ndarray, p_leader: float, v_leader: float, length: float) -> np.ndarray:
+    """Stop every vehicle of a platoon that would reach the vehicle ahead at a zero gap behind it, in place,
+    front to back (a stopped vehicle can stop the one behind it); returns where contact happened.
+
+    ``p``, ``v``: the followers' new positions and speeds, front first; ``p_leader``, ``v_leader``: the
+    platoon leader's; every vehicle is ``length`` long. Positions: ``q_i = min(p_i, q_{i-1} - length)``,
+    i.e. ``q_i + i length`` is the running minimum of ``p_j + j length`` with the leader as ``j = 0``; a
+    follower counts as in contact when that moves it back by more than 1e-9 m (the offsets' round-off,
+    about 1e-12 m, is not a contact), and then moves on at most at the speed of the vehicle ahead (not
+    below 0), as in :func:`stop_behind`.
+    """
+    n = p.shape[0]
+    offs = np.arange(1, n + 1) * length
+    chain = np.minimum.accumulate(np.concatenate([[p_leader], p + offs]))[1:] - offs
+    contact = chain < p - 1e-9
+    if contact.any():
+        p[:] = np.where(contact, chain, p)
+        ahead = v_leader
+        for i in range(n):  # speeds: a vehicle in contact is no faster than the one ahead of it
+            if contact[i] and v[i] > ahead:
+                v[i] = max(ahead, 0.0)
+            ahead = v[i]
+    return contact
 
 
 def outside_training(x: torch.Tensor, quantiles: torch.Tensor | None) -> torch.Tensor:

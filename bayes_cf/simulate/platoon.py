@@ -22,7 +22,7 @@ import torch
 from bayes_cf import settings
 from bayes_cf.likelihoods import SlidingConditioner, unobserved_variance
 from bayes_cf.means import MeanOutput, priming_steps
-from bayes_cf.simulate.physics import PhysicalLimits, outside_training
+from bayes_cf.simulate.physics import PhysicalLimits, outside_training, stop_behind_chain
 from bayes_cf.simulate.rollout import GAP_FLOOR, advance, default_history
 
 __all__ = ["Platoon", "TrapezoidLeader", "default_leader", "simulate_platoon"]
@@ -267,7 +267,7 @@ def _drive(model, cond, state, z, P, V, A, vehicle_length: float, limits: Physic
         clipped += neg.to(torch.int32)
         hits += hit.to(torch.int32)
         pn, vn, an = p.numpy().copy(), v.numpy().copy(), a.numpy().copy()
-        contact = _stop_behind_platoon(pn, vn, P[0, k + 1], V[0, k + 1], vehicle_length)
+        contact = stop_behind_chain(pn, vn, P[0, k + 1], V[0, k + 1], vehicle_length)
         if contact.any():
             an[contact] = (vn[contact] - v_old.numpy()[contact]) / dt
             lead_v = np.concatenate([[V[0, k + 1]], vn[:-1]])
@@ -279,24 +279,3 @@ def _drive(model, cond, state, z, P, V, A, vehicle_length: float, limits: Physic
         P[1:, k + 1], V[1:, k + 1], A[1:, k] = pn, vn, an
     return {"collided": collided, "clipped": clipped.numpy(), "bound_hits": int(hits.sum()), "outside": outside,
             "events": pd.DataFrame(events, columns=["t", "vehicle", "closing_speed"])}
-
-
-def _stop_behind_platoon(p: np.ndarray, v: np.ndarray, p_leader: float, v_leader: float, length: float) -> np.ndarray:
-    """Stop every follower that would reach the vehicle ahead at a zero gap behind it, in place, front to
-    back (a stopped vehicle can stop the one behind it); returns where contact happened.
-
-    Positions: ``q_i = min(p_i, q_{i-1} - length)``, i.e. ``q_i + i length`` is the running minimum of
-    ``p_j + j length`` with the leader as ``j = 0``; a vehicle in contact moves on at most at the speed of
-    the vehicle ahead."""
-    n = p.shape[0]
-    offs = np.arange(1, n + 1) * length
-    chain = np.minimum.accumulate(np.concatenate([[p_leader], p + offs]))[1:] - offs
-    contact = chain < p - 1e-9                 # (the offsets' round-off, ~1e-12 m, is not a contact)
-    if contact.any():
-        p[:] = np.where(contact, chain, p)
-        ahead = v_leader
-        for i in range(n):  # speeds: a vehicle in contact is no faster than the one ahead of it
-            if contact[i] and v[i] > ahead:
-                v[i] = max(ahead, 0.0)
-            ahead = v[i]
-    return contact
