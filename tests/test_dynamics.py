@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from bayes_cf.data import load
-from bayes_cf.dynamics import IDMParams, Residual, equilibrium_gap, idm_acceleration, integrate_step, simulate_truth
+from bayes_cf.dynamics import (IDMParams, Residual, equilibrium_gap, idm_acceleration, idm_partials, integrate_step,
+                               simulate_truth)
 from bayes_cf.dynamics.synthetic import truth_covariance
 
 P = IDMParams(v0=30.0, T=1.2, s0=2.0, a=1.0, b=1.5).as_dict()
@@ -19,6 +20,35 @@ def test_idm_limits_and_equilibrium():
     assert a_np[1] < a_np[0]
     a_t = idm_acceleration(torch.tensor(s), torch.tensor(dv), torch.tensor(vv), **P)
     assert np.allclose(a_t.numpy(), a_np)
+
+
+@pytest.mark.parametrize("delta", [4.0, 2.0, 3.5])
+def test_idm_partials_are_the_accelerations_derivatives(delta):
+    """``idm_partials``: the acceleration of ``idm_acceleration`` and its five partial derivatives against
+    central differences, with the interaction term active and inactive (``v T + v dv / (2 sqrt(a b)) < 0``),
+    with parameters per row, and with ``1 / s`` and ``v dv`` passed precomputed."""
+    rng = np.random.default_rng(0)
+    s = rng.uniform(3.0, 60.0, (4, 30))
+    v = rng.uniform(0.5, 28.0, (4, 30))
+    dv = rng.uniform(-6.0, 4.0, (4, 30))
+    dv[0, :10] = -40.0                                    # opening fast: the interaction term is 0
+    theta = np.array([30.0, 1.2, 2.0, 1.1, 1.6])
+    acc, partials = idm_partials(s, dv, v, *theta, delta=delta)
+    ref = idm_acceleration(s, dv, v, *theta, delta=delta)
+    assert np.allclose(acc, ref, rtol=1e-14, atol=1e-13)
+    inter = v * theta[1] + v * dv / (2.0 * np.sqrt(theta[3] * theta[4]))
+    assert (inter < 0).any() and (inter > 0).any()
+    for j in range(5):
+        h = 1e-6 * theta[j]
+        up, down = theta.copy(), theta.copy()
+        up[j] += h
+        down[j] -= h
+        fd = (idm_acceleration(s, dv, v, *up, delta=delta) - idm_acceleration(s, dv, v, *down, delta=delta)) / (2 * h)
+        assert np.allclose(partials[j], fd, rtol=1e-6, atol=1e-7), j
+    # per-row parameters (n, 1) and precomputed data terms give the same numbers, bit for bit
+    per_row = [np.full((4, 1), x) for x in theta]
+    acc2, partials2 = idm_partials(None, None, v, *per_row, delta=delta, inv_s=1.0 / s, v_dv=v * dv)
+    assert np.array_equal(acc2, acc) and all(np.array_equal(a2, a1) for a2, a1 in zip(partials2, partials))
 
 
 def test_integrate_step_is_trapezoidal():

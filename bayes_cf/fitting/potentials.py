@@ -27,6 +27,8 @@ import math
 import numpy as np
 import torch
 
+from bayes_cf.dynamics.idm import idm_partials
+
 __all__ = ["CLOSED_FORMS", "HierarchicalIDMPotential", "PooledIDMPotential", "potential_for", "supports"]
 
 IDM = ("v0", "T", "s0", "a", "b")
@@ -91,23 +93,9 @@ class _Likelihood:
             self.r = r[0]
 
     def _idm(self, v0, T, s0, a, b):
-        """The IDM mean ``(n, T)`` and its partial derivatives ``(5, n, T)`` (``max(0, .)``'s subgradient 0)."""
-        v, inv_s = self.v, self.inv_s
-        i2 = self.v_dv * (0.5 / np.sqrt(a * b))
-        inter = v * T + i2
-        on = inter > 0
-        ratio = (s0 + np.maximum(inter, 0.0)) * inv_s
-        x = v * (1.0 / v0)
-        vv = _power(x, self.delta)
-        base = 1.0 - vv - ratio * ratio
-        c = (-2.0 * a) * ratio * inv_s                    # d mean / d s_star
-        c_on = c * on
-        grads = (a * self.delta * vv / v0,                # v0
-                 c_on * v,                                # T
-                 c,                                       # s0
-                 base - c_on * i2 / (2.0 * a),            # a
-                 -c_on * i2 / (2.0 * b))                  # b
-        return a * base, grads
+        """The IDM mean ``(n, T)`` and its partial derivatives ``(5, n, T)``
+        (:func:`~bayes_cf.dynamics.idm.idm_partials` on the batch's contexts)."""
+        return idm_partials(None, None, self.v, v0, T, s0, a, b, self.delta, inv_s=self.inv_s, v_dv=self.v_dv)
 
     def _stationary(self, ell, sig):
         r = self.r
@@ -349,17 +337,6 @@ class HierarchicalIDMPotential:
     def draws_to_sites(self, q: np.ndarray) -> dict:
         """Flat draws ``(..., dim)`` to the model's sites, constrained (``tau > 0``, ``L_corr`` 5 x 5)."""
         return self.hierarchy.to_sites(split_flat(torch.as_tensor(q, dtype=torch.float64), self.layout))
-
-
-def _power(x: np.ndarray, delta: float) -> np.ndarray:
-    """``x ** delta``, by multiplications for the IDM's usual integer exponents (``pow`` is several times
-    slower per element)."""
-    if delta == 4.0:
-        x2 = x * x
-        return x2 * x2
-    if delta == 2.0:
-        return x * x
-    return x ** delta
 
 
 def _tri_inv(L: np.ndarray) -> np.ndarray:
