@@ -47,6 +47,7 @@ class _Knob:
         self.name, self._validate = name, validate
         self._to_plain = to_plain or (lambda x: x)
         self._default = validate(default)
+        self.initial = self._default   # the built-in default, whatever set_default made of it since
         self._stack = contextvars.ContextVar(f"bayes_cf.settings.{name}", default=())
 
     def value(self):

@@ -92,6 +92,24 @@ def test_gibbs_truth_follows_its_context_functions():
     assert t.info["truth"]["residual"] == {"kind": "gibbs", "lengthscale_fn": "ell", "sigma_fn": "sig"}
 
 
+def test_truth_conditions_on_its_history_with_the_simulation_jitter(tmp_path):
+    """The truth's draws take the jitter of ``settings.simulation_jitter``, record it, and a named source
+    simulated under another jitter is cached apart from the default's."""
+    from bayes_cf import settings
+
+    base = simulate_truth(n_pairs=3, duration=20, seed=4)
+    assert base.info["truth"]["jitter"] == settings.simulation_jitter.value() == 1e-6
+    with settings.simulation_jitter(1e-2):
+        other = simulate_truth(n_pairs=3, duration=20, seed=4)
+        cached = load("synthetic:idm-se?hours=0.01&seed=1", cache_dir=tmp_path)
+    assert other.info["truth"]["jitter"] == 1e-2
+    assert not np.array_equal(other.frame["residual"], base.frame["residual"])
+    plain = load("synthetic:idm-se?hours=0.01&seed=1", cache_dir=tmp_path)
+    assert cached.info["synthetic_cache"] == plain.info["synthetic_cache"] == "miss"   # two entries, not one
+    assert plain.content_hash() != cached.content_hash()
+    assert load("synthetic:idm-se?hours=0.01&seed=1", cache_dir=tmp_path).info["synthetic_cache"] == "hit"
+
+
 def test_truth_behind_recorded_leaders():
     leaders = load("fhwa-hv", min_duration=40.0)
     t = simulate_truth(leaders=leaders, seed=0)

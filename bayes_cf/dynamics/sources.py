@@ -18,7 +18,8 @@ The truths:
 - ``idm-gibbs``: the same IDM, a Gibbs residual with the lengthscale and scale of :data:`GIBBS_FUNCTIONS`
   (short and large when close and closing in, long and small when far), nugget 0.1 m/s^2.
 
-A table is simulated once per (name, hours, seed, generator version) and kept as parquet under
+A table is simulated once per (name, hours, seed, generator version, and
+:data:`~bayes_cf.settings.simulation_jitter` where it is not the default) and kept as parquet under
 ``$BAYES_CF_CACHE/synthetic`` (default ``~/.cache/bayes_cf``), written to a temporary folder and renamed
 into place; a later load reads it (``info["synthetic_cache"]`` says ``hit`` or ``miss``).
 """
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bayes_cf import settings
 from bayes_cf.data.registry import register_source
 from bayes_cf.data.table import PairTable
 from bayes_cf.dynamics.idm import IDMParams
@@ -130,7 +132,11 @@ def load_synthetic(source: str, hours: float | None = None, seed: int | None = N
     named = {k: v for k, v in opts.items() if not (k in _QUIET_DEFAULTS and v == OPTIONS[k])}
     label = f"{PREFIX}{name}?" + "&".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
                                           for k, v in named.items())
-    key = hashlib.sha256(json.dumps({"name": name, **named, "version": VERSION}, sort_keys=True).encode()).hexdigest()
+    keyed = dict(named)
+    jitter = settings.simulation_jitter.value()
+    if jitter != settings.simulation_jitter.initial:   # the truth's draws depend on it
+        keyed["simulation_jitter"] = jitter
+    key = hashlib.sha256(json.dumps({"name": name, **keyed, "version": VERSION}, sort_keys=True).encode()).hexdigest()
     if cache:
         from bayes_cf.data.highd import default_cache_dir
 

@@ -8,8 +8,11 @@ recorded acceleration adds i.i.d. nugget noise ``eps_t ~ N(0, nugget^2)``, as in
 
 Because a Gibbs lengthscale depends on the context, which depends on past residuals, residuals are
 drawn step by step: ``delta_t`` given the last ``history`` residuals of that follower, exactly (the
-textbook Gaussian conditional), with every follower advancing together. With ``history`` covering many
-lengthscales (the default 50 steps is 10 s at 5 Hz) the truncation changes nothing measurable.
+textbook Gaussian conditional), with every follower advancing together. The drawn residuals are latent
+values, so the history's covariance gets only a jitter of :data:`bayes_cf.settings.simulation_jitter`
+times each step's prior variance (the rollouts' rule for a slot the simulation drew). With ``history``
+covering many lengthscales (the default 50 steps is 10 s at 5 Hz) the truncation changes nothing
+measurable.
 
 The covariance functions here are written out in NumPy on purpose: they are the truth against which the
 GPyTorch kernels of :mod:`bayes_cf.kernels` are tested, not a second copy of them.
@@ -23,6 +26,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from bayes_cf import settings
 from bayes_cf.data.table import PairTable, validate_frame
 from bayes_cf.dynamics.idm import IDMParams, equilibrium_gap, idm_acceleration
 from bayes_cf.dynamics.state import integrate_step
@@ -202,7 +206,8 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
     if speed_noise > 0 or position_noise > 0:
         krng = np.random.default_rng([seed, 0x0B5E])
         kicks = (float(speed_noise), float(position_noise), krng)
-    run = _drive(lead, idm, residual, dt, int(history), rng, kicks)
+    jitter = float(settings.simulation_jitter.value())
+    run = _drive(lead, idm, residual, dt, int(history), rng, kicks, jitter)
     a_obs = run["a"] + rng.normal(0.0, nugget, run["a"].shape)
     frame, ids = _truth_frame(lead, run, a_obs, dt)
     meta = pd.DataFrame({"source": "synthetic", "recording": f"seed-{seed}",
@@ -211,7 +216,7 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
                         index=pd.Index(ids, name="pair_id"))
     truth = {"idm": idm.as_dict(), "delta": 4.0, "residual": residual.describe(), "nugget": float(nugget),
              "seed": int(seed), "history": int(history), "dt": float(dt), "collisions": run["collisions"],
-             "speed_clipped_steps": run["clipped"]}
+             "speed_clipped_steps": run["clipped"], "jitter": jitter}
     if kicks is not None:
         truth["observation_noise"] = {"sigma_v": float(speed_noise), "sigma_p": float(position_noise)}
     return PairTable(frame, meta, dt, name=f"synthetic(seed={seed})", info={"truth": truth})
@@ -242,10 +247,12 @@ def _recorded_leaders(leaders: PairTable) -> _Leaders:
     return _Leaders(pl, vl, al, L, np.array([len(g) for g in groups]), [str(g["pair_id"].iloc[0]) for g in groups])
 
 
-def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int, rng, kicks=None) -> dict:
+def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int, rng, kicks,
+           jitter: float) -> dict:
     """Every follower behind its leader, step by step: the true IDM plus the residual drawn given its last
     ``H`` values; a follower that reaches its leader ends there (counted), a speed below zero is clipped.
-    ``kicks``: ``(sigma_v, sigma_p, rng)``, noise added to each step's speed and position update."""
+    ``kicks``: ``(sigma_v, sigma_p, rng)``, noise added to each step's speed and position update;
+    ``jitter``: the history's relative jitter (:func:`_draw_residual`)."""
     pl, vl, L, lengths = lead.p, lead.v, lead.length, lead.steps
     n, steps = pl.shape
     prm = idm.as_dict()
@@ -269,7 +276,7 @@ def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int
         safe_s = np.where(alive & (k < lengths), s_k, 1.0)
         a_mean[:, k] = idm_acceleration(safe_s, np.nan_to_num(dv_k), v[:, k], **prm)
         ell[:, k], sig[:, k] = residual.params(safe_s, np.nan_to_num(dv_k), v[:, k])
-        delta[:, k] = _draw_residual(residual.kind, k, t, delta, ell, sig, H, rng)
+        delta[:, k] = _draw_residual(residual.kind, k, t, delta, ell, sig, H, rng, jitter)
         a_k = a_mean[:, k] + delta[:, k]
         if k + 1 < steps:
             p_new, v_new = integrate_step(p[:, k], v[:, k], a_k, dt)
@@ -311,8 +318,9 @@ def _truth_frame(lead: _Leaders, run: dict, a_obs: np.ndarray, dt: float):
     return frame, list(pd.unique(frame["pair_id"]))
 
 
-def _draw_residual(kind, k, t, delta, ell, sig, H, rng):
-    """Draw delta_k for every follower given its last ``H`` residuals."""
+def _draw_residual(kind, k, t, delta, ell, sig, H, rng, jitter: float):
+    """Draw delta_k for every follower given its last ``H`` residuals (latent values: their covariance gets
+    ``jitter`` times the step's prior variance on its diagonal)."""
     n = delta.shape[0]
     z = rng.standard_normal(n)
     if kind == "white" or k == 0 or H == 0:
@@ -322,8 +330,8 @@ def _draw_residual(kind, k, t, delta, ell, sig, H, rng):
     Khh = truth_covariance(kind, th[None, :, None], th[None, None, :], lh[:, :, None], lh[:, None, :],
                            sh[:, :, None], sh[:, None, :])
     kst = truth_covariance(kind, t[k], th[None, :], ell[:, k:k + 1], lh, sig[:, k:k + 1], sh)
-    jitter = 1e-6 * np.maximum(sig[:, k] ** 2, 1e-12)
-    Khh = Khh + jitter[:, None, None] * np.eye(k - j0)
+    nugget = jitter * np.maximum(sig[:, k] ** 2, 1e-12)
+    Khh = Khh + nugget[:, None, None] * np.eye(k - j0)
     sol = np.linalg.solve(Khh, kst[..., None])[..., 0]                    # K^-1 k*
     mu = (sol * delta[:, j0:k]).sum(-1)
     var = np.maximum(sig[:, k] ** 2 - (sol * kst).sum(-1), 1e-12 * sig[:, k] ** 2)
