@@ -14,8 +14,9 @@ times each step's prior variance (the rollouts' rule for a slot the simulation d
 covering many lengthscales (the default 50 steps is 10 s at 5 Hz) the truncation changes nothing
 measurable.
 
-The covariance functions here are written out in NumPy on purpose: they are the truth against which the
-GPyTorch kernels of :mod:`bayes_cf.kernels` are tested, not a second copy of them.
+The covariances (:func:`truth_covariance`) are NumPy: the stationary forms of :mod:`bayes_cf.covariances`,
+white noise, and the Gibbs form written out here; they are the truth against which the GPyTorch kernels of
+:mod:`bayes_cf.kernels` are tested.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from bayes_cf import settings
+from bayes_cf.covariances import STATIONARY
 from bayes_cf.data.table import PairTable, validate_frame
 from bayes_cf.dynamics.idm import IDMParams, equilibrium_gap, idm_acceleration
 from bayes_cf.dynamics.state import integrate_step
@@ -98,11 +100,8 @@ def truth_covariance(kind: str, t1, t2, l1, l2, s1, s2):
     d = np.abs(np.asarray(t1, float) - np.asarray(t2, float))
     if kind == "white":
         return np.where(d < 1e-12, s1 * s2, 0.0)
-    if kind == "se":
-        return s1 * s2 * np.exp(-0.5 * d ** 2 / (l1 * l2))
-    if kind == "matern52":
-        r = np.sqrt(5.0) * d / np.sqrt(l1 * l2)
-        return s1 * s2 * (1.0 + r + r ** 2 / 3.0) * np.exp(-r)
+    if kind in STATIONARY:
+        return STATIONARY[kind](d, l1, s1, l2, s2)
     if kind == "gibbs":
         q = l1 ** 2 + l2 ** 2
         return s1 * s2 * np.sqrt(2.0 * l1 * l2 / q) * np.exp(-d ** 2 / q)

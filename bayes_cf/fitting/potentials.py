@@ -27,6 +27,7 @@ import math
 import numpy as np
 import torch
 
+from bayes_cf.covariances import with_lengthscale_derivative
 from bayes_cf.dynamics.idm import idm_partials
 
 __all__ = ["CLOSED_FORMS", "HierarchicalIDMPotential", "PooledIDMPotential", "potential_for", "supports"]
@@ -98,15 +99,8 @@ class _Likelihood:
         return idm_partials(None, None, self.v, v0, T, s0, a, b, self.delta, inv_s=self.inv_s, v_dv=self.v_dv)
 
     def _stationary(self, ell, sig):
-        r = self.r
-        if self.residual == "se":
-            k = sig * sig * np.exp(-0.5 * (r / ell) ** 2)
-            dk_dell = k * r * r / ell ** 3
-        else:  # Matérn-5/2
-            u = math.sqrt(5.0) * r / ell
-            e = np.exp(-u)
-            k = sig * sig * (1.0 + u + u * u / 3.0) * e
-            dk_dell = sig * sig * u * u * (1.0 + u) / (3.0 * ell) * e
+        """The kernel on the shared grid, ``dK / d ell`` and ``dK / d sigma``."""
+        k, dk_dell = with_lengthscale_derivative(self.residual, self.r, ell, sig)
         return k, dk_dell, 2.0 * k / sig
 
     def segment_ll(self, idm, kern, y=None, white_nugget2=None) -> np.ndarray:
