@@ -12,8 +12,8 @@ or over a seeded subsample of ``bayes.n_segments`` of them, an explicit option t
 (``segments.selection``) and the report state.
 
 The pieces: :mod:`bayes_cf.fitting.samplers` (the chains and the guide), :mod:`bayes_cf.fitting.potentials`
-(the closed-form potential the lean NUTS runs on), :mod:`bayes_cf.fitting.inference_data` (the ArviZ data
-and what is read from it).
+(the closed-form potential NUTS runs on with ``sampler = "lean"``), :mod:`bayes_cf.fitting.inference_data`
+(the ArviZ data and what is read from it).
 """
 
 from __future__ import annotations

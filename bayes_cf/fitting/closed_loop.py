@@ -3,8 +3,8 @@
 The paper trains by the one-step likelihood with the recorded context fed in (teacher forcing). With a
 smooth GP residual that likelihood is maximised by a nearly constant mean: conditioned on the recorded
 past, the residual interpolates smooth accelerations better than any function of the gap and closing speed
-does, so the network never needs to learn a response (measured on ``fhwa-hv``; see the README). In
-closed loop nothing then keeps a follower behind its leader.
+does, so the network need not learn a response (docs/results/demo.md). In closed loop nothing then keeps
+a follower behind its leader.
 
 ``objective = "closed_loop"`` (``[map]`` of the inference spec) adds, to the likelihood per observed step,
 ``rollout_weight`` times the free-running error of the model: from starts every ``rollout_every`` seconds
@@ -31,25 +31,22 @@ gap, speeding up when it has opened it, as a driver does. Without draws, a mean 
 off the recorded path (the perturbations of disturbance injection in imitation learning). Training draws
 come from the fit's seeded generator; validation uses the same draws every epoch (a fixed seed), so the
 early-stopping criterion stays comparable between epochs. ``rollout_residual = "zero"`` holds the residual
-at its unconditional mean, zero: the mean drives alone (what this term did before draws existed).
+at its unconditional mean, zero: the mean drives alone.
 
 The networks drive the rollouts in training mode, dropout on (``rollout_dropout = true``, the default).
 ``rollout_dropout = false`` switches dropout off while they drive, as they drive a simulation after the
 fit (evaluation mode switches dropout off, nothing else in these networks), so the term trains the
-controller that will drive rather than a randomly perturbed one. Measured on 5.3-5.9 hours of the
-IDM + Gibbs truth (two seeds, the README), it is no better: DeepAR + Gibbs and MLP + Gibbs move by as much
-as between seeds, and the MLP's platoon collided more on one seed. What helps is a network trained
-without dropout altogether (``[mean_options] dropout = 0``).
+controller that will drive rather than a randomly perturbed one. A network trained without dropout
+altogether is ``[mean_options] dropout = 0`` (what the choice did on synthetic truth:
+docs/results/closed-loop-training.md).
 
 Which epoch to keep is another question than what to train on. The squared error of single draws is
 the squared bias plus the spread of the simulated paths, so a model that damps the residual's
 perturbations lowers it even when its simulations are then too narrow. Early stopping therefore watches,
 by default, :func:`rollout_crps`: the CRPS of the free-running speed and gap over several residual draws
 per start, a proper score of the simulated distribution (``[map] selection = "crps"``, with
-``selection_draws`` draws; ``"objective"`` watches the training term). On 5.26 hours of the IDM + Gibbs
-truth the training term preferred epoch 5 over epoch 25 on the validation pairs (0.324 against 0.346,
-on each of six draw seeds), the CRPS preferred epoch 25 (0.248 against 0.258), and on the test pairs
-epoch 25's CRPS(v) and CRPS(s) were 5.6 % and 7.4 % lower.
+``selection_draws`` draws; ``"objective"`` watches the training term; the two compared:
+docs/results/closed-loop-training.md).
 """
 
 from __future__ import annotations

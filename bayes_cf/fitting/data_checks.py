@@ -3,9 +3,9 @@
 The multi-state likelihood explains the recorded speeds and positions through their observation noise.
 Records that satisfy the kinematic update exactly (positions integrated from speeds, as a simulation writes
 them) leave that noise without a lower bound: the likelihood grows without limit as the noise terms go to
-zero. Measured: NUTS on ten hours of such a synthetic truth returned a = 4.69 +- 0.01 for a true 1.0 with
-R-hat 1.01 (the chains agree on the wrong place). So NUTS and SVI refuse such records unless a noise term
-that carries the relation is held fixed; MAP, whose early stopping keeps the noise finite, warns.
+zero, and a sampler's chains can agree on a wrong posterior (docs/results/nuts.md). So NUTS and SVI refuse
+such records unless a noise term that carries the relation is held fixed; MAP, whose early stopping keeps
+the noise finite, warns.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The multi-state (a, v, p) Bayesian IDM's posterior in closed form, for the lean NUTS.
+"""The multi-state (a, v, p) Bayesian IDM's posterior in closed form, for Pyro's NUTS
+(``sampler = "lean"``).
 
 The likelihood is :class:`~bayes_cf.likelihoods.MultiStateGaussian`'s rank-one reduction: with
 ``c = [1, dt, dt^2/2]``, per-state noise ``s_i``, ``g = sum_i c_i^2 / s_i^2`` and ``w = sum_i c_i r_i / s_i^2``,

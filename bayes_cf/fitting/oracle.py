@@ -9,9 +9,10 @@ likelihood: the multi-state (a, v, p) likelihood with the truth's speed and posi
 and ``sigma_p`` when the truth adds both, else the acceleration-only likelihood, which is the truth's when
 speeds and positions are the exact integrals of the accelerations), so the oracle is an ordinary
 :class:`~bayes_cf.model.CarFollowingModel` that nothing learned.
-:func:`fit_oracle` splits the data exactly as a fit with the same inference spec and seed does and saves
-the model, so that ``evaluate_run``, the grid and the report roll it out from the same starts by the same
-protocol as every fitted model: the row every other model is measured against.
+:func:`fit_oracle` fits nothing: it splits the data exactly as a fit with the same inference spec and seed
+does and writes that model as a run folder, so that ``evaluate_run``, the grid and the report roll it out
+from the same starts by the same protocol as every fitted model: the row every other model is measured
+against.
 """
 
 from __future__ import annotations
@@ -72,8 +73,10 @@ def oracle_likelihood_note(truth: dict) -> str | None:
 
 def fit_oracle(inference_spec: InferenceSpec, data: PairTable, out_dir=None, seed: int = 0, quiet: bool = True,
                overwrite: bool = False, lock: bool = True):
-    """Write the oracle of ``data`` into ``out_dir`` as a fit (``model.pt``, ``fit.json``); returns a
-    :class:`~bayes_cf.fitting.FitResult` with ``stopped = "oracle"`` and no history.
+    """Write the truth's model (:func:`oracle_spec`) into ``out_dir`` as a run folder (``model.pt``,
+    ``fit.json``), so that it is evaluated like a fit. Nothing is fitted: no parameter is estimated and no
+    optimiser runs. Returns a :class:`~bayes_cf.fitting.FitResult` with ``stopped = "oracle"`` and no
+    history.
 
     The split is ``inference_spec.split`` with ``seed``, as :func:`~bayes_cf.fitting.fit_map` makes it, so
     the oracle's test pairs are the fitted models' test pairs.

@@ -20,8 +20,7 @@ class MLPMean(nn.Module):
     hidden, depth : int
         Width and number of SiLU hidden layers.
     dropout : float
-        After each hidden layer (default 0: the paper gives dropout for DeepAR only, and an MLP trained with
-        0.1 drove its platoon into collisions more often under the closed-loop objective; README).
+        After each hidden layer (default 0; the paper gives dropout for DeepAR only).
     head_hidden : int
     gap_input : {"linear", "log"}
         The gap as input: standardised (the paper) or its log standardised (:class:`ContextScaler`).

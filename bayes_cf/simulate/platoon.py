@@ -8,7 +8,7 @@ together with :func:`~bayes_cf.dynamics.integrate_step`. Followers start at the 
 model's own equilibrium gap (the gap at which its mean acceleration is closest to zero at that speed,
 found on a grid; the IDM's closed form for the IDM). With ``conditioning="exact"`` (the default) their
 residuals start with no history (a draw of the stationary process); with ``"paper"`` from a history of
-zeros observed with the nugget, as before.
+zeros observed with the nugget.
 """
 
 from __future__ import annotations
