@@ -340,7 +340,7 @@ def _is(value, types) -> bool:
 _SPEC = {"name": Key(str), "mean": Key(str), "residual": Key(str), "likelihood": _optional(str)}
 #: ``fit.json`` of a run folder (``bayes-cf fit``, the grid's cells).
 FIT_SCHEMA = {
-    "format": _optional(int),
+    "format": Key(int),
     "model_spec": Key(dict, keys=_SPEC),
     "inference_spec": Key(dict, keys={"method": Key(str)}),
     "seed": Key(int),
@@ -426,9 +426,10 @@ def read_record(path, what: str | None = None) -> dict:
     what = what or name
     obj = read_json(path, what)
     if path.name == "fit.json":
-        fmt = obj.get("format", FIT_FORMAT)
+        fmt = obj.get("format")
         if fmt != FIT_FORMAT:
-            raise DataError(path, f"key 'format' is {fmt!r}: this {what} was written by another version of "
+            said = repr(fmt) if "format" in obj else "missing"
+            raise DataError(path, f"key 'format' is {said}: this {what} was written by another version of "
                                   f"bayes_cf (this one reads format {FIT_FORMAT}); {remedy}")
     return check_schema(obj, schema, path, what, remedy)
 

@@ -363,3 +363,17 @@ def test_svi_draws_say_nothing_of_the_expected_jitter():
         warnings.simplefilter("always", JitterWarning)
         fit_bayes(load_model_spec(MODELS_DIR / "idm-se.toml"), inf, load("fhwa-hv"), seed=0, quiet=True)
     assert not [w for w in caught if issubclass(w.category, JitterWarning)]
+
+
+def test_a_posterior_with_another_observed_variable_is_refused_in_one_line():
+    """The observed variable is the model's site (``accel`` or ``avp``); another name is a posterior of
+    another version of the code, refused with what to do."""
+    import arviz as az
+
+    from bayes_cf.errors import DataError
+    from bayes_cf.fitting.inference_data import observed_name
+
+    assert observed_name(az.from_dict(log_likelihood={"accel": np.zeros((1, 4, 3))})) == "accel"
+    assert observed_name(az.from_dict(log_likelihood={"avp": np.zeros((1, 4, 3))})) == "avp"
+    with pytest.raises(DataError, match="'obs'.*another version of bayes_cf; refit"):
+        observed_name(az.from_dict(log_likelihood={"obs": np.zeros((1, 4, 3))}))

@@ -598,13 +598,19 @@ def test_a_model_file_of_another_fit(finished_run, other_fit, tmp_path, change, 
     assert not (tmp_path / "e").exists()
 
 
-def test_a_model_file_without_the_inference_spec_is_read_by_the_rule(finished_run, tmp_path):
-    """A model file that stores no inference spec (written before model files stored it) is compared on what
-    it stores: it evaluates."""
+@pytest.mark.parametrize("key,words", [
+    ("inference_spec", ["another", "inference spec differs"]),
+    ("seed", ["another", "seed differs"]),
+    ("format", ["another version of bayes_cf", "format None"]),
+    ("state", ["not bayes_cf's", "no state"]),
+])
+def test_a_model_file_missing_a_record_is_refused(finished_run, tmp_path, key, words):
+    """Every model file records its format, specs, seed and data: one without one of them is refused in
+    one line, not read by another rule."""
     run = _copy(finished_run, tmp_path / "run")
-    _edit_model(run / "model.pt", lambda b: b.pop("inference_spec", None))
-    ok = cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4")
-    assert ok.returncode == 0, ok.stderr
+    _edit_model(run / "model.pt", lambda b: b.pop(key))
+    refused(cli("evaluate", run, "--data", "fhwa-hv", "--out", tmp_path / "e", "--samples", "4"), "model.pt", *words)
+    assert not (tmp_path / "e").exists()
 
 
 # -- files that are not what they claim to be -----------------------------------------------------------------
@@ -712,7 +718,8 @@ def _set(path, value):
 
 
 FIT_DAMAGE = [
-    ("empty", lambda rec: rec.clear(), ["key 'model_spec' is missing"]),
+    ("empty", lambda rec: rec.clear(), ["key 'format' is missing", "another version of bayes_cf"]),
+    ("no-spec", _set("model_spec", KeyError), ["key 'model_spec' is missing"]),
     ("seed-null", _set("seed", None), ["key 'seed' is null"]),
     ("seed-text", _set("seed", "zero"), ["key 'seed' is a string, not an integer"]),
     ("seed-bool", _set("seed", True), ["key 'seed' is a true/false"]),

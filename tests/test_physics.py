@@ -165,12 +165,12 @@ def test_training_range_and_the_default_leader():
     assert pl.info["leader_speeds"] == [lead.v_low, lead.v_high] and 0 <= pl.info["outside_training_share"] <= 1
 
 
-def test_old_checkpoints_without_the_training_range_still_load(tmp_path):
+def test_a_state_without_the_training_range_does_not_load():
+    """The training range is part of every saved model (``load_fitted`` turns this into a one-line error)."""
     m = _idm()
     state = {k: v for k, v in m.state_dict().items() if not k.endswith("quantiles")}
-    m2 = _idm()
-    m2.load_state_dict(state)
-    assert torch.isnan(m2.mean.scaler.quantiles).all()
+    with pytest.raises(RuntimeError, match="quantiles"):
+        _idm().load_state_dict(state)
 
 
 

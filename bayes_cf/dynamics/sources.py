@@ -79,8 +79,8 @@ TRUTHS = {
                                                            sigma_fn=gibbs_sigma), "nugget": 0.1},
 }
 OPTIONS = {"hours": 10.0, "seed": 0, "sigma_v": 0.0, "sigma_p": 0.0}
-#: Options that are left out of a source's label and cache key at their default, so that adding them did not
-#: rename (or re-simulate) the tables made before.
+#: Options that are left out of a source's label and cache key at their default: a table's name states only
+#: the observation noise it adds.
 _QUIET_DEFAULTS = ("sigma_v", "sigma_p")
 
 

@@ -233,14 +233,14 @@ def _at_posterior_mean(model: CarFollowingModel, idata) -> None:
 
 
 def _write(out_dir: Path, model, idata, diag, model_spec, inference_spec, data, seed, split, batch) -> None:
-    from bayes_cf.fitting.map import fitted_parameters
+    from bayes_cf.fitting.map import FORMAT as MODEL_FORMAT, fitted_parameters
 
     bs = inference_spec.bayes
     run = RunFolder(out_dir)
     write_netcdf(idata, run.posterior)
     atomic_write_json(run.diagnostics, diag)
     atomic_torch_save(run.model, {
-        "format": 1, "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),
+        "format": MODEL_FORMAT, "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),
         "dt": model.dt, "state": model.state_dict(), "data_hash": data.content_hash(), "seed": seed, "best_epoch": 0})
     atomic_write_json(run.fit, {
         "format": FIT_FORMAT, "model_spec": model_spec.to_dict(), "inference_spec": inference_spec.to_dict(),

@@ -19,6 +19,7 @@ from bayes_cf.errors import DataError, SpecError
 from bayes_cf.fitting.potentials import potential_for, supports
 from bayes_cf.fitting.samplers import bayes_model, is_latent
 from bayes_cf.means import IDM_PARAMS
+from bayes_cf.model.car_following import SITE_ACCEL, SITE_STATES
 from bayes_cf.model.priors import Priors
 
 __all__ = ["compare_fits", "diagnostics", "inference_data", "loo_by_group", "observed_name", "posterior_draws",
@@ -29,11 +30,13 @@ NAMED = (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0", "sigma_v", "sigma_p")
 
 
 def observed_name(idata) -> str:
-    """The observed variable of a stored posterior (``accel`` or ``avp``; ``obs`` in posteriors written
-    before the models shared one site name)."""
+    """The observed variable of a stored posterior: the model's site, ``accel`` or ``avp``."""
     names = list(idata.log_likelihood.data_vars)
     if len(names) != 1:
         raise DataError("posterior", f"expected one observed variable in log_likelihood, found {names}")
+    if names[0] not in (SITE_ACCEL, SITE_STATES):
+        raise DataError("posterior", f"its observed variable is {names[0]!r}, not {SITE_ACCEL!r} or {SITE_STATES!r}: "
+                                     "written by another version of bayes_cf; refit into a new folder")
     return names[0]
 
 

@@ -362,7 +362,11 @@ def _resume(ck_path: Path, model, opt, gen, identity: dict, log) -> _TrainState:
     """Load a matching checkpoint into the model, the optimiser and the RNGs; the state it was saved in."""
     from bayes_cf.runfolder import torch_load
 
-    ck = torch_load(ck_path, "checkpoint", required=("model", "optimizer", "epoch", "history", "best_state"))
+    ck = torch_load(ck_path, "checkpoint", required=("format", "model", "optimizer", "epoch", "history", "best_state",
+                                                      "optimizer_steps", "lr_scale"))
+    if ck["format"] != FORMAT:
+        raise DataError(ck_path, f"this checkpoint was written by another version of bayes_cf (format {ck['format']!r}; "
+                                 f"this one reads format {FORMAT}); remove it to start the fit afresh")
     _check_resume(ck, identity, ck_path)
     try:
         model.load_state_dict(ck["model"])
@@ -376,8 +380,7 @@ def _resume(ck_path: Path, model, opt, gen, identity: dict, log) -> _TrainState:
     history = list(ck["history"])
     state = _TrainState(best_state=ck["best_state"], history=history, best_val=ck["best_val"],
                         best_epoch=ck["best_epoch"], bad=ck["bad_epochs"], epoch=ck["epoch"],
-                        opt_steps=int(ck.get("optimizer_steps", sum(r.get("optimizer_steps", 0) for r in history))),
-                        lr_scale=float(ck.get("lr_scale", 1.0)))
+                        opt_steps=int(ck["optimizer_steps"]), lr_scale=float(ck["lr_scale"]))
     _log(log, f"resumed from {ck_path} after epoch {state.epoch}")
     return state
 
@@ -589,7 +592,7 @@ def load_fitted(path, spec: ModelSpec | None = None, record: dict | None = None)
     blob = torch_load(path, "fitted model", required=("model_spec", "dt", "state"))
     if not isinstance(blob["model_spec"], dict):
         raise DataError(path, "this fitted model is not bayes_cf's (its model_spec is not a table); refit")
-    if blob.get("format", FORMAT) != FORMAT:
+    if blob.get("format") != FORMAT:
         raise DataError(path, f"this fitted model was written by another version of bayes_cf (format "
                               f"{blob.get('format')!r}; this one reads format {FORMAT}); refit into a new folder")
     if record is not None:
@@ -619,19 +622,15 @@ def check_model_record(blob: dict, record: dict, path) -> None:
     """Refuse (:class:`~bayes_cf.errors.DataError`) a model file whose fit is not the one ``record``
     (``fit.json``) describes.
 
-    The model spec and the step are compared always; the inference spec, the seed, the data hash and the
-    best epoch where the model file stores them (a model file that stores no inference spec is compared on
-    the rest, and so loads as before).
+    Compared: the model spec, the inference spec, the seed, the data hash, the step, and the best epoch
+    where ``record`` gives one.
     """
     data = record.get("data") or {}
-    pairs = [("model spec", _plain(blob["model_spec"]), record.get("model_spec"))]
-    if "inference_spec" in blob:
-        pairs.append(("inference spec", _plain(blob["inference_spec"]), record.get("inference_spec")))
-    if "seed" in blob:
-        pairs.append(("seed", blob["seed"], record.get("seed")))
-    if "data_hash" in blob:
-        pairs.append(("data", blob["data_hash"], data.get("hash")))
-    if "best_epoch" in blob and "best_epoch" in record:
+    pairs = [("model spec", _plain(blob["model_spec"]), record.get("model_spec")),
+             ("inference spec", _plain(blob.get("inference_spec")), record.get("inference_spec")),
+             ("seed", blob.get("seed"), record.get("seed")),
+             ("data", blob.get("data_hash"), data.get("hash"))]
+    if "best_epoch" in record:
         pairs.append(("best epoch", blob["best_epoch"], record.get("best_epoch")))
     differ = [what for what, mine, theirs in pairs if mine != theirs]
     try:

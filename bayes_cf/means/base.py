@@ -78,11 +78,6 @@ class ContextScaler(nn.Module):
         self.quantiles.copy_(torch.quantile(flat[:: max(1, flat.shape[0] // 200_000)], levels, dim=0))
         return self
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # a model saved before the quantiles were kept: their range is unknown (NaN)
-        state_dict.setdefault(prefix + "quantiles", torch.full((len(QUANTILE_LEVELS), 3), float("nan")))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
     def forward(self, context: torch.Tensor) -> torch.Tensor:
         return (self.features(context) - self.loc.to(context)) / self.scale.to(context)
 

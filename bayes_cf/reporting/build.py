@@ -238,10 +238,8 @@ def _feature(records: list) -> dict | None:
 
 
 def _kind(diag: dict) -> str | None:
-    """A degenerate mean's kind; records written before kinds existed are judged by their spread."""
-    from bayes_cf.model.diagnostics import degenerate_kind
-
-    return diag.get("degenerate_kind") or degenerate_kind(diag.get("degenerate"), diag.get("spread_ratio"))
+    """A degenerate mean's kind (``None`` for a mean that is not degenerate)."""
+    return diag.get("degenerate_kind")
 
 
 def _means_section(rep: Report, rows: list):
@@ -541,7 +539,7 @@ def _selection(record: dict) -> str:
     m = inf.get("map") or {}
     if m.get("objective", "likelihood") != "closed_loop":
         return "validation NLL"
-    watched = "rollout CRPS" if m.get("selection", "objective") == "crps" else "rollout term"  # absent: older fits
+    watched = "rollout CRPS" if m.get("selection") == "crps" else "rollout term"
     rw = float(m.get("rollout_weight", 1.0))
     watched = watched if rw == 1 else f"{rw:g} x {watched}"
     w = float(m.get("selection_nll_weight", 1.0))
