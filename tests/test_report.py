@@ -206,20 +206,18 @@ def test_the_report_tells_a_constant_mean_from_an_uninformative_one():
     """A mean that hardly varies and one that varies without tracking the record get different warnings."""
     from bayes_cf.reporting.build import Report, _means_section
 
-    def diag(ev, spread, kind="absent"):
-        d = {"rmse": 0.8, "explained_variance": ev, "spread_ratio": spread, "correlation": 0.2, "slope_gap": 0.01,
-             "slope_closing_speed": -0.3, "degenerate": ev < 0.05 or spread < 0.1}
-        if kind != "absent":
-            d["degenerate_kind"] = kind
-        return d
+    def diag(ev, spread, kind):
+        return {"rmse": 0.8, "explained_variance": ev, "spread_ratio": spread, "correlation": 0.2, "slope_gap": 0.01,
+                "slope_closing_speed": -0.3, "degenerate": ev < 0.05 or spread < 0.1, "degenerate_kind": kind}
 
     rep = Report("t")
     rows = [("flat", diag(0.001, 0.004, "constant")), ("wiggly", diag(-0.14, 0.67, "uninformative")),
-            ("good", diag(0.6, 0.8, None)), ("old-flat", diag(0.0, 0.002)), ("old-wiggly", diag(-0.1, 0.5))]
+            ("good", diag(0.6, 0.8, None)), ("flat-2", diag(0.0, 0.002, "constant")),
+            ("wiggly-2", diag(-0.1, 0.5, "uninformative"))]
     _means_section(rep, rows)
     md, _ = rep.markdown("files")
-    assert "**Warning: 2 constant means** (flat, old-flat)" in md
-    assert "**Warning: 2 uninformative means** (wiggly, old-wiggly)" in md
+    assert "**Warning: 2 constant means** (flat, flat-2)" in md
+    assert "**Warning: 2 uninformative means** (wiggly, wiggly-2)" in md
     table = md.split("teacher-forced mean diagnostics")[1]
     assert "| flat |" in table and "**constant**" in table and "**uninformative**" in table
     assert re.search(r"\| good \|.*\| no \|", table)
