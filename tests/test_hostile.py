@@ -211,7 +211,7 @@ def _copy(run, dst):
 
 
 @pytest.mark.parametrize("name,content,words", [
-    ("fit.json", "{}", ["fit.json", "key 'model_spec' is missing"]),
+    ("fit.json", "{}", ["fit.json", "key 'format' is missing"]),
     ("fit.json", "{broken", ["fit.json", "damaged"]),
     ("fit.json", "[]", ["fit.json", "not bayes_cf's"]),
     ("model.pt", b"\x00\x01garbage" * 50, ["model.pt", "damaged"]),
