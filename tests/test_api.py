@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -109,7 +110,9 @@ def test_az_compare_takes_a_map_fit_beside_nuts(quick_demo):
     assert point.log_likelihood[site].shape[2:] == post.log_likelihood[site].shape[2:]
     assert list(point.log_likelihood["pair"].values) == list(post.log_likelihood["pair"].values)
     np.testing.assert_array_equal(point.observed_data[site].values, post.observed_data[site].values)
-    table = az.compare({"map": point, "nuts": post}, ic="waic")
+    with warnings.catch_warnings():   # WAIC's own caution on the tiny quick-demo posterior: not what is tested
+        warnings.simplefilter("ignore", UserWarning)
+        table = az.compare({"map": point, "nuts": post}, ic="waic")
     assert set(table.index) == {"map", "nuts"} and table.loc["map", "p_waic"] == 0.0
 
 
