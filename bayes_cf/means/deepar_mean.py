@@ -7,7 +7,10 @@ from torch import nn
 
 from bayes_cf.means.base import ContextScaler, MeanOutput, AccelScaleHeads
 
-__all__ = ["DeepARMean"]
+__all__ = ["DeepARMean", "DROPOUT_AT"]
+
+#: Where DeepAR's dropout applies: between stacked LSTM layers only, or on the LSTM's output as well.
+DROPOUT_AT = ("layers", "output")
 
 
 class DeepARMean(nn.Module):
@@ -23,7 +26,13 @@ class DeepARMean(nn.Module):
     layers : int
         LSTM layers (the paper: 1).
     dropout : float
-        Dropout on the LSTM output (the paper: 0.1).
+        The dropout rate (the paper: 0.1), applied where ``dropout_at`` says.
+    dropout_at : {"layers", "output"}
+        ``"layers"``: between stacked LSTM layers, where DeepAR's reference implementation (GluonTS) applies
+        its rate, so a one-layer LSTM trains without dropout. ``"output"``: also on ``h_t`` before the heads,
+        which puts independent noise into every step's mean acceleration: a smooth residual cannot absorb it
+        and the nugget is small, so under the one-step likelihood the mean head learns to ignore ``h_t``
+        (a constant mean; see the documentation's results, *DeepAR's learning*).
     head_hidden : int
         Hidden units of each head.
     gap_input : {"linear", "log"}
@@ -36,12 +45,15 @@ class DeepARMean(nn.Module):
     #: The least warm-up :meth:`forward` accepts (the LSTM's state starts at zero, so any).
     min_warmup = 0
 
-    def __init__(self, hidden: int = 64, layers: int = 1, dropout: float = 0.1, head_hidden: int = 32,
-                 gap_input: str = "linear", init_lengthscale: float = 1.0, init_sigma: float = 0.3):
+    def __init__(self, hidden: int = 64, layers: int = 1, dropout: float = 0.1, dropout_at: str = "layers",
+                 head_hidden: int = 32, gap_input: str = "linear", init_lengthscale: float = 1.0,
+                 init_sigma: float = 0.3):
         super().__init__()
+        if dropout_at not in DROPOUT_AT:
+            raise ValueError(f"dropout_at must be one of {', '.join(DROPOUT_AT)}, got {dropout_at!r}")
         self.scaler = ContextScaler(gap_input)
         self.lstm = nn.LSTM(3, hidden, layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
-        self.drop = nn.Dropout(dropout)
+        self.drop = nn.Dropout(dropout) if dropout_at == "output" else nn.Identity()
         self.heads = AccelScaleHeads(hidden, head_hidden, init_lengthscale, init_sigma)
 
     def forward(self, context: torch.Tensor, warmup: int = 0) -> MeanOutput:

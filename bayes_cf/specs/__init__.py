@@ -83,7 +83,8 @@ METHODS = ("map", "nuts", "svi", "oracle")
 
 #: Hyperparameters each mean accepts, with defaults (the paper's where it gives them).
 MEAN_KEYS = {
-    "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "head_hidden": 32, "gap_input": "linear"},
+    "deepar": {"hidden": 64, "layers": 1, "dropout": 0.1, "dropout_at": "layers", "head_hidden": 32,
+               "gap_input": "linear"},
     "mlp": {"delay": 10, "hidden": 64, "depth": 2, "dropout": 0.0, "head_hidden": 32, "gap_input": "linear"},
     "idm": {"v0": 30.0, "T": 1.2, "s0": 2.0, "a": 1.0, "b": 1.5, "delta": 4.0, "context_hidden": 16,
             "scales": "network"},
@@ -442,6 +443,12 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
         if opts["gap_input"] not in GAP_INPUTS:
             raise SpecError(origin, f"must be one of {', '.join(GAP_INPUTS)}, got {opts['gap_input']!r}",
                             key="mean_options.gap_input")
+    if "dropout_at" in opts:
+        from bayes_cf.means.deepar_mean import DROPOUT_AT
+
+        if opts["dropout_at"] not in DROPOUT_AT:
+            raise SpecError(origin, f"must be one of {', '.join(DROPOUT_AT)}, got {opts['dropout_at']!r}",
+                            key="mean_options.dropout_at")
     if "dropout" in opts and not 0 <= opts["dropout"] < 1:
         raise SpecError(origin, f"must be in [0, 1), got {opts['dropout']}", key="mean_options.dropout")
     for k in SIZE_KEYS:
