@@ -131,13 +131,16 @@ def test_the_selection_crps_is_the_fair_crps_of_reference_rollouts(truth_table, 
         rollout_crps(model, batch, 25, 20, draws=1)
 
 
-@pytest.mark.parametrize("name", ["deepar-gibbs", "mlp-gibbs"])
-def test_the_networks_drive_the_rollouts_with_dropout_off_when_asked(truth_table, name):
+@pytest.mark.parametrize("name, options", [("deepar-gibbs", {"dropout_at": "output"}),
+                                           ("deepar-gibbs", {"layers": 2}), ("mlp-gibbs", {})],
+                         ids=["deepar-output", "deepar-two-layers", "mlp"])
+def test_the_networks_drive_the_rollouts_with_dropout_off_when_asked(truth_table, name, options):
     """With ``dropout=False`` a network in training mode drives the rollouts as in evaluation mode (dropout
-    off, as a simulation drives it) and is left in training mode; by default dropout stays on."""
+    off, as a simulation drives it) and is left in training mode; by default dropout stays on. DeepAR's
+    dropout acts on its output (``dropout_at = "output"``) or, as shipped, between two LSTM layers."""
     torch.manual_seed(0)
     spec = load_model_spec(MODELS / f"{name}.toml")
-    spec = replace(spec, mean_options={**spec.mean_options, "dropout": 0.5})
+    spec = replace(spec, mean_options={**spec.mean_options, "dropout": 0.5, **options})
     model = CarFollowingModel(spec, truth_table.dt)
     batch = _batch(truth_table)
     model.mean.scaler.fit(batch.context)

@@ -65,3 +65,17 @@ def test_dropout_on_the_lstm_output_keeps_deepar_from_learning(smooth_truth, map
     spec = replace(spec, mean_options={**spec.mean_options, "dropout_at": "output"})
     nll, explained, _ = _fit(spec, map_spec, smooth_truth)
     assert nll > mlp[0] + NLL_TOLERANCE and explained < MOST, (nll, mlp[0], explained)
+
+
+def test_the_shipped_one_layer_lstm_trains_without_dropout_and_output_dropout_is_an_option():
+    import torch
+
+    from bayes_cf.means import make_mean
+
+    spec = load_model_spec("deepar-gibbs")
+    context = torch.rand(4, 30, 3) * torch.tensor([30.0, 2.0, 20.0])
+    mean = make_mean(spec).train()
+    torch.testing.assert_close(mean(context, 10).a, mean.eval()(context, 10).a, rtol=0, atol=0)
+    output = make_mean(replace(spec, mean_options={**spec.mean_options, "dropout_at": "output"})).train()
+    torch.manual_seed(0)
+    assert not torch.equal(output(context, 10).a, output(context, 10).a)   # fresh units dropped each call

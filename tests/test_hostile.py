@@ -95,6 +95,10 @@ def test_cli_values_past_their_bounds(args, words, tmp_path):
 SPEC_PROBES = [
     ('name="x"\nmean="mlp"\nresidual="se"\n[mean_options]\ndropout=1.5\n', ["mean_options.dropout", "[0, 1)"]),
     ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\ndropout=1.0\n', ["mean_options.dropout"]),
+    ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\ndropout_at="heads"\n',
+     ["mean_options.dropout_at", "layers, output"]),
+    ('name="x"\nmean="mlp"\nresidual="se"\n[mean_options]\ndropout_at="layers"\n',
+     ["mean_options.dropout_at", "unknown key"]),
     ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\nhidden=0\n', ["mean_options.hidden", "between 1"]),
     ('name="x"\nmean="mlp"\nresidual="se"\n[mean_options]\ndelay=0\n', ["mean_options.delay", "between 1"]),
     ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\nhidden=99999999999999\n', ["hidden", "at most"]),
