@@ -1,10 +1,10 @@
-"""DeepAR learns the mean the MLP learns: the shipped specs on a smooth synthetic truth (issue #37).
+"""DeepAR learns the mean the MLP learns: the shipped specs on a smooth synthetic truth.
 
 The truth's mean is the IDM and its residual a smooth SE process (l = 1.5 s, sigma 0.3 m/s^2) with a nugget
 of 0.02 m/s^2, stop-and-go leaders included. Under the paper's one-step likelihood the shipped DeepAR + Gibbs
 and MLP + Gibbs must reach validation NLLs within ``NLL_TOLERANCE`` nats per step of each other and both
 explain most of the true mean's variance teacher-forced. With dropout on the LSTM's output
-(``dropout_at = "output"``) DeepAR's mean stays near constant on this truth (and constant on the bundled
+(``dropout_at = "output"``) DeepAR's mean learns far less on this truth (and stays constant on the bundled
 records): the same test on that variant shows the criterion tells the two apart.
 """
 
