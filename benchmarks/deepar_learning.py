@@ -41,6 +41,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from bayes_cf.specs import RESIDUALS
 from common import emit
 
 VARIANTS = ("shipped", "output", "output+lr1e-2", "output+wd0", "output+noclip", "output+headinit",
@@ -205,9 +206,7 @@ def run_one(job) -> dict:
                 mean.scaler.loc.zero_()
                 mean.scaler.scale.fill_(1.0)
         held["model"] = model
-        groups = [{"params": model.network_parameters(), "weight_decay": ms.weight_decay, "lr": ms.lr},
-                  {"params": model.physical_parameters(), "weight_decay": 0.0, "lr": ms.physical_lr}]
-        return model, torch.optim.Adam(groups, lr=ms.lr)
+        return model, fm.optimiser_for(model, ms)  # afresh: a layer norm adds parameters
 
     def clip(params, max_norm, *args, **kwargs):
         model = held["model"]
@@ -254,7 +253,7 @@ def main():
     ap.add_argument("--data", default="smooth", help="smooth (the IDM + SE truth) or a bundled set (fhwa-hv)")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), type=_variant,
                     help=f"names joining parts with + ({', '.join(PARTS)}); default: {' '.join(VARIANTS)}")
-    ap.add_argument("--residuals", nargs="+", default=["gibbs"], choices=("gibbs", "matern52", "se", "white"))
+    ap.add_argument("--residuals", nargs="+", default=["gibbs"], choices=RESIDUALS)
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--epochs", type=int, default=None,
                     help="epochs per fit (default: 6 on the smooth truth, the spec's early stopping otherwise)")

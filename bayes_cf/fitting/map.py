@@ -352,10 +352,15 @@ def _model_and_optimiser(model_spec: ModelSpec, ms, train, dt: float):
     """A fresh model scaled to the training contexts, and Adam with weight decay on the networks only."""
     model = CarFollowingModel(model_spec, dt)
     model.mean.scaler.fit(_normalisation_rows(train))
+    return model, optimiser_for(model, ms)
+
+
+def optimiser_for(model: CarFollowingModel, ms) -> torch.optim.Adam:
+    """Adam over ``model``'s two parameter groups: the networks' (with weight decay) and the physical ones."""
     nets, physical = _start_lrs(ms)
     groups = [{"params": model.network_parameters(), "weight_decay": ms.weight_decay, "lr": nets},
               {"params": model.physical_parameters(), "weight_decay": 0.0, "lr": physical}]
-    return model, torch.optim.Adam(groups, lr=nets)
+    return torch.optim.Adam(groups, lr=nets)
 
 
 def _resume(ck_path: Path, model, opt, gen, identity: dict, log) -> _TrainState:
