@@ -1,0 +1,137 @@
+"""Intervals over test pairs and paired comparisons, against naive references and by their coverage."""
+
+import itertools
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bayes_cf.evaluation.intervals import (best_distinguishable, holm, pair_scores, paired_comparisons,
+                                           score_intervals, sign_flip_pvalue)
+
+
+def _scores(values: dict, starts: dict, seeds=(0,), metric="CRPS", state="v"):
+    """A tidy table: ``values[model][pair]`` is the score of every start of that pair (plus a seed offset)."""
+    rows = []
+    for model, per_pair in values.items():
+        mean, residual = model.split("-")
+        for pair, v in per_pair.items():
+            for seed in seeds:
+                for k in range(starts[pair]):
+                    rows.append((model, mean, residual, "map", "conditioned", pair, k, seed, state, metric,
+                                 v + 0.1 * seed + 0.01 * k))
+    return pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "mode", "pair", "start", "seed",
+                                       "state", "metric", "value"])
+
+
+def test_pair_scores_and_the_weighted_mean_equal_a_loop():
+    rng = np.random.default_rng(1)
+    starts = {f"p{i}": int(rng.integers(1, 6)) for i in range(7)}
+    values = {"idm-se": {p: float(rng.normal()) for p in starts}, "mlp-white": {p: float(rng.normal()) for p in starts}}
+    scores = _scores(values, starts, seeds=(0, 1))
+    per = pair_scores(scores)
+    for r in per.itertuples():
+        rows = scores[(scores["model"] == r.model) & (scores["pair"] == r.pair)]
+        assert r.value == pytest.approx(rows.groupby("seed")["value"].mean().mean())
+        assert r.starts == starts[r.pair] and r.seeds == 2
+    iv = score_intervals(scores)
+    for r in iv.itertuples():
+        rows = scores[scores["model"] == r.model]
+        assert r.value == pytest.approx(rows["value"].mean())  # the mean over starts, as Table 3 reports
+        assert r.n_pairs == 7 and r.seeds == 2
+        assert r.seed_sd == pytest.approx(rows.groupby("seed")["value"].mean().std())
+        assert r.ci_low < r.value < r.ci_high
+        # the cluster-robust standard error, written out
+        p = per[per["model"] == r.model]
+        w, x = p["starts"].to_numpy(float), p["value"].to_numpy(float)
+        m = (w * x).sum() / w.sum()
+        assert r.se == pytest.approx(np.sqrt(7 / 6 * np.sum((w * (x - m)) ** 2)) / w.sum())
+
+
+def test_intervals_are_reproducible_and_do_not_move_when_a_model_joins():
+    starts = {f"p{i}": 3 for i in range(6)}
+    rng = np.random.default_rng(2)
+    a = {"idm-se": {p: float(rng.normal()) for p in starts}}
+    b = {**a, "deepar-gibbs": {p: float(rng.normal()) for p in starts}}
+    one, two = score_intervals(_scores(a, starts)), score_intervals(_scores(b, starts))
+    pd.testing.assert_frame_equal(one, score_intervals(_scores(a, starts)))
+    assert two.set_index("model").loc["idm-se", "ci_low"] == pytest.approx(one.iloc[0]["ci_low"], rel=1e-12)
+
+
+def test_sign_flip_pvalue_equals_enumeration():
+    rng = np.random.default_rng(3)
+    for n in (1, 4, 9):
+        d, w = rng.normal(0.3, 1.0, n), rng.integers(1, 5, n).astype(float)
+        obs = abs((w * d).sum())
+        count = sum(abs(sum(s * wi * di for s, wi, di in zip(signs, w, d))) >= obs - 1e-12
+                    for signs in itertools.product((-1, 1), repeat=n))
+        assert sign_flip_pvalue(d, w) == pytest.approx(count / 2 ** n)
+    assert sign_flip_pvalue(np.ones(5)) == pytest.approx(2 / 32)  # only all-plus and all-minus are as extreme
+    big = sign_flip_pvalue(np.ones(30), rng=np.random.default_rng(0))
+    assert 0 < big < 1e-3
+
+
+def test_holm_equals_its_definition():
+    p = np.array([0.01, 0.04, 0.03, 0.005, np.nan])
+    got = holm(p)
+    order = np.argsort(p[:4])
+    ref = np.empty(4)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (4 - rank) * p[i]))
+        ref[i] = running
+    np.testing.assert_allclose(got[:4], ref)
+    assert np.isnan(got[4])
+
+
+def test_paired_comparison_of_two_models():
+    starts = {f"p{i}": 2 + i % 3 for i in range(12)}
+    rng = np.random.default_rng(4)
+    base = {p: float(rng.normal(1.0, 0.3)) for p in starts}
+    values = {"idm-se": base, "mlp-gibbs": {p: v + 0.5 + 0.05 * rng.normal() for p, v in base.items()},
+              "deepar-gibbs": {p: v + 0.02 * rng.normal() for p, v in base.items()}}
+    comp = paired_comparisons(_scores(values, starts))
+    assert len(comp) == 3
+    assert (comp["difference"] <= 0).all()  # the better of each two is a
+    row = comp[(comp["a"] == "idm-se") & (comp["b"] == "mlp-gibbs")].iloc[0]
+    assert row["difference"] == pytest.approx(-0.5, abs=0.05) and row["verdict"] == "a better"
+    assert row["a_wins"] == 1.0 and row["n_pairs"] == 12 and row["p_value"] == pytest.approx(2 / 2 ** 12)
+    assert row["ci_low"] < row["difference"] < row["ci_high"] < 0
+    tie = comp[comp["a"].isin(["idm-se", "deepar-gibbs"]) & comp["b"].isin(["idm-se", "deepar-gibbs"])].iloc[0]
+    assert tie["verdict"] == "not distinguishable" and tie["ci_low"] < 0 < tie["ci_high"]
+    assert (comp["p_holm"] >= comp["p_value"]).all()
+    ref = paired_comparisons(_scores(values, starts), reference="mlp-gibbs")
+    assert set(ref["a"]) == {"mlp-gibbs"} and len(ref) == 2
+    # only the pairs both models were scored on are compared
+    fewer = {**values, "mlp-gibbs": {p: v for p, v in values["mlp-gibbs"].items() if p != "p0"}}
+    comp = paired_comparisons(_scores(fewer, starts), reference="idm-se")
+    assert comp.set_index("b").loc["mlp-gibbs", "n_pairs"] == 11
+
+
+def test_the_paired_interval_covers_a_zero_difference_at_its_level():
+    """Under no difference the 95 % interval holds zero in about 95 % of repeated experiments of 20 pairs (the
+    percentile bootstrap is a little short with few pairs: its coverage is checked at 0.90-0.98), and the sign
+    -flip test rejects at 5 % in about 5 %."""
+    rng = np.random.default_rng(5)
+    starts = {f"p{i}": int(rng.integers(1, 5)) for i in range(20)}
+    covered, rejected, reps = 0, 0, 300
+    for _ in range(reps):
+        base = {p: float(rng.normal()) for p in starts}
+        values = {"idm-se": base, "mlp-se": {p: v + float(rng.standard_t(4)) for p, v in base.items()}}
+        row = paired_comparisons(_scores(values, starts), draws=1000).iloc[0]
+        covered += row["ci_low"] <= 0 <= row["ci_high"]
+        rejected += row["p_value"] < 0.05
+    assert 0.90 <= covered / reps <= 0.98
+    assert rejected / reps <= 0.09
+
+
+def test_the_best_is_distinguishable_only_when_its_lead_is_outside_the_interval():
+    starts = {f"p{i}": 3 for i in range(10)}
+    rng = np.random.default_rng(6)
+    base = {p: float(rng.normal(1.0, 0.3)) for p in starts}
+    clear = {"idm-se": base, "mlp-se": {p: v + 0.3 for p, v in base.items()}}
+    close = {"idm-se": base, "mlp-se": {p: v + 0.3 * rng.normal() for p, v in base.items()}}
+    (best, ok), = best_distinguishable(pair_scores(_scores(clear, starts))).values()
+    assert best == ("idm", "map", "se") and ok
+    (_, ok), = best_distinguishable(pair_scores(_scores(close, starts))).values()
+    assert not ok
