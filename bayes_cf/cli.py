@@ -66,6 +66,9 @@ def _add_protocol_options(p: argparse.ArgumentParser) -> None:
                         "slots, the default) or paper (the nugget on every slot, Algorithm 1 as printed)")
     p.add_argument("--decompose", action="store_true",
                    help="also score every model with the residual unconditioned and off (the mean alone)")
+    p.add_argument("--latent", action="store_true",
+                   help="score the simulated latent states (default: draws of the record, the latent states plus "
+                        "the fitted observation noise, which is what the recorded truth carries)")
 
 
 def _load_source(args):
@@ -127,7 +130,7 @@ def _cmd_evaluate(args) -> int:
 
     scores, ro, which = evaluate_run(args.run_dir, table, args.out, samples=args.samples, horizon=args.horizon,
                                      seed=args.seed, conditioning=args.conditioning, decompose=args.decompose,
-                                     overwrite=args.overwrite)
+                                     overwrite=args.overwrite, observed="latent" if args.latent else "record")
     print(summary_table(scores).to_string())
     from bayes_cf.runfolder import EvalFolder
 
@@ -155,11 +158,11 @@ def _cmd_ablate(args) -> int:
     from bayes_cf.experiment import Protocol, grid_cells, run_grid
 
     cells, skipped = grid_cells(args.models, args.inference, seeds=args.seeds, max_epochs=args.max_epochs,
-                                train_fractions=args.train_fractions)
+                                train_fractions=args.train_fractions, folds=args.folds, group=args.group)
     table = _load_source(args)
     protocol = Protocol(samples=args.samples, horizon=args.horizon, platoon_vehicles=args.platoon_vehicles,
                         platoon_duration=args.platoon_duration, conditioning=args.conditioning,
-                        decompose=args.decompose)
+                        decompose=args.decompose, observed="latent" if args.latent else "record")
     result = run_grid(cells, table, args.out, protocol, scheduler=args.scheduler, workers=args.workers,
                       quiet=args.quiet, skipped=skipped, overwrite=args.overwrite, force=args.force)
     if len(result.scores):
@@ -175,6 +178,45 @@ def _cmd_report(args) -> int:
     res = build_report(args.directory, out=args.out, title=args.title)
     print(json.dumps({"html": res["html"], "markdown": res["markdown"], "figures": len(res["figures"]),
                       "tables": len(res["tables"])}))
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from pathlib import Path
+
+    from bayes_cf.errors import DataError
+    from bayes_cf.evaluation.intervals import paired_comparisons
+    from bayes_cf.evaluation.protocol import METRICS
+    from bayes_cf.experiment import files
+    from bayes_cf.simulate.rollout import STATES
+
+    folder = Path(args.directory)
+    path = folder / "scores.parquet"
+    if not path.is_file():
+        raise DataError(folder, "no scores.parquet here: give a grid folder (bayes-cf ablate, bayes-cf demo) or an "
+                                "evaluation folder (bayes-cf evaluate)")
+    scores = files.read_table(path, "scores table", ("model", "mean", "residual", "method", "pair", "state",
+                                                     "metric", "value"))
+    for name, value, allowed in (("--metric", args.metric, METRICS), ("--state", args.state, STATES)):
+        bad = [v for v in value if v not in allowed]
+        if bad:
+            raise DataError(path, f"{name} {bad[0]!r} is not one of {', '.join(allowed)}")
+    comp = paired_comparisons(scores, metrics=args.metric, reference=args.reference)
+    comp = comp[comp["state"].isin(args.state)]
+    if args.json:
+        print(comp.to_json(orient="records"))
+        return 0
+    if comp.empty:
+        print("no two models were scored on the same test pairs")
+        return 0
+    shown = comp.assign(difference=[f"{d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for d, lo, hi in
+                                    zip(comp["difference"], comp["ci_low"], comp["ci_high"])],
+                        a_wins=[f"{w:.0%}" for w in comp["a_wins"]], p_holm=[f"{p:.3g}" for p in comp["p_holm"]])
+    cols = ["metric", "state", "a", "b", "mean_a", "mean_b", "difference", "p_holm", "a_wins", "n_pairs", "verdict"]
+    print(shown[cols].round(3).to_string(index=False))
+    print("difference: a - b over the common test pairs with its paired 95 % bootstrap interval (negative: a lower, "
+          "better); p_holm: sign-flip test, Holm-adjusted within each state and metric; a_wins: share of pairs a "
+          "scores lower.")
     return 0
 
 
@@ -224,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     _evaluate_parser(sub)
     _ablate_parser(sub)
     _report_parser(sub)
+    _compare_parser(sub)
     _demo_parser(sub)
     return parser
 
@@ -349,6 +392,11 @@ def _ablate_parser(sub) -> None:
                     help="a learning curve: run every cell once per share of the training pairs' driving time, "
                          "e.g. 0.25 0.5 1 (validation and test pairs unchanged; the report plots CRPS against "
                          "hours of training data)")
+    ab.add_argument("--folds", type=_rule("folds"), metavar="K",
+                    help="cross-validate: every pair longer than the split's min_test_duration is a test pair once, "
+                         "each of K folds fitting on the others (0: the inference spec's own split)")
+    ab.add_argument("--group", choices=("pair", "follower"),
+                    help="what one fold keeps together under --folds: a pair (default) or every pair of a follower")
     _add_protocol_options(ab)
     ab.add_argument("--platoon-vehicles", type=_rule("vehicles"), default=20, metavar="N",
                     help="followers in each cell's platoon (default 20)")
@@ -372,6 +420,24 @@ def _report_parser(sub) -> None:
     rp.add_argument("--out", metavar="DIR", help="where to write the report (default DIR)")
     rp.add_argument("--title", help="the report's title")
     rp.set_defaults(func=_cmd_report)
+
+
+def _compare_parser(sub) -> None:
+    """``bayes-cf compare``."""
+    cp = sub.add_parser("compare", help="compare the models of a grid or an evaluation pair by pair",
+                        description="Every two models scored on the same test pairs: the mean difference of each "
+                                    "score over the pairs (the better model as a), its paired 95 %% bootstrap "
+                                    "interval over test pairs, a sign-flip randomisation p-value Holm-adjusted "
+                                    "within each state and metric, the share of pairs won, and 'not "
+                                    "distinguishable' where the interval holds zero. The same table is the folder's "
+                                    "comparisons.csv.")
+    cp.add_argument("directory", metavar="DIR", help="a grid folder or an evaluation folder (its scores.parquet)")
+    cp.add_argument("--reference", metavar="MODEL", help="compare this model (a row name of the scores) with each "
+                                                         "other one, instead of every two")
+    cp.add_argument("--metric", nargs="+", default=["CRPS"], metavar="METRIC", help="RMSE, CRPS, ES (default CRPS)")
+    cp.add_argument("--state", nargs="+", default=["v", "s"], metavar="STATE", help="a, v, s (default v s)")
+    cp.add_argument("--json", action="store_true", help="print the table as JSON records")
+    cp.set_defaults(func=_cmd_compare)
 
 
 def _demo_parser(sub) -> None:

@@ -369,6 +369,9 @@ SUMMARY_SCHEMA = {
     "protocol": _optional(dict),
     "mean_diagnostics": _optional(dict),
     "calibration": _optional(list, items=(dict,)),
+    "uncertainty": _optional(dict),
+    "intervals": _optional(list, items=(dict,)),
+    "comparisons": _optional(int),
     "by_model": Key(list, items=(dict,)),
 }
 
@@ -530,11 +533,14 @@ class EvalFolder(_Folder):
     SUMMARY_MD = "summary.md"
     CALIBRATION = "calibration.parquet"
     CALIBRATION_CSV = "calibration.csv"
-    OUTPUTS = (SCORES_CSV, SCORES, SUMMARY_MD, SUMMARY, CALIBRATION_CSV, CALIBRATION)
+    COMPARISONS = "comparisons.parquet"
+    COMPARISONS_CSV = "comparisons.csv"
+    OUTPUTS = (SCORES_CSV, SCORES, SUMMARY_MD, SUMMARY, CALIBRATION_CSV, CALIBRATION, COMPARISONS_CSV, COMPARISONS)
 
     scores = _File(SCORES)
     summary = _File(SUMMARY)
     calibration = _File(CALIBRATION)
+    comparisons = _File(COMPARISONS)
 
     def read_summary(self) -> dict:
         """``summary.json``, checked against :data:`SUMMARY_SCHEMA`."""
@@ -622,6 +628,8 @@ class GridFolder(_Folder):
     SCORES_CSV = "scores.csv"
     CALIBRATION = "calibration.parquet"
     CALIBRATION_CSV = "calibration.csv"
+    COMPARISONS = "comparisons.parquet"
+    COMPARISONS_CSV = "comparisons.csv"
     SUMMARY = "summary.json"
     SUMMARY_MD = "summary.md"
     GRID = "grid.json"
@@ -631,6 +639,7 @@ class GridFolder(_Folder):
     cells = _File(CELLS)
     scores = _File(SCORES)
     calibration = _File(CALIBRATION)
+    comparisons = _File(COMPARISONS)
     summary = _File(SUMMARY)
     summary_md = _File(SUMMARY_MD)
     grid = _File(GRID)

@@ -101,12 +101,16 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
         assert (out / link).stat().st_size > 1000
     summary = md.split("*summary table*")[1].split("\n\n")[1]
     rows = [r for r in summary.splitlines() if r.startswith("| RMSE") or r.startswith("| CRPS") or r.startswith("| ES")]
-    assert len(rows) == 9 and all(r.count("**") == 2 for r in rows)  # one best per row
-    # the bold number is the row's minimum
-    for row in rows:
-        nums = [float(x) for x in re.findall(r"\d+\.\d+", row.split("|", 2)[2].replace("**", ""))]
-        best = float(re.search(r"\*\*(\d+\.\d+)", row).group(1))
-        assert best == min(nums)
+    # at most one best per row: marked only where its lead over the runner-up is outside the paired interval
+    assert len(rows) == 9 and all(r.count("**") in (0, 2) for r in rows)
+    for row in rows:  # the bold number is the row's minimum (the standard errors in parentheses left out)
+        means = re.sub(r"\(\d+\.\d+\)", "", row.split("|", 2)[2].replace("**", ""))
+        nums = [float(x) for x in re.findall(r"\d+\.\d+", means)]
+        assert len(nums) == len(re.findall(r"\(\d+\.\d+\)", row))  # every number has its standard error
+        if "**" in row:
+            assert float(re.search(r"\*\*(\d+\.\d+)", row).group(1)) == min(nums)
+    assert "How sure: intervals over test pairs and paired comparisons" in manifest["sections"]
+    assert {"scores with 95 % intervals", "paired comparisons with each score's best"} <= set(manifest["tables"])
     assert "git commit" in md and "fhwa-hv" in md and "package versions" in md
     assert "| rollout CRPS |" in md and "| validation NLL |" in md  # what chose each MAP fit's epoch
 

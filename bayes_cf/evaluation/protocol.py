@@ -160,14 +160,16 @@ def decomposition_table(scores: pd.DataFrame, metric: str = "CRPS", states=("v",
 def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 10.0, every: float = 5.0,
                    history: int | None = None, seed: int = 0, draws: dict | None = None, method: str = "map",
                    workers: int | None = None, conditioning: str = "exact", decompose: bool = False,
-                   calibration: bool = False, limits=None):
+                   calibration: bool = False, limits=None, observed: str = "record"):
     """Simulate and score one fitted model on the test pairs; returns ``(scores, rollouts)``, or
     ``(scores, rollouts, calibration)`` with ``calibration=True``.
 
     ``method`` (``map``, ``nuts``, ``svi``) labels the scores; ``workers`` and ``conditioning`` are passed to
     :func:`~bayes_cf.simulate.simulate_rollouts`, and so are ``limits`` (a
-    :class:`~bayes_cf.simulate.PhysicalLimits`). ``decompose`` also scores the model with the residual
-    unconditioned and off (same seed); the rollouts returned are the conditioned ones.
+    :class:`~bayes_cf.simulate.PhysicalLimits`), and ``observed``: the rollouts scored are draws of the record
+    (``record``, the default: the simulated states plus the fitted observation noise) or the latent states
+    (``latent``). ``decompose`` also scores the model with the residual unconditioned and off (same seed); the
+    rollouts returned are the conditioned ones.
     """
     spec = model.spec
     modes = RESIDUAL_MODES if decompose else ("conditioned",)
@@ -175,7 +177,7 @@ def evaluate_model(model, test: PairTable, samples: int = 200, horizon: float = 
     for mode in modes:
         ro = simulate_rollouts(model, test, samples=samples, horizon=horizon, every=every, history=history, seed=seed,
                                draws=draws, workers=workers, conditioning=conditioning, residual=mode,
-                               limits=limits)
+                               limits=limits, observed=observed)
         scores.append(score_rollouts(ro, spec.name, spec.mean, spec.residual, method))
         if calibration:
             cals.append(calibration_frame(ro, spec.name, spec.mean, spec.residual, method, seed=seed))
@@ -193,7 +195,7 @@ EVAL_OUTPUTS = EvalFolder.OUTPUTS
 
 def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon: float = 10.0, seed: int = 0,
                  workers: int | None = None, conditioning: str = "exact", decompose: bool = False, limits=None,
-                 overwrite: bool = False, lock: bool = True, fitted=None):
+                 overwrite: bool = False, lock: bool = True, fitted=None, observed: str = "record"):
     """Evaluate the model fitted in ``run_dir`` and write its scores and calibration to ``out_dir``.
 
     The test pairs are the run's own test split when ``table`` is the data it was fitted on (same hash),
@@ -202,12 +204,13 @@ def evaluate_run(run_dir, table: PairTable, out_dir, samples: int = 200, horizon
     ``out_dir`` is locked while written (``lock=False`` when the caller holds a lock above it); one that
     holds an evaluation of another run or protocol is refused unless ``overwrite``. ``fitted`` is the run
     already loaded (:func:`~bayes_cf.fitting.load_run`), so a caller that needs the model too reads it once.
+    ``observed`` is what the rollouts scored are (:func:`evaluate_model`), recorded in the summary.
     """
     from bayes_cf.runfolder import check_identity, clear, ensure_folder, locked
 
     protocol = {"samples": int(samples), "horizon": float(horizon), "seed": int(seed), "conditioning": conditioning,
                 "decompose": bool(decompose), "data_hash": table.content_hash(),
-                "limits": None if limits is None else limits.to_dict()}
+                "limits": None if limits is None else limits.to_dict(), "observed": observed}
     want = {"run": str(Path(run_dir).resolve()), "protocol": protocol}
     if fitted is None:  # read once; no run folder, or a damaged file, is bad input before anything is written
         from bayes_cf.fitting import load_run
@@ -247,7 +250,7 @@ def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, cond
     method = fitted.method
     scores, ro, cal = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws,
                                      method=method, workers=workers, conditioning=conditioning, decompose=decompose,
-                                     calibration=True, limits=limits)
+                                     calibration=True, limits=limits, observed=protocol["observed"])
     from bayes_cf.model.diagnostics import mean_diagnostics
 
     md = mean_diagnostics(model, test)
@@ -294,17 +297,30 @@ def summary_numbers(scores: pd.DataFrame) -> pd.DataFrame:
 
 
 def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = None,
-                  mark: tuple[str, str] | None = None) -> pd.DataFrame:
+                  mark: tuple[str, str] | None = None, se: bool | None = None) -> pd.DataFrame:
     """The paper's layout: rows ``metric(state)``, columns mean models, cells ``Gibbs / Matérn / SE / white``.
 
     Each number is the mean over starts (and over seeds, when the table has a ``seed`` column); a residual
     a model was not run with shows as ``-``. Mean models fitted by NUTS or SVI (a ``method`` column) get
-    columns of their own. ``spread`` adds ``±`` the standard deviation across seeds (default: when there
-    are several); ``mark = (before, after)`` wraps the best (lowest) number of each row, e.g. ``("**", "**")``.
+    columns of their own. ``se`` adds the standard error over test pairs in parentheses
+    (:func:`~bayes_cf.evaluation.intervals.score_intervals`; default: when the scores have a ``pair``
+    column); ``spread`` adds ``±`` the standard deviation across seeds (default: when there are several).
+    ``mark = (before, after)`` wraps the best (lowest) number of a row, e.g. ``("**", "**")``, where its lead
+    over the runner-up is outside their paired 95 % interval over test pairs (without a ``pair`` column:
+    always); a row whose best is not distinguishable from the runner-up has no mark.
     """
+    from bayes_cf.evaluation.intervals import best_distinguishable, pair_scores, score_intervals
+
     nums = summary_numbers(scores)
     if spread is None:
         spread = bool((nums["seeds"] > 1).any())
+    by_pair = "pair" in scores
+    se = by_pair if se is None else (se and by_pair)
+    errors = {}
+    if se:
+        iv = score_intervals(scores, draws=0)  # the standard errors only
+        errors = {(r.metric, r.state, r.mean, r.method, r.residual): r.se for r in iv.itertuples()}
+    leads = best_distinguishable(pair_scores(scores)) if mark and by_pair else {}
     cell = {(r.metric, r.state, r.mean, r.method, r.residual): (r.value, r.sd) for r in nums.itertuples()}
     present = set(zip(nums["mean"], nums["method"]))
     order = {m: i for i, m in enumerate(MEAN_ORDER)}
@@ -316,6 +332,11 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
             keys = [(metric, state, m, meth, r) for m, meth in cols for r in RESIDUAL_ORDER]
             vals = [cell[k][0] for k in keys if k in cell]
             best = min(vals) if vals else None
+            if by_pair and (metric, state) in leads:
+                top, clear = leads[(metric, state)]
+                best_key = (metric, state, *top) if clear else None
+            else:
+                best_key = next((k for k in keys if k in cell and cell[k][0] == best), None)
             row = {"": f"{metric}({state})"}
             for m, meth in cols:
                 cells = []
@@ -326,9 +347,11 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
                         continue
                     v, sd = cell[key]
                     text = f"{v:.{digits}f}"
+                    if se and errors.get(key) == errors.get(key):  # NaN below two pairs
+                        text += f" ({errors[key]:.{digits}f})"
                     if spread and sd == sd:  # NaN with a single seed
                         text += f"±{sd:.{digits}f}"
-                    if mark and v == best:
+                    if mark and key == best_key:
                         text = f"{mark[0]}{text}{mark[1]}"
                     cells.append(text)
                 row[column_label(m, meth)] = " / ".join(cells)
@@ -338,19 +361,26 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
 
 def write_scores(scores: pd.DataFrame, out_dir, extra: dict | None = None,
                  calibration: pd.DataFrame | None = None) -> dict:
-    """Write ``scores.csv``, ``scores.parquet``, ``summary.md`` and ``summary.json`` atomically, and with
-    ``calibration`` also ``calibration.csv`` and ``calibration.parquet`` (and its summary in both)."""
+    """Write ``scores.csv``, ``scores.parquet``, ``summary.md``, ``summary.json`` and ``comparisons.csv``/
+    ``.parquet`` atomically, and with ``calibration`` also ``calibration.csv`` and ``calibration.parquet`` (and its
+    summary in both). The summaries give every score with its uncertainty over test pairs and the paired
+    comparisons (:func:`~bayes_cf.evaluation.intervals.uncertainty`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ev = EvalFolder(out_dir)
     atomic_write_text(ev / ev.SCORES_CSV, scores.to_csv(index=False))
     atomic_write_parquet(ev.scores, scores)
+    from bayes_cf.evaluation.intervals import uncertainty
+
     table = summary_table(scores)
     rule = ", ".join(sorted(scores["conditioning"].unique())) if "conditioning" in scores else "exact"
-    note = ("Cells: Gibbs / Matérn-5/2 / SE / white noise; each the mean over forecast starts. "
-            f"Lower is better. Residual conditioning: {rule}.")
-    parts = [markdown_table(table), note]
-    summary = {**(extra or {})}
+    note = ("Cells: Gibbs / Matérn-5/2 / SE / white noise; each the mean over forecast starts, with its standard "
+            f"error over test pairs in parentheses. Lower is better. Residual conditioning: {rule}.")
+    unc = uncertainty(scores)
+    parts = [markdown_table(table), note, *unc["markdown"]]
+    summary = {**(extra or {}), **unc["json"]}
+    atomic_write_text(ev / ev.COMPARISONS_CSV, unc["comparisons"].to_csv(index=False))
+    atomic_write_parquet(ev.comparisons, unc["comparisons"])
     if calibration is not None:
         atomic_write_text(ev / ev.CALIBRATION_CSV, calibration.to_csv(index=False))
         atomic_write_parquet(ev.calibration, calibration)

@@ -63,7 +63,9 @@ class Protocol:
     ``example_rollouts`` rollouts each kept for the report's figures. ``conditioning`` is how rollouts
     treat their own simulated residuals (``exact``, the default, or the paper's literal ``paper``);
     ``decompose`` also scores each model with the residual unconditioned and off. ``a_min`` and ``a_max``
-    bound the applied acceleration of every simulated follower (m/s^2; hits are counted).
+    bound the applied acceleration of every simulated follower (m/s^2; hits are counted). ``observed`` is what
+    the scores and calibration compare with the record: draws of the record (``record``, the default: the
+    simulated states plus the fitted observation noise) or the latent states (``latent``).
     """
 
     samples: int = 200
@@ -76,6 +78,7 @@ class Protocol:
     decompose: bool = False
     a_min: float = -9.0
     a_max: float = 5.0
+    observed: str = "record"
 
     @property
     def limits(self):
@@ -89,6 +92,11 @@ class Protocol:
         if self.conditioning not in CONDITIONING_RULES:
             raise SpecError("protocol", f"must be one of {', '.join(CONDITIONING_RULES)}, got {self.conditioning!r}",
                             key="conditioning")
+        from bayes_cf.simulate.rollout import OBSERVED
+
+        if self.observed not in OBSERVED:
+            raise SpecError("protocol", f"must be one of {', '.join(OBSERVED)}, got {self.observed!r}",
+                            key="observed")
         from bayes_cf.arguments import RULES
 
         for key, rule in (("samples", "samples"), ("example_rollouts", "samples"), ("platoon_vehicles", "vehicles"),
@@ -114,8 +122,13 @@ class Cell:
     label: str
 
     @property
+    def fold(self) -> int | None:
+        """The fold this cell tests under cross-validation (``[split] folds >= 2``), else ``None``."""
+        return int(self.inference.split.fold) if self.inference.split.folds else None
+
+    @property
     def name(self) -> str:
-        return f"{self.model.name}-{self.label}-s{self.seed}"
+        return f"{self.model.name}-{self.label}-s{self.seed}" + ("" if self.fold is None else f"-k{self.fold}")
 
     def key(self, data_hash: str, protocol: Protocol) -> str:
         """A hash of everything the cell's results depend on."""
@@ -161,7 +174,7 @@ def _specs_from(items, loader, kind: str):
 
 
 def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
-               train_fractions=None) -> tuple[list[Cell], list[dict]]:
+               train_fractions=None, folds: int | None = None, group: str | None = None) -> tuple[list[Cell], list[dict]]:
     """Every model spec x inference spec x seed; returns ``(cells, skipped)``.
 
     ``models`` and ``inferences`` are spec files, shipped specs' names, folders of spec files, ``"all"`` (every
@@ -170,13 +183,27 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
     reason. ``max_epochs`` caps every MAP fit (and the MAP pre-fit of a Bayesian Gibbs model).
     ``train_fractions`` (values in (0, 1]) is a learning curve's axis: each inference spec runs once per share
     of the training pairs' driving time (``[split] train_fraction``), labelled ``<label>-f<fraction>``;
-    validation and test pairs stay the same.
+    validation and test pairs stay the same. ``folds`` (at least 2) cross-validates every inference spec
+    (``[split] folds``, and ``group``: ``pair`` or ``follower``); an inference spec whose ``[split]`` asks
+    for folds itself is cross-validated too. Each fold is a cell of its own (``...-k<fold>``) under the spec's
+    label, so that the scores of the folds pool by test pair.
     """
     model_specs = _specs_from(models, load_model_spec, "model")
     inf_specs = _specs_from(inferences, load_inference_spec, "inference")
     labels = [lab for _, lab in inf_specs]
     if len(set(labels)) != len(labels):
         raise SpecError("inference specs", f"two inference specs share a name: {labels}")
+    if folds is not None or group is not None:
+        k = int(folds) if folds is not None else None
+        if k is not None and (k < 0 or k == 1):
+            raise SpecError("--folds", f"must be 0 (a single split) or at least 2, got {k}")
+        if group is not None and group not in ("pair", "follower"):
+            raise SpecError("--group", f"must be one of pair, follower, got {group!r}")
+        inf_specs = [(replace(inf, split=replace(inf.split, folds=inf.split.folds if k is None else k, fold=0,
+                                                 group=group or inf.split.group)), label)
+                     for inf, label in inf_specs]
+    inf_specs = [(replace(inf, split=replace(inf.split, fold=f)), label) for inf, label in inf_specs
+                 for f in (range(inf.split.folds) if inf.split.folds else [inf.split.fold])]
     if train_fractions:
         fractions = sorted({float(f) for f in train_fractions})
         if not all(0 < f <= 1 for f in fractions):
@@ -283,7 +310,9 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         _record_fit(record, fitted.record, cell, table)
         scores, cal = _timed(record, "evaluate", note, lambda: _evaluate_cell(cell, table, cf, protocol, fitted,
                                                                                 record))
-        _timed(record, "figures_and_platoon", note, lambda: _figures_cell(cell, table, cf, protocol, fitted, record))
+        if not cell.fold:  # one model's figures and platoon once, from its first fold under cross-validation
+            _timed(record, "figures_and_platoon", note, lambda: _figures_cell(cell, table, cf, protocol, fitted,
+                                                                              record))
         atomic_write_parquet(cf.calibration, cal)
         atomic_write_parquet(cf.scores, scores)
         record["status"] = "done"
@@ -305,7 +334,7 @@ def _cell_record(cell: Cell, table: PairTable, protocol: Protocol, prev: dict, t
     return {"format": CELL_FORMAT, "name": cell.name, "key": cell.key(data_hash, protocol),
             "model": cell.model.name, "mean": cell.model.mean, "residual": cell.model.residual,
             "likelihood": cell.model.likelihood, "inference": cell.label, "method": cell.inference.method,
-            "seed": cell.seed, "data": {"name": table.name, "hash": data_hash},
+            "seed": cell.seed, "fold": cell.fold, "data": {"name": table.name, "hash": data_hash},
             "model_spec": cell.model.to_dict(), "inference_spec": cell.inference.to_dict(),
             "protocol": protocol.to_dict(), "attempts": int(prev.get("attempts", 0)) + 1,
             "status": "running", "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -355,10 +384,12 @@ def _evaluate_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Proto
     scores, ro, _ = evaluate_run(cf.run.path, table, cf.eval.path, samples=protocol.samples,
                                  horizon=protocol.horizon, seed=cell.seed, workers=1,
                                  conditioning=protocol.conditioning, decompose=protocol.decompose,
-                                 limits=protocol.limits, overwrite=True, lock=False, fitted=fitted)
+                                 limits=protocol.limits, overwrite=True, lock=False, fitted=fitted,
+                                 observed=protocol.observed)
     # one model under several inference specs of one method (map, map-closed-loop): its rows named apart
     shown = cell.model.name if cell.label == cell.inference.method else f"{cell.model.name} ({cell.label})"
-    tags = dict(seed=cell.seed, inference=cell.label, cell=record["key"], model=shown)
+    tags = dict(seed=cell.seed, inference=cell.label, cell=record["key"], model=shown,
+                fold=-1 if cell.fold is None else cell.fold)
     record["rollouts"] = ro.summary()
     test_md = cf.eval.read_summary().get("mean_diagnostics")
     if test_md:
@@ -451,11 +482,27 @@ def oracle_status(cells: list[Cell], data: PairTable) -> tuple[list[Cell], str |
         key = (replace(c.inference.split, train_fraction=1.0), c.seed)
         if key not in splits:
             splits.append(key)
-    distinct = list(dict.fromkeys(sp for sp, _ in splits))
+    distinct = list(dict.fromkeys(replace(sp, fold=0) for sp, _ in splits))  # the folds of one split: one label
     labels = {sp: "oracle" if len(distinct) == 1 else f"oracle{i + 1}" for i, sp in enumerate(distinct)}
+    labels = {sp: labels[replace(sp, fold=0)] for sp, _ in splits}
     note = oracle_likelihood_note(truth)
     return ([Cell(spec, InferenceSpec(method="oracle", split=sp), seed, labels[sp]) for sp, seed in splits],
             f"oracle: {note}" if note else None)
+
+
+def check_folds(cells: list[Cell], data: PairTable) -> None:
+    """Every cross-validated cell's folds can be formed on ``data`` (else one
+    :class:`~bayes_cf.errors.DataError` before anything runs: too many folds for the eligible groups, a group
+    column that is missing)."""
+    from bayes_cf.data.split import fold_assignment
+
+    seen = set()
+    for c in cells:
+        sp = c.inference.split
+        key = (sp.folds, sp.min_test_duration, sp.group, c.seed)
+        if sp.folds and key not in seen:
+            seen.add(key)
+            fold_assignment(data, sp.folds, sp.min_test_duration, c.seed, sp.group)
 
 
 def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Protocol(), scheduler: str | None = None,
@@ -498,6 +545,7 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
         reasons = "; ".join(f"{s['model']} x {s['inference']}: {s['reason']}" for s in (skipped or [])[:3])
         raise SpecError("grid", "no cells to run" + (f" (every pair of specs was skipped: {reasons})" if reasons
                                                      else ""))
+    check_folds(cells, data)
     note = None
     if oracle:
         extra, note = oracle_status(cells, data)
@@ -700,6 +748,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     """
     from bayes_cf.experiment.identity import code_identity
     from bayes_cf.evaluation import calibration_summary, decomposition_table, markdown_table, summary_table
+    from bayes_cf.evaluation.intervals import uncertainty
 
     out = Path(out)
     gf = GridFolder(out)
@@ -724,14 +773,21 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
                  "inference", "cell"])
     atomic_write_parquet(gf.scores, scores)
     atomic_write_text(gf / gf.SCORES_CSV, scores.to_csv(index=False))
+    summary = {}
     if len(scores):
         md = markdown_table(summary_table(scores, mark=("**", "**")))
         seeds = sorted(set(scores["seed"]))
         rule = ", ".join(sorted(scores["conditioning"].unique())) if "conditioning" in scores else "exact"
         note = (f"Cells: Gibbs / Matérn-5/2 / SE / white noise; mean over forecast starts, then over seeds "
-                f"{seeds}{' (± their standard deviation)' if len(seeds) > 1 else ''}; the best of each row in bold. "
-                f"Lower is better. Residual conditioning: {rule}.")
-        parts = [md, note, _code_line(records)]
+                f"{seeds}{' (± their standard deviation)' if len(seeds) > 1 else ''}, with its standard error over "
+                f"test pairs in parentheses; the best of a row in bold where its lead over the runner-up is outside "
+                f"their paired 95 % interval over test pairs (a row without bold: the best is not distinguishable "
+                f"from the runner-up). Lower is better. Residual conditioning: {rule}.")
+        unc = uncertainty(scores)
+        summary = unc["json"]
+        atomic_write_parquet(gf.comparisons, unc["comparisons"])
+        atomic_write_text(gf / gf.COMPARISONS_CSV, unc["comparisons"].to_csv(index=False))
+        parts = [md, note, *unc["markdown"], _code_line(records)]
         oracle_note = (extra.get("oracle") or {}).get("note")
         if oracle_note:
             parts.append(oracle_note[0].upper() + oracle_note[1:] + ".")
@@ -754,6 +810,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
             "protocol": protocol.to_dict() if protocol else None, "provenance": provenance(),
             "code": code_identity(), "machine": machine(), **extra}
     atomic_write_json(gf.grid, grid)
+    atomic_write_json(gf.summary, {"data": grid["data"], "protocol": grid["protocol"], **summary})
     return GridResult(out, scores, records, skipped or [])
 
 

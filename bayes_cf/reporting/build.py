@@ -159,13 +159,34 @@ def _scores_section(rep: Report, scores: pd.DataFrame, note: str):
     seeds = sorted(set(scores["seed"])) if "seed" in scores else [0]
     rep.p(f"Rows metric(state), columns mean model, cells Gibbs / Matérn-5/2 / SE / white noise. Each number is "
           f"the mean over forecast starts on the test pairs{', then over seeds ' + str(seeds) + ' ± their standard deviation' if len(seeds) > 1 else ''}"
-          f"; the best of each row is in bold; `-` marks a residual not in the run. Lower is better. {note}")
+          f", with its standard error over test pairs in parentheses; the best of a row is in bold where its lead "
+          f"over the runner-up is outside their paired 95 % interval over test pairs, and a row without bold has no "
+          f"distinguishable best; `-` marks a residual not in the run. Lower is better. {note}")
     rep.table(summary_table(scores, mark=("**", "**")), "summary table")
+    _uncertainty_section(rep, scores)
     rep.h("Error distributions (Figure 5)")
     rep.figure("fig5_error_distributions", error_distributions(scores[scores["metric"].isin(list(METRICS))]),
                "Per-start RMSE, CRPS and energy score of acceleration, speed and gap; one box per model "
                "(colour = residual kernel), whiskers at 1.5 IQR, outliers not drawn.")
     _decomposition_section(rep, full)
+
+
+def _uncertainty_section(rep: Report, scores: pd.DataFrame):
+    """Every model's CRPS with its interval over test pairs, and each score's best model against the others."""
+    from bayes_cf.evaluation.intervals import uncertainty
+
+    if "pair" not in scores:
+        return
+    sections = uncertainty(scores)["sections"]
+    if not sections:
+        return
+    rep.h("How sure: intervals over test pairs and paired comparisons")
+    rep.p("The unit of every interval is the test pair: the starts of one pair share its driver, leader and residual "
+          "and are resampled together (a bootstrap of whole pairs, 4,000 resamples).")
+    for (text, frame), caption in zip(sections, ("scores with 95 % intervals", "paired comparisons with each "
+                                                                                "score's best")):
+        rep.p(text)
+        rep.table(frame, caption)
 
 
 def _decomposition_section(rep: Report, scores: pd.DataFrame):
