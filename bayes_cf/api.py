@@ -184,11 +184,13 @@ class Fit:
 
     # -- what a fit can do ----------------------------------------------------------------------------
     def evaluate(self, data=None, out=None, samples: int = 200, horizon: float = 10.0, seed: int = 0,
-                 conditioning: str = "exact", decompose: bool = False, overwrite: bool = False, **options):
+                 conditioning: str = "exact", decompose: bool = False, overwrite: bool = False,
+                 observed: str = "record", **options):
         """Roll the model forward along the test pairs and score it; returns the scores (a pandas DataFrame).
 
         As ``bayes-cf evaluate``: the fit's own test pairs when ``data`` is the data it was fitted on (the
-        default), else every pair of ``data``. Writes ``scores.parquet``, ``summary.json`` and the calibration
+        default), else every pair of ``data``; the rollouts scored are draws of the record (``observed =
+        "record"``: the simulated states plus the fitted observation noise) or the latent states (``"latent"``). Writes ``scores.parquet``, ``summary.json`` and the calibration
         to ``out`` (default ``<run folder>/evaluation``). See :func:`bayes_cf.evaluation.evaluate_run`.
         """
         from bayes_cf.evaluation import evaluate_run
@@ -197,7 +199,7 @@ class Fit:
         out = self.path / "evaluation" if out is None else Path(out)
         scores, _, _ = evaluate_run(self.path, table, out, samples=samples, horizon=horizon, seed=seed,
                                     conditioning=conditioning, decompose=decompose, overwrite=overwrite,
-                                    fitted=self._loaded())
+                                    fitted=self._loaded(), observed=observed)
         return scores
 
     def simulate_rollouts(self, data=None, samples: int = 200, seed: int = 0, **kwargs):
@@ -467,7 +469,8 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, see
 
 def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epochs: int | None = None,
            train_fractions=None, protocol=None, scheduler: str | None = None, workers: int | None = None,
-           quiet: bool = True, overwrite: bool = False, force: bool = False, **options):
+           quiet: bool = True, overwrite: bool = False, force: bool = False, folds: int | None = None,
+           group: str | None = None, **options):
     """Run an ablation grid, every model spec x inference spec x seed, on Dask; returns its
     :class:`~bayes_cf.experiment.GridResult` (``.scores``, ``.summary()``, ``.records``).
 
@@ -493,6 +496,9 @@ def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epo
         A learning curve: every cell once per share of the training pairs' driving time.
     protocol : Protocol or dict, optional
         What every cell does after its fit.
+    folds, group : int, str, optional
+        Cross-validation: ``folds`` (at least 2) folds of the eligible pairs, each a test set once, grouped by
+        ``"pair"`` or ``"follower"`` (default: each inference spec's ``[split]``).
     scheduler : str, optional
         A running Dask scheduler's address (default a new ``LocalCluster``).
     workers : int, optional
@@ -524,7 +530,7 @@ def ablate(models, inferences=("map",), data=None, out=None, seeds=(0,), max_epo
     models = [models] if isinstance(models, (str, Path, ModelSpec)) else list(models)
     inferences = [inferences] if isinstance(inferences, (str, Path, InferenceSpec)) else list(inferences)
     cells, skipped = grid_cells(models, inferences, seeds=list(seeds), max_epochs=max_epochs,
-                                train_fractions=train_fractions)
+                                train_fractions=train_fractions, folds=folds, group=group)
     table = _table(data, options)
     if protocol is None:
         protocol = Protocol()

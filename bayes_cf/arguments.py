@@ -48,6 +48,13 @@ def _float(value, name: str, low: float, strict: bool, high: float = math.inf) -
     return number
 
 
+def _folds(value) -> int:
+    k = _int(value, "folds", 0, 100_000)
+    if k == 1:
+        raise ValueError("folds must be 0 (a single split) or at least 2, got 1")
+    return k
+
+
 #: name -> checker. ``samples``: rollouts per start (the fair CRPS needs two); ``horizon``, ``duration``:
 #: seconds; ``dt``: the step in seconds (at most 10 s); ``min_duration``: seconds (0 keeps every pair).
 RULES = {
@@ -61,6 +68,7 @@ RULES = {
     "workers": lambda v: _int(v, "workers", 1, 1024),
     "vehicles": lambda v: _int(v, "vehicles", 1, 100_000),
     "count": lambda v: _int(v, "count", 0),
+    "folds": _folds,
     "fraction": lambda v: _float(v, "train fraction", 0.0, strict=True, high=1.0),
 }
 

@@ -120,7 +120,7 @@ def check_cell_files(folder) -> None:
 _CELL_TYPES = {"name": str, "status": str, "folder": str, "key": str, "model": str, "mean": str, "residual": str,
                "likelihood": str, "inference": str, "method": str, "seed": int, "attempts": int, "error": str,
                "data": dict, "model_spec": dict, "inference_spec": dict, "protocol": dict, "wall_seconds": dict,
-               "parameters": dict, "mean_diagnostics": dict, "rollouts": dict, "platoon": dict,
+               "parameters": dict, "mean_diagnostics": dict, "rollouts": dict, "platoon": dict, "fold": int,
                "depends_on": dict, "train_hours": (int, float), "train_fraction": (int, float)}
 #: A finished cell's record must say what it is.
 _DONE_REQUIRED = ("name", "key", "model", "method", "seed")

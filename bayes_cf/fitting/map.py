@@ -86,7 +86,19 @@ def split_for(inference_spec: InferenceSpec, data: PairTable, seed: int):
     """The train/validation/test split an inference spec's ``[split]`` makes of ``data`` with ``seed``."""
     sp = inference_spec.split
     return split_pairs(data, n_test=sp.n_test, min_test_duration=sp.min_test_duration, val_fraction=sp.val_fraction,
-                       seed=seed, test_selection=sp.test_selection, train_fraction=sp.train_fraction)
+                       seed=seed, test_selection=sp.test_selection, train_fraction=sp.train_fraction,
+                       folds=sp.folds, fold=sp.fold, group=sp.group)
+
+
+def short_test_note(inference_spec: InferenceSpec, split) -> str | None:
+    """What to say when a single split asked for more test pairs than the data has long enough (all of them
+    are then the test set and nothing is drawn); ``None`` when it got them, or under cross-validation."""
+    sp = inference_spec.split
+    if sp.folds or sp.n_test <= 0 or len(split.test) >= sp.n_test:
+        return None
+    return (f"[split] n_test = {sp.n_test}, but only {len(split.test)} pairs last longer than "
+            f"{sp.min_test_duration:g} s: all of them are the test set and none is drawn (set n_test lower, or "
+            f"cross-validate with folds = K)")
 
 
 def segment_for(spec: ModelSpec, table: PairTable) -> Segments:
@@ -487,6 +499,12 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
         run.path.mkdir(parents=True, exist_ok=True)
         log = open(run.log, "a")
     checks = {"kinematics": _check_records(model_spec, split.train, log, quiet)}
+    short = short_test_note(inference_spec, split)
+    if short:
+        _log(log, f"warning: {model_spec.name}: {data.name}: {short}")
+        if not quiet:
+            print(f"[fit] warning: {model_spec.name}: {data.name}: {short}", file=sys.stderr, flush=True)
+        checks["test_set"] = short
     progress = None
     try:
         if run is not None and run.checkpoint.exists() and resume:

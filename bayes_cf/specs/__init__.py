@@ -43,7 +43,7 @@ Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.tom
                                  # (crps | objective), selection_draws, selection_nll_weight (closed_loop),
                                  # lr_decay, lr_patience, min_lr_factor (learning rates that fall on plateaus)
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest),
-                                 # train_fraction
+                                 # train_fraction, folds, fold, group (pair | follower): cross-validation
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
     [svi]                        # guide (normal | lowrank | multivariate_normal | delta), steps, lr, draws
     [bayes]                      # n_segments, segment_length, hierarchical, prior_predictive, ...
@@ -229,6 +229,10 @@ class SplitSpec:
     val_fraction: float = 0.3
     test_selection: str = "random"   # random (the paper: a seeded draw among the long pairs) | longest
     train_fraction: float = 1.0      # share of the training pairs' driving time used (a learning curve's axis)
+    folds: int = 0                   # cross-validation: K >= 2 folds of the pairs longer than min_test_duration,
+    #                                  each tested once (0: the single split above)
+    fold: int = 0                    # which fold this fit tests (0 .. folds - 1; the grid runs every one)
+    group: str = "pair"              # what one fold keeps together: pair | follower (every pair of a driver)
 
 
 @dataclass(frozen=True)
@@ -576,6 +580,12 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, "must be in (0, 1]", key="split.train_fraction")
     if not 0 <= spec.split.val_fraction < 1:
         raise SpecError(origin, "must be in [0, 1)", key="split.val_fraction")
+    if spec.split.folds == 1 or spec.split.folds < 0:
+        raise SpecError(origin, f"must be 0 (a single split) or at least 2, got {spec.split.folds}", key="split.folds")
+    if spec.split.folds and not 0 <= spec.split.fold < spec.split.folds:
+        raise SpecError(origin, f"must be in 0 .. {spec.split.folds - 1}, got {spec.split.fold}", key="split.fold")
+    if spec.split.group not in ("pair", "follower"):
+        raise SpecError(origin, f"must be one of pair, follower, got {spec.split.group!r}", key="split.group")
     if spec.map.objective not in ("likelihood", "closed_loop"):
         raise SpecError(origin, "must be one of likelihood, closed_loop", key="map.objective")
     if spec.map.rollout_residual not in ("zero", "draws"):
