@@ -74,3 +74,56 @@ def test_fitted_idm_se_on_its_own_truth_covers_speed_and_gap():
     for state in ("v", "s"):
         assert 0.87 <= cs.loc[state, "cov90"] <= 0.95, cs
     assert np.isfinite(cs["ssr"]).all()
+
+
+def test_the_record_is_the_latent_state_plus_a_draw_of_the_fitted_observation_noise():
+    """Same seed, same latent paths; the record's rollouts differ from them by the fitted noise of each state, as
+    the multi-state likelihood has it (speed and position noise per step, accumulated along the path)."""
+    from bayes_cf.specs import MODELS_DIR, load_model_spec
+
+    table = simulate_truth(n_pairs=3, duration=60.0, residual=Residual("se", ELL, SIG), nugget=NUGGET, seed=5,
+                           speed_noise=0.02, position_noise=0.02)
+    spec = load_model_spec(MODELS_DIR / "idm-se.toml")           # the shipped spec: the multi-state likelihood
+    m = CarFollowingModel(spec, table.dt)
+    m.mean.scaler.fit(torch.tensor(table.frame[["s", "dv", "v"]].to_numpy()))
+    latent = simulate_rollouts(m, table, samples=50, horizon=4.0, seed=1, observed="latent")
+    record = simulate_rollouts(m, table, samples=50, horizon=4.0, seed=1)
+    s0, sv, sp = m.noise_std.detach().numpy()
+    dt = table.dt
+    assert record.info["observed"] == "record" and latent.summary()["observed"] == "latent"
+    diff = {k: record.sim[k] - latent.sim[k] for k in ("a", "v", "s")}
+    assert diff["a"].std() == pytest.approx(s0, rel=0.05)                    # i.i.d. on the acceleration
+    k = np.arange(1, diff["v"].shape[-1] + 1)
+    # the speed's and the position's step noise accumulate: Var E_v[k] = k sv^2, and the position adds k sp^2
+    # plus the trapezoid of the speed's: dt^2 / 4 sum_j (E_v[j-1] + E_v[j])^2-terms, written out below
+    np.testing.assert_allclose(diff["v"].reshape(-1, len(k)).var(0) / (k * sv ** 2), 1.0, atol=0.1)
+    var_p = k * sp ** 2 + sv ** 2 * dt ** 2 / 4 * np.array([sum((2 * (kk - j) + 1) ** 2 for j in range(1, kk + 1))
+                                                             for kk in k])
+    np.testing.assert_allclose(diff["s"].reshape(-1, len(k)).var(0) / var_p, 1.0, atol=0.1)
+    assert record.summary()["observation_noise"] == pytest.approx({"a": s0, "v": sv, "p": sp})
+    with pytest.raises(Exception, match="observed must be one of record, latent"):
+        simulate_rollouts(m, table, samples=2, horizon=1.0, observed="truth")
+
+
+@pytest.mark.slow
+def test_the_record_not_the_latent_state_is_covered_from_the_first_step():
+    """Held-out IDM + SE truth with 0.02 m/s speed and 0.02 m position noise, MAP on the shipped multi-state
+    spec: the latent states' intervals are too narrow for the record at the first steps; with the fitted
+    observation noise drawn in they cover at about the nominal rate from the first step on."""
+    from bayes_cf.fitting import fit_map
+    from bayes_cf.specs import InferenceSpec, MODELS_DIR, load_model_spec
+
+    table = simulate_truth(n_pairs=48, duration=120.0, residual=Residual("se", ELL, SIG), nugget=0.05, seed=7,
+                           speed_noise=0.02, position_noise=0.02)
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 30}, "split": {"n_test": 10}})
+    fit = fit_map(load_model_spec(MODELS_DIR / "idm-se.toml"), inf, table, seed=0, quiet=True)
+    test = table.subset(fit.split["test"])
+    cov = {}
+    for observed in ("latent", "record"):
+        ro = simulate_rollouts(fit.model, test, samples=200, seed=0, observed=observed)
+        cal = calibration_frame(ro, "idm-se", "idm", "se")
+        cov[observed] = {st: cal[cal["state"] == st].set_index("step")["cov90"] for st in ("v", "s")}
+    for st in ("v", "s"):
+        assert cov["latent"][st].iloc[0] < 0.7, (st, cov["latent"][st].iloc[0])
+        assert cov["record"][st].min() >= 0.8, (st, cov["record"][st].min())  # at every step, the first included
+        assert 0.85 <= cov["record"][st].mean() <= 0.95, (st, cov["record"][st].mean())

@@ -48,7 +48,7 @@ def test_rollouts_never_pass_through_the_leader_and_record_the_contact():
     table = _emergency_stop_pair()
     m = _idm(T=0.3, s0=0.5)                       # tailgating: it cannot stop in 12 m from 20 m/s at -9 m/s^2
     starts = pd.DataFrame({"pair_id": ["stop"], "k0": [65], "t0": [13.0]})
-    ro = simulate_rollouts(m, table, samples=16, horizon=10.0, starts=starts, seed=0)
+    ro = simulate_rollouts(m, table, samples=16, horizon=10.0, starts=starts, seed=0, observed="latent")
     assert (ro.sim["s"] >= -1e-9).all()             # never through the leader
     assert ro.collided.all()
     ev = ro.events
@@ -61,7 +61,7 @@ def test_rollouts_never_pass_through_the_leader_and_record_the_contact():
         k = ev["contact_step"][0, i]
         assert ro.sim["a"][0, i, :k].min() >= -9.0 - 1e-9
     # a gentler limit: the same scene, harder contacts
-    soft = simulate_rollouts(m, table, samples=16, horizon=10.0, starts=starts, seed=0,
+    soft = simulate_rollouts(m, table, samples=16, horizon=10.0, starts=starts, seed=0, observed="latent",
                              limits=PhysicalLimits(a_min=-4.0, a_max=2.0))
     assert soft.events["contact_speed"].mean() > ev["contact_speed"].mean()
     assert soft.info["limits"] == {"a_min": -4.0, "a_max": 2.0}
@@ -71,7 +71,8 @@ def test_a_careful_model_does_not_collide_with_a_stopping_leader():
     table = _emergency_stop_pair(gap=60.0)
     m = _idm(T=1.5, s0=2.0, b=2.0)
     starts = pd.DataFrame({"pair_id": ["stop"], "k0": [65], "t0": [13.0]})
-    ro = simulate_rollouts(m, table, samples=8, horizon=10.0, starts=starts, seed=0, residual="off")
+    ro = simulate_rollouts(m, table, samples=8, horizon=10.0, starts=starts, seed=0, residual="off",
+                           observed="latent")
     assert not ro.collided.any() and ro.summary()["collisions"] == 0
     assert (ro.sim["s"][..., -1] > 0.5).all() and (ro.sim["v"][..., -1] < 0.5).all()   # stopped behind
 

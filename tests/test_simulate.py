@@ -86,7 +86,8 @@ def test_batched_rollouts_match_the_reference_loop(name, rule, fhwa):
     r = _fit(name, fhwa)
     test = fhwa.subset(r.split["test"][:2])
     M, seed = 3, 7
-    ro = simulate_rollouts(r.model, test, samples=M, horizon=4.0, every=20.0, seed=seed, conditioning=rule)
+    ro = simulate_rollouts(r.model, test, samples=M, horizon=4.0, every=20.0, seed=seed, conditioning=rule,
+                           observed="latent")
     assert ro.summary()["conditioning"] == rule
     S = ro.sim["a"].shape[-1]
     gen = torch.Generator().manual_seed(seed)
@@ -141,6 +142,6 @@ def test_posterior_draws_per_rollout(fhwa):
     # a draw with a much larger time gap drops back: its gap grows (the mean alone, so that the residual's
     # draws do not blur what the parameter does)
     slow = dict(same, T=np.array([own["T"], own["T"], 3.0, 3.0]))
-    c = simulate_rollouts(r.model, test, samples=4, seed=0, draws=slow, residual="off")
+    c = simulate_rollouts(r.model, test, samples=4, seed=0, draws=slow, residual="off", observed="latent")
     assert (c.sim["s"][:, 2:, -1] > c.sim["s"][:, :2, -1]).all()
     assert np.array_equal(c.sim["s"][:, 0], c.sim["s"][:, 1])      # off: no randomness left

@@ -34,7 +34,7 @@ def prior_predictive_check(model: CarFollowingModel, table: PairTable, priors: P
         return {"rollouts": 0, "note": "no pair long enough for a prior predictive check"}
     starts = starts.iloc[np.linspace(0, len(starts) - 1, min(max_starts, len(starts))).astype(int)]
     ro = simulate_rollouts(model, table, samples=n_draws, horizon=horizon, seed=seed, starts=starts,
-                           draws=draws, keep_scales=False)
+                           draws=draws, keep_scales=False, observed="latent")  # the physical states
     big = (np.abs(ro.sim["a"]) > 9.0).any(-1)
     return {"rollouts": ro.n_rollouts, "starts": len(starts), "share_abs_a_over_9": float(big.mean()),
             "share_collisions": float(ro.collided.mean()),

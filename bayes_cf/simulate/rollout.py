@@ -15,6 +15,12 @@ step of the horizon
    see :mod:`bayes_cf.likelihoods.conditioning`);
 3. integrates ``v += a dt``, ``p += (v_old + v_new) dt / 2``.
 
+The simulated states are latent; the record they are scored against carries the model's own observation
+noise. By default (``observed="record"``) each rollout's states get a draw of the fitted observation noise
+as the likelihood has it (:func:`observe`: the nugget on ``a``; under the multi-state likelihood the speed
+and position noise of each step, accumulated along the path), so that the rollouts are draws of the
+posterior predictive of the record; ``observed="latent"`` returns the latent states.
+
 ``residual="unconditioned"`` draws the residual with no history (the window's recorded slots carry no
 information) and ``residual="off"`` drops it (the mean model alone, deterministic given the parameters):
 with the default ``"conditioned"`` they decompose a score into what the mean, the residual's marginal
@@ -50,8 +56,8 @@ from bayes_cf.likelihoods import CONDITIONING_RULES, SlidingConditioner, unobser
 from bayes_cf.means import MeanOutput
 from bayes_cf.simulate.physics import PhysicalLimits, bound_acceleration, outside_training, stop_behind
 
-__all__ = ["FIRST_START", "RESIDUAL_MODES", "Rollouts", "default_history", "forecast_starts", "simulate_rollouts",
-           "STATES"]
+__all__ = ["FIRST_START", "OBSERVED", "RESIDUAL_MODES", "Rollouts", "default_history", "forecast_starts", "observe",
+           "observation_noise", "simulate_rollouts", "STATES"]
 
 STATES = ("a", "v", "s")
 GAP_FLOOR = 0.1
@@ -123,7 +129,9 @@ class Rollouts:
                                            if ev and self.info.get("training_range_known", True) else None),
                 "seed": self.seed, "limits": self.info.get("limits"),
                 "conditioning": self.info.get("conditioning", "exact"),
-                "residual": self.info.get("residual", "conditioned")}
+                "residual": self.info.get("residual", "conditioned"),
+                "observed": self.info.get("observed", "latent"),
+                "observation_noise": self.info.get("observation_noise")}
 
 
 def forecast_starts(table: PairTable, first: int, every: float = 5.0, horizon: float = 10.0) -> pd.DataFrame:
@@ -182,7 +190,8 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
                       history: int | None = None, seed: int = 0, starts: pd.DataFrame | None = None,
                       draws: dict | None = None, keep_scales: bool = True, first_start: float = FIRST_START,
                       chunk: int = 16384, workers: int | None = None, conditioning: str = "exact",
-                      residual: str = "conditioned", limits: PhysicalLimits | None = None) -> Rollouts:
+                      residual: str = "conditioned", limits: PhysicalLimits | None = None,
+                      observed: str = "record") -> Rollouts:
     """Roll a fitted model forward from many starts, ``samples`` rollouts each.
 
     Parameters
@@ -225,9 +234,15 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     limits : PhysicalLimits, optional
         Bounds on the applied acceleration (default -9 and +5 m/s^2); hits are counted. A follower that
         would reach its recorded leader stops at a zero gap behind it (:mod:`bayes_cf.simulate.physics`).
+    observed : {"record", "latent"}
+        What the returned ``sim`` arrays are: draws of the record (the default: the simulated states plus a
+        draw of the fitted observation noise, :func:`observe`), comparable with the recorded ``truth``, or
+        the simulated latent states themselves. The simulation itself is the same either way.
     """
     limits = limits or PhysicalLimits()
     _check_options(model, table, conditioning, residual)
+    if observed not in OBSERVED:
+        raise DataError("rollouts", f"observed must be one of {', '.join(OBSERVED)}, got {observed!r}")
     model.eval()
     dt, M = model.dt, int(samples)
     S = int(round(horizon / dt))
@@ -262,8 +277,58 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
 
         _run_chunks(work, spans, workers)
     info = {"model": model.spec.name, "samples": M, "conditioning": conditioning, "residual": residual,
-            "limits": limits.to_dict(), "training_range_known": bool(torch.isfinite(model.mean.scaler.quantiles).all())}
-    return out.rollouts(starts, arr, H, dt, int(seed), info)
+            "limits": limits.to_dict(), "training_range_known": bool(torch.isfinite(model.mean.scaler.quantiles).all()),
+            "observed": observed}
+    ro = out.rollouts(starts, arr, H, dt, int(seed), info)
+    if observed == "record":
+        ro.info["observation_noise"] = observe(ro.sim, observation_noise(model, draws, M), seed, dt)
+    return ro
+
+
+#: What rollouts return: draws of the record (the latent state plus the fitted observation noise) or the
+#: latent state.
+OBSERVED = ("record", "latent")
+
+
+def observation_noise(model, draws: dict | None, M: int) -> dict:
+    """The fitted observation noise of each state, per rollout (``(M,)`` arrays; posterior draws where given):
+    ``a`` the nugget ``sigma_0``, and under the multi-state likelihood ``v`` its ``sigma_v`` and ``p`` its
+    ``sigma_p``. The acceleration-only likelihood takes speeds and positions as exact."""
+    draws = draws or {}
+    multistate = model.spec.likelihood == "multistate"
+    sd = (model.noise_std if multistate else model.sigma_0.reshape(1)).detach().double().numpy()
+    out = {}
+    for state, name, i in (("a", "sigma_0", 0), ("v", "sigma_v", 1), ("p", "sigma_p", 2)):
+        if state != "a" and not multistate:
+            continue
+        value = draws.get(name, sd[i])
+        out[state] = np.broadcast_to(np.asarray(value, dtype=float), (M,)).copy()
+    return out
+
+
+def observe(sim: dict, noise: dict, seed: int, dt: float) -> dict:
+    """Turn simulated latent states into draws of the record, in place, as the likelihood has the noise.
+
+    The recorded acceleration is the latent one plus i.i.d. ``N(0, sigma_0^2)`` (the nugget). Under the
+    multi-state likelihood each recorded step is the kinematic update of the previous recorded one plus
+    ``N(0, sigma_v^2)`` on the speed and ``N(0, sigma_p^2)`` on the position, so the record departs from the
+    latent path by accumulated noise: ``E_v[k] = sum_j e_v[j]`` on the speed and ``E_p[k] = sum_j (e_p[j] +
+    (E_v[j-1] + E_v[j]) dt / 2)`` on the follower's position, which the gap loses (the leader's record is the
+    rollouts' input, so its noise is in the simulated gap already). The noise is added to the path after the
+    simulation (the mean model drives on the latent states; to first order the same), from a stream of its
+    own seeded by ``seed``, so the latent paths are those of ``observed="latent"``. ``noise[state]`` is the
+    standard deviation per rollout (:func:`observation_noise`); returns the mean of each.
+    """
+    rng = np.random.default_rng([int(seed), 0x0B5E])
+    shape = sim["a"].shape
+    sim["a"] += rng.standard_normal(shape) * noise["a"][None, :, None]
+    if "v" in noise:
+        e_v = np.cumsum(rng.standard_normal(shape) * noise["v"][None, :, None], -1)
+        before = np.concatenate([np.zeros_like(e_v[..., :1]), e_v[..., :-1]], -1)
+        e_p = np.cumsum(rng.standard_normal(shape) * noise["p"][None, :, None] + (before + e_v) * dt / 2, -1)
+        sim["v"] += e_v
+        sim["s"] -= e_p
+    return {k: float(np.mean(v)) for k, v in noise.items()}
 
 
 def _check_options(model, table: PairTable, conditioning: str, residual: str) -> None:
