@@ -372,6 +372,7 @@ SUMMARY_SCHEMA = {
     "uncertainty": _optional(dict),
     "intervals": _optional(list, items=(dict,)),
     "comparisons": _optional(int),
+    "log_score": _optional(list, items=(dict,)),
     "by_model": Key(list, items=(dict,)),
 }
 
@@ -535,12 +536,15 @@ class EvalFolder(_Folder):
     CALIBRATION_CSV = "calibration.csv"
     COMPARISONS = "comparisons.parquet"
     COMPARISONS_CSV = "comparisons.csv"
-    OUTPUTS = (SCORES_CSV, SCORES, SUMMARY_MD, SUMMARY, CALIBRATION_CSV, CALIBRATION, COMPARISONS_CSV, COMPARISONS)
+    LOG_SCORES = "log_scores.parquet"
+    OUTPUTS = (SCORES_CSV, SCORES, SUMMARY_MD, SUMMARY, CALIBRATION_CSV, CALIBRATION, COMPARISONS_CSV, COMPARISONS,
+               LOG_SCORES)
 
     scores = _File(SCORES)
     summary = _File(SUMMARY)
     calibration = _File(CALIBRATION)
     comparisons = _File(COMPARISONS)
+    log_scores = _File(LOG_SCORES)
 
     def read_summary(self) -> dict:
         """``summary.json``, checked against :data:`SUMMARY_SCHEMA`."""
@@ -593,6 +597,7 @@ class CellFolder(_Folder):
     EVAL = "eval"
     SCORES = "scores.parquet"
     CALIBRATION = "calibration.parquet"
+    LOG_SCORES = "log_scores.parquet"
     EXAMPLES = "examples.npz"
     PLATOON = "platoon.npz"
     STRING_STABILITY = "platoon_string_stability.csv"
@@ -604,6 +609,7 @@ class CellFolder(_Folder):
     eval = _File(EVAL, EvalFolder)
     scores = _File(SCORES)
     calibration = _File(CALIBRATION)
+    log_scores = _File(LOG_SCORES)
     examples = _File(EXAMPLES)
     platoon = _File(PLATOON)
     string_stability = _File(STRING_STABILITY)
@@ -630,6 +636,7 @@ class GridFolder(_Folder):
     CALIBRATION_CSV = "calibration.csv"
     COMPARISONS = "comparisons.parquet"
     COMPARISONS_CSV = "comparisons.csv"
+    LOG_SCORES = "log_scores.parquet"
     SUMMARY = "summary.json"
     SUMMARY_MD = "summary.md"
     GRID = "grid.json"
@@ -640,6 +647,7 @@ class GridFolder(_Folder):
     scores = _File(SCORES)
     calibration = _File(CALIBRATION)
     comparisons = _File(COMPARISONS)
+    log_scores = _File(LOG_SCORES)
     summary = _File(SUMMARY)
     summary_md = _File(SUMMARY_MD)
     grid = _File(GRID)

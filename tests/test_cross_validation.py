@@ -118,6 +118,12 @@ def test_a_cross_validated_grid_scores_every_eligible_pair_once_with_intervals(t
     assert len(comp) == 9 and (comp["n_pairs"] == 15).all()
     md = (out / "summary.md").read_text()
     assert "95 % interval from a bootstrap over test pairs (15 pairs" in md
+    # the log score of every eligible pair, pooled over the folds too
+    logs = pd.read_parquet(out / "log_scores.parquet")
+    assert set(logs["likelihood"]) == {"multistate"} and logs.groupby("model")["pair"].nunique().eq(15).all()
+    nll = {r["model"]: r for r in summary["log_score"]}
+    assert set(nll) == {"idm-white", "idm-se"} and all(r["n_pairs"] == 15 for r in nll.values())
+    assert "NLL(multistate)" in md
     # only the first fold draws the figures and the platoon
     platoons = sorted(p.parent.name.rsplit("-", 1)[0] for p in (out / "cells").glob("*/platoon.npz"))
     assert platoons == ["idm-se-map-s0-k0", "idm-white-map-s0-k0"]

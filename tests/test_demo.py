@@ -38,7 +38,7 @@ def test_quick_demo_writes_the_study(quick_demo):
     grid = json.loads((out / "grid.json").read_text())
     for rec in grid["cells"]:  # a cross-validated model's platoon once, from its first fold
         assert {"train", "test"} <= set(rec["mean_diagnostics"])
-        assert ("min_gap" in rec["platoon"]) == (not rec.get("fold")), rec["name"]
+        assert ("min_gap" in rec.get("platoon", {})) == (not rec.get("fold")), rec["name"]
     assert summary["provenance"]["versions"]["torch"]
     demo = json.loads((out / "demo.json").read_text())
     assert demo["data"]["hash"] == summary["data"]["hash"]

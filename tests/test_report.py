@@ -111,6 +111,8 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
             assert float(re.search(r"\*\*(\d+\.\d+)", row).group(1)) == min(nums)
     assert "How sure: intervals over test pairs and paired comparisons" in manifest["sections"]
     assert {"scores with 95 % intervals", "paired comparisons with each score's best"} <= set(manifest["tables"])
+    assert "The log score of the test record" in manifest["sections"]
+    assert "log scores with 95 % intervals" in manifest["tables"]
     assert "git commit" in md and "fhwa-hv" in md and "package versions" in md
     assert "| rollout CRPS |" in md and "| validation NLL |" in md  # what chose each MAP fit's epoch
 

@@ -28,7 +28,8 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["BOOTSTRAP", "LEVEL", "best_distinguishable", "holm", "interval_records", "model_label",
-           "paired_comparisons", "pair_scores", "score_intervals", "sign_flip_pvalue", "uncertainty"]
+           "log_score_uncertainty", "paired_comparisons", "pair_scores", "score_intervals", "sign_flip_pvalue",
+           "uncertainty"]
 
 #: Bootstrap resamples of the pairs behind every interval.
 BOOTSTRAP = 4000
@@ -61,11 +62,18 @@ def pair_scores(scores: pd.DataFrame, metrics=None) -> pd.DataFrame:
 
     Rows of the conditioned rollouts only (the protocol's); ``method`` is the inference spec's label where a
     grid recorded one. Columns ``metric, state, model, method, mean, residual, pair, value, starts, seeds``
-    (``starts``: the pair's forecast starts per seed, its weight in a model's score).
+    (``starts``: the pair's forecast starts per seed, its weight in a model's score; where the rows carry a
+    ``weight`` column, the sum of their weights).
     """
     df = _conditioned(scores, metrics)
-    g = df.groupby(KEYS + ["pair", "seed"], observed=True)["value"]
-    per_seed = pd.concat({"value": g.mean(), "starts": g.size()}, axis=1)
+    if "weight" in df:  # rows that carry their own weight (the log score: one row per pair, its steps)
+        w = df["weight"].fillna(1.0).astype(float)
+        df = df.assign(_wv=df["value"] * w, _w=w)
+        g = df.groupby(KEYS + ["pair", "seed"], observed=True)
+        per_seed = pd.concat({"value": g["_wv"].sum() / g["_w"].sum(), "starts": g["_w"].sum()}, axis=1)
+    else:
+        g = df.groupby(KEYS + ["pair", "seed"], observed=True)["value"]
+        per_seed = pd.concat({"value": g.mean(), "starts": g.size()}, axis=1)
     out = per_seed.groupby(level=KEYS + ["pair"], observed=True).agg(
         value=("value", "mean"), starts=("starts", "mean"), seeds=("value", "size"))
     return out.reset_index()
@@ -282,7 +290,8 @@ def interval_records(iv: pd.DataFrame) -> list[dict]:
 
 
 def uncertainty(scores: pd.DataFrame, digits: int = 3, shown=(("CRPS", "a"), ("CRPS", "v"), ("CRPS", "s")),
-                compared=(("CRPS", "v"), ("CRPS", "s")), draws: int = BOOTSTRAP) -> dict:
+                compared=(("CRPS", "v"), ("CRPS", "s")), draws: int = BOOTSTRAP, metrics=None,
+                what: str = "the mean over forecast starts") -> dict:
     """What every summary writes about its scores' uncertainty.
 
     Returns ``intervals`` (:func:`score_intervals`), ``comparisons`` (:func:`paired_comparisons`, every two
@@ -292,8 +301,8 @@ def uncertainty(scores: pd.DataFrame, digits: int = 3, shown=(("CRPS", "a"), ("C
     """
     from bayes_cf.evaluation.protocol import markdown_table
 
-    iv = score_intervals(scores, draws=draws)
-    comp = paired_comparisons(scores, draws=draws)
+    iv = score_intervals(scores, metrics=metrics, draws=draws)
+    comp = paired_comparisons(scores, metrics=metrics, draws=draws)
     method = {"unit": "test pair", "level": LEVEL, "bootstrap": draws,
               "score": "mean over forecast starts (pairs weighted by their starts), then over seeds",
               "interval": "percentile bootstrap over test pairs (whole pairs resampled)",
@@ -323,9 +332,9 @@ def uncertainty(scores: pd.DataFrame, digits: int = 3, shown=(("CRPS", "a"), ("C
                                if wide.loc[m, first] == wide.loc[m, first] else float("inf"))]
     wide.index.name = "model"
     n_pairs = sorted(set(iv["n_pairs"]))
-    sections = [(f"Scores with their uncertainty: the mean over forecast starts and its 95 % interval from a bootstrap "
-                 f"over test pairs ({', '.join(map(str, n_pairs))} pairs; the starts of one pair are resampled "
-                 f"together). Lower is better.", wide.fillna("-"))]
+    sections = [(f"Scores with their uncertainty: {what} and its 95 % interval from a bootstrap over test pairs "
+                 f"({', '.join(map(str, n_pairs))} pairs; each pair resampled whole). Lower is better.",
+                 wide.fillna("-"))]
     best = _family_best(iv)
     rows, family = [], {}
     for (metric, state) in compared:
@@ -348,4 +357,19 @@ def uncertainty(scores: pd.DataFrame, digits: int = 3, shown=(("CRPS", "a"), ("C
                          f"comparisons.csv.", pd.DataFrame(rows).set_index("score")))
     out["sections"] = sections
     out["markdown"] = [part for text, frame in sections for part in (text, markdown_table(frame))]
+    return out
+
+
+def log_score_uncertainty(logs: pd.DataFrame, draws: int = BOOTSTRAP) -> dict:
+    """:func:`uncertainty` of the log scores (:func:`~bayes_cf.evaluation.log_score.log_scores`, with the grid's
+    tags): per likelihood, every model's negative log density of the test record per step with its interval
+    over pairs (each pair weighted by its steps), and the best of each likelihood against the others."""
+    from bayes_cf.evaluation.log_score import LOG_SCORE, as_scores
+
+    tidy = as_scores(logs)
+    keys = tuple((LOG_SCORE, lik) for lik in sorted(set(tidy["state"])))
+    out = uncertainty(tidy, shown=keys, compared=keys, draws=draws, metrics=[LOG_SCORE],
+                      what="the log score (the negative log density of the test record per observed step under each "
+                           "model's own fitted likelihood, columns NLL(likelihood): comparable only within one "
+                           "likelihood)")
     return out

@@ -251,12 +251,17 @@ def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, cond
     scores, ro, cal = evaluate_model(model, test, samples=samples, horizon=horizon, seed=seed, draws=draws,
                                      method=method, workers=workers, conditioning=conditioning, decompose=decompose,
                                      calibration=True, limits=limits, observed=protocol["observed"])
+    from bayes_cf.evaluation.intervals import interval_records, score_intervals
+    from bayes_cf.evaluation.log_score import LOG_SCORE, as_scores, log_scores
     from bayes_cf.model.diagnostics import mean_diagnostics
 
     md = mean_diagnostics(model, test)
+    logs = log_scores(model, test, method=method)
+    atomic_write_parquet(EvalFolder(out_dir).log_scores, logs)
+    log_iv = interval_records(score_intervals(as_scores(logs), metrics=[LOG_SCORE])) if len(logs) else []
     write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run.resolve()), "pairs": which,
                                    "rollouts": ro.summary(), "conditioning": conditioning, "decompose": decompose,
-                                   "protocol": protocol, "mean_diagnostics": md},
+                                   "protocol": protocol, "mean_diagnostics": md, "log_score": log_iv},
                  calibration=cal)
     return scores, ro, which
 

@@ -21,14 +21,17 @@ from pathlib import Path
 
 from bayes_cf.errors import DataError
 
-__all__ = ["CALIBRATION_COLUMNS", "CONTEXT_SCALES_COLUMNS", "EXAMPLES_ARRAYS", "PLATOON_ARRAYS", "SCORES_COLUMNS",
-           "check_cell_files", "check_cell_record", "check_grid", "read_arrays", "read_table"]
+__all__ = ["CALIBRATION_COLUMNS", "CONTEXT_SCALES_COLUMNS", "EXAMPLES_ARRAYS", "LOG_SCORE_COLUMNS", "PLATOON_ARRAYS",
+           "SCORES_COLUMNS", "check_cell_files", "check_cell_record", "check_grid", "read_arrays", "read_table"]
 
 #: The columns every reader of a scores table relies on.
 SCORES_COLUMNS = ("model", "mean", "residual", "method", "pair", "start", "state", "metric", "value", "seed",
                   "inference", "cell")
 #: The columns of a calibration table that the summary and the report read.
 CALIBRATION_COLUMNS = ("model", "method", "state", "step", "cov50", "cov90", "ssr", "seed", "inference", "cell")
+#: The columns of a log-score table (an evaluation's; a cell's adds the last four, its tags).
+LOG_SCORE_COLUMNS = ("model", "mean", "residual", "method", "likelihood", "pair", "steps", "value", "seed",
+                     "inference", "cell", "fold")
 #: A cell's learned scales along its test pairs.
 CONTEXT_SCALES_COLUMNS = ("pair_id", "t", "s", "dv", "v", "a", "l", "sigma")
 #: A cell's example rollouts (an empty archive means: no test pair long enough for an example).

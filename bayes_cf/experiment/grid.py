@@ -395,6 +395,9 @@ def _evaluate_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Proto
     if test_md:
         record["mean_diagnostics"]["test"] = test_md
     cal = files.read_table(cf.eval.calibration, "evaluation's calibration table", files.CALIBRATION_COLUMNS[:-3])
+    if cf.eval.log_scores.exists():
+        logs = files.read_table(cf.eval.log_scores, "evaluation's log scores", files.LOG_SCORE_COLUMNS[:-4])
+        atomic_write_parquet(cf.log_scores, logs.assign(**tags))
     return scores.assign(**tags), cal.assign(**tags)
 
 
@@ -748,7 +751,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
     """
     from bayes_cf.experiment.identity import code_identity
     from bayes_cf.evaluation import calibration_summary, decomposition_table, markdown_table, summary_table
-    from bayes_cf.evaluation.intervals import uncertainty
+    from bayes_cf.evaluation.intervals import log_score_uncertainty, uncertainty
 
     out = Path(out)
     gf = GridFolder(out)
@@ -757,7 +760,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
         folders = [CellFolder(c.folder(out, data_hash, protocol)) for c in cells]
     else:
         folders = [cf for cf in gf.cell_folders() if cf.record.exists()]
-    records, frames, cals = [], [], []
+    records, frames, cals, logs = [], [], [], []
     for cf in folders:
         f = cf.path
         rec = cf.read_record() or {"name": f.name, "status": "not run"}
@@ -768,6 +771,8 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
             frames.append(files.read_table(cf.scores, "cell's scores table", files.SCORES_COLUMNS))
             if cf.calibration.exists():
                 cals.append(files.read_table(cf.calibration, "cell's calibration table", files.CALIBRATION_COLUMNS))
+            if cf.log_scores.exists():
+                logs.append(files.read_table(cf.log_scores, "cell's log scores", files.LOG_SCORE_COLUMNS))
     scores = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
         columns=["model", "mean", "residual", "method", "pair", "start", "t0", "state", "metric", "value", "seed",
                  "inference", "cell"])
@@ -787,7 +792,14 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
         summary = unc["json"]
         atomic_write_parquet(gf.comparisons, unc["comparisons"])
         atomic_write_text(gf / gf.COMPARISONS_CSV, unc["comparisons"].to_csv(index=False))
-        parts = [md, note, *unc["markdown"], _code_line(records)]
+        parts = [md, note, *unc["markdown"]]
+        if logs:
+            log_table = pd.concat(logs, ignore_index=True)
+            atomic_write_parquet(gf.log_scores, log_table)
+            lunc = log_score_uncertainty(log_table)
+            summary["log_score"] = lunc["json"]["intervals"]
+            parts += lunc["markdown"]
+        parts.append(_code_line(records))
         oracle_note = (extra.get("oracle") or {}).get("note")
         if oracle_note:
             parts.append(oracle_note[0].upper() + oracle_note[1:] + ".")

@@ -141,13 +141,19 @@ def _eval_batches(model: CarFollowingModel, groups, batch_size: int):
         model.train(was)
 
 
-def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> float:
-    """NLL per observed step over all segments (eval mode, no gradients)."""
+def nll_total(model: CarFollowingModel, groups, batch_size: int = 256) -> tuple[float, int]:
+    """``(-log p, observed steps)`` summed over all segments of ``groups`` (eval mode, no gradients)."""
     total, steps = 0.0, 0
     for b in _eval_batches(model, groups, batch_size):
         nll, n = _score(model, b)
         total += float(nll)
         steps += n
+    return total, steps
+
+
+def evaluate_nll(model: CarFollowingModel, groups, batch_size: int = 256) -> float:
+    """NLL per observed step over all segments (eval mode, no gradients)."""
+    total, steps = nll_total(model, groups, batch_size)
     return total / max(steps, 1)
 
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import pandas as pd
 
 from bayes_cf.errors import DataError
-from bayes_cf.experiment.files import (CALIBRATION_COLUMNS, CONTEXT_SCALES_COLUMNS, EXAMPLES_ARRAYS, PLATOON_ARRAYS,
-                                       SCORES_COLUMNS, check_cell_files, check_grid, read_arrays,
+from bayes_cf.experiment.files import (CALIBRATION_COLUMNS, CONTEXT_SCALES_COLUMNS, EXAMPLES_ARRAYS, LOG_SCORE_COLUMNS,
+                                       PLATOON_ARRAYS, SCORES_COLUMNS, check_cell_files, check_grid, read_arrays,
                                        read_table)
 from bayes_cf.experiment.grid import code_label
 from bayes_cf.provenance import atomic_write_bytes, atomic_write_json, atomic_write_text
@@ -185,6 +185,26 @@ def _uncertainty_section(rep: Report, scores: pd.DataFrame):
           "and are resampled together (a bootstrap of whole pairs, 4,000 resamples).")
     for (text, frame), caption in zip(sections, ("scores with 95 % intervals", "paired comparisons with each "
                                                                                 "score's best")):
+        rep.p(text)
+        rep.table(frame, caption)
+
+
+def _log_score_section(rep: Report, logs: pd.DataFrame):
+    """Every model's log score of the test record with its interval, and the best of each likelihood against
+    the others."""
+    from bayes_cf.evaluation.intervals import log_score_uncertainty
+
+    sections = log_score_uncertainty(logs)["sections"] if len(logs) else []
+    if not sections:
+        return
+    rep.h("The log score of the test record")
+    rep.p("A proper score of the whole test record: each pair cut into the model's likelihood spans, each span's "
+          "negative log density per observed step under the model's own fitted likelihood (the exact GP predictive "
+          "of every step given the span's past). Models compare by it only under the same likelihood; a Bayesian "
+          "fit is scored at its posterior means (its expected log predictive density and PSIS-LOO are in the "
+          "ArviZ section).")
+    for (text, frame), caption in zip(sections, ("log scores with 95 % intervals",
+                                                 "paired comparisons of the log score")):
         rep.p(text)
         rep.table(frame, caption)
 
@@ -712,6 +732,8 @@ def _grid_report(root: Path, title: str | None) -> Report:
                                                        for r in failed) + ".")
     if len(scores):
         _scores_section(rep, scores, "")
+        if gf.log_scores.exists():
+            _log_score_section(rep, read_table(gf.log_scores, "grid's log scores", LOG_SCORE_COLUMNS))
         _oracle_section(rep, scores, records)
         _learning_section(rep, scores, records)
     if (grid.get("oracle") or {}).get("note"):

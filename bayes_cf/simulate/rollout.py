@@ -237,7 +237,8 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     observed : {"record", "latent"}
         What the returned ``sim`` arrays are: draws of the record (the default: the simulated states plus a
         draw of the fitted observation noise, :func:`observe`), comparable with the recorded ``truth``, or
-        the simulated latent states themselves. The simulation itself is the same either way.
+        the simulated latent states themselves. The simulation itself is the same either way. With
+        ``residual="off"`` the rollouts are the mean model alone, deterministic, either way.
     """
     limits = limits or PhysicalLimits()
     _check_options(model, table, conditioning, residual)
@@ -280,7 +281,7 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
             "limits": limits.to_dict(), "training_range_known": bool(torch.isfinite(model.mean.scaler.quantiles).all()),
             "observed": observed}
     ro = out.rollouts(starts, arr, H, dt, int(seed), info)
-    if observed == "record":
+    if observed == "record" and residual != "off":  # off: the mean model alone, deterministic
         ro.info["observation_noise"] = observe(ro.sim, observation_noise(model, draws, M), seed, dt)
     return ro
 

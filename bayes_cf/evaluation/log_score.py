@@ -1,0 +1,51 @@
+"""The log score: each model's predictive log density of the test record under its own fitted likelihood.
+
+A test pair is cut into the model's likelihood spans (``[segments]`` of its spec, as in training), and each
+span's negative log density is the one the likelihood computes: the exact GP predictive of every step of the
+span given the span's own past, with the mean model primed on the span's warm-up. The log score of a pair is
+its negative log density per observed step (lower is better), so it is a proper score of the whole record,
+not of a forecast summary. Models are comparable by it only under the same likelihood (the acceleration-only
+one scores the accelerations, the multi-state one the accelerations, speeds and positions), so the state
+of its rows is the likelihood's name and comparisons never cross likelihoods.
+
+For a Bayesian fit the density is that of its loaded model (the posterior means), labelled so; the expected
+log predictive density over posterior draws and PSIS-LOO are the report's ArviZ section.
+"""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from bayes_cf.data.table import PairTable
+
+__all__ = ["LOG_SCORE", "as_scores", "log_scores"]
+
+#: The metric name of the log score in the tidy tables.
+LOG_SCORE = "NLL"
+
+
+def log_scores(model, test: PairTable, method: str = "map", model_name: str | None = None) -> pd.DataFrame:
+    """Per test pair: ``model, mean, residual, method, likelihood, pair, steps, value`` with ``value`` the
+    negative log density of the pair's record per observed step and ``steps`` the observed steps (a pair too
+    short for one span is left out). In the tidy form of the scores (:func:`as_scores`) it pools with them."""
+    from bayes_cf.fitting.map import _batches_of, nll_total, segment_for
+
+    spec = model.spec
+    rows = []
+    for pid in test.pair_ids:
+        groups = _batches_of(segment_for(spec, test.subset([pid])), model.dt)
+        if not groups:
+            continue
+        total, steps = nll_total(model, groups)
+        if steps:
+            rows.append((model_name or spec.name, spec.mean, spec.residual, method, spec.likelihood, str(pid),
+                         int(steps), total / steps))
+    return pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "likelihood", "pair", "steps",
+                                       "value"])
+
+
+def as_scores(frame: pd.DataFrame) -> pd.DataFrame:
+    """Log scores as rows of the tidy scores: metric ``NLL``, state the likelihood, one row per pair weighted
+    by its steps (``weight``), so that :mod:`bayes_cf.evaluation.intervals` pools them by pair."""
+    return frame.assign(metric=LOG_SCORE, state=frame["likelihood"], mode="conditioned", start=0,
+                        weight=frame["steps"].astype(float))

@@ -1,0 +1,66 @@
+"""The log score: the test record's negative log density per step under each model's own likelihood, per pair."""
+
+import pandas as pd
+import pyro
+import pytest
+import torch
+
+from bayes_cf.dynamics import simulate_truth
+from bayes_cf.dynamics.synthetic import Residual
+from bayes_cf.evaluation.intervals import log_score_uncertainty, paired_comparisons
+from bayes_cf.evaluation.log_score import as_scores, log_scores
+from bayes_cf.model import CarFollowingModel
+from bayes_cf.specs import ModelSpec
+
+
+def _idm(table, T: float, likelihood: str = "accel") -> CarFollowingModel:
+    spec = ModelSpec.from_dict({"name": f"idm-se-T{T:g}-{likelihood}", "mean": "idm", "residual": "se",
+                                "likelihood": likelihood})
+    m = CarFollowingModel(spec, table.dt)
+    for k, v in table.info["truth"]["idm"].items():
+        m.mean.set_param(k, T if k == "T" else v)
+    with torch.no_grad():
+        m.residual.lengthscale = 1.0
+        m.residual.sigma = 0.3
+        m.raw_sigma_0.copy_(m.positive.inverse_transform(torch.tensor(0.1, dtype=torch.float64)))
+    m.mean.scaler.fit(torch.tensor(table.frame[["s", "dv", "v"]].to_numpy()))
+    return m.eval()
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return simulate_truth(n_pairs=6, duration=80.0, residual=Residual("se", 1.0, 0.3), nugget=0.1, seed=2)
+
+
+def test_the_log_score_is_the_likelihood_of_each_pair_per_step(truth):
+    from bayes_cf.data.segments import segment
+    from bayes_cf.model.batch import to_batch
+
+    m = _idm(truth, truth.info["truth"]["idm"]["T"])
+    ls = log_scores(m, truth)
+    assert list(ls["pair"]) == [str(p) for p in truth.pair_ids] and (ls["likelihood"] == "accel").all()
+    seg = m.spec.segments
+    for row in ls.itertuples():  # the pair's spans through the Pyro model, written out
+        spans = segment(truth.subset([row.pair]), length=seg.length, warmup=seg.warmup, min_span=seg.min_span,
+                        lengths="pow2")
+        total, steps = 0.0, 0
+        for b in spans.batches:
+            batch = to_batch(b, truth.dt)
+            with torch.no_grad():
+                total -= float(pyro.poutine.trace(m.model).get_trace(batch, obs=True).log_prob_sum())
+            steps += m.n_observed_steps(batch)
+        assert row.steps == steps and row.value == pytest.approx(total / steps, rel=1e-9)
+
+
+def test_the_true_model_has_the_better_log_score_and_likelihoods_are_never_compared(truth):
+    true_T = truth.info["truth"]["idm"]["T"]
+    frames = [log_scores(_idm(truth, true_T), truth), log_scores(_idm(truth, 3.0 * true_T), truth),
+              log_scores(_idm(truth, true_T, "multistate"), truth)]
+    table = pd.concat(frames, ignore_index=True).assign(seed=0)
+    comp = paired_comparisons(as_scores(table), metrics=["NLL"])
+    assert len(comp) == 1 and comp.iloc[0]["state"] == "accel"          # the multi-state model stands alone
+    row = comp.iloc[0]
+    assert row["a"].startswith(f"idm-se-T{true_T:g}-") and row["difference"] < 0 and row["a_wins"] >= 5 / 6
+    unc = log_score_uncertainty(table, draws=500)
+    assert {r["state"] for r in unc["json"]["intervals"]} == {"accel", "multistate"}
+    assert "NLL(accel)" in unc["markdown"][1] and "NLL(multistate)" in unc["markdown"][1]
