@@ -394,7 +394,8 @@ def _ablate_parser(sub) -> None:
                          "hours of training data)")
     ab.add_argument("--folds", type=_rule("folds"), metavar="K",
                     help="cross-validate: every pair longer than the split's min_test_duration is a test pair once, "
-                         "each of K folds fitting on the others (0: the inference spec's own split)")
+                         "each of K folds fitting on the others (0: a single split, whatever the inference specs say; "
+                         "default: each inference spec's [split] folds)")
     ab.add_argument("--group", choices=("pair", "follower"),
                     help="what one fold keeps together under --folds: a pair (default) or every pair of a follower")
     _add_protocol_options(ab)
@@ -432,8 +433,10 @@ def _compare_parser(sub) -> None:
                                     "distinguishable' where the interval holds zero. The same table is the folder's "
                                     "comparisons.csv.")
     cp.add_argument("directory", metavar="DIR", help="a grid folder or an evaluation folder (its scores.parquet)")
-    cp.add_argument("--reference", metavar="MODEL", help="compare this model (a row name of the scores) with each "
-                                                         "other one, instead of every two")
+    cp.add_argument("--reference", metavar="MODEL",
+                    help="compare this model with each other one, instead of every two: its name in the comparisons "
+                         "(e.g. 'idm-se (map)' where idm-se ran under several inference specs), or a name only one "
+                         "model has")
     cp.add_argument("--metric", nargs="+", default=["CRPS"], metavar="METRIC", help="RMSE, CRPS, ES (default CRPS)")
     cp.add_argument("--state", nargs="+", default=["v", "s"], metavar="STATE", help="a, v, s (default v s)")
     cp.add_argument("--json", action="store_true", help="print the table as JSON records")

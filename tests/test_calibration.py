@@ -86,20 +86,21 @@ def test_the_record_is_the_latent_state_plus_a_draw_of_the_fitted_observation_no
     spec = load_model_spec(MODELS_DIR / "idm-se.toml")           # the shipped spec: the multi-state likelihood
     m = CarFollowingModel(spec, table.dt)
     m.mean.scaler.fit(torch.tensor(table.frame[["s", "dv", "v"]].to_numpy()))
-    latent = simulate_rollouts(m, table, samples=50, horizon=4.0, seed=1, observed="latent")
-    record = simulate_rollouts(m, table, samples=50, horizon=4.0, seed=1)
+    latent = simulate_rollouts(m, table, samples=400, horizon=4.0, seed=1, observed="latent")
+    record = simulate_rollouts(m, table, samples=400, horizon=4.0, seed=1)
     s0, sv, sp = m.noise_std.detach().numpy()
     dt = table.dt
     assert record.info["observed"] == "record" and latent.summary()["observed"] == "latent"
     diff = {k: record.sim[k] - latent.sim[k] for k in ("a", "v", "s")}
     assert diff["a"].std() == pytest.approx(s0, rel=0.05)                    # i.i.d. on the acceleration
     k = np.arange(1, diff["v"].shape[-1] + 1)
-    # the speed's and the position's step noise accumulate: Var E_v[k] = k sv^2, and the position adds k sp^2
-    # plus the trapezoid of the speed's: dt^2 / 4 sum_j (E_v[j-1] + E_v[j])^2-terms, written out below
-    np.testing.assert_allclose(diff["v"].reshape(-1, len(k)).var(0) / (k * sv ** 2), 1.0, atol=0.1)
-    var_p = k * sp ** 2 + sv ** 2 * dt ** 2 / 4 * np.array([sum((2 * (kk - j) + 1) ** 2 for j in range(1, kk + 1))
-                                                             for kk in k])
-    np.testing.assert_allclose(diff["s"].reshape(-1, len(k)).var(0) / var_p, 1.0, atol=0.1)
+    # the speed's and the position's step noise accumulate as the likelihood has them: D_v[k] = D_v[k-1] + e_v[k]
+    # and D_p[k] = D_p[k-1] + D_v[k-1] dt + e_p[k], so Var D_v[k] = k sv^2 and Var D_p[k] = k sp^2 + sv^2 dt^2
+    # sum_{m < k} m^2 (and the gap loses D_p)
+    np.testing.assert_allclose(diff["v"].reshape(-1, len(k)).var(0) / (k * sv ** 2), 1.0, atol=0.03)
+    var_p = k * sp ** 2 + sv ** 2 * dt ** 2 * np.array([sum(m * m for m in range(kk)) for kk in k])
+    np.testing.assert_allclose(diff["s"].reshape(-1, len(k)).var(0) / var_p, 1.0, atol=0.03)
+    assert np.corrcoef(diff["v"][..., -2].ravel(), -diff["s"][..., -1].ravel())[0, 1] > 0.1  # a speed error moves p
     assert record.summary()["observation_noise"] == pytest.approx({"a": s0, "v": sv, "p": sp})
     with pytest.raises(Exception, match="observed must be one of record, latent"):
         simulate_rollouts(m, table, samples=2, horizon=1.0, observed="truth")

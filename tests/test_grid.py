@@ -84,7 +84,8 @@ def test_local_cluster_grid_records_a_failing_cell_and_skips_finished_ones(table
     # the collected tables: both seeds, their spread in the summary, the failure in grid.json
     scores = pd.read_parquet(out / "scores.parquet")
     assert set(scores["seed"]) == {0, 1} and set(scores["model"]) == {"idm-se"}
-    assert "±" in (out / "summary.md").read_text() and "**" in (out / "summary.md").read_text()
+    # one model: nothing to rank it against, so no best is marked
+    assert "±" in (out / "summary.md").read_text() and "**" not in (out / "summary.md").read_text()
     grid = json.loads((out / "grid.json").read_text())
     assert [c["status"] for c in grid["cells"]].count("failed") == 1 and grid["provenance"]["git_commit"]
     assert "±" in res.summary().loc["CRPS(a)", "IDM"]

@@ -6,6 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from bayes_cf.errors import BayesCFError
+from bayes_cf.evaluation import summary_numbers, summary_table
 from bayes_cf.evaluation.intervals import (best_distinguishable, holm, pair_scores, paired_comparisons,
                                            score_intervals, sign_flip_pvalue)
 
@@ -131,7 +133,71 @@ def test_the_best_is_distinguishable_only_when_its_lead_is_outside_the_interval(
     base = {p: float(rng.normal(1.0, 0.3)) for p in starts}
     clear = {"idm-se": base, "mlp-se": {p: v + 0.3 for p, v in base.items()}}
     close = {"idm-se": base, "mlp-se": {p: v + 0.3 * rng.normal() for p, v in base.items()}}
-    (best, ok), = best_distinguishable(pair_scores(_scores(clear, starts))).values()
-    assert best == ("idm", "map", "se") and ok
-    (_, ok), = best_distinguishable(pair_scores(_scores(close, starts))).values()
-    assert not ok
+    (found,) = best_distinguishable(_scores(clear, starts)).values()
+    assert found == [(("idm", "map", "se"), "idm-se", True)]
+    (found,) = best_distinguishable(_scores(close, starts)).values()
+    assert len(found) == 1 and not found[0][2]
+    # in the summary table: one bold number with a clear lead, none without
+    table = summary_table(_scores(clear, starts), mark=("<", ">"))
+    assert table.loc["CRPS(v)"].str.count("<").sum() == 1 and "<" in table.loc["CRPS(v)", "IDM"]
+    assert summary_table(_scores(close, starts), mark=("<", ">")).loc["CRPS(v)"].str.count("<").sum() == 0
+
+
+def test_models_on_other_test_pairs_are_ranked_apart_and_compared_on_their_common_pairs():
+    """A single split's ten pairs and a cross-validation's thirty: each set has its own best; a comparison
+    across them uses the common pairs only, and its better model is the better one there."""
+    rng = np.random.default_rng(7)
+    starts = {f"p{i}": 2 for i in range(30)}
+    hard = {f"p{i}" for i in range(10)}                      # the single split's pairs are the hard ones
+    base = {p: float(rng.normal(2.0 if p in hard else 0.5, 0.1)) for p in starts}
+    split = {"idm-se": {p: base[p] for p in hard}, "mlp-se": {p: base[p] + 0.4 for p in hard}}
+    cv = {"idm-white": {p: base[p] + 0.3 for p in starts}, "deepar-white": {p: base[p] + 0.6 for p in starts}}
+    scores = _scores({**split, **cv}, starts)
+    found = best_distinguishable(scores)[("CRPS", "v")]
+    assert sorted(label for _, label, ok in found if ok) == ["idm-se", "idm-white"]
+    comp = paired_comparisons(scores)
+    assert (comp["difference"] <= 0).all()
+    cross = comp[comp["a"].isin(["idm-se", "idm-white"]) & comp["b"].isin(["idm-se", "idm-white"])].iloc[0]
+    # overall idm-white's mean is lower (its easy pairs), but on the ten common pairs idm-se is better
+    assert cross["a"] == "idm-se" and cross["n_pairs"] == 10 and cross["difference"] == pytest.approx(-0.3)
+    table = summary_table(scores, mark=("<", ">"))
+    assert table.loc["CRPS(v)"].str.count("<").sum() == 2
+
+
+def test_with_seeds_of_different_test_pairs_the_score_is_the_tables_and_its_error_the_bootstraps():
+    rng = np.random.default_rng(8)
+    rows = []
+    for seed in range(3):
+        pairs = rng.choice(40, size=12, replace=False)        # each seed draws its own test pairs
+        for p in pairs:
+            v = float(rng.normal(1.0 + 0.02 * p, 0.2))
+            for k in range(1 + p % 4):
+                rows.append(("idm-se", "idm", "se", "map", "conditioned", f"p{p}", k, seed, "v", "CRPS",
+                             v + 0.01 * k))
+    scores = pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "mode", "pair", "start", "seed",
+                                         "state", "metric", "value"])
+    iv = score_intervals(scores, draws=4000).iloc[0]
+    table = summary_numbers(scores).iloc[0]
+    assert iv["value"] == pytest.approx(table["value"]) and iv["seed_sd"] == pytest.approx(table["sd"])
+    # the linearised standard error against the spread of a brute-force bootstrap of the pairs
+    pairs = sorted(set(scores["pair"]))
+    boot = []
+    for _ in range(600):
+        pick = rng.choice(pairs, size=len(pairs))
+        res = pd.concat([scores[scores["pair"] == p] for p in pick])
+        boot.append(res.groupby("seed")["value"].mean().mean())
+    assert iv["se"] == pytest.approx(np.std(boot), rel=0.15)
+    assert iv["ci_low"] < iv["value"] < iv["ci_high"]
+
+
+def test_a_reference_by_name_must_name_one_model():
+    starts = {f"p{i}": 2 for i in range(5)}
+    rng = np.random.default_rng(9)
+    values = {"idm-se": {p: float(rng.normal()) for p in starts}, "mlp-se": {p: float(rng.normal()) for p in starts}}
+    scores = _scores(values, starts)
+    nuts = scores[scores["model"] == "idm-se"].assign(method="nuts", value=lambda d: d["value"] + 1)
+    both = pd.concat([scores, nuts], ignore_index=True)
+    with pytest.raises(BayesCFError, match=r"'idm-se' names several models \(models: idm-se \(map\), idm-se \(nuts\)"):
+        paired_comparisons(both, reference="idm-se")
+    assert set(paired_comparisons(both, reference="idm-se (nuts)")["a"]) == {"idm-se (nuts)"}
+    assert set(paired_comparisons(scores, reference="mlp-se")["b"]) == {"idm-se"}

@@ -101,14 +101,22 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
         assert (out / link).stat().st_size > 1000
     summary = md.split("*summary table*")[1].split("\n\n")[1]
     rows = [r for r in summary.splitlines() if r.startswith("| RMSE") or r.startswith("| CRPS") or r.startswith("| ES")]
-    # at most one best per row: marked only where its lead over the runner-up is outside the paired interval
-    assert len(rows) == 9 and all(r.count("**") in (0, 2) for r in rows)
-    for row in rows:  # the bold number is the row's minimum (the standard errors in parentheses left out)
+    # at most one best per row and set of test pairs (the single split's, the cross-validation's), marked only
+    # where its lead over that set's runner-up is outside their paired interval
+    assert len(rows) == 9 and all(r.count("**") in (0, 2, 4) for r in rows)
+    assert any("**" in r for r in rows)
+    scores = pd.read_parquet(out / "scores.parquet")
+    scores = scores[scores["mode"] == "conditioned"]
+    for row in rows:  # each bold number is the minimum of its set of pairs (the standard errors left out)
         means = re.sub(r"\(\d+\.\d+\)", "", row.split("|", 2)[2].replace("**", ""))
         nums = [float(x) for x in re.findall(r"\d+\.\d+", means)]
         assert len(nums) == len(re.findall(r"\(\d+\.\d+\)", row))  # every number has its standard error
-        if "**" in row:
-            assert float(re.search(r"\*\*(\d+\.\d+)", row).group(1)) == min(nums)
+        metric, state = row.split("|")[1].strip()[:-1].split("(")
+        sub = scores[(scores["metric"] == metric) & (scores["state"] == state)]
+        lowest = {round(g.groupby(["model", "inference"])["value"].mean().min(), 3)
+                  for _, g in sub.groupby(sub["inference"] == "map-cv")}
+        bold = {float(x) for x in re.findall(r"\*\*(\d+\.\d+)", row)}
+        assert bold <= lowest, (row, lowest)
     assert "How sure: intervals over test pairs and paired comparisons" in manifest["sections"]
     assert {"scores with 95 % intervals", "paired comparisons with each score's best"} <= set(manifest["tables"])
     assert "The log score of the test record" in manifest["sections"]

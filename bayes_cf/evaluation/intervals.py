@@ -57,50 +57,75 @@ def _conditioned(scores: pd.DataFrame, metrics) -> pd.DataFrame:
     return df
 
 
+def _cells(scores: pd.DataFrame, metrics) -> pd.DataFrame:
+    """Per model key, pair and seed: ``total`` (the sum of the values over the pair's starts, or of value x
+    weight where the rows carry a ``weight``) and ``weight`` (the starts, or the weights)."""
+    df = _conditioned(scores, metrics)
+    w = df["weight"].fillna(1.0).astype(float) if "weight" in df else pd.Series(1.0, index=df.index)
+    df = df.assign(_total=df["value"].astype(float) * w, _weight=w)
+    g = df.groupby(KEYS + ["pair", "seed"], observed=True)
+    return pd.concat({"total": g["_total"].sum(), "weight": g["_weight"].sum()}, axis=1).reset_index()
+
+
 def pair_scores(scores: pd.DataFrame, metrics=None) -> pd.DataFrame:
-    """Each model's score per test pair: the mean over the pair's starts, then over seeds.
+    """Each model's score per test pair: the mean over the pair's starts, then over the seeds that tested it.
 
     Rows of the conditioned rollouts only (the protocol's); ``method`` is the inference spec's label where a
     grid recorded one. Columns ``metric, state, model, method, mean, residual, pair, value, starts, seeds``
-    (``starts``: the pair's forecast starts per seed, its weight in a model's score; where the rows carry a
-    ``weight`` column, the sum of their weights).
+    (``starts``: the pair's forecast starts per seed that tested it; where the rows carry a ``weight``
+    column, the sum of their weights).
     """
-    df = _conditioned(scores, metrics)
-    if "weight" in df:  # rows that carry their own weight (the log score: one row per pair, its steps)
-        w = df["weight"].fillna(1.0).astype(float)
-        df = df.assign(_wv=df["value"] * w, _w=w)
-        g = df.groupby(KEYS + ["pair", "seed"], observed=True)
-        per_seed = pd.concat({"value": g["_wv"].sum() / g["_w"].sum(), "starts": g["_w"].sum()}, axis=1)
-    else:
-        g = df.groupby(KEYS + ["pair", "seed"], observed=True)["value"]
-        per_seed = pd.concat({"value": g.mean(), "starts": g.size()}, axis=1)
-    out = per_seed.groupby(level=KEYS + ["pair"], observed=True).agg(
-        value=("value", "mean"), starts=("starts", "mean"), seeds=("value", "size"))
+    cells = _cells(scores, metrics)
+    cells["value"] = cells["total"] / cells["weight"]
+    out = cells.groupby(KEYS + ["pair"], observed=True).agg(value=("value", "mean"), starts=("weight", "mean"),
+                                                            seeds=("value", "size"))
     return out.reset_index()
 
 
-def _weighted_mean(x: np.ndarray, w: np.ndarray) -> float:
-    return float((w * x).sum() / w.sum())
+def _matrix(cells: pd.DataFrame) -> tuple[list, np.ndarray, np.ndarray]:
+    """One model's cells as ``(pairs, T, W)``: totals and weights, pairs x seeds (zero where a seed did not
+    test a pair)."""
+    T = cells.pivot_table(index="pair", columns="seed", values="total", aggfunc="sum", fill_value=0.0)
+    W = cells.pivot_table(index="pair", columns="seed", values="weight", aggfunc="sum", fill_value=0.0)
+    return list(T.index), T.to_numpy(float), W.to_numpy(float)
 
 
-def _cluster_se(x: np.ndarray, w: np.ndarray) -> float:
-    """The cluster-robust standard error of the weighted mean of the clusters' means ``x`` (weights ``w``)."""
-    n = len(x)
+def _estimate(T: np.ndarray, W: np.ndarray) -> float:
+    """The score: per seed the mean over its starts (the sum of totals over the sum of weights), then the mean
+    over the seeds, as :func:`~bayes_cf.evaluation.summary_numbers` computes the summary table's number."""
+    ws = W.sum(0)
+    ok = ws > 0
+    return float(np.mean(T.sum(0)[ok] / ws[ok]))
+
+
+def _influence(T: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """Each pair's influence on :func:`_estimate` (its linearisation): ``mean_s (T_is - theta_s W_is) / W_s``."""
+    ws = W.sum(0)
+    ok = ws > 0
+    theta = T.sum(0)[ok] / ws[ok]
+    return ((T[:, ok] - theta * W[:, ok]) / ws[ok]).mean(1)
+
+
+def _cluster_se(T: np.ndarray, W: np.ndarray) -> float:
+    """The cluster-robust standard error of :func:`_estimate` over pairs (NaN below two pairs); with one seed,
+    that of a weighted mean of the pairs' scores."""
+    n = T.shape[0]
     if n < 2:
         return float("nan")
-    m = _weighted_mean(x, w)
-    return float(np.sqrt(n / (n - 1) * np.square(w * (x - m)).sum()) / w.sum())
+    return float(np.sqrt(n / (n - 1) * np.square(_influence(T, W)).sum()))
 
 
-def _bootstrap_interval(x: np.ndarray, w: np.ndarray, rng: np.random.Generator, level: float,
+def _bootstrap_interval(T: np.ndarray, W: np.ndarray, rng: np.random.Generator, level: float,
                         draws: int) -> tuple[float, float]:
-    """The ``level`` percentile interval of the weighted mean from ``draws`` resamples of whole clusters."""
-    n = len(x)
+    """The ``level`` percentile interval of :func:`_estimate` from ``draws`` resamples of whole pairs."""
+    n = T.shape[0]
     if n < 2 or draws < 1:
         return float("nan"), float("nan")
     idx = rng.integers(0, n, size=(draws, n))
-    boot = (w[idx] * x[idx]).sum(1) / w[idx].sum(1)
-    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+    ts, ws = T[idx].sum(1), W[idx].sum(1)  # (draws, seeds)
+    per_seed = np.where(ws > 0, ts / np.where(ws > 0, ws, 1.0), np.nan)
+    boot = np.nanmean(per_seed, axis=1) if per_seed.shape[1] > 1 else per_seed[:, 0]
+    lo, hi = np.nanquantile(boot, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
 
 
@@ -114,24 +139,22 @@ def _seed_for(*parts) -> np.random.Generator:
 def score_intervals(scores: pd.DataFrame, metrics=None, level: float = LEVEL, draws: int = BOOTSTRAP) -> pd.DataFrame:
     """Per model, state and metric: ``value, se, ci_low, ci_high, n_pairs, seeds, seed_sd``.
 
-    ``value`` is the mean over all starts (the per-pair scores weighted by their starts), ``se`` its
+    ``value`` is the mean over starts per seed, then over seeds (the summary table's number), ``se`` its
     cluster-robust standard error over pairs, ``ci_low``/``ci_high`` the ``level`` percentile interval from
-    ``draws`` bootstrap resamples of whole pairs (NaN below two pairs, or with ``draws = 0``), ``seeds`` the number of seeds and
-    ``seed_sd`` the standard deviation across seeds of the per-seed score (NaN with one seed).
+    ``draws`` bootstrap resamples of whole pairs (NaN below two pairs, or with ``draws = 0``), ``n_pairs`` the
+    pairs any seed tested, ``seeds`` the number of seeds and ``seed_sd`` the standard deviation across seeds
+    of the per-seed score (NaN with one seed).
     """
-    df = _conditioned(scores, metrics)
-    per = pair_scores(scores, metrics)
+    cells = _cells(scores, metrics)
     cols = KEYS + ["value", "se", "ci_low", "ci_high", "n_pairs", "seeds", "seed_sd"]
     rows = []
-    for key, g in per.groupby(KEYS, observed=True, sort=True):
-        x, w = g["value"].to_numpy(float), g["starts"].to_numpy(float)
-        lo, hi = _bootstrap_interval(x, w, _seed_for(*key), level, draws)
-        rows.append((*key, _weighted_mean(x, w), _cluster_se(x, w), lo, hi, len(x)))
-    out = pd.DataFrame(rows, columns=cols[:-2])
-    per_seed = df.groupby(KEYS + ["seed"], observed=True)["value"].mean()
-    spread = per_seed.groupby(level=KEYS, observed=True).agg(["count", "std"]).reset_index()
-    spread.columns = KEYS + ["seeds", "seed_sd"]
-    return out.merge(spread, on=KEYS, how="left")[cols]
+    for key, g in cells.groupby(KEYS, observed=True, sort=True):
+        _, T, W = _matrix(g)
+        per_seed = T.sum(0) / W.sum(0)
+        lo, hi = _bootstrap_interval(T, W, _seed_for(*key), level, draws)
+        rows.append((*key, _estimate(T, W), _cluster_se(T, W), lo, hi, T.shape[0], T.shape[1],
+                     float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else float("nan")))
+    return pd.DataFrame(rows, columns=cols)
 
 
 def sign_flip_pvalue(diff: np.ndarray, weights: np.ndarray | None = None,
@@ -184,99 +207,125 @@ def _labels(frame: pd.DataFrame) -> list[str]:
     return [model_label(m, meth, bool(several[m] > 1)) for m, meth in zip(frame["model"], frame["method"])]
 
 
+COMPARISON_COLUMNS = ["metric", "state", "a", "b", "mean_a", "mean_b", "difference", "se", "ci_low", "ci_high",
+                      "p_value", "p_holm", "a_wins", "n_pairs", "verdict"]
+
+
+def _compare(ca: pd.DataFrame, cb: pd.DataFrame, rng: np.random.Generator, level: float, draws: int) -> dict | None:
+    """``a - b`` on the (pair, seed) cells both models tested: each cell's difference of means weighted by the
+    smaller of their starts (the same starts for every model of a grid)."""
+    both = ca.merge(cb, on=["pair", "seed"], suffixes=("_a", "_b"))
+    if both.empty:
+        return None
+    w = np.minimum(both["weight_a"], both["weight_b"])
+    ma, mb = both["total_a"] / both["weight_a"], both["total_b"] / both["weight_b"]
+
+    def frame(v):
+        return pd.DataFrame({"pair": both["pair"], "seed": both["seed"], "total": v * w, "weight": w})
+
+    _, T, W = _matrix(frame(ma - mb))
+    _, Ta, _ = _matrix(frame(ma))
+    _, Tb, _ = _matrix(frame(mb))
+    ws = W.sum(0)
+    share = (T[:, ws > 0] / ws[ws > 0]).mean(1)  # each pair's share of the difference (the shares sum to it)
+    lo, hi = _bootstrap_interval(T, W, rng, level, draws)
+    return {"mean_a": _estimate(Ta, W), "mean_b": _estimate(Tb, W), "difference": _estimate(T, W),
+            "se": _cluster_se(T, W), "ci_low": lo, "ci_high": hi, "p_value": sign_flip_pvalue(share, rng=rng),
+            "a_wins": float((share < 0).mean()), "n_pairs": int(T.shape[0])}
+
+
+def _verdict(lo: float, hi: float) -> str:
+    return "not distinguishable" if not lo == lo or lo <= 0 <= hi else ("a better" if hi < 0 else "b better")
+
+
+def _labelled_cells(scores: pd.DataFrame, metrics) -> pd.DataFrame:
+    cells = _cells(scores, metrics)
+    cells["label"] = _labels(cells)
+    return cells
+
+
 def paired_comparisons(scores: pd.DataFrame, metrics=None, reference: str | None = None, level: float = LEVEL,
                        draws: int = BOOTSTRAP) -> pd.DataFrame:
-    """Every two models scored on the same test pairs, compared pair by pair.
+    """Every two models scored on common test pairs, compared pair by pair on those pairs.
 
-    One row per state, metric and two models ``a``, ``b``, each unordered pair once with the model of the
-    lower score as ``a`` (with ``reference``, only the comparisons of that model, as ``a``, with each other): ``mean_a``, ``mean_b``,
-    ``difference`` (the mean over the common pairs' starts of ``a - b``; negative: ``a`` better), ``se``, ``ci_low``,
-    ``ci_high`` (the paired bootstrap interval), ``p_value`` (sign-flip randomisation), ``p_holm`` (Holm's
-    adjustment within the state and metric), ``a_wins`` (the share of pairs where ``a`` scores lower),
-    ``n_pairs`` and ``verdict`` (``a better``, ``b better`` or ``not distinguishable``: whether the interval
-    holds zero).
+    One row per state, metric and two models ``a``, ``b``, each unordered pair once with the better of the two
+    on their common pairs as ``a`` (with ``reference``, only the comparisons of that model, as ``a``, with each
+    other one): ``mean_a``, ``mean_b`` and ``difference`` (``a - b``; negative: ``a`` better) on the common
+    pairs, computed as :func:`score_intervals` computes a score; ``se``, ``ci_low``, ``ci_high`` (the paired
+    bootstrap interval over those pairs), ``p_value`` (sign-flip randomisation of the pairs' shares of the
+    difference), ``p_holm`` (Holm's adjustment over every comparison of that state and metric), ``a_wins``
+    (the share of pairs where ``a`` scores lower), ``n_pairs`` and ``verdict`` (``a better``, ``b better`` or
+    ``not distinguishable``: whether the interval holds zero). ``reference`` is a model's label in the
+    comparisons (its name, with the inference label in parentheses where that name ran under several
+    inference specs), or a name that exactly one label carries.
     """
-    per = pair_scores(scores, metrics)
-    if per.empty:
-        return pd.DataFrame(columns=["metric", "state", "a", "b", "mean_a", "mean_b", "difference", "se", "ci_low",
-                                     "ci_high", "p_value", "p_holm", "a_wins", "n_pairs", "verdict"])
-    per["label"] = _labels(per)
-    labels = list(dict.fromkeys(per["label"]))
+    cells = _labelled_cells(scores, metrics)
+    if cells.empty:
+        return pd.DataFrame(columns=COMPARISON_COLUMNS)
+    labels = list(dict.fromkeys(cells["label"]))
     if reference is not None and reference not in labels:
-        from bayes_cf.errors import BayesCFError
+        matches = [lab for lab in labels if lab.split(" (")[0] == reference]
+        if len(matches) != 1:
+            from bayes_cf.errors import BayesCFError
 
-        raise BayesCFError(f"reference model {reference!r} is not in the scores (models: {', '.join(labels)})")
+            what = "names several models" if matches else "is not in the scores"
+            raise BayesCFError(f"reference model {reference!r} {what} (models: {', '.join(matches or labels)})")
+        reference = matches[0]
     rows = []
-    for (metric, state), g in per.groupby(["metric", "state"], sort=True):
-        wide = g.pivot_table(index="pair", columns="label", values="value", aggfunc="mean")
-        starts = g.pivot_table(index="pair", columns="label", values="starts", aggfunc="mean")
-        order = g.groupby("label").apply(lambda h: _weighted_mean(h["value"].to_numpy(float),
-                                                                  h["starts"].to_numpy(float)), include_groups=False)
-        present = sorted((m for m in labels if m in wide), key=lambda m: (order[m], m))  # the better one as a
-        pairs = ([(reference, m) for m in present if m != reference] if reference is not None
-                 else list(itertools.combinations(present, 2)))
+    for (metric, state), g in cells.groupby(["metric", "state"], sort=True):
+        by = {lab: h[["pair", "seed", "total", "weight"]] for lab, h in g.groupby("label", sort=False)}
+        present = [lab for lab in labels if lab in by]
+        todo = ([(reference, m) for m in present if m != reference] if reference is not None
+                else list(itertools.combinations(present, 2)))
         family = []
-        for a, b in pairs:
-            if a not in wide or b not in wide:
+        for a, b in todo:
+            if a not in by or b not in by:
                 continue
-            both = wide[[a, b]].dropna()
-            d = (both[a] - both[b]).to_numpy(float)
-            n = len(d)
-            if n == 0:
+            rng_parts = (metric, state, *sorted((a, b)))
+            r = _compare(by[a], by[b], _seed_for(*rng_parts), level, draws)
+            if r is None:
                 continue
-            w = starts.loc[both.index, [a, b]].min(axis=1).to_numpy(float)  # the same starts for every model
-            rng = _seed_for(metric, state, a, b)
-            lo, hi = _bootstrap_interval(d, w, rng, level, draws)
-            verdict = ("not distinguishable" if not (lo == lo) or lo <= 0 <= hi else
-                       ("a better" if hi < 0 else "b better"))
-            family.append({"metric": metric, "state": state, "a": a, "b": b, "mean_a": _weighted_mean(both[a].to_numpy(float), w),
-                           "mean_b": _weighted_mean(both[b].to_numpy(float), w), "difference": _weighted_mean(d, w),
-                           "se": _cluster_se(d, w), "ci_low": lo, "ci_high": hi,
-                           "p_value": sign_flip_pvalue(d, w, rng),
-                           "a_wins": float((d < 0).mean()), "n_pairs": n, "verdict": verdict})
+            if reference is None and r["difference"] > 0:  # the better of the two on their common pairs as a
+                a, b = b, a
+                r = _compare(by[a], by[b], _seed_for(*rng_parts), level, draws)
+            family.append({"metric": metric, "state": state, "a": a, "b": b, **r,
+                           "verdict": _verdict(r["ci_low"], r["ci_high"])})
         if family:
-            adj = holm(np.array([r["p_value"] for r in family]))
-            for r, q in zip(family, adj):
-                r["p_holm"] = float(q)
+            for row, q in zip(family, holm(np.array([r["p_value"] for r in family]))):
+                row["p_holm"] = float(q)
             rows += family
-    cols = ["metric", "state", "a", "b", "mean_a", "mean_b", "difference", "se", "ci_low", "ci_high", "p_value",
-            "p_holm", "a_wins", "n_pairs", "verdict"]
-    return pd.DataFrame(rows, columns=cols)
+    return pd.DataFrame(rows, columns=COMPARISON_COLUMNS)
 
 
-def best_distinguishable(per_pair: pd.DataFrame, level: float = LEVEL, draws: int = BOOTSTRAP) -> dict:
-    """For each ``(metric, state)`` of a per-pair table (:func:`pair_scores`), whether the model with the lowest
-    score leads the runner-up by more than the paired bootstrap interval of their difference.
+def _test_sets(cells: pd.DataFrame) -> dict:
+    """Each label's test set: the frozenset of the (pair, seed) cells it was scored on."""
+    return {lab: frozenset(zip(h["pair"], h["seed"])) for lab, h in cells.groupby("label")}
 
-    Returns ``{(metric, state): ((mean, method, residual), distinguishable)}`` for the best model; the
-    runner-up is compared on the pairs both were scored on.
+
+def best_distinguishable(scores: pd.DataFrame, metrics=None, level: float = LEVEL, draws: int = BOOTSTRAP) -> dict:
+    """For each ``(metric, state)`` and each set of test pairs that several models share, the model with the
+    lowest score among them and whether it leads the runner-up of that set by more than their paired interval.
+
+    Models scored on different pairs are never ranked against each other (a cross-validated model's pairs are
+    not a single split's). Returns ``{(metric, state): [((mean, method, residual), label, distinguishable),
+    ...]}``, one entry per set of test pairs with at least two models.
     """
+    cells = _labelled_cells(scores, metrics)
     out = {}
-    for (metric, state), g in per_pair.groupby(["metric", "state"], sort=True):
-        keys = list(zip(g["mean"], g["method"], g["residual"]))
-        names = {"\x1f".join(map(str, k)): k for k in keys}
-        g = g.assign(key=["\x1f".join(map(str, k)) for k in keys])
-        score = {k: _weighted_mean(h["value"].to_numpy(float), h["starts"].to_numpy(float))
-                 for k, h in g.groupby("key")}
-        ranked = sorted(score, key=lambda k: (score[k], k))
-        best = ranked[0]
-        if len(ranked) == 1:
-            out[(metric, state)] = (names[best], True)
-            continue
-        second = ranked[1]
-        wide = g.pivot_table(index="pair", columns="key", values="value", aggfunc="mean")[[best, second]].dropna()
-        w = g.pivot_table(index="pair", columns="key", values="starts", aggfunc="mean").loc[
-            wide.index, [best, second]].min(axis=1).to_numpy(float)
-        d = (wide[best] - wide[second]).to_numpy(float)
-        lo, hi = _bootstrap_interval(d, w, _seed_for(metric, state, best, second), level, draws)
-        out[(metric, state)] = (names[best], bool(hi < 0))
+    for (metric, state), g in cells.groupby(["metric", "state"], sort=True):
+        sets = _test_sets(g)
+        by = {lab: h for lab, h in g.groupby("label")}
+        for test_set in dict.fromkeys(sets.values()):
+            members = [lab for lab, ts in sets.items() if ts == test_set]
+            if len(members) < 2:
+                continue
+            score = {lab: _estimate(*_matrix(by[lab])[1:]) for lab in members}
+            best, second = sorted(members, key=lambda lab: (score[lab], lab))[:2]
+            r = _compare(by[best], by[second], _seed_for(metric, state, *sorted((best, second))), level, draws)
+            h = by[best]
+            key = (h["mean"].iloc[0], h["method"].iloc[0], h["residual"].iloc[0])
+            out.setdefault((metric, state), []).append((key, best, bool(r["ci_high"] < 0)))
     return out
-
-
-def _family_best(iv: pd.DataFrame) -> dict:
-    """The label of the model with the lowest score of each ``(metric, state)`` (``iv`` has ``label``)."""
-    return {(r.metric, r.state): r.label
-            for r in iv.sort_values(["value", "label"], kind="stable").drop_duplicates(["metric", "state"]).itertuples()}
 
 
 def interval_records(iv: pd.DataFrame) -> list[dict]:
@@ -304,7 +353,7 @@ def uncertainty(scores: pd.DataFrame, digits: int = 3, shown=(("CRPS", "a"), ("C
     iv = score_intervals(scores, metrics=metrics, draws=draws)
     comp = paired_comparisons(scores, metrics=metrics, draws=draws)
     method = {"unit": "test pair", "level": LEVEL, "bootstrap": draws,
-              "score": "mean over forecast starts (pairs weighted by their starts), then over seeds",
+              "score": "mean over forecast starts per seed (pairs weighted by their starts), then over seeds",
               "interval": "percentile bootstrap over test pairs (whole pairs resampled)",
               "se": "cluster-robust standard error over test pairs",
               "test": "two-sided sign-flip randomisation test of the paired differences, Holm-adjusted within each "
@@ -335,26 +384,36 @@ def uncertainty(scores: pd.DataFrame, digits: int = 3, shown=(("CRPS", "a"), ("C
     sections = [(f"Scores with their uncertainty: {what} and its 95 % interval from a bootstrap over test pairs "
                  f"({', '.join(map(str, n_pairs))} pairs; each pair resampled whole). Lower is better.",
                  wide.fillna("-"))]
-    best = _family_best(iv)
-    rows, family = [], {}
+    leads = best_distinguishable(scores, metrics=metrics, draws=draws)
+    cells = _labelled_cells(scores, metrics)
+    rows = []
     for (metric, state) in compared:
-        family[(metric, state)] = int(((comp["metric"] == metric) & (comp["state"] == state)).sum())
-        top = best.get((metric, state))
-        sel = comp[(comp["metric"] == metric) & (comp["state"] == state) & (comp["a"] == top)]
-        for r in sel.itertuples():
-            rows.append({"score": f"{metric}({state})", "best": r.a, "other": r.b,
-                         "difference": f"{f.format(r.difference)} [{f.format(r.ci_low)}, {f.format(r.ci_high)}]"
-                         if r.ci_low == r.ci_low else f.format(r.difference),
-                         "p (Holm)": f"{r.p_holm:.3g}", "pairs won": f"{r.a_wins:.0%} of {r.n_pairs}",
-                         "verdict": "best better" if r.verdict == "a better" else r.verdict})
+        sel = comp[(comp["metric"] == metric) & (comp["state"] == state)]
+        sets = _test_sets(cells[(cells["metric"] == metric) & (cells["state"] == state)])
+        for _, top, _clear in leads.get((metric, state), []):
+            same = np.array([sets.get(b if a == top else a) == sets[top] for a, b in zip(sel["a"], sel["b"])], bool)
+            mine = sel[((sel["a"] == top) | (sel["b"] == top)).to_numpy() & same]
+            shown_p = holm(mine["p_value"].to_numpy(float))
+            for r, q in zip(mine.itertuples(), shown_p):
+                other = r.b if r.a == top else r.a
+                sign = 1.0 if r.a == top else -1.0
+                lo, hi = sorted((sign * r.ci_low, sign * r.ci_high))
+                won = r.a_wins if r.a == top else 1.0 - r.a_wins
+                rows.append({"score": f"{metric}({state})", "best": top, "other": other,
+                             "difference": f"{f.format(sign * r.difference)} [{f.format(lo)}, {f.format(hi)}]"
+                             if r.ci_low == r.ci_low else f.format(sign * r.difference),
+                             "p (Holm)": f"{q:.3g}", "pairs won": f"{won:.0%} of {r.n_pairs}",
+                             "verdict": "not distinguishable" if r.verdict == "not distinguishable" else
+                             ("best better" if hi < 0 else "other better")})
     if rows:
-        m = max(family.values())
-        sections.append((f"Each score's best model against every other one, pair by pair: the mean difference (best "
-                         f"minus other; negative: the best is lower) with its paired 95 % bootstrap interval, the "
-                         f"sign-flip test's p-value Holm-adjusted for all {m} comparisons of two models on that score, "
-                         f"and the share of test pairs the best wins. The verdict reads the unadjusted interval: "
-                         f"\"not distinguishable\" where it holds zero. Every comparison of every score is in "
-                         f"comparisons.csv.", pd.DataFrame(rows).set_index("score")))
+        sections.append(("Each score's best model against every other one scored on the same test pairs (models on "
+                         "other pairs, such as cross-validated ones beside a single split, are ranked apart), pair by "
+                         "pair: the mean difference (best minus other; negative: the best is lower) with its paired "
+                         "95 % bootstrap interval, the sign-flip test's p-value Holm-adjusted over the comparisons "
+                         "shown for that score and set of pairs, and the share of test pairs the best wins. The "
+                         "verdict reads the unadjusted interval: \"not distinguishable\" where it holds zero. With n "
+                         "pairs no sign-flip p-value is below 2 / 2^n. Every comparison of two models is in "
+                         "comparisons.csv (Holm-adjusted there over all of them).", pd.DataFrame(rows).set_index("score")))
     out["sections"] = sections
     out["markdown"] = [part for text, frame in sections for part in (text, markdown_table(frame))]
     return out

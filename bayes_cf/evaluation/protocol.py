@@ -312,9 +312,10 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
     column); ``spread`` adds ``±`` the standard deviation across seeds (default: when there are several).
     ``mark = (before, after)`` wraps the best (lowest) number of a row, e.g. ``("**", "**")``, where its lead
     over the runner-up is outside their paired 95 % interval over test pairs (without a ``pair`` column:
-    always); a row whose best is not distinguishable from the runner-up has no mark.
+    always); models scored on different test pairs are ranked apart (each set of pairs can have its best),
+    and a row whose best is not distinguishable from its runner-up has no mark.
     """
-    from bayes_cf.evaluation.intervals import best_distinguishable, pair_scores, score_intervals
+    from bayes_cf.evaluation.intervals import best_distinguishable, score_intervals
 
     nums = summary_numbers(scores)
     if spread is None:
@@ -325,7 +326,8 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
     if se:
         iv = score_intervals(scores, draws=0)  # the standard errors only
         errors = {(r.metric, r.state, r.mean, r.method, r.residual): r.se for r in iv.itertuples()}
-    leads = best_distinguishable(pair_scores(scores)) if mark and by_pair else {}
+    leads = best_distinguishable(scores) if mark and by_pair else {}
+    clear_best = {(metric, state, *key) for (metric, state), found in leads.items() for key, _, ok in found if ok}
     cell = {(r.metric, r.state, r.mean, r.method, r.residual): (r.value, r.sd) for r in nums.itertuples()}
     present = set(zip(nums["mean"], nums["method"]))
     order = {m: i for i, m in enumerate(MEAN_ORDER)}
@@ -337,11 +339,10 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
             keys = [(metric, state, m, meth, r) for m, meth in cols for r in RESIDUAL_ORDER]
             vals = [cell[k][0] for k in keys if k in cell]
             best = min(vals) if vals else None
-            if by_pair and (metric, state) in leads:
-                top, clear = leads[(metric, state)]
-                best_key = (metric, state, *top) if clear else None
+            if by_pair:  # the best of each set of test pairs that leads its runner-up beyond their interval
+                best_keys = {k for k in keys if k in clear_best}
             else:
-                best_key = next((k for k in keys if k in cell and cell[k][0] == best), None)
+                best_keys = {next((k for k in keys if k in cell and cell[k][0] == best), None)}
             row = {"": f"{metric}({state})"}
             for m, meth in cols:
                 cells = []
@@ -352,11 +353,11 @@ def summary_table(scores: pd.DataFrame, digits: int = 3, spread: bool | None = N
                         continue
                     v, sd = cell[key]
                     text = f"{v:.{digits}f}"
-                    if se and errors.get(key) == errors.get(key):  # NaN below two pairs
+                    if se and errors.get(key, float("nan")) == errors.get(key, float("nan")):  # NaN: < 2 pairs
                         text += f" ({errors[key]:.{digits}f})"
                     if spread and sd == sd:  # NaN with a single seed
                         text += f"±{sd:.{digits}f}"
-                    if mark and key == best_key:
+                    if mark and key in best_keys:
                         text = f"{mark[0]}{text}{mark[1]}"
                     cells.append(text)
                 row[column_label(m, meth)] = " / ".join(cells)

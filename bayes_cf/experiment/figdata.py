@@ -66,8 +66,9 @@ def _kernel_matrix(model, l: np.ndarray, sigma: np.ndarray, dt: float) -> np.nda
 
 def example_rollouts(model, table: PairTable, n_pairs: int = 3, samples: int = 100, horizon: float = 10.0,
                      seed: int = 0, draws: dict | None = None, before: float = 10.0,
-                     conditioning: str = "exact") -> dict:
-    """Rollouts from the middle of the ``n_pairs`` longest pairs, for plotting; a dict of arrays.
+                     conditioning: str = "exact", observed: str = "record") -> dict:
+    """Rollouts from the middle of the ``n_pairs`` longest pairs, for plotting; a dict of arrays (``observed``:
+    draws of the record, the default, or the latent states, as :func:`~bayes_cf.simulate.simulate_rollouts`).
 
     Keys: ``pair_id (P,)``, ``t0 (P,)``, ``t (S,)`` (seconds after the start), ``sim_a, sim_v, sim_s
     (P, samples, S)``, ``true_a, true_v, true_s (P, S)``, ``hist_t (B,)``, ``hist_a, hist_v, hist_s
@@ -90,7 +91,7 @@ def example_rollouts(model, table: PairTable, n_pairs: int = 3, samples: int = 1
     if draws is not None:
         draws = {k: np.asarray(v)[:samples] for k, v in draws.items()}
     ro = simulate_rollouts(model, table, samples=samples, horizon=horizon, seed=seed, starts=starts, draws=draws,
-                           workers=1, conditioning=conditioning)
+                           workers=1, conditioning=conditioning, observed=observed)
     groups = dict(table.groups())
     out = {"pair_id": np.array([str(p) for p in starts["pair_id"]]),
            "t0": np.array([float(groups[p]["t"].iloc[k]) for p, k in rows]), "t": np.arange(S) * dt,

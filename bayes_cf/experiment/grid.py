@@ -202,6 +202,8 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
         inf_specs = [(replace(inf, split=replace(inf.split, folds=inf.split.folds if k is None else k, fold=0,
                                                  group=group or inf.split.group)), label)
                      for inf, label in inf_specs]
+        if group is not None and not any(inf.split.folds for inf, _ in inf_specs):
+            raise SpecError("--group", "groups folds: give --folds K (or an inference spec with [split] folds)")
     inf_specs = [(replace(inf, split=replace(inf.split, fold=f)), label) for inf, label in inf_specs
                  for f in (range(inf.split.folds) if inf.split.folds else [inf.split.fold])]
     if train_fractions:
@@ -412,7 +414,8 @@ def _figures_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protoc
 
         draws = posterior_draws(fitted.posterior, protocol.example_rollouts, cell.seed)
     figs = example_rollouts(model, test, n_pairs=protocol.examples, samples=protocol.example_rollouts,
-                            seed=cell.seed, draws=draws, conditioning=protocol.conditioning)
+                            seed=cell.seed, draws=draws, conditioning=protocol.conditioning,
+                            observed=protocol.observed)
     cs = context_scales(model, test)
     if cs is not None:
         atomic_write_parquet(cf.context_scales, cs)
@@ -607,7 +610,8 @@ def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped, ov
 
 #: What a cell writes (removed together when the cell is recomputed); its log is kept and appended to.
 CELL_OUTPUTS = (CellFolder.RECORD, CellFolder.RUN, CellFolder.EVAL, CellFolder.SCORES, CellFolder.CALIBRATION,
-                CellFolder.EXAMPLES, CellFolder.PLATOON, CellFolder.STRING_STABILITY, CellFolder.CONTEXT_SCALES)
+                CellFolder.LOG_SCORES, CellFolder.EXAMPLES, CellFolder.PLATOON, CellFolder.STRING_STABILITY,
+                CellFolder.CONTEXT_SCALES)
 
 
 def _check_done_files(cf: CellFolder) -> None:
@@ -615,6 +619,8 @@ def _check_done_files(cf: CellFolder) -> None:
     files.read_table(cf.scores, "cell's scores table", files.SCORES_COLUMNS)
     if cf.calibration.exists():
         files.read_table(cf.calibration, "cell's calibration table", files.CALIBRATION_COLUMNS)
+    if cf.log_scores.exists():
+        files.read_table(cf.log_scores, "cell's log scores", files.LOG_SCORE_COLUMNS)
 
 
 def _check_reuse(cells, folders: dict, out: Path, overwrite: bool, say, local_workers) -> None:

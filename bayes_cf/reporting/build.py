@@ -615,7 +615,8 @@ def _oracle_section(rep: Report, scores: pd.DataFrame, records: list):
     for key, r in done.items():
         if key not in crps.index or r.get("method") == "oracle":
             continue
-        ref = next((o for o in oracles if done[o].get("seed") == r.get("seed")), oracles[0])
+        ref = next((o for o in oracles if done[o].get("seed") == r.get("seed")  # the same test pairs
+                    and done[o].get("fold") == r.get("fold")), oracles[0])
         truth = ((r.get("mean_diagnostics") or {}).get("test") or {}).get("truth") or {}
         rows.append({"cell": r["name"], "objective": _objective(r), "likelihood": _likelihood(r),
                      "training data (h)": r.get("train_hours"),

@@ -281,7 +281,9 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
             "limits": limits.to_dict(), "training_range_known": bool(torch.isfinite(model.mean.scaler.quantiles).all()),
             "observed": observed}
     ro = out.rollouts(starts, arr, H, dt, int(seed), info)
-    if observed == "record" and residual != "off":  # off: the mean model alone, deterministic
+    if residual == "off":  # the mean model alone, deterministic: nothing observed added
+        ro.info["observed"] = "latent"
+    elif observed == "record":
         ro.info["observation_noise"] = observe(ro.sim, observation_noise(model, draws, M), seed, dt)
     return ro
 
@@ -311,11 +313,12 @@ def observe(sim: dict, noise: dict, seed: int, dt: float) -> dict:
     """Turn simulated latent states into draws of the record, in place, as the likelihood has the noise.
 
     The recorded acceleration is the latent one plus i.i.d. ``N(0, sigma_0^2)`` (the nugget). Under the
-    multi-state likelihood each recorded step is the kinematic update of the previous recorded one plus
-    ``N(0, sigma_v^2)`` on the speed and ``N(0, sigma_p^2)`` on the position, so the record departs from the
-    latent path by accumulated noise: ``E_v[k] = sum_j e_v[j]`` on the speed and ``E_p[k] = sum_j (e_p[j] +
-    (E_v[j-1] + E_v[j]) dt / 2)`` on the follower's position, which the gap loses (the leader's record is the
-    rollouts' input, so its noise is in the simulated gap already). The noise is added to the path after the
+    multi-state likelihood each recorded step is the kinematic update of the previous recorded one (``v[t+1]
+    = v[t] + a dt``, ``p[t+1] = p[t] + v[t] dt + a dt^2 / 2``) plus ``N(0, sigma_v^2)`` on the speed and
+    ``N(0, sigma_p^2)`` on the position, so the record departs from the latent path by accumulated noise:
+    ``D_v[k] = D_v[k-1] + e_v[k]`` on the speed and ``D_p[k] = D_p[k-1] + D_v[k-1] dt + e_p[k]`` on the
+    follower's position, which the gap loses (the leader's record is the rollouts' input, so its noise is in
+    the simulated gap already). The noise is added to the path after the
     simulation (the mean model drives on the latent states; to first order the same), from a stream of its
     own seeded by ``seed``, so the latent paths are those of ``observed="latent"``. ``noise[state]`` is the
     standard deviation per rollout (:func:`observation_noise`); returns the mean of each.
@@ -326,7 +329,7 @@ def observe(sim: dict, noise: dict, seed: int, dt: float) -> dict:
     if "v" in noise:
         e_v = np.cumsum(rng.standard_normal(shape) * noise["v"][None, :, None], -1)
         before = np.concatenate([np.zeros_like(e_v[..., :1]), e_v[..., :-1]], -1)
-        e_p = np.cumsum(rng.standard_normal(shape) * noise["p"][None, :, None] + (before + e_v) * dt / 2, -1)
+        e_p = np.cumsum(rng.standard_normal(shape) * noise["p"][None, :, None] + before * dt, -1)
         sim["v"] += e_v
         sim["s"] -= e_p
     return {k: float(np.mean(v)) for k, v in noise.items()}
