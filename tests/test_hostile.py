@@ -785,3 +785,31 @@ def test_a_damaged_evaluation_summary_is_replaced_when_asked(finished_run, tmp_p
     ok = cli("evaluate", run, "--data", "fhwa-hv", "--out", run / "eval", "--samples", "4", "--overwrite")
     assert ok.returncode == 0, ok.stderr
     assert "by_model" in json.loads((run / "eval" / "summary.json").read_text())
+
+
+# -- bayes-cf compare: the folder, its scores table and the options ------------------------------------------
+def _tiny_scores(folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = [(m, m.split("-")[0], m.split("-")[1], "map", "conditioned", f"p{i}", k, 0, "v", "CRPS", 1.0 + 0.1 * i + d)
+            for m, d in (("idm-se", 0.0), ("mlp-gibbs", 0.2)) for i in range(6) for k in range(2)]
+    pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "mode", "pair", "start", "seed", "state",
+                                "metric", "value"]).to_parquet(folder / "scores.parquet")
+    return folder
+
+
+def test_compare_refuses_what_it_cannot_read_in_one_line(tmp_path):
+    good = _tiny_scores(tmp_path / "good")
+    ok = cli("compare", good, "--state", "v")
+    assert ok.returncode == 0 and "idm-se" in ok.stdout and "mlp-gibbs" in ok.stdout, ok.stderr
+    refused(cli("compare", tmp_path / "nowhere"), "nowhere", "no scores.parquet")
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "scores.parquet").write_bytes(b"\x00" * 64)
+    refused(cli("compare", junk), "scores.parquet")
+    short = tmp_path / "short"
+    short.mkdir()
+    pd.read_parquet(good / "scores.parquet").drop(columns="pair").to_parquet(short / "scores.parquet")
+    refused(cli("compare", short), "pair")
+    refused(cli("compare", good, "--metric", "MAE"), "--metric", "MAE", "RMSE, CRPS, ES")
+    refused(cli("compare", good, "--state", "x"), "--state", "'x'")
+    refused(cli("compare", good, "--reference", "deepar-white"), "reference model 'deepar-white' is not in the scores")

@@ -64,3 +64,17 @@ def test_the_true_model_has_the_better_log_score_and_likelihoods_are_never_compa
     unc = log_score_uncertainty(table, draws=500)
     assert {r["state"] for r in unc["json"]["intervals"]} == {"accel", "multistate"}
     assert "NLL(accel)" in unc["markdown"][1] and "NLL(multistate)" in unc["markdown"][1]
+
+
+def test_models_with_other_span_lengths_are_not_compared(truth):
+    from dataclasses import replace
+
+    true_T = truth.info["truth"]["idm"]["T"]
+    short = _idm(truth, true_T)
+    short.spec = replace(short.spec, name="idm-se-short", segments=replace(short.spec.segments, length=64))
+    table = pd.concat([log_scores(_idm(truth, true_T), truth), log_scores(_idm(truth, 3.0 * true_T), truth),
+                       log_scores(short, truth)], ignore_index=True).assign(seed=0)
+    tidy = as_scores(table)
+    assert set(tidy["state"]) == {"accel/256", "accel/64"}
+    comp = paired_comparisons(tidy, metrics=["NLL"])
+    assert len(comp) == 1 and comp.iloc[0]["state"] == "accel/256"

@@ -5,8 +5,9 @@ span's negative log density is the one the likelihood computes: the exact GP pre
 span given the span's own past, with the mean model primed on the span's warm-up. The log score of a pair is
 its negative log density per observed step (lower is better), so it is a proper score of the whole record,
 not of a forecast summary. Models are comparable by it only under the same likelihood (the acceleration-only
-one scores the accelerations, the multi-state one the accelerations, speeds and positions), so the state
-of its rows is the likelihood's name and comparisons never cross likelihoods.
+one scores the accelerations, the multi-state one the accelerations, speeds and positions) and the same
+span length, so the state of its rows is the likelihood's name (and the span's length where models differ in
+it) and comparisons never cross them.
 
 For a Bayesian fit the density is that of its loaded model (the posterior means), labelled so; the expected
 log predictive density over posterior draws and PSIS-LOO are the report's ArviZ section.
@@ -25,9 +26,10 @@ LOG_SCORE = "NLL"
 
 
 def log_scores(model, test: PairTable, method: str = "map", model_name: str | None = None) -> pd.DataFrame:
-    """Per test pair: ``model, mean, residual, method, likelihood, pair, steps, value`` with ``value`` the
-    negative log density of the pair's record per observed step and ``steps`` the observed steps (a pair too
-    short for one span is left out). In the tidy form of the scores (:func:`as_scores`) it pools with them."""
+    """Per test pair: ``model, mean, residual, method, likelihood, pair, steps, value, span`` with ``value``
+    the negative log density of the pair's record per observed step, ``steps`` the observed steps (a pair too
+    short for one span is left out) and ``span`` the spans' length. In the tidy form of the scores
+    (:func:`as_scores`) it pools with them."""
     from bayes_cf.fitting.map import _batches_of, nll_total, segment_for
 
     spec = model.spec
@@ -39,13 +41,19 @@ def log_scores(model, test: PairTable, method: str = "map", model_name: str | No
         total, steps = nll_total(model, groups)
         if steps:
             rows.append((model_name or spec.name, spec.mean, spec.residual, method, spec.likelihood, str(pid),
-                         int(steps), total / steps))
+                         int(steps), total / steps, int(spec.segments.length)))
     return pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "likelihood", "pair", "steps",
-                                       "value"])
+                                       "value", "span"])
 
 
 def as_scores(frame: pd.DataFrame) -> pd.DataFrame:
     """Log scores as rows of the tidy scores: metric ``NLL``, state the likelihood, one row per pair weighted
-    by its steps (``weight``), so that :mod:`bayes_cf.evaluation.intervals` pools them by pair."""
-    return frame.assign(metric=LOG_SCORE, state=frame["likelihood"], mode="conditioned", start=0,
+    by its steps (``weight``), so that :mod:`bayes_cf.evaluation.intervals` pools them by pair. Where the
+    models cut the record into spans of different lengths (their densities condition on different pasts),
+    the state also names the span (``multistate/256``), so that only models of one likelihood and one span
+    length are compared."""
+    state = frame["likelihood"].astype(str)
+    if "span" in frame and frame["span"].nunique() > 1:
+        state = state + "/" + frame["span"].astype(str)
+    return frame.assign(metric=LOG_SCORE, state=state, mode="conditioned", start=0,
                         weight=frame["steps"].astype(float))
