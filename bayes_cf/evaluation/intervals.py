@@ -1,23 +1,26 @@
 """Uncertainty of the scores over the independent units, the test pairs, and paired comparisons of models.
 
 The starts of one pair share its driver, its leader and its residual, so they are not independent; the unit
-of every interval here is the test pair. A model's score of a pair is the mean over the pair's forecast starts
-(conditioned rollouts) and, with several seeds, over the seeds. A model's score is the mean over all its
-starts, as the paper's Table 3 reports it: the pairs' scores weighted by their numbers of starts. Intervals
-resample whole pairs with their weights (a cluster bootstrap), so a long pair counts as much as its starts
-and its starts are never taken apart. With cross-validated grids each pair is a test pair of exactly one
-fold, so pooling by pair pools the folds.
+of every interval here is the test pair. A model's score is the summary table's: per seed the mean over all
+its starts (as the paper's Table 3 reports it, so the pairs count by their numbers of starts), then the mean
+over seeds. Intervals resample whole pairs with their starts (a cluster bootstrap), so a pair's starts are
+never taken apart, and the standard error is the estimator's linearisation over pairs, which also holds when
+the seeds drew different test pairs. With cross-validated grids each pair is a test pair of exactly one fold,
+so pooling by pair pools the folds.
 
 - :func:`pair_scores`: the per-pair table ``metric, state, model, method, mean, residual, pair, value``.
-- :func:`score_intervals`: per model, state and metric the mean, its standard error (the cluster-robust
-  standard error of a weighted mean over pairs), a 95 % percentile interval from a bootstrap over pairs,
-  the number of pairs and, with several seeds, the standard deviation of the per-seed means.
-- :func:`paired_comparisons`: for every two models scored on the same pairs, the mean difference ``A - B``,
-  its paired bootstrap interval, a two-sided sign-flip randomisation p-value (exact over all sign patterns up
-  to 16 pairs, 20,000 random patterns beyond) with Holm's adjustment within each state and metric, and the
-  share of pairs on which A scores lower (wins; every metric here is lower-is-better).
+- :func:`score_intervals`: per model, state and metric the score, its cluster-robust standard error, a 95 %
+  percentile interval from a bootstrap over pairs, the number of pairs and, with several seeds, the standard
+  deviation of the per-seed scores.
+- :func:`paired_comparisons`: for every two models, on the pairs both were scored on, the difference ``a -
+  b`` (the better of the two there as ``a``), its paired bootstrap interval, a two-sided sign-flip
+  randomisation p-value (exact over all sign patterns up to 16 pairs, 20,000 random patterns beyond) with
+  Holm's adjustment within each state and metric, and the share of pairs on which ``a`` scores lower (wins;
+  every metric here is lower-is-better).
+- :func:`best_distinguishable`: the best of each set of test pairs several models share (models on other
+  pairs are ranked apart), and whether it leads its runner-up beyond their paired interval.
 
-Bootstraps and randomisations are seeded, so the same scores give the same intervals.
+Bootstraps and randomisations are seeded by the models' labels, so the same scores give the same intervals.
 """
 
 from __future__ import annotations
@@ -345,8 +348,8 @@ def uncertainty(scores: pd.DataFrame, digits: int = 3, shown=(("CRPS", "a"), ("C
 
     Returns ``intervals`` (:func:`score_intervals`), ``comparisons`` (:func:`paired_comparisons`, every two
     models), ``json`` (the records and the method, for ``summary.json``), ``sections`` (``(text, table)``: the
-    ``shown`` scores of every model with their intervals, and each ``compared`` score's best model against
-    every other one) and ``markdown`` (the sections as Markdown).
+    ``shown`` scores of every model with their intervals, and each ``compared`` score's best model of each
+    set of test pairs against every other model on those pairs) and ``markdown`` (the sections as Markdown).
     """
     from bayes_cf.evaluation.protocol import markdown_table
 
