@@ -70,6 +70,7 @@ RULES = {
     "count": lambda v: _int(v, "count", 0),
     "folds": _folds,
     "fraction": lambda v: _float(v, "train fraction", 0.0, strict=True, high=1.0),
+    "tolerance": lambda v: _float(v, "tolerance", 0.0, strict=True, high=1e6),
 }
 
 

@@ -87,6 +87,21 @@ def _cmd_data_info(args) -> int:
     return 0
 
 
+def _cmd_data_check(args) -> int:
+    table = _load_source(args)
+    from bayes_cf.data.quality import check_records
+
+    per_pair, summary = check_records(table, speed_tol=args.speed_tol, position_tol=args.position_tol,
+                                      jerk_max=args.jerk_max)
+    if args.per_pair:
+        from bayes_cf.provenance import atomic_write_text
+
+        atomic_write_text(args.per_pair, per_pair.to_csv(index=False))
+        summary["per_pair"] = str(args.per_pair)
+    print(json.dumps(summary))
+    return 0
+
+
 def _cmd_fit(args) -> int:
     from bayes_cf.specs import InferenceSpec, load_inference_spec, load_model_spec
 
@@ -272,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _data_parser(sub, common) -> None:
-    """``bayes-cf data info``."""
+    """``bayes-cf data info`` and ``bayes-cf data check``."""
     data = sub.add_parser("data", help="inspect car-following data", description="Inspect car-following data.")
     data_sub = data.add_subparsers(dest="data_command", metavar="ACTION")
     data_sub.required = True
@@ -281,6 +296,22 @@ def _data_parser(sub, common) -> None:
                                            "duration, dt, sources and the pairs dropped by filters.")
     _add_source_options(info)
     info.set_defaults(func=_cmd_data_info)
+    check = data_sub.add_parser("check", parents=[common], help="check a data source's records before fitting",
+                                description="Load SOURCE and report, per pair and in all, the share of steps where "
+                                            "the speed's Euler step from the recorded acceleration or the "
+                                            "position's trapezoid step from the speeds misses the next record "
+                                            "beyond a threshold, jerk outliers, frozen speeds, implausible "
+                                            "accelerations and speeds or gaps out of range, as JSON (the worst "
+                                            "pairs of each check by name). Changes nothing.")
+    _add_source_options(check)
+    check.add_argument("--speed-tol", type=_rule("tolerance"), default=0.1, metavar="M_PER_S",
+                       help="speed step miss that counts (default 0.1 m/s)")
+    check.add_argument("--position-tol", type=_rule("tolerance"), default=0.1, metavar="M",
+                       help="position step miss that counts (default 0.1 m)")
+    check.add_argument("--jerk-max", type=_rule("tolerance"), default=15.0, metavar="M_PER_S3",
+                       help="jerk that counts as an outlier (default 15 m/s^3)")
+    check.add_argument("--per-pair", metavar="FILE.csv", help="also write the per-pair table to this CSV file")
+    check.set_defaults(func=_cmd_data_check)
 
 
 def _cmd_spec_list(args) -> int:
