@@ -36,14 +36,10 @@ CHECKS = ("speed_step", "position_step", "jerk", "frozen", "acceleration", "rang
 
 def _frozen(v: np.ndarray, run: int) -> np.ndarray:
     """Steps inside runs of at least ``run`` exactly repeated speeds above 0.5 m/s."""
-    out = np.zeros(len(v), bool)
-    start = 0
-    for i in range(1, len(v) + 1):
-        if i == len(v) or v[i] != v[start]:
-            if i - start >= run and v[start] > 0.5:
-                out[start:i] = True
-            start = i
-    return out
+    if len(v) == 0:
+        return np.zeros(0, bool)
+    run_of = np.cumsum(np.r_[True, v[1:] != v[:-1]]) - 1  # each step's run of equal speeds
+    return (np.bincount(run_of)[run_of] >= run) & (v > 0.5)
 
 
 def _pair(g: pd.DataFrame, dt: float, th: dict) -> dict:

@@ -234,7 +234,13 @@ def _compare(ca: pd.DataFrame, cb: pd.DataFrame, rng: np.random.Generator, level
     lo, hi = _bootstrap_interval(T, W, rng, level, draws)
     return {"mean_a": _estimate(Ta, W), "mean_b": _estimate(Tb, W), "difference": _estimate(T, W),
             "se": _cluster_se(T, W), "ci_low": lo, "ci_high": hi, "p_value": sign_flip_pvalue(share, rng=rng),
-            "a_wins": float((share < 0).mean()), "n_pairs": int(T.shape[0])}
+            "a_wins": float((share < 0).mean()), "b_wins": float((share > 0).mean()), "n_pairs": int(T.shape[0])}
+
+
+def _swapped(r: dict) -> dict:
+    """:func:`_compare`'s result for ``b - a``: the same pairs and draws, every difference negated."""
+    return {**r, "mean_a": r["mean_b"], "mean_b": r["mean_a"], "difference": -r["difference"],
+            "ci_low": -r["ci_high"], "ci_high": -r["ci_low"], "a_wins": r["b_wins"], "b_wins": r["a_wins"]}
 
 
 def _verdict(lo: float, hi: float) -> str:
@@ -284,13 +290,12 @@ def paired_comparisons(scores: pd.DataFrame, metrics=None, reference: str | None
         for a, b in todo:
             if a not in by or b not in by:
                 continue
-            rng_parts = (metric, state, *sorted((a, b)))
-            r = _compare(by[a], by[b], _seed_for(*rng_parts), level, draws)
+            r = _compare(by[a], by[b], _seed_for(metric, state, *sorted((a, b))), level, draws)
             if r is None:
                 continue
             if reference is None and r["difference"] > 0:  # the better of the two on their common pairs as a
-                a, b = b, a
-                r = _compare(by[a], by[b], _seed_for(*rng_parts), level, draws)
+                a, b, r = b, a, _swapped(r)
+            r.pop("b_wins")
             family.append({"metric": metric, "state": state, "a": a, "b": b, **r,
                            "verdict": _verdict(r["ci_low"], r["ci_high"])})
         if family:
