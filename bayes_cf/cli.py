@@ -88,6 +88,13 @@ def _cmd_data_info(args) -> int:
 
 
 def _cmd_data_check(args) -> int:
+    from pathlib import Path
+
+    if args.per_pair and Path(args.per_pair).exists():
+        from bayes_cf.errors import DataError
+
+        raise DataError(args.per_pair, "already exists: --per-pair writes a new file (remove it or choose another "
+                                       "name)")
     table = _load_source(args)
     from bayes_cf.data.quality import check_records
 
@@ -310,7 +317,7 @@ def _data_parser(sub, common) -> None:
                        help="position step miss that counts (default 0.1 m)")
     check.add_argument("--jerk-max", type=_rule("tolerance"), default=15.0, metavar="M_PER_S3",
                        help="jerk that counts as an outlier (default 15 m/s^3)")
-    check.add_argument("--per-pair", metavar="FILE.csv", help="also write the per-pair table to this CSV file")
+    check.add_argument("--per-pair", metavar="FILE.csv", help="also write the per-pair table to this new CSV file (an existing file is refused)")
     check.set_defaults(func=_cmd_data_check)
 
 

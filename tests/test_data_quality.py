@@ -68,6 +68,10 @@ def test_the_command_prints_the_summary_and_writes_the_table(tmp_path):
     assert summary["checks"]["speed_step"]["pairs_flagged"] >= 1   # the record's glitches (largest 0.21 m/s)
     per = pd.read_csv(out)
     assert len(per) == 139 and np.isclose(per["speed_step_max"].max(), 0.212, atol=0.005)
+    again = subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", "fhwa-hv", "--per-pair", str(out)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 2 and "already exists" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    assert pd.read_csv(out).equals(per)  # the file is left as it was
     bad = subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", "fhwa-hv", "--jerk-max", "0"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--jerk-max" in bad.stderr
