@@ -317,7 +317,8 @@ def _data_parser(sub, common) -> None:
                        help="position step miss that counts (default 0.1 m)")
     check.add_argument("--jerk-max", type=_rule("tolerance"), default=15.0, metavar="M_PER_S3",
                        help="jerk that counts as an outlier (default 15 m/s^3)")
-    check.add_argument("--per-pair", metavar="FILE.csv", help="also write the per-pair table to this new CSV file (an existing file is refused)")
+    check.add_argument("--per-pair", metavar="FILE.csv",
+                       help="also write the per-pair table to this new CSV file (an existing file is refused)")
     check.set_defaults(func=_cmd_data_check)
 
 
