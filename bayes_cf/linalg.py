@@ -112,9 +112,7 @@ class _GaussianCore(torch.autograd.Function):
         alpha = torch.linalg.solve_triangular(L.mT, z, upper=True)          # C^-1 r, (..., n, 1)
         gC = None
         if ctx.needs_input_grad[0]:  # (a a^T - C^-1) g / 2, in place on C^-1
-            gC = torch.cholesky_inverse(L).neg_().baddbmm_(alpha.reshape(-1, *alpha.shape[-2:]),
-                                                           alpha.reshape(-1, *alpha.shape[-2:]).mT)
-            gC = gC.reshape(L.shape).mul_((0.5 * g)[..., None, None])
+            gC = torch.cholesky_inverse(L).neg_().add_(alpha @ alpha.mT).mul_((0.5 * g)[..., None, None])
         gr = -(g[..., None] * alpha.squeeze(-1)) if ctx.needs_input_grad[1] else None
         return gC, gr, None
 

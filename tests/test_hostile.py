@@ -72,6 +72,9 @@ CLI_PROBES = [
     (["ablate", "--seeds", "0,0"], ["--seeds", "repeat"]),
     (["ablate", "--workers", "0"], ["--workers", "between 1"]),
     (["ablate", "--samples", "1"], ["--samples"]),
+    (["data-info-synthetic", "glitch_rate=1"], ["glitch_rate", "[0, 1)"]),
+    (["data-info-synthetic", "glitch_rate=-0.1"], ["glitch_rate", "[0, 1)"]),
+    (["data-info-synthetic", "glitch_size=0"], ["glitch_size"]),
 ]
 
 
@@ -82,6 +85,8 @@ def test_cli_values_past_their_bounds(args, words, tmp_path):
         full = ["evaluate", tmp_path, "--data", "fhwa-hv", "--out", tmp_path / "e", *rest[1:]]
     elif head == "data-info":
         full = ["data", "info", "fhwa-hv", *rest]
+    elif head == "data-info-synthetic":
+        full = ["data", "info", f"synthetic:idm-se?hours=0.1&{rest[0]}"]
     elif head == "fit":
         full = ["fit", IDM, "--data", "fhwa-hv", "--out", tmp_path / "r", *rest]
     else:
@@ -104,6 +109,10 @@ SPEC_PROBES = [
     ('name="x"\nmean="deepar"\nresidual="se"\n[mean_options]\nhidden=99999999999999\n', ["hidden", "at most"]),
     ('name="x"\nmean="idm"\nresidual="se"\n[noise]\nsigma_0=nan\n', ["noise.sigma_0", "finite"]),
     ('name="x"\nmean="idm"\nresidual="se"\n[segments]\nlength=1\n', ["segments"]),
+    ('name="x"\nmean="idm"\nresidual="se"\nnoise_family="student_t"\n[noise]\nnu=0\n', ["noise.nu", "positive"]),
+    ('name="x"\nmean="idm"\nresidual="se"\nnoise_family="student_t"\n[noise]\nnu=-3.0\n', ["noise.nu", "negative"]),
+    ('name="x"\nmean="idm"\nresidual="se"\n[noise]\nweight_iterations=0\n', ["noise.weight_iterations"]),
+    ('name="x"\nmean="idm"\nresidual="se"\nnoise_family="cauchy"\n', ["noise_family", "gaussian, student_t"]),
 ]
 
 

@@ -30,15 +30,16 @@ def gibbs_table(tmp_path_factory):
 
 
 def test_parse_source_fills_defaults_and_refuses_unknowns():
-    quiet = {"sigma_v": 0.0, "sigma_p": 0.0}
+    quiet = {"sigma_v": 0.0, "sigma_p": 0.0, "glitch_rate": 0.0, "glitch_size": 0.2}
     assert parse_source("synthetic:idm-se") == ("idm-se", {"hours": 10.0, "seed": 0, **quiet})
     assert parse_source("synthetic:idm-gibbs?hours=2&seed=3") == ("idm-gibbs", {"hours": 2.0, "seed": 3, **quiet})
-    assert parse_source("synthetic:idm-se?sigma_v=0.01&sigma_p=0.02")[1] == {"hours": 10.0, "seed": 0,
+    assert parse_source("synthetic:idm-se?sigma_v=0.01&sigma_p=0.02")[1] == {**quiet, "hours": 10.0, "seed": 0,
                                                                               "sigma_v": 0.01, "sigma_p": 0.02}
     for bad, word in (("synthetic:idm-xx", "unknown synthetic source"), ("synthetic:idm-se?speed=3", "speed"),
                       ("synthetic:idm-se?hours=0", "hours"), ("synthetic:idm-se?hours=abc", "number"),
                       ("synthetic:idm-se?hours=1e9", "hours"), ("synthetic:idm-se?seed=-1", "seed"),
-                      ("synthetic:idm-se?sigma_v=-0.1", "sigma_v"), ("synthetic:idm-se?sigma_p=nan", "sigma_p")):
+                      ("synthetic:idm-se?sigma_v=-0.1", "sigma_v"), ("synthetic:idm-se?sigma_p=nan", "sigma_p"),
+                      ("synthetic:idm-se?glitch_rate=1", "glitch_rate"), ("synthetic:idm-se?glitch_size=-1", "glitch_size")):
         with pytest.raises(DataError, match=word):
             parse_source(bad)
 

@@ -6,7 +6,9 @@ followers driving a known IDM plus a known residual, behind the bundled ``fhwa-h
 Options follow a ``?``: ``synthetic:idm-gibbs?hours=2&seed=3`` (parsed, never evaluated); ``sigma_v`` and
 ``sigma_p`` (default 0) give the records the multi-state likelihood's observation noise of speed (m/s) and
 position (m) (:func:`~bayes_cf.dynamics.simulate_truth`), without which the positions are the exact integral
-of the speeds and that likelihood's noise terms have no lower bound. The table
+of the speeds and that likelihood's noise terms have no lower bound; ``glitch_rate`` (default 0) and
+``glitch_size`` (0.2) plant jumps of ``+-glitch_size`` m/s and m in that share of the speed and position
+updates (the heavy tail of real records; see :func:`~bayes_cf.dynamics.simulate_truth`). The table
 carries its truth in ``info["truth"]`` (the IDM, the residual, the nugget, the seed) and per-step columns
 ``a_mean``, ``residual``, ``true_l`` and ``true_sigma``; the truth's model is the *oracle* of
 :func:`bayes_cf.fitting.fit_oracle`.
@@ -78,10 +80,10 @@ TRUTHS = {
     "idm-gibbs": {"idm": IDMParams(), "residual": Residual("gibbs", lengthscale_fn=gibbs_lengthscale,
                                                            sigma_fn=gibbs_sigma), "nugget": 0.1},
 }
-OPTIONS = {"hours": 10.0, "seed": 0, "sigma_v": 0.0, "sigma_p": 0.0}
+OPTIONS = {"hours": 10.0, "seed": 0, "sigma_v": 0.0, "sigma_p": 0.0, "glitch_rate": 0.0, "glitch_size": 0.2}
 #: Options that are left out of a source's label and cache key at their default: a table's name states only
 #: the observation noise it adds.
-_QUIET_DEFAULTS = ("sigma_v", "sigma_p")
+_QUIET_DEFAULTS = ("sigma_v", "sigma_p", "glitch_rate", "glitch_size")
 
 
 def truth_scales(name: str):
@@ -118,6 +120,10 @@ def _option(source, key, value):
         raise DataError(source, f"option seed must be in [0, 2^32), got {value}")
     if key in ("sigma_v", "sigma_p") and not (math.isfinite(x) and 0 <= x < 1):
         raise DataError(source, f"option {key} (observation noise, m/s or m) must be in [0, 1), got {value}")
+    if key == "glitch_rate" and not (math.isfinite(x) and 0 <= x < 1):
+        raise DataError(source, f"option glitch_rate (share of steps) must be in [0, 1), got {value}")
+    if key == "glitch_size" and not (math.isfinite(x) and 0 < x <= 100):
+        raise DataError(source, f"option glitch_size (m/s and m) must be in (0, 100], got {value}")
     return x
 
 
@@ -156,7 +162,8 @@ def _simulate(name: str, opts: dict, label: str) -> PairTable:
     from bayes_cf.data.fhwa import load_fhwa
     from bayes_cf.data.resample import downsample
 
-    truth = {**TRUTHS[name], "speed_noise": opts["sigma_v"], "position_noise": opts["sigma_p"]}
+    truth = {**TRUTHS[name], "speed_noise": opts["sigma_v"], "position_noise": opts["sigma_p"],
+             "glitch_rate": opts["glitch_rate"], "glitch_size": opts["glitch_size"]}
     seed = int(opts["seed"])
     leaders = downsample(load_fhwa("fhwa-hv"), 0.2, "take")
     total = opts["hours"] * 3600.0
@@ -191,6 +198,10 @@ def _simulate(name: str, opts: dict, label: str) -> PairTable:
     info = {"truth": {**parts[0][1].info["truth"], "source": name, "hours": float(opts["hours"]), "seed": seed,
                       "leaders": "fhwa-hv recorded, then generated with stop-and-go",
                       "collisions": sum(t.info["truth"]["collisions"] for _, t in parts)}}
+    if opts["glitch_rate"] > 0:
+        info["truth"]["glitches"] = {"rate": opts["glitch_rate"], "size": opts["glitch_size"],
+                                     **{k: sum(t.info["truth"]["glitches"][k] for _, t in parts)
+                                        for k in ("speed", "position")}}
     return PairTable(pd.concat(frames, ignore_index=True), pd.concat(metas), 0.2, name=label, info=info)
 
 

@@ -152,7 +152,8 @@ def _generated_leaders(n, steps, dt, rng, stop_and_go: float = 0.0):
 def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
                    idm: IDMParams | None = None, residual: Residual | None = None, nugget: float = 0.05,
                    leaders: PairTable | None = None, history: int = 50, seed: int = 0,
-                   stop_and_go: float = 0.0, speed_noise: float = 0.0, position_noise: float = 0.0) -> PairTable:
+                   stop_and_go: float = 0.0, speed_noise: float = 0.0, position_noise: float = 0.0,
+                   glitch_rate: float = 0.0, glitch_size: float = 0.2) -> PairTable:
     """Simulate followers with a known IDM and residual; return them as a pair table with the truth.
 
     Parameters
@@ -183,6 +184,12 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
         model. Zero by default: then positions are the exact integral of speeds, and the multi-state
         likelihood has no lower bound for its noise on them (see :mod:`bayes_cf.fitting.data_checks`).
         Drawn from their own stream, so a table without them is unchanged.
+    glitch_rate, glitch_size : float
+        Planted glitches, the heavy tail of real records' speed and position: at each step, with probability
+        ``glitch_rate`` the speed update gets an extra jump of ``+-glitch_size`` m/s, and independently with the
+        same probability the position update one of ``+-glitch_size`` m (random signs; the follower drives on
+        from the jumped state, as it does from the observation noise above). None by default; drawn from their
+        own stream. Counted in ``info["truth"]["glitches"]``.
 
     Returns
     -------
@@ -201,10 +208,13 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
         n = int(n_pairs)
         pl, vl, al, L = _generated_leaders(n, steps, dt, rng, stop_and_go)
         lead = _Leaders(pl, vl, al, L, np.full(n, steps), [f"gen-{i}" for i in range(n)])
+    if not 0 <= glitch_rate < 1:
+        raise ValueError(f"glitch_rate must be in [0, 1), got {glitch_rate}")
     kicks = None
-    if speed_noise > 0 or position_noise > 0:
+    if speed_noise > 0 or position_noise > 0 or glitch_rate > 0:
         krng = np.random.default_rng([seed, 0x0B5E])
-        kicks = (float(speed_noise), float(position_noise), krng)
+        grng = np.random.default_rng([seed, 0x611C]) if glitch_rate > 0 else None
+        kicks = (float(speed_noise), float(position_noise), krng, float(glitch_rate), float(glitch_size), grng)
     jitter = float(settings.simulation_jitter.value())
     run = _drive(lead, idm, residual, dt, int(history), rng, kicks, jitter)
     a_obs = run["a"] + rng.normal(0.0, nugget, run["a"].shape)
@@ -218,6 +228,9 @@ def simulate_truth(n_pairs: int = 20, duration: float = 120.0, dt: float = 0.2,
              "speed_clipped_steps": run["clipped"], "jitter": jitter}
     if kicks is not None:
         truth["observation_noise"] = {"sigma_v": float(speed_noise), "sigma_p": float(position_noise)}
+    if glitch_rate > 0:
+        truth["glitches"] = {"rate": float(glitch_rate), "size": float(glitch_size), "speed": run["glitches"][0],
+                             "position": run["glitches"][1]}
     return PairTable(frame, meta, dt, name=f"synthetic(seed={seed})", info={"truth": truth})
 
 
@@ -250,7 +263,8 @@ def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int
            jitter: float) -> dict:
     """Every follower behind its leader, step by step: the true IDM plus the residual drawn given its last
     ``H`` values; a follower that reaches its leader ends there (counted), a speed below zero is clipped.
-    ``kicks``: ``(sigma_v, sigma_p, rng)``, noise added to each step's speed and position update;
+    ``kicks``: ``(sigma_v, sigma_p, rng, glitch_rate, glitch_size, glitch_rng)``, noise and planted jumps added
+    to each step's speed and position update;
     ``jitter``: the history's relative jitter (:func:`_draw_residual`)."""
     pl, vl, L, lengths = lead.p, lead.v, lead.length, lead.steps
     n, steps = pl.shape
@@ -264,6 +278,7 @@ def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int
     t = np.arange(steps) * dt
     alive = np.ones(n, bool)
     collisions = clipped = 0
+    glitches = [0, 0]
     for k in range(steps):
         s_k = pl[:, k] - L - p[:, k]
         dv_k = v[:, k] - vl[:, k]
@@ -280,9 +295,17 @@ def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int
         if k + 1 < steps:
             p_new, v_new = integrate_step(p[:, k], v[:, k], a_k, dt)
             if kicks is not None:  # p_new = p + v dt + a dt^2 / 2 + e_p, v_new = v + a dt + e_v
-                sv, sp, krng = kicks
+                sv, sp, krng, rate, size, grng = kicks
                 v_new = v_new + sv * krng.standard_normal(n)
                 p_new = p_new + sp * krng.standard_normal(n)
+                if grng is not None:
+                    jv, jp = grng.random(n) < rate, grng.random(n) < rate
+                    sign = np.where(grng.random((2, n)) < 0.5, -1.0, 1.0)
+                    v_new = v_new + jv * sign[0] * size
+                    p_new = p_new + jp * sign[1] * size
+                    live = alive & (k + 1 < lengths)
+                    glitches[0] += int((jv & live).sum())
+                    glitches[1] += int((jp & live).sum())
             neg = v_new < 0
             if neg.any():  # a stopped vehicle does not reverse: clip the speed, record what was applied
                 clipped += int((neg & (k + 1 < lengths)).sum())
@@ -292,7 +315,7 @@ def _drive(lead: _Leaders, idm: IDMParams, residual: Residual, dt: float, H: int
             p[:, k + 1], v[:, k + 1] = p_new, v_new
         a[:, k] = a_k
     return {"p": p, "v": v, "a": a, "a_mean": a_mean, "delta": delta, "ell": ell, "sig": sig, "t": t,
-            "collisions": collisions, "clipped": clipped}
+            "collisions": collisions, "clipped": clipped, "glitches": glitches}
 
 
 def _truth_frame(lead: _Leaders, run: dict, a_obs: np.ndarray, dt: float):

@@ -166,12 +166,19 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_che
     return BayesResult(idata, diag, model, errors, out_dir)
 
 
+#: Why NUTS does not take ``noise_family = "student_t"``.
+STUDENT_T_NUTS = ("NUTS needs the exact likelihood, and the Student-t noise's marginal over its weights has no closed "
+                  "form (MAP and SVI fit its variational bound)")
+
+
 def _check_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec) -> None:
     if inference_spec.method not in ("nuts", "svi"):
         raise SpecError("inference spec", f"fit_bayes needs method nuts or svi, got {inference_spec.method!r}",
                         key="method")
     if model_spec.mean != "idm":
         raise SpecError(model_spec.name, "the Bayesian methods take the IDM mean (models/idm-*.toml)", key="mean")
+    if inference_spec.method == "nuts" and model_spec.noise_family == "student_t":
+        raise SpecError(model_spec.name, STUDENT_T_NUTS, key="noise_family")
 
 
 def _split(inference_spec, data, seed):

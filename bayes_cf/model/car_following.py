@@ -11,7 +11,9 @@ Sample sites (module constants, documented once):
   Kronecker covariance assumes; the last step of a span has no successor and is left out.
 
 Both sit inside the plate :data:`PLATE` (``"segments"``). ``model(batch, obs=None)`` with ``obs=None``
-samples (the predictive); with observations it scores them.
+samples (the predictive); with observations it scores them. With ``noise_family = "student_t"`` the two
+likelihoods are :class:`~bayes_cf.likelihoods.BatchStudentT` and :class:`~bayes_cf.likelihoods.MultiStateStudentT`:
+their ``log_prob`` is the collapsed variational bound, so MAP is variational EM and SVI's ELBO stays a bound.
 
 Every method fits this one model. MAP takes it with its parameters as point values (the module's own,
 optimised; flat priors, as in the paper); NUTS and SVI pass ``priors=`` (:class:`~bayes_cf.model.priors.Priors`,
@@ -30,7 +32,7 @@ from torch import nn
 
 from bayes_cf import settings
 from bayes_cf.kernels import make_residual, residual_class
-from bayes_cf.likelihoods import BatchGaussian, MultiStateGaussian
+from bayes_cf.likelihoods import BatchGaussian, BatchStudentT, MultiStateGaussian, MultiStateStudentT
 from bayes_cf.means import MeanOutput, make_mean
 from bayes_cf.model.batch import ModelBatch
 from bayes_cf.specs import ModelSpec
@@ -156,8 +158,13 @@ class CarFollowingModel(nn.Module):
         out = self.mean_outputs(batch, **(mean_kwargs or {}))
         a_mean = out.a.to(batch.t.dtype)
         nugget = self.sigma_0 if sigma_0 is None else sigma_0
+        noise = self.spec.noise
+        student = self.spec.noise_family == "student_t"
         if self.spec.likelihood == "accel":
-            return BatchGaussian(a_mean, self.covariance(batch.t, out, kernel_params), nugget)
+            K = self.covariance(batch.t, out, kernel_params)
+            if student:
+                return BatchStudentT(a_mean, K, nugget, noise.nu, noise.weight_iterations)
+            return BatchGaussian(a_mean, K, nugget)
         # multi-state: one-step predictions of v and p from the observed state
         t = batch.t[:, :-1]
         if out.l is not None:
@@ -168,8 +175,10 @@ class CarFollowingModel(nn.Module):
         loc = torch.stack([a0, batch.v[:, :-1] + a0 * dt,
                            batch.p[:, :-1] + batch.v[:, :-1] * dt + 0.5 * a0 * dt * dt], -2)
         vp = self.noise_std[1:] if noise_vp is None else noise_vp
-        noise = torch.cat([nugget.reshape(1).to(vp.dtype), vp])
-        return MultiStateGaussian(loc, K, noise, dt)
+        scales = torch.cat([nugget.reshape(1).to(vp.dtype), vp])
+        if student:
+            return MultiStateStudentT(loc, K, scales, dt, noise.nu, noise.weight_iterations)
+        return MultiStateGaussian(loc, K, scales, dt)
 
     @staticmethod
     def observations(batch: ModelBatch, likelihood: str) -> torch.Tensor:

@@ -284,7 +284,9 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     if residual == "off":  # the mean model alone, deterministic: nothing observed added
         ro.info["observed"] = "latent"
     elif observed == "record":
-        ro.info["observation_noise"] = observe(ro.sim, observation_noise(model, draws, M), seed, dt)
+        nu = model.spec.noise.nu if model.spec.noise_family == "student_t" else None
+        ro.info["observation_noise"] = observe(ro.sim, observation_noise(model, draws, M), seed, dt, nu=nu)
+        ro.info["observation_noise_family"] = model.spec.noise_family
     return ro
 
 
@@ -309,7 +311,7 @@ def observation_noise(model, draws: dict | None, M: int) -> dict:
     return out
 
 
-def observe(sim: dict, noise: dict, seed: int, dt: float) -> dict:
+def observe(sim: dict, noise: dict, seed: int, dt: float, nu: float | None = None) -> dict:
     """Turn simulated latent states into draws of the record, in place, as the likelihood has the noise.
 
     The recorded acceleration is the latent one plus i.i.d. ``N(0, sigma_0^2)`` (the nugget). Under the
@@ -321,15 +323,23 @@ def observe(sim: dict, noise: dict, seed: int, dt: float) -> dict:
     the simulated gap already). The noise is added to the path after the
     simulation (the mean model drives on the latent states; to first order the same), from a stream of its
     own seeded by ``seed``, so the latent paths are those of ``observed="latent"``. ``noise[state]`` is the
-    standard deviation per rollout (:func:`observation_noise`); returns the mean of each.
+    standard deviation per rollout (:func:`observation_noise`), or with ``nu`` (Student-t noise, ``noise_family
+    = "student_t"``) the scale of a Student-t of ``nu`` degrees of freedom: each draw divided by the square
+    root of its own ``Gamma(nu/2, rate nu/2)`` weight, from a third stream. Returns the mean of each.
     """
     rng = np.random.default_rng([int(seed), 0x0B5E])
+    wrng = np.random.default_rng([int(seed), 0x0B5F]) if nu is not None else None
     shape = sim["a"].shape
-    sim["a"] += rng.standard_normal(shape) * noise["a"][None, :, None]
+
+    def draw():
+        e = rng.standard_normal(shape)
+        return e if wrng is None else e / np.sqrt(wrng.gamma(nu / 2.0, 2.0 / nu, shape))
+
+    sim["a"] += draw() * noise["a"][None, :, None]
     if "v" in noise:
-        e_v = np.cumsum(rng.standard_normal(shape) * noise["v"][None, :, None], -1)
+        e_v = np.cumsum(draw() * noise["v"][None, :, None], -1)
         before = np.concatenate([np.zeros_like(e_v[..., :1]), e_v[..., :-1]], -1)
-        e_p = np.cumsum(rng.standard_normal(shape) * noise["p"][None, :, None] + before * dt, -1)
+        e_p = np.cumsum(draw() * noise["p"][None, :, None] + before * dt, -1)
         sim["v"] += e_v
         sim["s"] -= e_p
     return {k: float(np.mean(v)) for k, v in noise.items()}

@@ -25,10 +25,13 @@ Model spec (``<mean>-<residual>.toml``)::
     residual = "gibbs"           # gibbs | matern52 | se | white
     likelihood = "accel"         # accel (the paper's, and the default when omitted) | multistate (a, v, p:
                                  # the shipped IDM specs' choice, unbiased when the residual moves the follower)
+    noise_family = "gaussian"    # gaussian (the default) | student_t (every observation noise term a Student-t
+                                 # of [noise] nu degrees of freedom: robust to glitches in the record)
 
     [mean_options]               # keys depend on the mean (see MEAN_KEYS)
     [residual_init]              # lengthscale (s), sigma (m/s^2): starting values
-    [noise]                      # sigma_0 (m/s^2); for multistate also sigma_v (m/s), sigma_p (m)
+    [noise]                      # sigma_0 (m/s^2); for multistate also sigma_v (m/s), sigma_p (m); for
+                                 # student_t nu (degrees of freedom, fixed) and weight_iterations
     [segments]                   # length, warmup, min_span (steps)
     [priors]                     # the Bayesian methods' priors, per parameter (v0, T, s0, a, b, lengthscale,
                                  # sigma, sigma_0, sigma_v, sigma_p): [median, log_sd] (log-normal), a number
@@ -60,7 +63,7 @@ from pathlib import Path
 from bayes_cf.errors import SpecError
 
 __all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR",
-           "ModelSpec", "NAME_RULE", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name", "load_inference_spec",
+           "ModelSpec", "NAME_RULE", "NOISE_FAMILIES", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name", "load_inference_spec",
            "load_model_spec", "shipped_specs", "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm", "hybrid")
@@ -76,6 +79,8 @@ SIZE_KEYS = ("hidden", "layers", "head_hidden", "delay", "depth", "context_hidde
 #: (:func:`bayes_cf.kernels.register_residual`).
 RESIDUALS = ("gibbs", "matern52", "se", "white")
 LIKELIHOODS = ("accel", "multistate")
+#: Observation noise families (:mod:`bayes_cf.likelihoods.student_t`).
+NOISE_FAMILIES = ("gaussian", "student_t")
 #: SVI guides: Pyro's mean-field, low-rank plus diagonal, full-rank Gaussian, and point-mass autoguides.
 GUIDES = ("normal", "lowrank", "multivariate_normal", "delta")
 #: ``oracle``: no fit, the truth of a synthetic source (:func:`bayes_cf.fitting.fit_oracle`).
@@ -106,6 +111,8 @@ class NoiseSpec:
     sigma_0: float = 0.1
     sigma_v: float = 0.05
     sigma_p: float = 0.05
+    nu: float = 4.0                 # student_t: degrees of freedom (held fixed by every method)
+    weight_iterations: int = 10     # student_t: closed-form updates of the noise weights per evaluation
 
 
 @dataclass(frozen=True)
@@ -171,6 +178,7 @@ class ModelSpec:
     mean: str
     residual: str
     likelihood: str = "accel"
+    noise_family: str = "gaussian"
     mean_options: dict = field(default_factory=dict)
     residual_init: ResidualInit = field(default_factory=ResidualInit)
     noise: NoiseSpec = field(default_factory=NoiseSpec)
@@ -416,8 +424,8 @@ def _choice(table, key, choices, origin, required=True, default=None):
 
 
 def _model_from_table(t: dict, origin: str) -> ModelSpec:
-    allowed = ("name", "mean", "residual", "likelihood", "mean_options", "residual_init", "noise", "segments",
-               "priors", "hyperpriors")
+    allowed = ("name", "mean", "residual", "likelihood", "noise_family", "mean_options", "residual_init", "noise",
+               "segments", "priors", "hyperpriors")
     for k in t:
         if k not in allowed:
             raise SpecError(origin, f"unknown key (known: {', '.join(allowed)})", key=k)
@@ -431,6 +439,7 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
 
     residual = _choice(t, "residual", tuple(sorted(registered)), origin)
     likelihood = _choice(t, "likelihood", LIKELIHOODS, origin, required=False, default="accel")
+    noise_family = _choice(t, "noise_family", NOISE_FAMILIES, origin, required=False, default="gaussian")
     opts_in = t.get("mean_options", {}) or {}
     if not isinstance(opts_in, dict):
         raise SpecError(origin, "must be a table", key="mean_options")
@@ -476,6 +485,11 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
                    ("residual_init.sigma", init.sigma)):
         if not v > 0:
             raise SpecError(origin, f"must be positive, got {v}", key=key)
+    if not (math.isfinite(noise.nu) and noise.nu > 0):
+        raise SpecError(origin, f"must be a positive number of degrees of freedom, got {noise.nu}", key="noise.nu")
+    if not 1 <= noise.weight_iterations <= 1000:
+        raise SpecError(origin, f"must be between 1 and 1000, got {noise.weight_iterations}",
+                        key="noise.weight_iterations")
     if not opts.get("correction_bound", 1.0) > 0:
         raise SpecError(origin, f"must be positive, got {opts['correction_bound']}",
                         key="mean_options.correction_bound")
@@ -486,7 +500,8 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
     hyper = _section(HyperPriors, t.get("hyperpriors"), origin, "hyperpriors")
     if not (hyper.tau_scale > 0 and hyper.lkj_concentration > 0):
         raise SpecError(origin, "tau_scale and lkj_concentration must be positive", key="hyperpriors")
-    return ModelSpec(name=t["name"], mean=mean, residual=residual, likelihood=likelihood, mean_options=opts,
+    return ModelSpec(name=t["name"], mean=mean, residual=residual, likelihood=likelihood,
+                     noise_family=noise_family, mean_options=opts,
                      residual_init=init, noise=noise, segments=seg, priors=priors,
                      hyperpriors=hyper)
 
