@@ -119,3 +119,18 @@ def test_student_t_map_recovers_the_idm_and_kernel_under_planted_glitches(tmp_pa
     for k, v in truth.items():
         assert abs(fits["student_t"][k] - v) <= 0.10 * v, (k, fits["student_t"][k], v)
     assert fits["gaussian"]["sigma_v"] > 1.25 * 0.02 and fits["student_t"]["sigma_v"] < 0.02
+
+
+def test_a_student_t_fit_says_which_steps_it_treated_as_glitches(tmp_path):
+    data = simulate_truth(n_pairs=6, duration=60, idm=TRUTH, residual=Residual("se", 1.0, 0.2), seed=0,
+                          speed_noise=0.02, position_noise=0.02, glitch_rate=0.02, glitch_size=0.6)
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 2, "batch_size": 8, "min_steps": 0},
+                                   "split": {"n_test": 0}})
+    r = fit_map(_spec(), inf, data, seed=0, quiet=True, out_dir=tmp_path / "run")
+    n = r.noise
+    assert n["family"] == "student_t" and n["nu"] == 4.0 and set(n) >= {"a", "v", "p"}
+    assert 0.005 < n["v"]["downweighted"] < 0.2 and n["v"]["median"] > 0.5
+    import json
+
+    assert json.loads((tmp_path / "run" / "fit.json").read_text())["noise"]["v"] == n["v"]
+    assert fit_map(load_model_spec("idm-se"), inf, data, seed=0, quiet=True).noise == {"family": "gaussian"}

@@ -7,7 +7,9 @@ its negative log density per observed step (lower is better), so it is a proper 
 not of a forecast summary. Models are comparable by it only under the same likelihood (the acceleration-only
 one scores the accelerations, the multi-state one the accelerations, speeds and positions) and the same
 span length, so the state of its rows is the likelihood's name (and the span's length where models differ in
-it) and comparisons never cross them.
+it) and comparisons never cross them. Under Student-t noise (``noise_family = "student_t"``) the density is
+the likelihood's collapsed variational bound (:mod:`bayes_cf.likelihoods.student_t`), a lower bound of the
+exact one: its log score is an upper bound of its exact score, so a comparison it wins it wins by at least that.
 
 For a Bayesian fit the density is that of its loaded model (the posterior means), labelled so; the expected
 log predictive density over posterior draws and PSIS-LOO are the report's ArviZ section.

@@ -80,6 +80,7 @@ class FitResult:
     segments: dict = field(default_factory=dict)
     mean_diagnostics: dict = field(default_factory=dict)
     data_checks: dict = field(default_factory=dict)
+    noise: dict = field(default_factory=dict)
 
 
 def split_for(inference_spec: InferenceSpec, data: PairTable, seed: int):
@@ -538,10 +539,38 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
                                  "dropped": train_segs.dropped, "batch_size": ms.batch_size,
                                  "optimizer_steps": state.opt_steps},
                        mean_diagnostics=_check_mean(model, split, model_spec.name, run, quiet),
-                       data_checks=checks)
+                       data_checks=checks, noise=noise_summary(model, train))
     if run is not None:
         save_fitted(result, run.path, inference_spec, data)
     return result
+
+
+#: A noise weight below this marks a step the Student-t likelihood treats as a glitch (its noise variance
+#: ten times the scale's).
+GLITCH_WEIGHT = 0.1
+
+
+def noise_summary(model: CarFollowingModel, groups, batch_size: int = 256) -> dict:
+    """The observation noise a fit used: its family, and for Student-t noise its degrees of freedom and, per
+    likelihood row (``a``; ``v``, ``p`` under the multi-state likelihood), the share of the steps of ``groups``
+    whose noise weight is below :data:`GLITCH_WEIGHT` and the median weight."""
+    spec = model.spec
+    out = {"family": spec.noise_family}
+    if spec.noise_family != "student_t":
+        return out
+    rows = ("a", "v", "p") if spec.likelihood == "multistate" else ("a",)
+    weights = [[] for _ in rows]
+    for b in _eval_batches(model, groups, batch_size):
+        w = model.distribution(b).weights(model.observations(b, spec.likelihood))
+        for i in range(len(rows)):
+            weights[i].append(w[..., i, :].reshape(-1))
+    out.update(nu=float(spec.noise.nu), threshold=GLITCH_WEIGHT)
+    for name, ws in zip(rows, weights):
+        if ws:
+            w = torch.cat(ws)
+            out[name] = {"downweighted": float((w < GLITCH_WEIGHT).double().mean()), "median": float(w.median()),
+                         "steps": int(w.numel())}
+    return out
 
 
 def _log(fh, line: str) -> None:
@@ -583,7 +612,7 @@ def save_fitted(result: FitResult, out_dir, inference_spec: InferenceSpec, data:
         "split": result.split, "segments": result.segments, "best_epoch": result.best_epoch,
         "stopped": result.stopped, "history": result.history, "parameters": fitted_parameters(m),
         "nugget": nugget_treatment(m.spec), "mean_diagnostics": result.mean_diagnostics,
-        "data_checks": result.data_checks,
+        "data_checks": result.data_checks, "noise": result.noise,
         "provenance": provenance()})
 
 

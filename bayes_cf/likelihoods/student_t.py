@@ -175,6 +175,13 @@ class MultiStateStudentT(TorchDistribution):
         c = state_coefficients(self.dt, self.loc.dtype, self.loc.device)
         return student_t_bound(value - self.loc, self.K, self.noise_std, c, self.nu, self.iterations)
 
+    def weights(self, value) -> torch.Tensor:
+        """``(..., 3, T)`` the noise weights ``E_q lambda`` given ``value``: near 1 for an ordinary step, near 0
+        for a step the likelihood treats as a glitch."""
+        c = state_coefficients(self.dt, self.loc.dtype, self.loc.device)
+        alpha, beta = noise_weights(value - self.loc, self.K, self.noise_std, c, self.nu, self.iterations)
+        return alpha / beta
+
     @property
     def mean(self):
         return self.loc
@@ -222,6 +229,14 @@ class BatchStudentT(TorchDistribution):
         c = torch.ones(1, dtype=self.loc.dtype, device=self.loc.device)
         return student_t_bound((value - self.loc).unsqueeze(-2), self.K, self.sigma_0[..., None], c, self.nu,
                                self.iterations)
+
+    def weights(self, value) -> torch.Tensor:
+        """``(..., 1, T)`` the nugget's weights ``E_q lambda`` given ``value`` (see
+        :meth:`MultiStateStudentT.weights`)."""
+        c = torch.ones(1, dtype=self.loc.dtype, device=self.loc.device)
+        alpha, beta = noise_weights((value - self.loc).unsqueeze(-2), self.K, self.sigma_0[..., None], c, self.nu,
+                                    self.iterations)
+        return alpha / beta
 
     @property
     def mean(self):

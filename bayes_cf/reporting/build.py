@@ -200,7 +200,8 @@ def _log_score_section(rep: Report, logs: pd.DataFrame):
     rep.h("The log score of the test record")
     rep.p("A proper score of the whole test record: each pair cut into the model's likelihood spans, each span's "
           "negative log density per observed step under the model's own fitted likelihood (the exact GP predictive "
-          "of every step given the span's past). Models compare by it only under the same likelihood; a Bayesian "
+          "of every step given the span's past; for Student-t noise its variational bound, so an upper bound of its "
+          "exact score). Models compare by it only under the same likelihood; a Bayesian "
           "fit is scored at its posterior means (its expected log predictive density and PSIS-LOO are in the "
           "ArviZ section).")
     for (text, frame), caption in zip(sections, ("log scores with 95 % intervals",
@@ -588,11 +589,15 @@ def _selection(record: dict) -> str:
 
 
 def _likelihood(record: dict) -> str:
-    """The likelihood a cell's model was fitted under (``multistate`` or the paper's ``accel``; ``-`` for the oracle,
-    which is not fitted)."""
+    """The likelihood a cell's model was fitted under (``multistate`` or the paper's ``accel``, with ``t<nu>``
+    after it for Student-t noise; ``-`` for the oracle, which is not fitted)."""
     if record.get("method") == "oracle":
         return "-"
-    return str((record.get("model_spec") or {}).get("likelihood", "accel"))
+    spec = record.get("model_spec") or {}
+    lik = str(spec.get("likelihood", "accel"))
+    if spec.get("noise_family") == "student_t":
+        lik += f", t{float((spec.get('noise') or {}).get('nu', 4.0)):g}"
+    return lik
 
 
 def _crps_by_cell(scores: pd.DataFrame) -> pd.DataFrame:
