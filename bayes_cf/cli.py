@@ -490,7 +490,7 @@ def _demo_parser(sub) -> None:
                                       "residuals and by SVI with three guides on one split, six MAP models "
                                       "cross-validated in five folds, the evaluation protocol with intervals over "
                                       "test pairs and paired comparisons, a platoon per model, and the report "
-                                      "(report.html, report.md), as a grid of fifty-one cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a cell failed (its "
+                                      "(report.html, report.md), as a grid of fifty-six cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a cell failed (its "
                                       "error is in the report and in cells/<cell>/cell.log).")
     demo.add_argument("--seed", type=_rule("seed"), default=0,
                       help="seed of the split, the fits and the rollouts (default 0)")

@@ -6,9 +6,10 @@ closed-loop objective (the shipped ``map-closed-loop`` spec) beside the IDM with
 (``hybrid-gibbs``, :class:`~bayes_cf.means.HybridMean`) under the same objective, the pooled Bayesian IDM by
 NUTS with the SE and the Gibbs residual, IDM + SE by SVI with the mean-field, low-rank and full-rank guides,
 the evaluation protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), and six of the MAP models again
-cross-validated in five folds of every pair longer than 25 s (``map-cv``), a platoon per model, and the report
+cross-validated in five folds of every pair longer than 25 s (``map-cv``) beside IDM + Matérn-5/2 with
+Student-t observation noise (``idm-matern52-t``), a platoon per model, and the report
 (``report.html``, self-contained, and ``report.md``) with every score's interval over test pairs and the
-paired comparisons. It is an ablation grid of fifty-one cells run on a Dask
+paired comparisons. It is an ablation grid of fifty-six cells run on a Dask
 ``LocalCluster`` (:func:`~bayes_cf.experiment.run_grid`), so an interrupted demo resumes: finished cells
 are skipped, an interrupted MAP fit continues from its checkpoint.
 
@@ -40,16 +41,19 @@ SPLIT = {"n_test": 10, "min_test_duration": 50.0, "val_fraction": 0.3}
 #: The cross-validated cells: five folds of the 38 pairs longer than 25 s (a 25 s pair holds at least one
 #: start with its history and a 10 s horizon), each tested once, fitting on the other pairs
 CV_SPLIT = {"folds": 5, "min_test_duration": 25.0, "val_fraction": 0.3, "group": "pair"}
-#: The models the demo cross-validates: the IDM with every residual, and DeepAR and the MLP with Gibbs
-CV_MODELS = ("idm-gibbs", "idm-matern52", "idm-se", "idm-white", "deepar-gibbs", "mlp-gibbs")
+#: The models the demo cross-validates: the IDM with every residual, IDM + Matérn-5/2 again with Student-t
+#: observation noise, and DeepAR and the MLP with Gibbs
+CV_MODELS = ("idm-gibbs", "idm-matern52", "idm-matern52-t", "idm-se", "idm-white", "deepar-gibbs", "mlp-gibbs")
+#: The quick version's cross-validated models
+QUICK_CV_MODELS = ("idm-se", "idm-white", "idm-matern52-t")
 
 
 def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
     """The demo's cells: twelve MAP fits, four closed-loop MAP fits (DeepAR + Gibbs, MLP + Gibbs, IDM + SE,
     IDM + MLP correction with Gibbs), the pooled Bayesian IDM by NUTS (SE, Gibbs) and IDM + SE by SVI with
-    three guides, on one split of ten test pairs; and six models (:data:`CV_MODELS`) cross-validated in five
-    folds of the 38 pairs longer than 25 s (``map-cv``; ``quick``: IDM + SE and IDM + white noise in three
-    folds of the 15 pairs longer than 50 s)."""
+    three guides, on one split of ten test pairs; and seven models (:data:`CV_MODELS`) cross-validated in five
+    folds of the 38 pairs longer than 25 s (``map-cv``; ``quick``: :data:`QUICK_CV_MODELS` in three folds of the
+    15 pairs longer than 50 s)."""
     models_dir, inf_dir = MODELS_DIR, INFERENCE_DIR
     map_spec = load_inference_spec(inf_dir / "map.toml")
     map_spec = replace(map_spec, split=replace(map_spec.split, **SPLIT))
@@ -81,7 +85,7 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
     # cross-validated MAP fits: every eligible pair a test pair once, pooled by pair into one column per model
     cv = replace(map_spec, split=replace(map_spec.split, **(CV_SPLIT if not quick else
                                                             {**CV_SPLIT, "folds": 3, "min_test_duration": 50.0})))
-    for name in (CV_MODELS if not quick else ("idm-se", "idm-white")):
+    for name in (CV_MODELS if not quick else QUICK_CV_MODELS):
         cells += [Cell(load_model_spec(models_dir / f"{name}.toml"), replace(cv, split=replace(cv.split, fold=k)),
                        seed, "map-cv") for k in range(cv.split.folds)]
     return cells

@@ -42,7 +42,7 @@ def test_quick_demo_writes_the_study(quick_demo):
     assert summary["provenance"]["versions"]["torch"]
     demo = json.loads((out / "demo.json").read_text())
     assert demo["data"]["hash"] == summary["data"]["hash"]
-    assert all(c["status"] == "done" for c in demo["cells"].values()) and len(demo["cells"]) == 27
+    assert all(c["status"] == "done" for c in demo["cells"].values()) and len(demo["cells"]) == 30
     assert set(demo["nuts"]) == {"idm-se-nuts-s0", "idm-gibbs-nuts-s0"}
     assert demo["platoon"]["vehicles"] == 10
 

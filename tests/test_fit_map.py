@@ -123,11 +123,11 @@ def test_map_recovers_idm_and_se_parameters():
 
 
 
-@pytest.mark.slow
 def test_the_shipped_idm_spec_recovers_the_idm_that_the_paper_likelihood_biases(tmp_path):
     """The shipped IDM specs fit the multi-state likelihood: on half an hour of a named synthetic truth (the
     residual moves the follower; stop-and-go leaders) it recovers every IDM parameter within 5 %, where the
-    paper's acceleration-only likelihood leaves ``a`` more than 20 % low (measured 0.99 against 0.64)."""
+    paper's acceleration-only likelihood leaves ``a`` more than 20 % low (measured 0.99 against 0.64). In the
+    quick loop (about 15 s): a biased estimator of the shipped specs fails it."""
     data = load("synthetic:idm-se?hours=0.5&seed=1", cache_dir=tmp_path)
     base = load_model_spec("idm-se")
     assert base.likelihood == "multistate"
