@@ -7,6 +7,12 @@ each line printed is one fit: its IDM and kernel parameters, their errors relati
 of them, and the wall time. ``--glitch-rate 0`` gives the clean truth, where the two families should agree.
 
     cd benchmarks && ../.venv/bin/python robust_noise.py [--hours 0.5] [--glitch-rate 0.01] [--glitch-size 0.2]
+
+``--record fhwa-hv`` fits the shipped spec (``--model``, IDM + SE by default) with the shipped ``map`` inference
+spec on a bundled record instead, once per ``--seeds`` and family, and prints the kept epoch, the validation
+criterion of every epoch and the fitted parameters:
+
+    cd benchmarks && ../.venv/bin/python robust_noise.py --record fhwa-hv --seeds 0 1 2
 """
 
 from __future__ import annotations
@@ -40,7 +46,12 @@ def main(argv=None) -> None:
     ap.add_argument("--epochs", type=int, default=70)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--families", nargs="+", default=["gaussian", "student_t"])
+    ap.add_argument("--record", help="a bundled record (fhwa-hv) instead of the synthetic truth")
+    ap.add_argument("--model", default="idm-se")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     args = ap.parse_args(argv)
+    if args.record:
+        return on_record(args)
     source = (f"synthetic:idm-se?hours={args.hours:g}&seed={args.seed}&sigma_v={args.noise:g}&sigma_p={args.noise:g}"
               + (f"&glitch_rate={args.glitch_rate:g}&glitch_size={args.glitch_size:g}" if args.glitch_rate else ""))
     data = load(source)
@@ -63,6 +74,24 @@ def main(argv=None) -> None:
               "relative_error": {k: round(v, 4) for k, v in rel.items()},
               "worst": max(rel, key=lambda k: abs(rel[k])), "worst_error": round(max(abs(v) for v in rel.values()), 4),
               "best_epoch": fit.best_epoch, "seconds": round(time.perf_counter() - t0, 1)})
+
+
+def on_record(args) -> None:
+    from bayes_cf.specs import load_inference_spec
+
+    data = load(args.record)
+    inf = load_inference_spec("map")
+    for seed in args.seeds:
+        for family in args.families:
+            spec = load_model_spec(args.model)
+            spec = replace(spec, noise_family=family, noise=replace(spec.noise, nu=args.nu))
+            t0 = time.perf_counter()
+            fit = fit_map(spec, inf, data, seed=seed, quiet=True)
+            emit(**{"record": args.record, "model": args.model, "family": family, "seed": seed,
+                    "best_epoch": fit.best_epoch, "stopped": fit.stopped,
+                    "val_nll": [round(e["val_nll"], 4) for e in fit.history],
+                    "fitted": {k: round(v, 4) for k, v in fitted_parameters(fit.model).items()},
+                    "noise": fit.noise, "seconds": round(time.perf_counter() - t0, 1)})
 
 
 if __name__ == "__main__":

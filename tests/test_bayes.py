@@ -185,6 +185,36 @@ def test_nuts_recovers_the_truth_and_svi_agrees():
         assert abs(m[k] - s.loc[k, "mean"]) <= 0.05 * abs(s.loc[k, "mean"]), (k, m[k], s.loc[k, "mean"])
 
 
+@pytest.mark.slow
+def test_the_shipped_spec_under_nuts_and_svi_recovers_a_multistate_truth():
+    """The shipped ``idm-se`` (multi-state likelihood, its own priors) on a truth with speed and position noise:
+    NUTS's posterior mean of every parameter (IDM, kernel, the three noise terms) is within three posterior
+    standard deviations of the truth, and SVI's full-rank guide lands within half a NUTS standard deviation of
+    NUTS's mean for each."""
+    from bayes_cf.specs import load_model_spec
+
+    data = simulate_truth(n_pairs=40, duration=80, idm=TRUTH, residual=Residual("se", 0.6, 0.15), nugget=0.05,
+                          seed=1, speed_noise=0.02, position_noise=0.02)
+    spec = load_model_spec("idm-se")
+    assert spec.likelihood == "multistate"
+    bayes = {"n_segments": 20, "segment_length": 50, "prior_predictive": False, "posterior_predictive_draws": 10}
+    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"chains": 2, "warmup": 300, "draws": 300, "workers": 2},
+                                   "split": {"n_test": 0}, "bayes": bayes})
+    names = NAMES + ["sigma_v", "sigma_p"]
+    r = fit_bayes(spec, inf, data, seed=0, quiet=True)
+    s = az.summary(r.idata, var_names=names, kind="stats", round_to="none")
+    truth = {**TRUTH.as_dict(), "lengthscale": 0.6, "sigma": 0.15, "sigma_0": 0.05, "sigma_v": 0.02, "sigma_p": 0.02}
+    for k in names:
+        assert abs(s.loc[k, "mean"] - truth[k]) < 3 * s.loc[k, "sd"], (k, s.loc[k].to_dict(), truth[k])
+    assert r.diagnostics["divergences"] == 0
+    svi = fit_bayes(spec, replace(inf, method="svi", svi=replace(inf.svi, guide="multivariate_normal", steps=1500,
+                                                                 lr=0.02)), data, seed=0, quiet=True)
+    m = az.summary(svi.idata, var_names=names, kind="stats")["mean"]
+    for k in names:
+        assert abs(m[k] - s.loc[k, "mean"]) < 0.5 * s.loc[k, "sd"] + 0.01 * abs(s.loc[k, "mean"]), \
+            (k, m[k], s.loc[k].to_dict())
+
+
 _SBC_NAMES = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma"]
 
 
@@ -233,6 +263,54 @@ def test_simulation_based_calibration_of_the_pooled_model():
         u = (np.array(ranks) + 0.5) / (n_draws + 1)
         p = stats.kstest(u, "uniform").pvalue
         assert p > 0.001, (k, ranks, p)
+
+
+_SBC_MS_NAMES = ["z_v0", "z_T", "z_s0", "z_a", "z_b", "z_sigma", "z_sigma_0", "z_sigma_v", "z_sigma_p"]
+
+
+def _sbc_multistate_replication(rep: int, draws: int, thin: int) -> dict:
+    """One replication of the multi-state calibration: parameters from the prior, a whole truth simulated with
+    them (the follower drives on its noisy recorded state, as the multi-state likelihood has it), the lean NUTS
+    on its segments, and the rank of the truth among every ``thin``-th draw (seeded by ``rep`` alone)."""
+    from bayes_cf.fitting.samplers import run_nuts
+    from bayes_cf.model.priors import Priors
+    from bayes_cf.specs import DEFAULT_PRIORS, NutsSpec
+
+    spec = ModelSpec.from_dict(dict(name="idm-white-ms", mean="idm", residual="white", likelihood="multistate"))
+    rng = np.random.default_rng(5000 + rep)
+    z = {k: float(rng.standard_normal()) for k in _SBC_MS_NAMES}
+    theta = {k[2:]: DEFAULT_PRIORS[k[2:]][0] * np.exp(DEFAULT_PRIORS[k[2:]][1] * z[k]) for k in _SBC_MS_NAMES}
+    idm = IDMParams(**{k: theta[k] for k in ("v0", "T", "s0", "a", "b")})
+    data = simulate_truth(n_pairs=8, duration=40, idm=idm, residual=Residual("white", 1.0, theta["sigma"]),
+                          nugget=theta["sigma_0"], speed_noise=theta["sigma_v"], position_noise=theta["sigma_p"],
+                          seed=rep)
+    batch = bayes_mod.select_segments(data, 6, 40, seed=0)
+    model = bayes_mod.CarFollowingModel(spec, data.dt)
+    post, _, errors = run_nuts(model, Priors(spec), batch, NutsSpec(chains=1, warmup=150, draws=draws,
+                                                                    max_tree_depth=7), seed=rep, quiet=True)
+    assert not errors
+    return {k: int((post[k][0, ::thin] < z[k]).sum()) for k in _SBC_MS_NAMES}
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration_of_the_multistate_model():
+    """The shipped IDM specs' likelihood: the same calibration with the multi-state (a, v, p) likelihood and its
+    three noise terms, the data simulated whole from each prior draw (the residual moves the follower, and
+    the follower drives on its noisy state). Ranks uniform by the KS test at every parameter."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
+
+    from scipy import stats
+
+    reps, thin, draws = 30, 10, 150
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
+        results = list(ex.map(partial(_sbc_multistate_replication, draws=draws, thin=thin), range(reps)))
+    n_draws = len(range(0, draws, thin))
+    for k in _SBC_MS_NAMES:
+        u = (np.array([r[k] for r in results]) + 0.5) / (n_draws + 1)
+        p = stats.kstest(u, "uniform").pvalue
+        assert p > 0.001, (k, [r[k] for r in results], p)
 
 
 @pytest.mark.slow

@@ -134,3 +134,16 @@ def test_a_student_t_fit_says_which_steps_it_treated_as_glitches(tmp_path):
 
     assert json.loads((tmp_path / "run" / "fit.json").read_text())["noise"]["v"] == n["v"]
     assert fit_map(load_model_spec("idm-se"), inf, data, seed=0, quiet=True).noise == {"family": "gaussian"}
+
+
+def test_a_gaussian_fit_warns_of_glitches_in_its_training_records(tmp_path, capsys):
+    data = simulate_truth(n_pairs=4, duration=40, idm=TRUTH, seed=0, speed_noise=0.01, position_noise=0.01,
+                          glitch_rate=0.01, glitch_size=0.3)
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 1, "min_steps": 0}, "split": {"n_test": 0}})
+    gauss = fit_map(load_model_spec("idm-se"), inf, data, seed=0, out_dir=tmp_path / "g")
+    err = capsys.readouterr().err
+    assert gauss.data_checks["glitches"]["speed_step"] > 0 and 'noise_family = "student_t"' in err
+    assert "speed and" in (tmp_path / "g" / "fit.log").read_text()
+    robust = fit_map(_spec(), inf, data, seed=0, quiet=False)
+    assert robust.data_checks["glitches"] == gauss.data_checks["glitches"]
+    assert 'noise_family = "student_t"' not in capsys.readouterr().err

@@ -490,6 +490,27 @@ def _check_records(model_spec, train, log, quiet: bool) -> dict | None:
     return found
 
 
+def _check_glitches(model_spec, train, log, quiet: bool) -> dict | None:
+    """Under the multi-state likelihood, the training records' speed and position steps that miss their
+    kinematics by more than :data:`~bayes_cf.data.quality.THRESHOLDS` (``bayes-cf data check``); with Gaussian
+    noise, a warning when there are any: each costs the likelihood hundreds of nats once its noise is small."""
+    if model_spec.likelihood != "multistate" or not len(train):
+        return None
+    from bayes_cf.data.quality import THRESHOLDS, check_records
+
+    checks = check_records(train)[1]["checks"]
+    found = {k: checks[k]["steps"] for k in ("speed_step", "position_step")}
+    if model_spec.noise_family == "gaussian" and any(found.values()):
+        line = (f"warning: {model_spec.name}: {train.name}: {found['speed_step']} speed and {found['position_step']} "
+                f"position steps of the training pairs miss their kinematics by more than "
+                f"{THRESHOLDS['speed_tol']:g} m/s or {THRESHOLDS['position_tol']:g} m (bayes-cf data check); under "
+                f"Gaussian noise they rule the likelihood: noise_family = \"student_t\" is robust to them")
+        _log(log, line)
+        if not quiet:
+            print(f"[fit] {line}", file=sys.stderr, flush=True)
+    return found
+
+
 def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback,
              data_hash) -> FitResult:
     ms, max_epochs = _settings(inference_spec, max_epochs)
@@ -505,7 +526,8 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
     if run is not None:
         run.path.mkdir(parents=True, exist_ok=True)
         log = open(run.log, "a")
-    checks = {"kinematics": _check_records(model_spec, split.train, log, quiet)}
+    checks = {"kinematics": _check_records(model_spec, split.train, log, quiet),
+              "glitches": _check_glitches(model_spec, split.train, log, quiet)}
     short = short_test_note(inference_spec, split)
     if short:
         _log(log, f"warning: {model_spec.name}: {data.name}: {short}")
