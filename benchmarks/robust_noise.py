@@ -13,6 +13,11 @@ spec on a bundled record instead, once per ``--seeds`` and family, and prints th
 criterion of every epoch and the fitted parameters:
 
     cd benchmarks && ../.venv/bin/python robust_noise.py --record fhwa-hv --seeds 0 1 2
+
+With ``--shuffle-seeds 0 1 2`` the split stays that of ``--seeds``' first seed and only the order of the spans
+changes (``[map] shuffle_seed``): each line then also gives the kept epoch's validation NLL per pair with its
+95 % bootstrap interval over the validation pairs, and the log score of the test pairs with its interval (the
+epoch-selection check: do the kept epochs, and what they score, depend on the shuffle?).
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ def main(argv=None) -> None:
     ap.add_argument("--record", help="a bundled record (fhwa-hv) instead of the synthetic truth")
     ap.add_argument("--model", default="idm-se")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--shuffle-seeds", type=int, nargs="+")
     args = ap.parse_args(argv)
     if args.record:
         return on_record(args)
@@ -79,19 +85,37 @@ def main(argv=None) -> None:
 def on_record(args) -> None:
     from bayes_cf.specs import load_inference_spec
 
+    from bayes_cf.evaluation.intervals import score_intervals
+    from bayes_cf.evaluation.log_score import as_scores, log_scores
+    from bayes_cf.fitting.map import split_for
+
     data = load(args.record)
     inf = load_inference_spec("map")
-    for seed in args.seeds:
+    runs = ([(args.seeds[0], s) for s in args.shuffle_seeds] if args.shuffle_seeds
+            else [(s, -1) for s in args.seeds])
+
+    def interval(model, table, name):
+        got = score_intervals(as_scores(log_scores(model, table, model_name=name)))
+        row = got.iloc[0]
+        return [round(float(row[k]), 4) for k in ("value", "ci_low", "ci_high")] + [int(row["n_pairs"])]
+
+    for seed, shuffle in runs:
         for family in args.families:
             spec = load_model_spec(args.model)
             spec = replace(spec, noise_family=family, noise=replace(spec.noise, nu=args.nu))
+            run_inf = replace(inf, map=replace(inf.map, shuffle_seed=shuffle))
             t0 = time.perf_counter()
-            fit = fit_map(spec, inf, data, seed=seed, quiet=True)
-            emit(**{"record": args.record, "model": args.model, "family": family, "seed": seed,
-                    "best_epoch": fit.best_epoch, "stopped": fit.stopped,
+            fit = fit_map(spec, run_inf, data, seed=seed, quiet=True)
+            line = {"record": args.record, "model": args.model, "family": family, "seed": seed,
+                    "shuffle_seed": shuffle, "best_epoch": fit.best_epoch, "stopped": fit.stopped,
                     "val_nll": [round(e["val_nll"], 4) for e in fit.history],
                     "fitted": {k: round(v, 4) for k, v in fitted_parameters(fit.model).items()},
-                    "noise": fit.noise, "seconds": round(time.perf_counter() - t0, 1)})
+                    "noise": fit.noise, "seconds": round(time.perf_counter() - t0, 1)}
+            if args.shuffle_seeds:
+                split = split_for(run_inf, data, seed)
+                line["val_by_pair"] = interval(fit.model, split.val, spec.name)
+                line["test_log_score"] = interval(fit.model, split.test, spec.name)
+            emit(**line)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from bayes_cf.experiment.grid import grid_cells
 from bayes_cf.fitting import fit_bayes, fit_map
 from bayes_cf.fitting.map import fitted_parameters
 from bayes_cf.likelihoods import MultiStateStudentT
-from bayes_cf.model import CarFollowingModel, to_batch
+from bayes_cf.model import CarFollowingModel
 from bayes_cf.simulate.rollout import observe
 from bayes_cf.specs import InferenceSpec, ModelSpec, load_inference_spec, load_model_spec
 

@@ -178,9 +178,9 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
     """Every model spec x inference spec x seed; returns ``(cells, skipped)``.
 
     ``models`` and ``inferences`` are spec files, shipped specs' names, folders of spec files, ``"all"`` (every
-    shipped spec of the kind), or spec objects. A Bayesian inference
-    spec (NUTS, SVI) is paired only with IDM models, and NUTS not with Student-t noise; the other pairs are listed in ``skipped`` with the
-    reason. ``max_epochs`` caps every MAP fit (and the MAP pre-fit of a Bayesian Gibbs model).
+    shipped spec of the kind), or spec objects. A Bayesian inference spec (NUTS, SVI) is paired only with IDM
+    models, and NUTS not with Student-t noise; the other pairs are listed in ``skipped`` with the reason.
+    ``max_epochs`` caps every MAP fit (and the MAP pre-fit of a Bayesian Gibbs model).
     ``train_fractions`` (values in (0, 1]) is a learning curve's axis: each inference spec runs once per share
     of the training pairs' driving time (``[split] train_fraction``), labelled ``<label>-f<fraction>``;
     validation and test pairs stay the same. ``folds`` (at least 2) cross-validates every inference spec

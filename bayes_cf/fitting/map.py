@@ -519,7 +519,7 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
     train_segs, train, val = _training_batches(model_spec, split, data.dt)
     torch.manual_seed(seed)
     model, opt = _model_and_optimiser(model_spec, ms, train, data.dt)
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed if ms.shuffle_seed < 0 else ms.shuffle_seed)
     identity = _identity(model_spec, inference_spec, seed, data_hash)
     state = _TrainState(best_state=copy.deepcopy(model.state_dict()))
     log = None

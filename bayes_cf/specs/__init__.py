@@ -44,7 +44,8 @@ Inference spec (``map.toml``, ``map-closed-loop.toml``, ``nuts.toml``, ``svi.tom
     [map]                        # lr, physical_lr, weight_decay, clip_norm, max_epochs, patience, batch_size,
                                  # min_steps, objective (likelihood | closed_loop), rollout_*, selection
                                  # (crps | objective), selection_draws, selection_nll_weight (closed_loop),
-                                 # lr_decay, lr_patience, min_lr_factor (learning rates that fall on plateaus)
+                                 # lr_decay, lr_patience, min_lr_factor (learning rates that fall on plateaus),
+                                 # shuffle_seed (the spans' order apart from the split's seed)
     [split]                      # n_test, min_test_duration, val_fraction, test_selection (random | longest),
                                  # train_fraction, folds, fold, group (pair | follower): cross-validation
     [nuts]                       # chains, warmup, draws, target_accept, max_tree_depth, jit, sampler, dense_mass
@@ -63,8 +64,8 @@ from pathlib import Path
 from bayes_cf.errors import SpecError
 
 __all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR",
-           "ModelSpec", "NAME_RULE", "NOISE_FAMILIES", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name", "load_inference_spec",
-           "load_model_spec", "shipped_specs", "spec_path"]
+           "ModelSpec", "NAME_RULE", "NOISE_FAMILIES", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name",
+           "load_inference_spec", "load_model_spec", "shipped_specs", "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm", "hybrid")
 #: The means with the IDM's five parameters (``[priors]`` can fix them; the fit reports them).
@@ -228,6 +229,8 @@ class MapSpec:
     lr_decay: float = 1.0    # multiply every learning rate by this after lr_patience epochs without a better
     lr_patience: int = 5     # criterion (and again after each further lr_patience); 1.0: constant (the paper)
     min_lr_factor: float = 0.01  # the learning rates never fall below this share of their starting values
+    shuffle_seed: int = -1   # seeds the order of the spans (and any draws of the objective); -1: the fit's seed,
+    #                          which also draws the split, so a shuffle can change alone
 
 
 @dataclass(frozen=True)
@@ -618,6 +621,9 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, f"must be in (0, 1], got {spec.map.lr_decay}", key="map.lr_decay")
     if not 0 < spec.map.min_lr_factor <= 1:
         raise SpecError(origin, f"must be in (0, 1], got {spec.map.min_lr_factor}", key="map.min_lr_factor")
+    if not -1 <= spec.map.shuffle_seed < 2 ** 32:
+        raise SpecError(origin, f"must be -1 (the fit's seed) or in [0, 2^32), got {spec.map.shuffle_seed}",
+                        key="map.shuffle_seed")
     return spec
 
 
