@@ -274,12 +274,15 @@ def _sbc_multistate_replication(rep: int, draws: int, thin: int) -> dict:
     on its segments, and the rank of the truth among every ``thin``-th draw (seeded by ``rep`` alone)."""
     from bayes_cf.fitting.samplers import run_nuts
     from bayes_cf.model.priors import Priors
-    from bayes_cf.specs import DEFAULT_PRIORS, NutsSpec
+    from bayes_cf.specs import NutsSpec
 
-    spec = ModelSpec.from_dict(dict(name="idm-white-ms", mean="idm", residual="white", likelihood="multistate"))
+    # the speed and position noise's priors narrower than the shipped ones, so that no draw gives records whose
+    # speeds are mostly noise (the data checks refuse those as accelerations in a wrong unit)
+    spec = ModelSpec.from_dict(dict(name="idm-white-ms", mean="idm", residual="white", likelihood="multistate",
+                                    priors={"sigma_v": [0.02, 0.5], "sigma_p": [0.02, 0.5]}))
     rng = np.random.default_rng(5000 + rep)
     z = {k: float(rng.standard_normal()) for k in _SBC_MS_NAMES}
-    theta = {k[2:]: DEFAULT_PRIORS[k[2:]][0] * np.exp(DEFAULT_PRIORS[k[2:]][1] * z[k]) for k in _SBC_MS_NAMES}
+    theta = {k[2:]: spec.priors[k[2:]].median * np.exp(spec.priors[k[2:]].log_sd * z[k]) for k in _SBC_MS_NAMES}
     idm = IDMParams(**{k: theta[k] for k in ("v0", "T", "s0", "a", "b")})
     data = simulate_truth(n_pairs=8, duration=40, idm=idm, residual=Residual("white", 1.0, theta["sigma"]),
                           nugget=theta["sigma_0"], speed_noise=theta["sigma_v"], position_noise=theta["sigma_p"],
