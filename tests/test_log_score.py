@@ -78,3 +78,9 @@ def test_models_with_other_span_lengths_are_not_compared(truth):
     assert set(tidy["state"]) == {"accel/256", "accel/64"}
     comp = paired_comparisons(tidy, metrics=["NLL"])
     assert len(comp) == 1 and comp.iloc[0]["state"] == "accel/256"
+
+
+def test_a_pair_too_short_for_one_span_is_left_out(truth):
+    short = simulate_truth(n_pairs=2, duration=2.0, residual=Residual("se", 1.0, 0.3), nugget=0.1, seed=3)
+    m = _idm(truth, truth.info["truth"]["idm"]["T"])
+    assert log_scores(m, short).empty

@@ -751,6 +751,15 @@ def _lost(cell: Cell, folder: Path, error: str) -> dict:
     return rec
 
 
+def _data_record(data, data_hash) -> dict:
+    """The grid's data: name, hash, pairs, step, and the checks of ``bayes-cf data check`` over all of it."""
+    from bayes_cf.data.quality import check_records
+
+    checks = check_records(data)[1]
+    return {"name": data.name, "hash": data_hash, "pairs": len(data), "dt": data.dt,
+            "checks": {"steps": checks["steps"], "thresholds": checks["thresholds"], "checks": checks["checks"]}}
+
+
 def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None, protocol: Protocol | None = None,
             skipped: list | None = None, **extra) -> GridResult:
     """Gather the finished cells under ``out/cells`` into the grid's tables and ``grid.json``.
@@ -828,8 +837,7 @@ def collect(out, cells: list[Cell] | None = None, data: PairTable | None = None,
             parts += ["Decomposition: CRPS with the residual off (the mean alone), unconditioned (no history) and "
                       "conditioned (the protocol):", markdown_table(decomposition_table(scores).round(3))]
         atomic_write_text(gf.summary_md, "\n\n".join(parts) + "\n")
-    grid = {"cells": records, "skipped": skipped or [], "data": {"name": data.name, "hash": data_hash,
-                                                                 "pairs": len(data), "dt": data.dt} if data else None,
+    grid = {"cells": records, "skipped": skipped or [], "data": _data_record(data, data_hash) if data else None,
             "protocol": protocol.to_dict() if protocol else None, "provenance": provenance(),
             "code": code_identity(), "machine": machine(), **extra}
     atomic_write_json(gf.grid, grid)

@@ -223,6 +223,38 @@ def _decomposition_section(rep: Report, scores: pd.DataFrame):
     rep.table(decomposition_table(scores).map(_fmt), "CRPS by residual mode (mean over starts and seeds)")
 
 
+#: The checks of ``bayes-cf data check`` in words, for the report's table.
+_CHECK_WORDS = {"speed_step": "speed step misses v + a dt by more than speed_tol",
+                "position_step": "position step misses the trapezoid of the speeds by more than position_tol",
+                "jerk": "|jerk| above jerk_max", "frozen": "speed frozen for frozen_steps or more",
+                "acceleration": "|a| above a_max", "range": "gap or speed out of range"}
+
+
+def _records_section(rep: Report, data: dict, model_specs: list):
+    """What ``bayes-cf data check`` finds in the grid's data, and what it means for the noise models fitted."""
+    checks = (data or {}).get("checks")
+    if not checks:
+        return
+    rep.h("The records")
+    th = checks.get("thresholds", {})
+    rep.p(f"`bayes-cf data check` on `{data.get('name')}` ({checks.get('steps')} steps; thresholds "
+          + ", ".join(f"{k} {v:g}" for k, v in th.items() if isinstance(v, (int, float))) + ").")
+    rows = {_CHECK_WORDS.get(k, k): {"steps": c.get("steps"),
+                                     "share of steps": f"{100 * c.get('share_of_steps', 0):.3f} %",
+                                     "pairs": c.get("pairs_flagged"),
+                                     "worst pairs": ", ".join(map(str, c.get("worst_pairs", [])[:3]))}
+            for k, c in checks.get("checks", {}).items()}
+    rep.table(pd.DataFrame(rows).T.rename_axis("check"), "defects of the record")
+    glitches = sum((checks.get("checks", {}).get(k) or {}).get("steps", 0) for k in ("speed_step", "position_step"))
+    gaussian = sorted({ms.get("name") for ms in model_specs if ms and ms.get("likelihood") == "multistate"
+                       and ms.get("noise_family", "gaussian") == "gaussian"})
+    if glitches and gaussian:
+        rep.p(f"{glitches} speed or position steps miss their kinematics: under the multi-state likelihood with "
+              f"Gaussian noise ({', '.join(gaussian)}) each such step costs hundreds of nats once the fitted noise is "
+              "small, so a few glitches rule the fit's validation criterion; `noise_family = \"student_t\"` "
+              "(for example the shipped `idm-matern52-t`) is robust to them.")
+
+
 def _likelihood_section(rep: Report, model_specs: list):
     """The measured recovery of the IDM under both likelihoods (shipped with the package, with its command)."""
     path = Path(__file__).with_name("likelihood_recovery.json")
@@ -751,6 +783,7 @@ def _grid_report(root: Path, title: str | None) -> Report:
         md = r.get("mean_diagnostics") or {}
         md_rows.append((r["name"], md.get("test") or md.get("validation") or md.get("train")))
     _means_section(rep, md_rows)
+    _records_section(rep, data, [r.get("model_spec") for r in done])
     _likelihood_section(rep, [r.get("model_spec") for r in done])
     _cell_figures(rep, root, records)
     _bayes_section(rep, [(r, CellFolder(root / r["folder"]).run.path) for r in records if "folder" in r])
