@@ -90,21 +90,35 @@ def _cmd_data_info(args) -> int:
 def _cmd_data_check(args) -> int:
     from pathlib import Path
 
-    if args.per_pair and Path(args.per_pair).exists():
-        from bayes_cf.errors import DataError
+    from bayes_cf.errors import DataError
 
-        raise DataError(args.per_pair, "already exists: --per-pair writes a new file (remove it or choose another "
-                                       "name)")
+    for flag, path in (("--per-pair", args.per_pair), ("--clean", args.clean)):
+        if path and Path(path).exists():
+            raise DataError(path, f"already exists: {flag} writes a new file (remove it or choose another name)")
+    if args.clean and Path(args.clean).suffix.lower() not in (".parquet", ".pq"):
+        raise DataError(args.clean, "--clean writes a parquet file: give it a name ending in .parquet")
     table = _load_source(args)
     from bayes_cf.data.quality import check_records
 
-    per_pair, summary = check_records(table, speed_tol=args.speed_tol, position_tol=args.position_tol,
-                                      jerk_max=args.jerk_max)
+    tolerances = {"speed_tol": args.speed_tol, "position_tol": args.position_tol, "jerk_max": args.jerk_max}
+    per_pair, summary = check_records(table, **tolerances)
     if args.per_pair:
         from bayes_cf.provenance import atomic_write_text
 
         atomic_write_text(args.per_pair, per_pair.to_csv(index=False))
         summary["per_pair"] = str(args.per_pair)
+    if args.clean:
+        from bayes_cf.data.smooth import smooth_table
+        from bayes_cf.data.table import COLUMNS
+        from bayes_cf.provenance import atomic_write_parquet
+
+        cleaned, changes = smooth_table(table)
+        frame = cleaned.frame[list(COLUMNS)].merge(cleaned.meta, left_on="pair_id", right_index=True, how="left")
+        atomic_write_parquet(args.clean, frame)
+        after = check_records(cleaned, **tolerances)[1]["checks"]
+        summary["clean"] = {"file": str(args.clean), "method": cleaned.info["smoothed"]["method"], **changes,
+                            "checks_after": {k: {"steps": v["steps"], "share_of_steps": v["share_of_steps"]}
+                                             for k, v in after.items()}}
     print(json.dumps(summary))
     return 0
 
@@ -319,6 +333,10 @@ def _data_parser(sub, common) -> None:
                        help="jerk that counts as an outlier (default 15 m/s^3)")
     check.add_argument("--per-pair", metavar="FILE.csv",
                        help="also write the per-pair table to this new CSV file (an existing file is refused)")
+    check.add_argument("--clean", metavar="FILE.parquet",
+                       help="also write the records smoothed by a Rauch-Tung-Striebel smoother of a white-jerk model "
+                            "(bayes_cf.data.smooth) to this new parquet file, a data source of its own, and report "
+                            "what it changed and the checks after it")
     check.set_defaults(func=_cmd_data_check)
 
 

@@ -85,8 +85,8 @@ def main(argv=None) -> None:
 def on_record(args) -> None:
     from bayes_cf.specs import load_inference_spec
 
-    from bayes_cf.evaluation.intervals import score_intervals
-    from bayes_cf.evaluation.log_score import as_scores, log_scores
+    from bayes_cf.evaluation.intervals import log_score_uncertainty
+    from bayes_cf.evaluation.log_score import log_scores
     from bayes_cf.fitting.map import split_for
 
     data = load(args.record)
@@ -95,9 +95,8 @@ def on_record(args) -> None:
             else [(s, -1) for s in args.seeds])
 
     def interval(model, table, name):
-        got = score_intervals(as_scores(log_scores(model, table, model_name=name)))
-        row = got.iloc[0]
-        return [round(float(row[k]), 4) for k in ("value", "ci_low", "ci_high")] + [int(row["n_pairs"])]
+        row = log_score_uncertainty(log_scores(model, table, model_name=name))["json"]["intervals"][0]
+        return [round(float(row[k]), 4) for k in ("mean", "ci_low", "ci_high")] + [int(row["n_pairs"])]
 
     for seed, shuffle in runs:
         for family in args.families:

@@ -75,3 +75,71 @@ def test_the_command_prints_the_summary_and_writes_the_table(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", "fhwa-hv", "--jerk-max", "0"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--jerk-max" in bad.stderr
+
+
+# -- the smoother of --clean ----------------------------------------------------------------------------------
+def test_the_smoother_is_the_posterior_mean_of_the_dense_gaussian():
+    """The Kalman filter and Rauch-Tung-Striebel pass against the joint Gaussian of the 25 states and their
+    records, conditioned directly (no recursion)."""
+    from bayes_cf.data.smooth import rts_smooth, transition
+
+    rng = np.random.default_rng(0)
+    n, dt = 25, 0.2
+    st = {"sigma_p": 0.05, "sigma_v": 0.08, "sigma_a": 0.3, "q": 2.0}
+    y = np.cumsum(rng.normal(size=(n, 3)), 0) * [1.0, 0.3, 0.1] + [0.0, 10.0, 0.0]
+    F, Q = transition(dt, st["q"])
+    R = np.diag([st["sigma_p"] ** 2, st["sigma_v"] ** 2, st["sigma_a"] ** 2])
+    # states x_t = F^t x_0 + sum_k F^(t-k) w_k, x_0 ~ N(y_0, R); records y_t = x_t + e_t
+    Fp = [np.linalg.matrix_power(F, t) for t in range(n)]
+    cov = np.zeros((3 * n, 3 * n))
+    for s in range(n):
+        for t in range(n):
+            c = Fp[s] @ R @ Fp[t].T
+            for k in range(1, min(s, t) + 1):
+                c += Fp[s - k] @ Q @ Fp[t - k].T
+            cov[3 * s:3 * s + 3, 3 * t:3 * t + 3] = c
+    mean = np.concatenate([Fp[t] @ y[0] for t in range(n)])
+    post = mean + cov @ np.linalg.solve(cov + np.kron(np.eye(n), R), y.reshape(-1) - mean)
+    np.testing.assert_allclose(rts_smooth(y, dt, **st), post.reshape(n, 3), rtol=1e-8, atol=1e-9)
+
+
+def test_the_smoother_brings_a_noisy_record_closer_to_the_truth():
+    from bayes_cf.data.smooth import smooth_table
+
+    t = simulate_truth(n_pairs=6, duration=100, residual=Residual("se", 1.0, 0.3), nugget=0.1, seed=0,
+                       speed_noise=0.02, position_noise=0.02)
+    c, changes = smooth_table(t)
+    true_a = (t.frame["a_mean"] + t.frame["residual"]).to_numpy()
+    before = np.sqrt(np.mean((t.frame["a"] - true_a) ** 2))
+    after = np.sqrt(np.mean((c.frame["a"] - true_a) ** 2))
+    assert after < 0.85 * before                                # measured: 0.117 -> 0.090 m/s^2
+    f = c.frame                                                 # gap and closing speed moved with the vehicles
+    np.testing.assert_allclose(f["dv"], f["v"] - f["v_leader"], atol=1e-9)
+    np.testing.assert_allclose(f["s"] - t.frame["s"], (f["p_leader"] - t.frame["p_leader"]) - (f["p"] - t.frame["p"]),
+                               atol=1e-9)
+    assert set(changes["changes"]) >= {"p", "v", "a", "s", "dv"} and changes["settings"]["q"] == 1.0
+    with pytest.raises(ValueError, match="unknown smoother settings"):
+        smooth_table(t, sigma=1.0)
+
+
+def test_clean_writes_a_new_parquet_source_and_says_what_changed(clean, tmp_path):
+    out = tmp_path / "clean.parquet"
+    src = tmp_path / "rec.csv"
+    clean.frame.to_csv(src, index=False)
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", str(src), *map(str, args)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+    proc = run("--clean", out)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)["clean"]
+    assert report["file"] == str(out) and set(report["checks_after"]) == set(CHECKS)
+    from bayes_cf.data import load
+
+    back = load(str(out))
+    assert len(back) == len(clean) and np.abs(back.frame["a"].to_numpy() - clean.frame["a"].to_numpy()).max() > 0
+    for args, words in ((["--clean", out], "already exists"), (["--clean", tmp_path / "x.csv"], "parquet")):
+        again = run(*args)
+        err = again.stderr.strip()
+        assert again.returncode == 2 and len(err.splitlines()) == 1 and words in err, err
