@@ -80,7 +80,7 @@ def test_the_command_prints_the_summary_and_writes_the_table(tmp_path):
 # -- the smoother of --clean ----------------------------------------------------------------------------------
 def test_the_smoother_is_the_posterior_mean_of_the_dense_gaussian():
     """The Kalman filter and Rauch-Tung-Striebel pass against the joint Gaussian of the 25 states and their
-    records, conditioned directly (no recursion)."""
+    records, conditioned directly (no recursion): the first state N(y_0, R), the records y_1 .. y_24 observed."""
     from bayes_cf.data.smooth import rts_smooth, transition
 
     rng = np.random.default_rng(0)
@@ -99,7 +99,9 @@ def test_the_smoother_is_the_posterior_mean_of_the_dense_gaussian():
                 c += Fp[s - k] @ Q @ Fp[t - k].T
             cov[3 * s:3 * s + 3, 3 * t:3 * t + 3] = c
     mean = np.concatenate([Fp[t] @ y[0] for t in range(n)])
-    post = mean + cov @ np.linalg.solve(cov + np.kron(np.eye(n), R), y.reshape(-1) - mean)
+    obs = slice(3, 3 * n)                                     # y_0 is the prior's mean, not observed again
+    S = cov[obs, obs] + np.kron(np.eye(n - 1), R)
+    post = mean + cov[:, obs] @ np.linalg.solve(S, y.reshape(-1)[obs] - mean[obs])
     np.testing.assert_allclose(rts_smooth(y, dt, **st), post.reshape(n, 3), rtol=1e-8, atol=1e-9)
 
 

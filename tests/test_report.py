@@ -123,6 +123,13 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
     assert "log scores with 95 % intervals" in manifest["tables"]
     assert "git commit" in md and "fhwa-hv" in md and "package versions" in md
     assert "| rollout CRPS |" in md and "| validation NLL |" in md  # what chose each MAP fit's epoch
+    # the records' defects (bayes-cf data check on fhwa-hv: 33 speed steps), and what they mean for the
+    # Gaussian multi-state models beside the Student-t one
+    assert "The records" in manifest["sections"] and "defects of the record" in manifest["tables"]
+    records = md.split("## The records")[1].split("\n## ")[0]
+    assert re.search(r"\| speed step misses v \+ a dt by more than speed_tol \| 33 \|", records), records
+    assert "idm-se" in records and 'noise_family = "student_t"' in records
+    assert "multistate, t4" in md                         # the Student-t cells named as such in the cells table
 
 
 def test_the_cells_table_says_what_chose_the_epoch():

@@ -97,8 +97,11 @@ def test_record_draws_have_student_t_tails_with_the_same_gaussian_stream():
     observe(g2, noise, 3, 0.2, nu=None)
     observe(t, noise, 3, 0.2, nu=3.0)
     assert np.array_equal(g1["a"], g2["a"])
-    kurt = lambda x: float((x ** 4).mean() / (x ** 2).mean() ** 2 - 3)   # noqa: E731
-    assert abs(kurt(g1["a"])) < 0.2 and kurt(t["a"]) > 3
+    from scipy.stats import norm, t as student
+
+    probs = [0.75, 0.9, 0.99]
+    assert np.quantile(g1["a"] / 0.1, probs) == pytest.approx(norm.ppf(probs), rel=0.05)
+    assert np.quantile(t["a"] / 0.1, probs) == pytest.approx(student.ppf(probs, 3.0), rel=0.05)
 
 
 @pytest.mark.slow

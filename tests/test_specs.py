@@ -186,3 +186,18 @@ def test_nuts_worker_processes_are_bounded(tmp_path):
     spec.write_text('method = "nuts"\n[nuts]\nworkers = 100000\n')
     with pytest.raises(SpecError, match="nuts.workers.*between 1 and 1,024"):
         load_inference_spec(spec)
+
+
+def test_every_shipped_spec_round_trips_through_its_dict():
+    """What a run folder stores reloads: every shipped model and inference spec, defaults included (a sentinel
+    such as ``shuffle_seed = -1`` among them)."""
+    from bayes_cf.specs import load_inference_spec, load_model_spec, shipped_specs
+
+    for kind, load, cls in (("model", load_model_spec, ModelSpec), ("inference", load_inference_spec,
+                                                                    InferenceSpec)):
+        for name in shipped_specs(kind):
+            spec = load(name)
+            assert cls.from_dict(spec.to_dict()) == spec, name
+    assert InferenceSpec.from_dict({"method": "map", "map": {"shuffle_seed": 3}}).map.shuffle_seed == 3
+    with pytest.raises(SpecError, match="shuffle_seed"):
+        InferenceSpec.from_dict({"method": "map", "map": {"shuffle_seed": -2}})

@@ -23,6 +23,7 @@ def _draw(T, nu, gen, glitch=0.0):
     K = _kernel(T)
     c = state_coefficients(DT)
     f = torch.linalg.cholesky(K) @ torch.randn(T, dtype=torch.float64, generator=gen)
+    torch.manual_seed(gen.initial_seed())                     # Gamma draws take the global stream
     lam = torch.distributions.Gamma(torch.tensor(nu / 2), torch.tensor(nu / 2)).sample((3, T)).double()
     x = c[:, None] * f + S[:, None] * torch.randn(3, T, dtype=torch.float64, generator=gen) / lam.sqrt()
     x[1, T // 2] += glitch
@@ -145,6 +146,8 @@ def test_samples_have_student_t_noise():
     assert q.numpy() == pytest.approx(student.ppf([0.9, 0.99], 3.0), rel=0.05)
 
 
-def test_nonpositive_nu_is_refused():
+def test_nonpositive_or_batched_nu_is_refused():
     with pytest.raises(ValueError, match="nu must be positive"):
         BatchStudentT(torch.zeros(3, dtype=torch.float64), _kernel(3), 0.1, nu=0.0)
+    with pytest.raises(ValueError, match="one number"):
+        MultiStateStudentT(torch.zeros(3, 3, dtype=torch.float64), _kernel(3), S, DT, nu=torch.tensor([3.0, 4.0]))

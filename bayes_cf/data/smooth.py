@@ -49,7 +49,8 @@ def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
 def rts_smooth(y: np.ndarray, dt: float, sigma_p: float, sigma_v: float, sigma_a: float, q: float) -> np.ndarray:
     """The smoothed ``(p, v, a)`` ``(n, 3)`` of one vehicle's record ``y`` ``(n, 3)`` (columns p, v, a).
 
-    The first state's prior is the first record with the observation noise as its covariance.
+    The first state is the first record with the observation noise as its covariance (a flat prior conditioned
+    on it); the filter conditions on every later record.
     """
     y = np.asarray(y, dtype=float)
     n = len(y)
@@ -60,9 +61,9 @@ def rts_smooth(y: np.ndarray, dt: float, sigma_p: float, sigma_v: float, sigma_a
     m_p = np.empty((n, 3))
     P_p = np.empty((n, 3, 3))
     m, P = y[0], R.copy()
-    for t in range(n):
-        if t:
-            m, P = F @ m, F @ P @ F.T + Q
+    m_p[0], P_p[0], m_f[0], P_f[0] = m, P, m, P
+    for t in range(1, n):
+        m, P = F @ m, F @ P @ F.T + Q
         m_p[t], P_p[t] = m, P
         K = np.linalg.solve(P + R, P).T            # P (P + R)^-1, both symmetric
         m = m + K @ (y[t] - m)
@@ -71,11 +72,9 @@ def rts_smooth(y: np.ndarray, dt: float, sigma_p: float, sigma_v: float, sigma_a
         m_f[t], P_f[t] = m, P
     out = np.empty((n, 3))
     out[-1] = m_f[-1]
-    Ps = P_f[-1]
     for t in range(n - 2, -1, -1):
         C = np.linalg.solve(P_p[t + 1], F @ P_f[t]).T   # P_f F^T (P_p[t+1])^-1
         out[t] = m_f[t] + C @ (out[t + 1] - m_p[t + 1])
-        Ps = P_f[t] + C @ (Ps - P_p[t + 1]) @ C.T
     return out
 
 

@@ -32,16 +32,16 @@ def log_scores(model, test: PairTable, method: str = "map", model_name: str | No
     the negative log density of the pair's record per observed step, ``steps`` the observed steps (a pair too
     short for one span is left out) and ``span`` the spans' length. In the tidy form of the scores
     (:func:`as_scores`) it pools with them."""
-    from bayes_cf.errors import DataError
     from bayes_cf.fitting.map import _batches_of, nll_total, segment_for
 
     spec = model.spec
+    need = spec.segments.warmup + spec.segments.min_span
+    sizes = test.frame.groupby("pair_id", sort=False).size()
     rows = []
     for pid in test.pair_ids:
-        try:
-            groups = _batches_of(segment_for(spec, test.subset([pid])), model.dt)
-        except DataError:   # shorter than the warm-up and one span
+        if int(sizes[pid]) < need:   # shorter than the warm-up and one span
             continue
+        groups = _batches_of(segment_for(spec, test.subset([pid])), model.dt)
         if not groups:
             continue
         total, steps = nll_total(model, groups)

@@ -1,4 +1,4 @@
-r"""Student-t observation noise as a Gaussian scale mixture, at the cost of one ``T x T`` Cholesky per span.
+r"""Student-t observation noise as a Gaussian scale mixture: ``T x T`` Choleskys per span, never ``3T x 3T``.
 
 Each observation noise term (a row ``i`` of the likelihood at step ``t``: the acceleration's nugget, and under
 the multi-state likelihood the speed's and position's noise) is ``s_i e / sqrt(lambda_it)`` with ``e ~ N(0, 1)``
@@ -23,7 +23,11 @@ posterior given those weights optimised out (the first term). Coordinate ascent 
 noise given the data under the residual's posterior (its mean and variance from the same Cholesky). Each
 evaluation starts from ``omega = 1`` and runs ``iterations`` such updates without gradients; the bound's
 gradient with ``q`` held is then the gradient of the bound at its optimum in ``q`` (the envelope theorem), so a
-MAP fit is variational EM: a closed-form update of the weights, then a gradient step of the parameters. SVI
+MAP fit is variational EM: a closed-form update of the weights, then a gradient step of the parameters. One
+evaluation costs ``iterations + 1`` Choleskys of ``T x T`` matrices and ``iterations`` triangular inverses (the
+variances of the residual's posterior), against one Cholesky for Gaussian noise: a MAP fit of the IDM takes
+about four times as long (measured on ``fhwa-hv``; the bound changes by about 1e-9 between 10 and 30
+iterations). SVI
 takes the bound as its likelihood term, which keeps its ELBO a lower bound of the evidence. NUTS would need the
 exact marginal and does not run this family.
 
@@ -135,6 +139,8 @@ def student_t_bound(r, K, s, c, nu, iterations: int = 10):
 
 def _check_nu(nu, dtype, device):
     nu = torch.as_tensor(nu, dtype=dtype, device=device)
+    if nu.dim():
+        raise ValueError(f"the Student-t's degrees of freedom nu must be one number, got shape {tuple(nu.shape)}")
     if not bool((nu > 0).all()):
         raise ValueError(f"the Student-t's degrees of freedom nu must be positive, got {nu}")
     return nu

@@ -72,6 +72,8 @@ MEANS = ("deepar", "mlp", "idm", "hybrid")
 IDM_MEANS = ("idm", "hybrid")
 #: Integers above this in a spec are taken as typing errors (and would overflow torch's sizes).
 MAX_INT = 10 ** 7
+#: Keys whose -1 means "not set" (the only negative value they take).
+SENTINEL_KEYS = ("map.shuffle_seed",)
 #: Most worker processes a spec may ask for (as the command line's --workers).
 MAX_WORKERS = 1024
 #: Network sizes that must be at least 1 (a zero-size network fits nothing).
@@ -394,7 +396,8 @@ def _typed(value, default, origin, key):
         raise SpecError(origin, f"must be {want.__name__}, got {type(value).__name__} {value!r}", key=key)
     if isinstance(value, float) and not math.isfinite(value):
         raise SpecError(origin, f"must be a finite number, got {value!r}", key=key)
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0 and not (
+            key in SENTINEL_KEYS and value == -1):
         raise SpecError(origin, f"must not be negative, got {value!r}", key=key)
     if isinstance(value, int) and not isinstance(value, bool) and value > MAX_INT:
         raise SpecError(origin, f"must be at most {MAX_INT:,}, got {value!r}", key=key)
@@ -621,8 +624,8 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
         raise SpecError(origin, f"must be in (0, 1], got {spec.map.lr_decay}", key="map.lr_decay")
     if not 0 < spec.map.min_lr_factor <= 1:
         raise SpecError(origin, f"must be in (0, 1], got {spec.map.min_lr_factor}", key="map.min_lr_factor")
-    if not -1 <= spec.map.shuffle_seed < 2 ** 32:
-        raise SpecError(origin, f"must be -1 (the fit's seed) or in [0, 2^32), got {spec.map.shuffle_seed}",
+    if not -1 <= spec.map.shuffle_seed <= MAX_INT:
+        raise SpecError(origin, f"must be -1 (the fit's seed) or in [0, {MAX_INT:,}], got {spec.map.shuffle_seed}",
                         key="map.shuffle_seed")
     return spec
 
