@@ -25,11 +25,11 @@ evaluation starts from ``omega = 1`` and runs ``iterations`` such updates withou
 gradient with ``q`` held is then the gradient of the bound at its optimum in ``q`` (the envelope theorem), so a
 MAP fit is variational EM: a closed-form update of the weights, then a gradient step of the parameters. One
 evaluation costs ``iterations + 1`` Choleskys of ``T x T`` matrices and ``iterations`` triangular inverses (the
-variances of the residual's posterior), against one Cholesky for Gaussian noise: a MAP fit of the IDM takes
-about four times as long (measured on ``fhwa-hv``; the bound changes by about 1e-9 between 10 and 30
-iterations). SVI
-takes the bound as its likelihood term, which keeps its ELBO a lower bound of the evidence. NUTS would need the
-exact marginal and does not run this family.
+variances of the residual's posterior), against one Cholesky for Gaussian noise: an epoch of a MAP fit of the
+IDM takes four to seven times as long (measured: 4.4 times on two hours of synthetic truth, about 7 on
+``fhwa-hv``; the bound changes by about 1e-9 between 10 and 30 iterations). SVI takes the bound as its
+likelihood term, which keeps its ELBO a lower bound of the evidence. NUTS would need the exact marginal and
+does not run this family.
 
 :func:`student_t_bound` is the computation; :class:`MultiStateStudentT` and :class:`BatchStudentT` are the two
 likelihoods' distributions, whose ``log_prob`` is the bound and whose samples draw the weights.
@@ -54,7 +54,8 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 
 def _posterior(r, K, s2, omega, c):
-    """The residual's posterior given per-step weights: ``(u, g, M, mean, var)`` with ``u = w / g``."""
+    """What the residual's posterior given per-step weights needs: ``(prec, g, u, M)``, the noise precisions
+    ``omega / s^2``, ``g_t``, ``u = w / g`` and ``M = K + diag(1/g)``."""
     c_ = c[:, None]
     prec = omega / s2[..., :, None]                                   # (..., R, T)
     g = (c_.square() * prec).sum(-2)                                  # (..., T)
