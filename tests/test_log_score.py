@@ -84,3 +84,37 @@ def test_a_pair_too_short_for_one_span_is_left_out(truth):
     short = simulate_truth(n_pairs=2, duration=2.0, residual=Residual("se", 1.0, 0.3), nugget=0.1, seed=3)
     m = _idm(truth, truth.info["truth"]["idm"]["T"])
     assert log_scores(m, short).empty
+
+
+def test_a_bayesian_fit_is_scored_by_its_posterior_predictive_density(truth):
+    """With posterior draws the pair's density is log mean_s p(pair | theta_s): equal to the point score when
+    every draw is the point, and the log of the average of the two densities (not the density of the average
+    parameter) with two draws; the model's own parameters are left as they were."""
+    import arviz as az
+    import numpy as np
+    from scipy.special import logsumexp
+
+    m = _idm(truth, 1.2)
+    point = log_scores(m, truth)
+    idm = {k: float(v.detach()) for k, v in m.mean.params().items()}
+    same = az.from_dict(posterior={k: np.full((1, 4), v) for k, v in {**idm, "lengthscale": 1.0, "sigma": 0.3,
+                                                                      "sigma_0": 0.1}.items()})
+    got = log_scores(m, truth, method="nuts", posterior=same, draws=4)
+    assert np.allclose(got["value"], point["value"], rtol=1e-10)
+    assert set(got["density"]) == {"posterior predictive, 4 draws"} and set(point["density"]) == {"point"}
+    two = az.from_dict(posterior={k: np.array([[v, v]]) for k, v in {**idm, "lengthscale": 1.0, "sigma_0": 0.1}.items()}
+                       | {"sigma": np.array([[0.2, 0.4]])})
+    mixed = log_scores(m, truth, method="nuts", posterior=two, draws=2, seed=0)
+    from bayes_cf.fitting.bayes import set_parameters
+
+    per = []
+    for s in (0.2, 0.4):
+        mm = _idm(truth, 1.2)
+        set_parameters(mm, {"sigma": s})
+        per.append(log_scores(mm, truth).set_index("pair"))
+    idx = np.random.default_rng(0).choice(2, size=2, replace=False)
+    sig = [0.2, 0.4]
+    for row in mixed.itertuples():
+        lls = [-per[[0.2, 0.4].index(sig[i])].loc[row.pair, "value"] * row.steps for i in idx]
+        assert row.value == pytest.approx(-(logsumexp(lls) - np.log(2)) / row.steps, rel=1e-10)
+    assert np.allclose(log_scores(m, truth)["value"], point["value"])   # the model is unchanged

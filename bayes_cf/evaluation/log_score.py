@@ -11,8 +11,10 @@ it) and comparisons never cross them. Under Student-t noise (``noise_family = "s
 the likelihood's collapsed variational bound (:mod:`bayes_cf.likelihoods.student_t`), a lower bound of the
 exact one: its log score is an upper bound of its exact score, so a comparison it wins it wins by at least that.
 
-For a Bayesian fit the density is that of its loaded model (the posterior means), labelled so; the expected
-log predictive density over posterior draws and PSIS-LOO are the report's ArviZ section.
+For a Bayesian fit (``posterior`` given) the density of a pair is its posterior predictive density,
+``log mean_s p(pair | theta_s)`` over ``draws`` posterior draws (pooled over chains, seeded), the expected log
+predictive density of the test record, not the density at the posterior means; the ``density`` column says
+which. PSIS-LOO of the training segments is the report's ArviZ section.
 """
 
 from __future__ import annotations
@@ -27,12 +29,33 @@ __all__ = ["LOG_SCORE", "as_scores", "log_scores"]
 LOG_SCORE = "NLL"
 
 
-def log_scores(model, test: PairTable, method: str = "map", model_name: str | None = None) -> pd.DataFrame:
-    """Per test pair: ``model, mean, residual, method, likelihood, pair, steps, value, span`` with ``value``
-    the negative log density of the pair's record per observed step, ``steps`` the observed steps (a pair too
-    short for one span is left out) and ``span`` the spans' length. In the tidy form of the scores
+def log_scores(model, test: PairTable, method: str = "map", model_name: str | None = None, posterior=None,
+               draws: int = 100, seed: int = 0) -> pd.DataFrame:
+    """Per test pair: ``model, mean, residual, method, likelihood, pair, steps, value, span, density`` with
+    ``value`` the negative log density of the pair's record per observed step, ``steps`` the observed steps (a
+    pair too short for one span is left out), ``span`` the spans' length and ``density`` ``"point"`` (the
+    model's own parameters) or ``"posterior predictive, N draws"`` (``posterior``: the fit's ArviZ
+    ``InferenceData``; the model's parameters are restored afterwards). In the tidy form of the scores
     (:func:`as_scores`) it pools with them."""
+    import copy
+    import math
+
+    import numpy as np
+    from scipy.special import logsumexp
+
+    from bayes_cf.fitting.bayes import POSTERIOR_PARAMS, set_parameters
     from bayes_cf.fitting.map import _batches_of, nll_total, segment_for
+
+    thetas, density = [None], "point"
+    if posterior is not None:
+        post = posterior.posterior
+        names = [k for k in POSTERIOR_PARAMS if k in post]
+        flat = {k: post[k].values.reshape(-1) for k in names}
+        total = len(next(iter(flat.values())))
+        idx = np.random.default_rng(seed).choice(total, size=draws, replace=total < draws)
+        thetas = [{k: float(flat[k][i]) for k in names} for i in idx]
+        density = f"posterior predictive, {draws} draws"
+    saved = copy.deepcopy(model.state_dict())
 
     spec = model.spec
     need = spec.segments.warmup + spec.segments.min_span
@@ -44,12 +67,20 @@ def log_scores(model, test: PairTable, method: str = "map", model_name: str | No
         groups = _batches_of(segment_for(spec, test.subset([pid])), model.dt)
         if not groups:
             continue
-        total, steps = nll_total(model, groups)
+        lls, steps = [], 0
+        for theta in thetas:
+            if theta is not None:
+                set_parameters(model, theta)
+            total, steps = nll_total(model, groups)
+            lls.append(-total)
+        if posterior is not None:
+            model.load_state_dict(saved)
         if steps:
+            lpd = float(logsumexp(lls) - math.log(len(lls)))
             rows.append((model_name or spec.name, spec.mean, spec.residual, method, spec.likelihood, str(pid),
-                         int(steps), total / steps, int(spec.segments.length)))
+                         int(steps), -lpd / steps, int(spec.segments.length), density))
     return pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "likelihood", "pair", "steps",
-                                       "value", "span"])
+                                       "value", "span", "density"])
 
 
 def as_scores(frame: pd.DataFrame) -> pd.DataFrame:

@@ -219,11 +219,20 @@ def _sample(model, priors: Priors, batch, inference_spec, seed: int, quiet: bool
     return inference_data(model, priors, post, sstats, ll, pred, obs, prior, method, batch), errors
 
 
+#: The parameters a Bayesian fit's posterior holds and :func:`set_parameters` sets.
+POSTERIOR_PARAMS = (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0", "sigma_v", "sigma_p")
+
+
 def _at_posterior_mean(model: CarFollowingModel, idata) -> None:
     """Set the model's parameters to their posterior means (for single-model uses; simulation takes draws)."""
     post = idata.posterior
-    mean = {k: float(post[k].values.mean()) for k in (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0", "sigma_v",
-                                                      "sigma_p") if k in post}
+    set_parameters(model, {k: float(post[k].values.mean()) for k in POSTERIOR_PARAMS if k in post})
+
+
+def set_parameters(model: CarFollowingModel, values: dict) -> None:
+    """Set the model's IDM, kernel and noise parameters to ``values`` (names of :data:`POSTERIOR_PARAMS`; the
+    others are left as they are, and so is a nugget the spec holds)."""
+    mean = values
     gp = settings.gp_dtype.value()
     with torch.no_grad():
         for k in IDM_PARAMS:
