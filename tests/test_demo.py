@@ -14,12 +14,13 @@ def test_quick_demo_writes_the_study(quick_demo):
     assert "| RMSE(a) |" in report and "DeepAR" in report and "IDM (NUTS)" in report
     assert "idm-se-nuts-s0 (NUTS)" in report and "LOO comparison" in report and "git commit" in report
     scores = pd.read_parquet(out / "scores.parquet")
-    # 12 MAP fits, 4 closed-loop, 2 NUTS, 3 SVI on one split; two models cross-validated in three folds
-    assert scores.groupby(["model", "inference"]).ngroups == 23
+    # 12 MAP fits, 4 closed-loop, 2 NUTS, 3 SVI on one split; three models cross-validated in three folds
+    assert scores.groupby(["model", "inference"]).ngroups == 24
     assert set(scores["inference"]) == {"map", "map-closed-loop", "nuts", "svi-normal", "svi-lowrank",
                                         "svi-multivariate_normal", "map-cv"}
     cv = scores[scores["inference"] == "map-cv"]
-    assert set(cv["model"]) == {"idm-se (map-cv)", "idm-white (map-cv)"} and set(cv["fold"]) == {0, 1, 2}
+    assert set(cv["model"]) == {"idm-se (map-cv)", "idm-white (map-cv)", "idm-matern52-t (map-cv)"}
+    assert set(cv["fold"]) == {0, 1, 2}
     for _, g in cv.groupby("model"):  # every pair longer than 50 s tested once, in one fold
         assert g["pair"].nunique() == 15 and g.groupby("pair")["fold"].nunique().max() == 1
     summary_json = json.loads((out / "summary.json").read_text())
@@ -29,7 +30,7 @@ def test_quick_demo_writes_the_study(quick_demo):
     assert set(scores["metric"]) == {"RMSE", "CRPS", "ES", "COV50", "COV90"} and set(scores["state"]) == {"a", "v", "s"}
     assert set(scores["mode"]) == {"conditioned", "unconditioned", "off"} and set(scores["conditioning"]) == {"exact"}
     cal = pd.read_parquet(out / "calibration.parquet")
-    assert cal.groupby(["model", "inference"]).ngroups == 23 and set(cal["state"]) == {"a", "v", "s"}
+    assert cal.groupby(["model", "inference"]).ngroups == 24 and set(cal["state"]) == {"a", "v", "s"}
     assert "Calibration of the rollouts" in report and "Decomposition" in report and "conditioning: **exact**" in report
     manifest = json.loads((out / "report.json").read_text())
     assert {"calibration_coverage", "calibration_pit", "mean_response"} <= set(manifest["figures"])
@@ -89,7 +90,7 @@ def test_an_installed_wheel_runs_the_demo_command_from_any_folder(quick_demo, tm
     proc = subprocess.run([sys.executable, "-m", "bayes_cf", "demo", "--quick", "--quiet", "--out", "demo"], cwd=away,
                           env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "27 finished before, 0 to run" in (away / "demo" / "grid.log").read_text()
+    assert "30 finished before, 0 to run" in (away / "demo" / "grid.log").read_text()
     assert pd.read_parquet(away / "demo" / "scores.parquet").equals(scores)
     # no cell ran again (its record is the first attempt's)
     assert attempts == {p.parent.name: json.loads(p.read_text())["attempts"]
