@@ -256,7 +256,9 @@ def _evaluate_run(run_dir, table, out_dir, samples, horizon, seed, workers, cond
     from bayes_cf.model.diagnostics import mean_diagnostics
 
     md = mean_diagnostics(model, test)
-    logs = log_scores(model, test, method=method, posterior=fitted.posterior, seed=seed)
+    # a Bayesian fit's posterior predictive density over as many draws as its rollouts take, at most 100
+    logs = log_scores(model, test, method=method, posterior=fitted.posterior, draws=min(int(samples), 100),
+                      seed=seed)
     atomic_write_parquet(EvalFolder(out_dir).log_scores, logs)
     log_iv = interval_records(score_intervals(as_scores(logs), metrics=[LOG_SCORE])) if len(logs) else []
     write_scores(scores, out_dir, {"model": model.spec.name, "run": str(run.resolve()), "pairs": which,

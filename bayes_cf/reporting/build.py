@@ -202,7 +202,8 @@ def _log_score_section(rep: Report, logs: pd.DataFrame):
           "negative log density per observed step under the model's own fitted likelihood (the exact GP predictive "
           "of every step given the span's past; for Student-t noise its variational bound, so an upper bound of its "
           "exact score). Models compare by it only under the same likelihood; a Bayesian "
-          "fit by its posterior predictive density (the mean of the density over 100 posterior draws: the "
+          "fit by its posterior predictive density (the mean of the density over as many posterior draws as its "
+          "rollouts take, at most 100: the "
           "expected log predictive density of the test record; PSIS-LOO of its training segments is in the "
           "ArviZ section).")
     for (text, frame), caption in zip(sections, ("log scores with 95 % intervals",
