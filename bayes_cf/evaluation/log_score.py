@@ -40,20 +40,16 @@ def log_scores(model, test: PairTable, method: str = "map", model_name: str | No
     import copy
     import math
 
-    import numpy as np
     from scipy.special import logsumexp
 
-    from bayes_cf.fitting.bayes import POSTERIOR_PARAMS, set_parameters
+    from bayes_cf.fitting.bayes import set_parameters
+    from bayes_cf.fitting.inference_data import NAMED, posterior_draws
     from bayes_cf.fitting.map import _batches_of, nll_total, segment_for
 
     thetas, density = [None], "point"
     if posterior is not None:
-        post = posterior.posterior
-        names = [k for k in POSTERIOR_PARAMS if k in post]
-        flat = {k: post[k].values.reshape(-1) for k in names}
-        total = len(next(iter(flat.values())))
-        idx = np.random.default_rng(seed).choice(total, size=draws, replace=total < draws)
-        thetas = [{k: float(flat[k][i]) for k in names} for i in idx]
+        got = posterior_draws(posterior, draws, seed, names=NAMED)
+        thetas = [{k: float(v[i]) for k, v in got.items()} for i in range(draws)]
         density = f"posterior predictive, {draws} draws"
     saved = copy.deepcopy(model.state_dict())
 

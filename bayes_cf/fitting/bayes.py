@@ -30,9 +30,9 @@ from bayes_cf.data.segments import segment
 from bayes_cf.data.table import PairTable
 from bayes_cf.errors import DataError, SpecError
 from bayes_cf.fitting.data_checks import require_noisy_records
-from bayes_cf.fitting.inference_data import (compare_fits, diagnostics, inference_data, loo_by_group, match_shapes,
-                                             pointwise, posterior_draws, prior_draws, site_shapes, svi_against_nuts,
-                                             write_netcdf)
+from bayes_cf.fitting.inference_data import (NAMED, compare_fits, diagnostics, inference_data, loo_by_group,
+                                             match_shapes, pointwise, posterior_draws, prior_draws, site_shapes,
+                                             svi_against_nuts, write_netcdf)
 from bayes_cf.fitting.samplers import lean, run_nuts, run_svi
 from bayes_cf.kernels import residual_class
 from bayes_cf.linalg import quiet_jitter
@@ -219,19 +219,16 @@ def _sample(model, priors: Priors, batch, inference_spec, seed: int, quiet: bool
     return inference_data(model, priors, post, sstats, ll, pred, obs, prior, method, batch), errors
 
 
-#: The parameters a Bayesian fit's posterior holds and :func:`set_parameters` sets.
-POSTERIOR_PARAMS = (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0", "sigma_v", "sigma_p")
-
-
 def _at_posterior_mean(model: CarFollowingModel, idata) -> None:
     """Set the model's parameters to their posterior means (for single-model uses; simulation takes draws)."""
     post = idata.posterior
-    set_parameters(model, {k: float(post[k].values.mean()) for k in POSTERIOR_PARAMS if k in post})
+    set_parameters(model, {k: float(post[k].values.mean()) for k in NAMED if k in post})
 
 
 def set_parameters(model: CarFollowingModel, values: dict) -> None:
-    """Set the model's IDM, kernel and noise parameters to ``values`` (names of :data:`POSTERIOR_PARAMS`; the
-    others are left as they are, and so is a nugget the spec holds)."""
+    """Set the model's IDM, kernel and noise parameters to ``values`` (names of
+    :data:`~bayes_cf.fitting.inference_data.NAMED`; the others are left as they are, and so is a nugget the spec
+    holds)."""
     mean = values
     gp = settings.gp_dtype.value()
     with torch.no_grad():

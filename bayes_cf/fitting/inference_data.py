@@ -40,10 +40,11 @@ def observed_name(idata) -> str:
     return names[0]
 
 
-def posterior_draws(idata, n: int, seed: int = 0) -> dict:
-    """``n`` draws (pooled over chains, seeded) of the pooled IDM, kernel and nugget parameters."""
+def posterior_draws(idata, n: int, seed: int = 0, names=(*IDM_PARAMS, "lengthscale", "sigma", "sigma_0")) -> dict:
+    """``n`` draws (pooled over chains, seeded) of the pooled parameters ``names`` the posterior has (by default
+    the IDM, kernel and nugget parameters)."""
     post = idata.posterior
-    names = [k for k in (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0") if k in post]
+    names = [k for k in names if k in post]
     flat = {k: post[k].values.reshape(-1) for k in names}
     total = len(next(iter(flat.values())))
     idx = np.random.default_rng(seed).choice(total, size=n, replace=total < n)

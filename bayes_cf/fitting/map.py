@@ -483,11 +483,15 @@ def _check_records(model_spec, train, log, quiet: bool) -> dict | None:
     when nothing bounds it (MAP's early stopping keeps the noise terms finite; its optimum does not exist)."""
     found = kinematics_check(model_spec, train)
     if found is not None and not found["held"]:
-        line = f"warning: {model_spec.name}: {train.name}: {describe(found)}"
-        _log(log, line)
-        if not quiet:
-            print(f"[fit] {line}", file=sys.stderr, flush=True)
+        _warn(log, f"warning: {model_spec.name}: {train.name}: {describe(found)}", quiet)
     return found
+
+
+def _warn(log, line: str, quiet: bool) -> None:
+    """A warning line in the fit's log and, unless quiet, on the console."""
+    _log(log, line)
+    if not quiet:
+        print(f"[fit] {line}", file=sys.stderr, flush=True)
 
 
 def _check_glitches(model_spec, train, log, quiet: bool) -> dict | None:
@@ -505,9 +509,7 @@ def _check_glitches(model_spec, train, log, quiet: bool) -> dict | None:
                 f"position steps of the training pairs miss their kinematics by more than "
                 f"{THRESHOLDS['speed_tol']:g} m/s or {THRESHOLDS['position_tol']:g} m (bayes-cf data check); under "
                 f"Gaussian noise they rule the likelihood: noise_family = \"student_t\" is robust to them")
-        _log(log, line)
-        if not quiet:
-            print(f"[fit] {line}", file=sys.stderr, flush=True)
+        _warn(log, line, quiet)
     return found
 
 

@@ -53,21 +53,20 @@ __all__ = ["BatchStudentT", "MultiStateStudentT", "noise_weights", "student_t_bo
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-def _posterior(r, K, s2, omega, c):
-    """What the residual's posterior given per-step weights needs: ``(prec, g, u, M)``, the noise precisions
-    ``omega / s^2``, ``g_t``, ``u = w / g`` and ``M = K + diag(1/g)``."""
+def _reduction(r, K, prec, c):
+    """The rank-one reduction with per-step noise precisions ``prec`` ``(..., R, T)``: ``(g, u, M)`` with
+    ``g_t = sum_i c_i^2 prec_it``, ``u = w / g`` (``w_t = sum_i c_i prec_it r_it``) and ``M = K + diag(1/g)``."""
     c_ = c[:, None]
-    prec = omega / s2[..., :, None]                                   # (..., R, T)
     g = (c_.square() * prec).sum(-2)                                  # (..., T)
     u = (c_ * prec * r).sum(-2) / g
     M = K.expand(*torch.broadcast_shapes(K.shape[:-2], g.shape[:-1]), *K.shape[-2:]).clone()
     M.diagonal(dim1=-2, dim2=-1).add_(g.reciprocal())
-    return prec, g, u, M
+    return g, u, M
 
 
 def _moments(r, K, s2, omega, c):
     """``E[e^2]`` of each noise term under the residual's Gaussian posterior given the weights ``omega``."""
-    prec, g, u, M = _posterior(r, K, s2, omega, c)
+    g, u, M = _reduction(r, K, omega / s2[..., :, None], c)
     L = psd_cholesky(M, "K + diag(1/g)")
     Minv_u = torch.cholesky_solve(u.unsqueeze(-1), L).squeeze(-1)
     eye = torch.eye(L.shape[-1], dtype=L.dtype, device=L.device)
@@ -108,12 +107,8 @@ def weighted_gaussian(r, K, var, c):
     """``log N(r; 0, (c c^T) (x) K + diag(var))`` ``(...,)`` for rows ``r`` ``(..., R, T)`` with per-step noise
     variances ``var`` ``(..., R, T)``: the rank-one reduction with per-step ``g_t`` (one ``T x T`` Cholesky)."""
     prec = var.reciprocal()
-    c_ = c[:, None]
-    g = (c_.square() * prec).sum(-2)                                  # (..., T)
-    w = (c_ * prec * r).sum(-2)
-    u = w / g
-    M = K.expand(*torch.broadcast_shapes(K.shape[:-2], g.shape[:-1]), *K.shape[-2:]).clone()
-    M.diagonal(dim1=-2, dim2=-1).add_(g.reciprocal())
+    g, u, M = _reduction(r, K, prec, c)
+    w = g * u
     R, T = r.shape[-2], r.shape[-1]
     return (-0.5 * (R * T * _LOG_2PI - prec.log().sum((-2, -1)) + g.log().sum(-1)
                     + (prec * r.square()).sum((-2, -1)) - (w * u).sum(-1))
@@ -153,14 +148,36 @@ def _draw_noise(shape, scale, nu, dtype, device):
     return scale * torch.randn(shape, dtype=dtype, device=device) / lam.sqrt()
 
 
-class MultiStateStudentT(TorchDistribution):
+class _ScaleMixture(TorchDistribution):
+    """What the two Student-t likelihoods share: ``log_prob`` (the bound) and ``weights`` from their rows
+    (``_rows(value)`` gives ``(r, s, c)``); ``self.K``, ``self.nu``, ``self.iterations`` and ``self.loc``."""
+
+    has_rsample = False
+
+    def log_prob(self, value):
+        r, s, c = self._rows(value)
+        return student_t_bound(r, self.K, s, c, self.nu, self.iterations)
+
+    def weights(self, value) -> torch.Tensor:
+        """``(..., R, T)`` the noise weights ``E_q lambda`` given ``value``, one row per likelihood row (3
+        multi-state, 1 acceleration-only): near 1 for an ordinary step, near 0 for a step the likelihood treats
+        as a glitch."""
+        r, s, c = self._rows(value)
+        alpha, beta = noise_weights(r, self.K, s, c, self.nu, self.iterations)
+        return alpha / beta
+
+    @property
+    def mean(self):
+        return self.loc
+
+
+class MultiStateStudentT(_ScaleMixture):
     """The multi-state (a, v, p) likelihood of :class:`~bayes_cf.likelihoods.MultiStateGaussian` with
     Student-t noise of ``nu`` degrees of freedom and scales ``noise_std`` on each row; ``log_prob`` is the
     module's bound (``iterations`` weight updates)."""
 
     arg_constraints = {"noise_std": constraints.positive}
     support = constraints.independent(constraints.real, 2)
-    has_rsample = False
 
     def __init__(self, loc, K, noise_std, dt, nu, iterations: int = 10, validate_args=None):
         noise_std = torch.as_tensor(noise_std, dtype=loc.dtype, device=loc.device)
@@ -177,21 +194,10 @@ class MultiStateStudentT(TorchDistribution):
         self.nu = _check_nu(nu, loc.dtype, loc.device)
         super().__init__(batch_shape, torch.Size([3, T]), validate_args=validate_args)
 
-    def log_prob(self, value):
+    def _rows(self, value):
+        """``(r, s, c)`` of :func:`student_t_bound`: the three rows less their means, their scales, ``c``."""
         check_finite("MultiStateStudentT", value, self.loc, self.K, self.noise_std)
-        c = state_coefficients(self.dt, self.loc.dtype, self.loc.device)
-        return student_t_bound(value - self.loc, self.K, self.noise_std, c, self.nu, self.iterations)
-
-    def weights(self, value) -> torch.Tensor:
-        """``(..., 3, T)`` the noise weights ``E_q lambda`` given ``value``: near 1 for an ordinary step, near 0
-        for a step the likelihood treats as a glitch."""
-        c = state_coefficients(self.dt, self.loc.dtype, self.loc.device)
-        alpha, beta = noise_weights(value - self.loc, self.K, self.noise_std, c, self.nu, self.iterations)
-        return alpha / beta
-
-    @property
-    def mean(self):
-        return self.loc
+        return value - self.loc, self.noise_std, state_coefficients(self.dt, self.loc.dtype, self.loc.device)
 
     def sample(self, sample_shape=torch.Size()):
         with torch.no_grad():
@@ -210,13 +216,12 @@ class MultiStateStudentT(TorchDistribution):
                                   self.noise_std.expand(*batch_shape, 3), self.dt, self.nu, self.iterations)
 
 
-class BatchStudentT(TorchDistribution):
+class BatchStudentT(_ScaleMixture):
     """The acceleration-only likelihood of :class:`~bayes_cf.likelihoods.BatchGaussian` with a Student-t
     nugget of ``nu`` degrees of freedom and scale ``sigma_0``; ``log_prob`` is the module's bound."""
 
     arg_constraints = {"loc": constraints.real_vector, "sigma_0": constraints.positive}
     support = constraints.real_vector
-    has_rsample = False
 
     def __init__(self, loc, K, sigma_0, nu, iterations: int = 10, validate_args=None):
         sigma_0 = torch.as_tensor(sigma_0, dtype=loc.dtype, device=loc.device)
@@ -231,23 +236,11 @@ class BatchStudentT(TorchDistribution):
         self.nu = _check_nu(nu, loc.dtype, loc.device)
         super().__init__(batch_shape, torch.Size([T]), validate_args=validate_args)
 
-    def log_prob(self, value):
+    def _rows(self, value):
+        """``(r, s, c)`` of :func:`student_t_bound`: one row, the accelerations less their means."""
         check_finite("BatchStudentT", value, self.loc, self.K, self.sigma_0)
         c = torch.ones(1, dtype=self.loc.dtype, device=self.loc.device)
-        return student_t_bound((value - self.loc).unsqueeze(-2), self.K, self.sigma_0[..., None], c, self.nu,
-                               self.iterations)
-
-    def weights(self, value) -> torch.Tensor:
-        """``(..., 1, T)`` the nugget's weights ``E_q lambda`` given ``value`` (see
-        :meth:`MultiStateStudentT.weights`)."""
-        c = torch.ones(1, dtype=self.loc.dtype, device=self.loc.device)
-        alpha, beta = noise_weights((value - self.loc).unsqueeze(-2), self.K, self.sigma_0[..., None], c, self.nu,
-                                    self.iterations)
-        return alpha / beta
-
-    @property
-    def mean(self):
-        return self.loc
+        return (value - self.loc).unsqueeze(-2), self.sigma_0[..., None], c
 
     def sample(self, sample_shape=torch.Size()):
         with torch.no_grad():
