@@ -143,6 +143,55 @@ def test_the_best_is_distinguishable_only_when_its_lead_is_outside_the_interval(
     assert summary_table(_scores(close, starts), mark=("<", ">")).loc["CRPS(v)"].str.count("<").sum() == 0
 
 
+def test_paired_comparisons_on_partly_shared_pairs_and_seeds_equal_a_loop():
+    """Three models, each tested on its own subset of pairs and seeds (so every two share only some cells):
+    every comparison's means, difference, standard error, pairs and wins against the definitions written out
+    over the raw rows, cell by cell."""
+    rng = np.random.default_rng(11)
+    rows = []
+    tested = {m: {(f"p{i}", seed) for i in range(9) for seed in range(3) if rng.random() < 0.75}
+              for m in ("idm-se", "mlp-gibbs", "deepar-white")}
+    for model, cells in tested.items():
+        mean, residual = model.split("-")
+        for pair, seed in sorted(cells):
+            for k in range(1 + int(pair[1:]) % 3):
+                rows.append((model, mean, residual, "map", "conditioned", pair, k, seed, "v", "CRPS",
+                             float(rng.normal(1.0 + 0.1 * len(mean), 0.3))))
+    scores = pd.DataFrame(rows, columns=["model", "mean", "residual", "method", "mode", "pair", "start", "seed",
+                                         "state", "metric", "value"])
+    comp = paired_comparisons(scores)
+    assert len(comp) == 3
+    cell_mean = scores.groupby(["model", "pair", "seed"])["value"].agg(["mean", "size"])
+    for r in comp.itertuples():
+        common = sorted(tested[r.a] & tested[r.b])
+        ma = np.array([cell_mean.loc[(r.a, p, s), "mean"] for p, s in common])
+        mb = np.array([cell_mean.loc[(r.b, p, s), "mean"] for p, s in common])
+        w = np.array([cell_mean.loc[(r.a, p, s), "size"] for p, s in common], float)
+        seeds = np.array([s for _, s in common])
+        pairs = sorted({p for p, _ in common})
+
+        def score(x):
+            return np.mean([np.sum((w * x)[seeds == s]) / np.sum(w[seeds == s]) for s in np.unique(seeds)])
+
+        assert r.mean_a == pytest.approx(score(ma), rel=1e-12) and r.mean_b == pytest.approx(score(mb), rel=1e-12)
+        assert r.difference == pytest.approx(score(ma - mb), rel=1e-12) and r.n_pairs == len(pairs)
+        # the linearisation over pairs: each pair's mean over seeds of (its total - theta_s its weight) / W_s
+        influence = np.zeros(len(pairs))
+        share = np.zeros(len(pairs))
+        us = np.unique(seeds)
+        for s in us:
+            at = seeds == s
+            theta = np.sum((w * (ma - mb))[at]) / np.sum(w[at])
+            for (p, s2), wi, d in zip(common, w, ma - mb):
+                if s2 == s:
+                    influence[pairs.index(p)] += (wi * d - theta * wi) / np.sum(w[at]) / len(us)
+                    share[pairs.index(p)] += wi * d / np.sum(w[at]) / len(us)
+        n = len(pairs)
+        assert r.se == pytest.approx(np.sqrt(n / (n - 1) * np.sum(influence ** 2)), rel=1e-10)
+        assert r.a_wins == pytest.approx(np.mean(share < 0))
+        assert r.ci_low <= r.difference <= r.ci_high or r.verdict == "not distinguishable"
+
+
 def test_models_on_other_test_pairs_are_ranked_apart_and_compared_on_their_common_pairs():
     """A single split's ten pairs and a cross-validation's thirty: each set has its own best; a comparison
     across them uses the common pairs only, and its better model is the better one there."""

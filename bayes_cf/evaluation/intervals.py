@@ -86,11 +86,28 @@ def pair_scores(scores: pd.DataFrame, metrics=None) -> pd.DataFrame:
 
 
 def _matrix(cells: pd.DataFrame) -> tuple[list, np.ndarray, np.ndarray]:
-    """One model's cells as ``(pairs, T, W)``: totals and weights, pairs x seeds (zero where a seed did not
-    test a pair)."""
-    T = cells.pivot_table(index="pair", columns="seed", values="total", aggfunc="sum", fill_value=0.0)
-    W = cells.pivot_table(index="pair", columns="seed", values="weight", aggfunc="sum", fill_value=0.0)
-    return list(T.index), T.to_numpy(float), W.to_numpy(float)
+    """One model's cells as ``(pairs, T, W)``: totals and weights, pairs (sorted) x seeds (sorted), zero where a
+    seed did not test a pair."""
+    d = _Dense(cells)
+    return list(d.pairs), d.T, d.W
+
+
+class _Dense:
+    """Cells (``pair, seed, total, weight``) as dense ``pairs x seeds`` arrays over the sorted pairs and seeds
+    they hold: ``T`` (totals), ``W`` (weights), both zero where a seed did not test a pair, and ``M`` (tested)."""
+
+    def __init__(self, cells: pd.DataFrame, pairs=None, seeds=None):
+        if pairs is None:
+            pc, pairs = pd.factorize(cells["pair"], sort=True)
+            sc, seeds = pd.factorize(cells["seed"], sort=True)
+        else:
+            pc, sc = pairs.get_indexer(cells["pair"]), seeds.get_indexer(cells["seed"])
+        self.pairs, self.seeds = pairs, seeds
+        shape = (len(pairs), len(seeds))
+        self.T, self.W, self.M = np.zeros(shape), np.zeros(shape), np.zeros(shape, bool)
+        np.add.at(self.T, (pc, sc), cells["total"].to_numpy(float))
+        np.add.at(self.W, (pc, sc), cells["weight"].to_numpy(float))
+        self.M[pc, sc] = True
 
 
 def _estimate(T: np.ndarray, W: np.ndarray) -> float:
@@ -214,27 +231,37 @@ COMPARISON_COLUMNS = ["metric", "state", "a", "b", "mean_a", "mean_b", "differen
                       "p_value", "p_holm", "a_wins", "n_pairs", "verdict"]
 
 
-def _compare(ca: pd.DataFrame, cb: pd.DataFrame, rng: np.random.Generator, level: float, draws: int) -> dict | None:
+def _compare(ca: _Dense, cb: _Dense, rng: np.random.Generator, level: float, draws: int) -> dict | None:
     """``a - b`` on the (pair, seed) cells both models tested: each cell's difference of means weighted by the
-    smaller of their starts (the same starts for every model of a grid)."""
-    both = ca.merge(cb, on=["pair", "seed"], suffixes=("_a", "_b"))
-    if both.empty:
+    smaller of their starts (the same starts for every model of a grid). ``ca`` and ``cb`` are over the same
+    pairs and seeds (one :class:`_Dense` index per metric and state)."""
+    both = ca.M & cb.M
+    rows, cols = both.any(1), both.any(0)
+    if not rows.any():
         return None
-    w = np.minimum(both["weight_a"], both["weight_b"])
-    ma, mb = both["total_a"] / both["weight_a"], both["total_b"] / both["weight_b"]
+    both = both[rows][:, cols]
 
-    def frame(v):
-        return pd.DataFrame({"pair": both["pair"], "seed": both["seed"], "total": v * w, "weight": w})
+    def part(x):
+        return x[rows][:, cols]
 
-    _, T, W = _matrix(frame(ma - mb))
-    _, Ta, _ = _matrix(frame(ma))
-    _, Tb, _ = _matrix(frame(mb))
+    Wa, Wb = part(ca.W), part(cb.W)
+    W = np.where(both, np.minimum(Wa, Wb), 0.0)
+    ma = np.divide(part(ca.T), Wa, out=np.zeros_like(Wa), where=both)
+    mb = np.divide(part(cb.T), Wb, out=np.zeros_like(Wb), where=both)
+    T, Ta, Tb = (ma - mb) * W, ma * W, mb * W
     ws = W.sum(0)
     share = (T[:, ws > 0] / ws[ws > 0]).mean(1)  # each pair's share of the difference (the shares sum to it)
     lo, hi = _bootstrap_interval(T, W, rng, level, draws)
     return {"mean_a": _estimate(Ta, W), "mean_b": _estimate(Tb, W), "difference": _estimate(T, W),
             "se": _cluster_se(T, W), "ci_low": lo, "ci_high": hi, "p_value": sign_flip_pvalue(share, rng=rng),
             "a_wins": float((share < 0).mean()), "b_wins": float((share > 0).mean()), "n_pairs": int(T.shape[0])}
+
+
+def _by_label(g: pd.DataFrame) -> dict:
+    """One metric and state's cells as a :class:`_Dense` per label, all over that group's pairs and seeds."""
+    _, pairs = pd.factorize(g["pair"], sort=True)
+    _, seeds = pd.factorize(g["seed"], sort=True)
+    return {lab: _Dense(h, pairs, seeds) for lab, h in g.groupby("label", sort=False)}
 
 
 def _swapped(r: dict) -> dict:
@@ -282,7 +309,7 @@ def paired_comparisons(scores: pd.DataFrame, metrics=None, reference: str | None
         reference = matches[0]
     rows = []
     for (metric, state), g in cells.groupby(["metric", "state"], sort=True):
-        by = {lab: h[["pair", "seed", "total", "weight"]] for lab, h in g.groupby("label", sort=False)}
+        by = _by_label(g)
         present = [lab for lab in labels if lab in by]
         todo = ([(reference, m) for m in present if m != reference] if reference is not None
                 else list(itertools.combinations(present, 2)))
@@ -322,16 +349,17 @@ def best_distinguishable(scores: pd.DataFrame, metrics=None, level: float = LEVE
     out = {}
     for (metric, state), g in cells.groupby(["metric", "state"], sort=True):
         sets = _test_sets(g)
-        by = {lab: h for lab, h in g.groupby("label")}
+        rows = {lab: h.iloc[0] for lab, h in g.groupby("label")}
+        by = _by_label(g)
         for test_set in dict.fromkeys(sets.values()):
             members = [lab for lab, ts in sets.items() if ts == test_set]
             if len(members) < 2:
                 continue
-            score = {lab: _estimate(*_matrix(by[lab])[1:]) for lab in members}
+            score = {lab: _estimate(*_matrix(g[g["label"] == lab])[1:]) for lab in members}
             best, second = sorted(members, key=lambda lab: (score[lab], lab))[:2]
             r = _compare(by[best], by[second], _seed_for(metric, state, *sorted((best, second))), level, draws)
-            h = by[best]
-            key = (h["mean"].iloc[0], h["method"].iloc[0], h["residual"].iloc[0])
+            h = rows[best]
+            key = (h["mean"], h["method"], h["residual"])
             out.setdefault((metric, state), []).append((key, best, bool(r["ci_high"] < 0)))
     return out
 
