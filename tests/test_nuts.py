@@ -1,5 +1,5 @@
 """The lean NUTS: its closed-form potential against Pyro's for the same model, and the sampler against
-known Gaussians."""
+known distributions and against Pyro's NUTS kernel."""
 
 import math
 
@@ -107,6 +107,55 @@ def test_nuts_flags_divergences_in_a_funnel():
     flagged = [int(nuts_chain(funnel, np.zeros(6), 200, 300, seed=seed, max_tree_depth=6)[1]["diverging"].sum())
                for seed in range(4)]
     assert sum(flagged) > 0, flagged
+
+
+def test_the_adaptation_windows_are_stans():
+    """Stan's schedule: a fast buffer of 75 iterations, slow windows doubling from 25, the last one stretched to
+    a final fast buffer of 50; 15 % / 75 % / 10 % of a warm-up shorter than 150; none below 20."""
+    from bayes_cf.fitting.tree import adaptation_windows
+
+    assert adaptation_windows(1000) == [(75, 100), (100, 150), (150, 250), (250, 450), (450, 950)]
+    assert adaptation_windows(500) == [(75, 100), (100, 150), (150, 450)]
+    assert adaptation_windows(200) == [(75, 100), (100, 150)]
+    assert adaptation_windows(100) == [(15, 90)]
+    assert adaptation_windows(19) == []
+
+
+def test_nuts_samples_a_truncated_normal_and_repeats_itself():
+    """A half-normal (``U = inf`` below zero): the draws stay in the support and have its mean, variance and
+    quantiles (Kolmogorov-Smirnov on every tenth draw); the same seed gives the same draws."""
+    from scipy import stats
+
+    def half(q):
+        if q[0] < 0:
+            return math.inf, np.zeros(1)
+        return 0.5 * float(q[0] ** 2), q.copy()
+
+    runs = [nuts_chain(half, np.array([0.5]), 300, 3000, seed=c) for c in range(4)]
+    x = np.concatenate([r[0][:, 0] for r in runs])
+    assert x.min() >= 0
+    assert abs(x.mean() - math.sqrt(2 / math.pi)) < 4 * math.sqrt(1 - 2 / math.pi) / math.sqrt(x.size / 4)
+    assert abs(x.var() - (1 - 2 / math.pi)) < 0.05
+    assert stats.kstest(x[::10], stats.halfnorm.cdf).pvalue > 0.001
+    again = nuts_chain(half, np.array([0.5]), 300, 3000, seed=0)
+    np.testing.assert_array_equal(again[0], runs[0][0])
+    assert again[2]["gradients"] == runs[0][2]["gradients"]
+
+
+def test_the_lean_sampler_and_pyros_kernel_agree_on_a_posterior():
+    """The NumPy tree builder and Pyro's NUTS kernel (the sampler it replaced) on the same pooled IDM potential:
+    the same posterior means within 0.25 posterior standard deviations and standard deviations within 20 %."""
+    from bayes_cf.fitting.nuts import pyro_nuts_chain
+
+    data = simulate_truth(n_pairs=6, duration=40, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
+                          residual=Residual("white", 1.0, 0.25), nugget=0.1, seed=3)
+    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual="white")), data.dt).eval()
+    pot = potential_for(model, Priors(model.spec), select_segments(data, 0, 30, seed=0))
+    q0 = np.zeros(pot.dim)
+    ours, theirs = (chain(pot, q0, 300, 1200, seed=1)[0] for chain in (nuts_chain, pyro_nuts_chain))
+    sd = theirs.std(0)
+    assert np.all(np.abs(ours.mean(0) - theirs.mean(0)) < 0.25 * sd), (ours.mean(0), theirs.mean(0), sd)
+    np.testing.assert_allclose(ours.std(0), sd, rtol=0.2)
 
 
 def test_the_recorder_uses_only_public_pyro_api():

@@ -1,6 +1,7 @@
-"""NUTS over a closed-form potential: Pyro's sampler, recording the statistics the report needs.
+"""NUTS over a closed-form potential, recording the statistics the report needs.
 
-:func:`nuts_chain` runs Pyro's ``NUTS(potential_fn=...)`` (multinomial NUTS, dual-averaging step size and
+:func:`nuts_chain` is the lean sampler: multinomial NUTS in NumPy (:mod:`bayes_cf.fitting.tree`).
+:func:`pyro_nuts_chain`, its reference, runs Pyro's ``NUTS(potential_fn=...)`` (multinomial NUTS, dual-averaging step size and
 windowed mass-matrix adaptation) on a NumPy potential ``U(q) -> (U, dU/dq)`` such as
 :class:`~bayes_cf.fitting.potentials.PooledIDMPotential`: the potential enters as a torch function whose
 gradient is the closed form, so no model is traced.
@@ -19,7 +20,7 @@ import torch
 from pyro.infer import MCMC, NUTS
 from pyro.infer.mcmc.adaptation import BlockMassMatrix
 
-__all__ = ["RecordingMassMatrix", "RecordingNUTS", "WatchedPotential", "nuts_chain"]
+__all__ = ["RecordingMassMatrix", "RecordingNUTS", "WatchedPotential", "nuts_chain", "pyro_nuts_chain"]
 
 
 def _kinetic(r_unscaled: dict) -> torch.Tensor:
@@ -199,6 +200,17 @@ class _Potential(torch.autograd.Function):
 
 def nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, target_accept: float = 0.8,
                max_tree_depth: int = 10, dense_mass: bool = False, progress: bool = False):
+    """One chain of the lean sampler on ``potential(q) -> (U, dU/dq)`` from ``q0``: multinomial NUTS with Stan's
+    adaptation in NumPy (:func:`bayes_cf.fitting.tree.nuts`, which documents the arguments and the result).
+    :func:`pyro_nuts_chain` runs Pyro's kernel on the same potential (its reference)."""
+    from bayes_cf.fitting.tree import nuts
+
+    return nuts(potential, q0, warmup, draws, seed, target_accept=target_accept, max_tree_depth=max_tree_depth,
+                dense_mass=dense_mass, progress=progress)
+
+
+def pyro_nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, target_accept: float = 0.8,
+                    max_tree_depth: int = 10, dense_mass: bool = False, progress: bool = False):
     """Run one chain of Pyro's NUTS on ``potential(q) -> (U, dU/dq)`` from ``q0``.
 
     Returns ``(draws (draws, dim), stats {name: (draws,)}, info)``; ``U = inf`` outside the support is a

@@ -256,7 +256,7 @@ class NutsSpec:
     target_accept: float = 0.8
     max_tree_depth: int = 10
     jit: bool = False
-    sampler: str = "lean"   # lean (Pyro's NUTS on the closed-form potential) | pyro (tracing the Pyro model)
+    sampler: str = "lean"   # lean (NUTS in NumPy on the closed-form potential) | pyro (Pyro's NUTS tracing the model)
     dense_mass: bool = False  # adapt a dense mass matrix (needs long warm-up windows)
     workers: int = 1        # lean: processes running chains at once (the same draws as one after another)
 
