@@ -11,14 +11,15 @@ model's potential and its gradient; a third run of both samplers (80 s on a 2-co
 from __future__ import annotations
 
 import math
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
-from functools import partial
+import os
 
 import numpy as np
 import pytest
 import torch
 
+# XLA on one thread: the suite runs two workers on two cores (beside a busy core the Matern-5/2 check took 89 s
+# of CPU with XLA's and BLAS's default pools, 70 s on one thread each)
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 numpyro = pytest.importorskip("numpyro")
 jax = pytest.importorskip("jax")
 
@@ -63,9 +64,13 @@ def numpyro_model(s, dv, v, t, y, residual, white_nugget):
 
 
 def _our_chain(pot, chain: int) -> np.ndarray:
-    """One chain of the project's lean NUTS: 400 warm-up iterations, 1,000 draws."""
+    """One chain of the project's lean NUTS: 400 warm-up iterations, 1,000 draws (BLAS on one thread, as the
+    sampler's own chains run)."""
+    from threadpoolctl import threadpool_limits
+
     q0 = np.random.default_rng(chain).uniform(-0.5, 0.5, pot.dim)
-    return nuts_chain(pot, q0, 400, 1000, seed=chain)[0]
+    with threadpool_limits(limits=1, user_api="blas"):
+        return nuts_chain(pot, q0, 400, 1000, seed=chain)[0]
 
 
 @pytest.mark.slow
@@ -80,9 +85,7 @@ def test_posterior_agrees_with_numpyro(residual):
     torch.manual_seed(0)
     model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual=residual)), data.dt).eval()
     pot = potential_for(model, Priors(model.spec), batch)
-    # two chains in two processes, each seeded by its number alone (the draws of one after the other)
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
-        z = np.concatenate(list(ex.map(partial(_our_chain, pot), range(2))))
+    z = np.concatenate([_our_chain(pot, c) for c in range(2)])  # two chains, each seeded by its number
     sites = list(IDM) + list(KERNEL_SITES[residual])
     theta_ours = {n: DEFAULT_PRIORS[n][0] * np.exp(DEFAULT_PRIORS[n][1] * z[:, i]) for i, n in enumerate(sites)}
 
@@ -141,8 +144,7 @@ def test_multistate_posterior_agrees_with_numpyro():
     spec = ModelSpec.from_dict(dict(name="idm-se", mean="idm", residual="se", likelihood="multistate"))
     model = CarFollowingModel(spec, data.dt).eval()
     pot = potential_for(model, Priors(model.spec), batch)
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
-        z = np.concatenate(list(ex.map(partial(_our_chain, pot), range(2))))
+    z = np.concatenate([_our_chain(pot, c) for c in range(2)])
     sites = [name[2:] for name in pot.names]
     assert sites == list(IDM) + ["lengthscale", "sigma", "sigma_0", "sigma_v", "sigma_p"]
     theta_ours = {n: DEFAULT_PRIORS[n][0] * np.exp(DEFAULT_PRIORS[n][1] * z[:, i]) for i, n in enumerate(sites)}
