@@ -1,4 +1,4 @@
-"""The multi-state (a, v, p) Bayesian IDM's posterior in closed form, for Pyro's NUTS
+"""The multi-state (a, v, p) Bayesian IDM's posterior in closed form, for the lean NUTS
 (``sampler = "lean"``).
 
 The likelihood is :class:`~bayes_cf.likelihoods.MultiStateGaussian`'s rank-one reduction: with
