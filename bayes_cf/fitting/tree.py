@@ -160,7 +160,7 @@ def _merge(old: _Tree, new: _Tree, forward: bool, rng, progressive: bool) -> _Tr
     t.q_plus, t.p_plus, t.ps_plus, t.g_plus = hi.q_plus, hi.p_plus, hi.ps_plus, hi.g_plus
     log_w = np.logaddexp(old.log_w, new.log_w)
     log_accept = new.log_w - old.log_w if progressive else new.log_w - log_w
-    take = not (new.turning or new.diverging) and math.log(rng.uniform()) < min(0.0, log_accept)
+    take = not (new.turning or new.diverging) and rng.uniform() < math.exp(min(0.0, log_accept))
     src = new if take else old
     t.q, t.U, t.g = src.q, src.U, src.g
     t.log_w = float(log_w)
