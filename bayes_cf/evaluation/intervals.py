@@ -85,13 +85,6 @@ def pair_scores(scores: pd.DataFrame, metrics=None) -> pd.DataFrame:
     return out.reset_index()
 
 
-def _matrix(cells: pd.DataFrame) -> tuple[list, np.ndarray, np.ndarray]:
-    """One model's cells as ``(pairs, T, W)``: totals and weights, pairs (sorted) x seeds (sorted), zero where a
-    seed did not test a pair."""
-    d = _Dense(cells)
-    return list(d.pairs), d.T, d.W
-
-
 class _Dense:
     """Cells (``pair, seed, total, weight``) as dense ``pairs x seeds`` arrays over the sorted pairs and seeds
     they hold: ``T`` (totals), ``W`` (weights), both zero where a seed did not test a pair, and ``M`` (tested)."""
@@ -169,7 +162,8 @@ def score_intervals(scores: pd.DataFrame, metrics=None, level: float = LEVEL, dr
     cols = KEYS + ["value", "se", "ci_low", "ci_high", "n_pairs", "seeds", "seed_sd"]
     rows = []
     for key, g in cells.groupby(KEYS, observed=True, sort=True):
-        _, T, W = _matrix(g)
+        d = _Dense(g)
+        T, W = d.T, d.W
         per_seed = T.sum(0) / W.sum(0)
         lo, hi = _bootstrap_interval(T, W, _seed_for(*key), level, draws)
         rows.append((*key, _estimate(T, W), _cluster_se(T, W), lo, hi, T.shape[0], T.shape[1],
@@ -355,7 +349,7 @@ def best_distinguishable(scores: pd.DataFrame, metrics=None, level: float = LEVE
             members = [lab for lab, ts in sets.items() if ts == test_set]
             if len(members) < 2:
                 continue
-            score = {lab: _estimate(*_matrix(g[g["label"] == lab])[1:]) for lab in members}
+            score = {lab: _estimate(by[lab].T, by[lab].W) for lab in members}
             best, second = sorted(members, key=lambda lab: (score[lab], lab))[:2]
             r = _compare(by[best], by[second], _seed_for(metric, state, *sorted((best, second))), level, draws)
             h = rows[best]
