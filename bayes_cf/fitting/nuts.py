@@ -20,6 +20,8 @@ import torch
 from pyro.infer import MCMC, NUTS
 from pyro.infer.mcmc.adaptation import BlockMassMatrix
 
+from bayes_cf.fitting.tree import nuts
+
 __all__ = ["RecordingMassMatrix", "RecordingNUTS", "WatchedPotential", "nuts_chain", "pyro_nuts_chain"]
 
 
@@ -203,8 +205,6 @@ def nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, ta
     """One chain of the lean sampler on ``potential(q) -> (U, dU/dq)`` from ``q0``: multinomial NUTS with Stan's
     adaptation in NumPy (:func:`bayes_cf.fitting.tree.nuts`, which documents the arguments and the result).
     :func:`pyro_nuts_chain` runs Pyro's kernel on the same potential (its reference)."""
-    from bayes_cf.fitting.tree import nuts
-
     return nuts(potential, q0, warmup, draws, seed, target_accept=target_accept, max_tree_depth=max_tree_depth,
                 dense_mass=dense_mass, progress=progress)
 

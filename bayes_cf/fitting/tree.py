@@ -102,29 +102,43 @@ class _Tree:
                  "q", "U", "g", "log_w", "rho", "accept", "steps", "turning", "diverging")
 
 
-def _leaf(step: _Leapfrog, q, p, g, eps, H0) -> _Tree:
+def _state(q, p, ps, g, U) -> _Tree:
+    """A tree of the one state ``(q, p)`` (sharp momentum ``ps``, gradient ``g``, potential ``U``); weight 1,
+    no steps."""
     t = _Tree()
-    q, p, g, U = step(q, p, g, eps)
-    H = U + step.metric.kinetic(p) if math.isfinite(U) else math.inf
-    if math.isnan(H):
-        H = math.inf
-    ps = step.metric.velocity(p)
     t.q_minus = t.q_plus = t.q = q
     t.p_minus = t.p_plus = t.rho = p
     t.ps_minus = t.ps_plus = ps
     t.g_minus = t.g_plus = t.g = g
-    t.U = U
+    t.U, t.log_w, t.accept, t.steps = U, 0.0, 0.0, 0
+    t.turning = t.diverging = False
+    return t
+
+
+def _leaf(step: _Leapfrog, q, p, g, eps, H0) -> _Tree:
+    q, p, g, U = step(q, p, g, eps)
+    H = U + step.metric.kinetic(p) if math.isfinite(U) else math.inf
+    if math.isnan(H):
+        H = math.inf
+    t = _state(q, p, step.metric.velocity(p), g, U)
     t.log_w = H0 - H
     t.accept = 1.0 if H <= H0 else math.exp(H0 - H)  # 0 for an infinite H
     t.steps = 1
     t.diverging = (H - H0) > MAX_ENERGY_ERROR
-    t.turning = False
     return t
 
 
 def _turning(ps_minus, ps_plus, rho) -> bool:
     """The generalised no-U-turn criterion of a (sub)trajectory from its sharp end momenta and momentum sum."""
     return float(ps_plus @ rho) <= 0.0 or float(ps_minus @ rho) <= 0.0
+
+
+def _merged_turning(t: _Tree, lo: _Tree, hi: _Tree) -> bool:
+    """The criterion on ``t``, the merge of ``lo`` and the later ``hi``, and on each half with the first state
+    of the other (Stan's extra checks)."""
+    return (_turning(t.ps_minus, t.ps_plus, t.rho)
+            or _turning(lo.ps_minus, hi.ps_minus, lo.rho + hi.p_minus)
+            or _turning(lo.ps_plus, hi.ps_plus, hi.rho + lo.p_plus))
 
 
 def _build(step: _Leapfrog, q, p, g, depth: int, eps: float, H0: float, rng) -> _Tree:
@@ -143,11 +157,7 @@ def _build(step: _Leapfrog, q, p, g, depth: int, eps: float, H0: float, rng) -> 
     if second.turning or second.diverging:
         t.turning, t.diverging = second.turning, second.diverging
         return t
-    lo, hi = (first, second) if eps > 0 else (second, first)
-    # the whole subtree, and the two halves each with the first state of the other (Stan's extra checks)
-    t.turning = (_turning(t.ps_minus, t.ps_plus, t.rho)
-                 or _turning(lo.ps_minus, hi.ps_minus, lo.rho + hi.p_minus)
-                 or _turning(lo.ps_plus, hi.ps_plus, hi.rho + lo.p_plus))
+    t.turning = _merged_turning(t, *((first, second) if eps > 0 else (second, first)))
     return t
 
 
@@ -172,17 +182,9 @@ def _merge(old: _Tree, new: _Tree, forward: bool, rng, progressive: bool) -> _Tr
 
 def _transition(step: _Leapfrog, q, U, g, eps: float, max_depth: int, rng) -> tuple:
     """One NUTS transition from ``(q, U, g)``: ``(q, U, g, stats)``."""
-    metric = step.metric
-    p = metric.momentum(rng)
-    H0 = U + metric.kinetic(p)
-    ps = metric.velocity(p)
-    tree = _Tree()
-    tree.q_minus = tree.q_plus = tree.q = q
-    tree.p_minus = tree.p_plus = tree.rho = p
-    tree.ps_minus = tree.ps_plus = ps
-    tree.g_minus = tree.g_plus = tree.g = g
-    tree.U, tree.log_w, tree.accept, tree.steps = U, 0.0, 0.0, 0
-    tree.turning = tree.diverging = False
+    p = step.metric.momentum(rng)
+    H0 = U + step.metric.kinetic(p)
+    tree = _state(q, p, step.metric.velocity(p), g, U)
     depth, diverging = 0, False
     while depth < max_depth:
         forward = rng.uniform() < 0.5
@@ -198,9 +200,7 @@ def _transition(step: _Leapfrog, q, U, g, eps: float, max_depth: int, rng) -> tu
         depth += 1
         lo, hi = (tree, sub) if forward else (sub, tree)
         tree = merged
-        if (_turning(tree.ps_minus, tree.ps_plus, tree.rho)
-                or _turning(lo.ps_minus, hi.ps_minus, lo.rho + hi.p_minus)
-                or _turning(lo.ps_plus, hi.ps_plus, hi.rho + lo.p_plus)):
+        if _merged_turning(tree, lo, hi):
             break
     n = max(tree.steps, 1)
     stats = {"n_steps": tree.steps, "tree_depth": depth, "acceptance_rate": tree.accept / n,
@@ -238,7 +238,7 @@ def _reasonable_step(step: _Leapfrog, q, U, g, eps: float, rng) -> float:
     for _ in range(100):
         p = step.metric.momentum(rng)
         H0 = U + step.metric.kinetic(p)
-        q1, p1, _, U1 = step(q, p, g, eps)
+        _, p1, _, U1 = step(q, p, g, eps)
         H1 = U1 + step.metric.kinetic(p1) if math.isfinite(U1) else math.inf
         delta = H0 - H1 if not math.isnan(H1) else -math.inf
         d = 1 if delta > math.log(0.8) else -1
