@@ -152,6 +152,23 @@ def test_csv_with_a_missing_pair_id(csv_file, tmp_path, value):
     refused(cli("data", "info", bad), "ids.csv", "pair_id", "missing pair id")
 
 
+
+@pytest.mark.parametrize("model", ["idm-se", "deepar-gibbs", "mlp-matern52"])
+def test_a_fit_of_bad_data_is_refused_before_torch_is_imported(csv_file, tmp_path, model):
+    """The shipped specs are checked and the data refused without importing torch, GPyTorch or Pyro (the
+    command's own promise: a bad input costs a fraction of a second, not the seconds those imports take)."""
+    _, f = csv_file
+    bad = tmp_path / "neg.csv"
+    g = f.copy()
+    g.loc[7, "s"] = -1.0
+    g.to_csv(bad, index=False)
+    code = ("import sys\nfrom bayes_cf.cli import main\n"
+            f"rc = main(['fit', {model!r}, '--data', {str(bad)!r}, '--out', {str(tmp_path / 'r')!r}])\n"
+            "print(rc, sorted({'torch', 'gpytorch', 'pyro'} & set(sys.modules)))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.stdout.split("\n")[-2:] == ["2 []", ""], (proc.stdout, proc.stderr[-2000:])
+    assert "neg.csv" in proc.stderr and "'s'" in proc.stderr, proc.stderr
+
 def test_a_gap_of_a_million_km_is_refused(csv_file, tmp_path):
     _, f = csv_file
     g = f.copy()

@@ -8,6 +8,8 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from bayes_cf.specs import GAP_INPUTS
+
 __all__ = ["MeanOutput", "ContextScaler", "GAP_INPUTS", "LOG_GAP_FLOOR", "AccelScaleHeads", "QUANTILE_LEVELS",
            "inverse_softplus", "L_MIN", "SIGMA_MIN"]
 
@@ -38,9 +40,6 @@ def inverse_softplus(y: float) -> float:
 QUANTILE_LEVELS = (0.01, 0.1, 0.5, 0.9, 0.99)
 
 
-#: Gap inputs of the networks: ``"linear"`` (the gap itself, standardised; the paper) or ``"log"`` (the log of
-#: the gap, floored at :data:`LOG_GAP_FLOOR` m, standardised).
-GAP_INPUTS = ("linear", "log")
 #: Gaps below this (m) enter the log-gap input as this.
 LOG_GAP_FLOOR = 0.1
 

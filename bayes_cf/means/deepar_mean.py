@@ -5,12 +5,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from bayes_cf.means.base import ContextScaler, MeanOutput, AccelScaleHeads
+from bayes_cf.means.base import AccelScaleHeads, ContextScaler, MeanOutput
+from bayes_cf.specs import DROPOUT_AT
 
 __all__ = ["DeepARMean", "DROPOUT_AT"]
-
-#: Where DeepAR's dropout applies: between stacked LSTM layers only, or on the LSTM's output as well.
-DROPOUT_AT = ("layers", "output")
 
 
 class DeepARMean(nn.Module):

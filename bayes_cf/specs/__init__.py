@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -64,7 +65,7 @@ from pathlib import Path
 from bayes_cf.errors import SpecError
 
 __all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR",
-           "ModelSpec", "NAME_RULE", "NOISE_FAMILIES", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name",
+           "DROPOUT_AT", "GAP_INPUTS", "ModelSpec", "NAME_RULE", "NOISE_FAMILIES", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name",
            "load_inference_spec", "load_model_spec", "shipped_specs", "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm", "hybrid")
@@ -81,6 +82,11 @@ SIZE_KEYS = ("hidden", "layers", "head_hidden", "delay", "depth", "context_hidde
 #: The paper's residual kernels (the demo's grid); a spec may name any registered one
 #: (:func:`bayes_cf.kernels.register_residual`).
 RESIDUALS = ("gibbs", "matern52", "se", "white")
+#: The networks' gap input: the gap itself standardised (the paper) or its log (:class:`bayes_cf.means.ContextScaler`).
+GAP_INPUTS = ("linear", "log")
+#: Where DeepAR's dropout acts: between stacked LSTM layers, or on the LSTM's output as well
+#: (:class:`bayes_cf.means.DeepARMean`).
+DROPOUT_AT = ("layers", "output")
 LIKELIHOODS = ("accel", "multistate")
 #: Observation noise families (:mod:`bayes_cf.likelihoods.student_t`).
 NOISE_FAMILIES = ("gaussian", "student_t")
@@ -441,9 +447,7 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
         raise SpecError(origin, "must be a non-empty string", key="name")
     check_name(t["name"], origin)
     mean = _choice(t, "mean", MEANS, origin)
-    from bayes_cf.kernels import RESIDUALS as registered
-
-    residual = _choice(t, "residual", tuple(sorted(registered)), origin)
+    residual = _choice(t, "residual", _residual_names(), origin)
     likelihood = _choice(t, "likelihood", LIKELIHOODS, origin, required=False, default="accel")
     noise_family = _choice(t, "noise_family", NOISE_FAMILIES, origin, required=False, default="gaussian")
     opts_in = t.get("mean_options", {}) or {}
@@ -457,14 +461,10 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
                             key=f"mean_options.{k}")
         opts[k] = _typed(v, defaults[k], origin, f"mean_options.{k}")
     if "gap_input" in opts:
-        from bayes_cf.means.base import GAP_INPUTS
-
         if opts["gap_input"] not in GAP_INPUTS:
             raise SpecError(origin, f"must be one of {', '.join(GAP_INPUTS)}, got {opts['gap_input']!r}",
                             key="mean_options.gap_input")
     if "dropout_at" in opts:
-        from bayes_cf.means.deepar_mean import DROPOUT_AT
-
         if opts["dropout_at"] not in DROPOUT_AT:
             raise SpecError(origin, f"must be one of {', '.join(DROPOUT_AT)}, got {opts['dropout_at']!r}",
                             key="mean_options.dropout_at")
@@ -512,8 +512,18 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
                      hyperpriors=hyper)
 
 
+def _residual_names() -> tuple:
+    """The residuals a spec may name: the paper's four and any registered in this process. A kernel is
+    registered by code that imports :mod:`bayes_cf.kernels` (:func:`~bayes_cf.kernels.register_residual`), so
+    where it is not imported there is nothing to add, and checking a spec does not import torch."""
+    registry = sys.modules.get("bayes_cf.kernels.residual")
+    return tuple(sorted(set(RESIDUALS) | set(getattr(registry, "RESIDUALS", ()))))
+
+
 def _check_fixed(priors: dict, mean: str, residual: str, likelihood: str, origin) -> None:
     """A parameter fixed by name must be one this model has."""
+    if not any(p.fixed for p in priors.values()):
+        return
     from bayes_cf.kernels import residual_class
 
     has = {"sigma_0"} | set(residual_class(residual).sampled_scales)
