@@ -10,8 +10,14 @@ rollouts per start over 10 s on the 30 held-out pairs; a 100-vehicle, 1,000 s pl
 
 Prints one JSON line per cell: CRPS(v) and CRPS(s) and their ratios to the oracle's, the mean's agreement
 with the true IDM on the test pairs (share of the true mean's variance explained, RMS difference of the
-gap and closing-speed response curves from the true IDM's), and the platoon's collisions and speed
-amplification beside the oracle's. A measurement, not a timing (the wall time of each cell is printed).
+gap and closing-speed response curves from the true IDM's), the platoon's collisions and speed
+amplification beside the oracle's, and the fit's objective against the truth's: its best validation NLL
+(nats per step) beside the NLL of the true process under the cell's own likelihood on the cell's own
+validation segments (``oracle_val_nll``; none for the multi-state likelihood on a truth without speed and
+position noise, where it is unbounded). A fit that beats the truth on its own objective has learned
+something the truth does not do. A last line gives the truth's speed increments: how far ``dv / dt`` is from
+the true acceleration (mean + residual) and from the recorded one, RMS over the steps. A measurement, not a
+timing (the wall time of each cell is printed).
 
     cd benchmarks && ../.venv/bin/python synthetic_truth.py [--truth idm-se] [--hours 10] \\
         [--objectives likelihood closed_loop] [--out ../reports/synthetic-idm-se]
@@ -20,6 +26,7 @@ amplification beside the oracle's. A measurement, not a timing (the wall time of
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -56,6 +63,38 @@ def _map_settings(items: list[str]) -> dict:
         except tomllib.TOMLDecodeError:
             sys.exit(f"--map-set: {value!r} (for {key}) is not a TOML value")
     return out
+
+
+def _oracle_val_nll(table, cell) -> float | None:
+    """NLL per step of the true process on ``cell``'s validation segments under ``cell``'s likelihood."""
+    import torch
+
+    from bayes_cf.fitting.map import _batches_of, evaluate_nll, segment_for, split_for
+    from bayes_cf.fitting.oracle import oracle_spec
+    from bayes_cf.model import CarFollowingModel
+
+    truth = oracle_spec(table.info["truth"], table.name)
+    if cell.model.likelihood == "multistate" and truth.likelihood != "multistate":
+        return None   # no speed and position noise in the truth: the multi-state density is unbounded
+    spec = replace(truth, likelihood=cell.model.likelihood)
+    split = split_for(cell.inference, table, cell.seed)
+    model = CarFollowingModel(spec, table.dt)
+    model.mean.scaler.fit(torch.tensor(split.train.frame[["s", "dv", "v"]].to_numpy(), dtype=torch.float32))
+    return evaluate_nll(model, _batches_of(segment_for(cell.model, split.val), table.dt))
+
+
+def _speed_increments(table) -> dict:
+    """RMS of ``dv / dt`` against the true acceleration (mean + residual) and the recorded one."""
+    import numpy as np
+
+    true_gap, record_gap = [], []
+    for _, g in table.frame.groupby("pair_id", sort=False):
+        inc = np.diff(g["v"].to_numpy()) / table.dt
+        true_gap.append(inc - (g["a_mean"] + g["residual"]).to_numpy()[:-1])
+        record_gap.append(inc - g["a"].to_numpy()[:-1])
+    rms = lambda parts: float(np.sqrt(np.mean(np.concatenate(parts) ** 2)))  # noqa: E731
+    return {"rms_to_true_acceleration": round(rms(true_gap), 4), "rms_to_recorded_acceleration": round(rms(record_gap), 4),
+            "nugget": table.info["truth"].get("nugget")}
 
 
 def main() -> None:
@@ -137,6 +176,7 @@ def main() -> None:
     protocol = Protocol(samples=200, platoon_vehicles=args.vehicles, platoon_duration=1000.0, decompose=False)
     out = Path(args.out or ROOT / "reports" / f"synthetic-{args.truth}")
     res = run_grid(cells, table, out, protocol, workers=args.workers, quiet=True)
+    by_name = {c.name: c for c in cells}
     crps = res.scores[(res.scores["metric"] == "CRPS") & (res.scores.get("mode", "conditioned") == "conditioned")]
     by_cell = crps.groupby(["cell", "state"])["value"].mean()
     recs = {r["key"]: r for r in res.records if r.get("status") == "done"}
@@ -153,6 +193,12 @@ def main() -> None:
         if oracle:
             row["crps_v_ratio"] = round(row["crps_v"] / by_cell[(oracle, "v")], 3)
             row["crps_s_ratio"] = round(row["crps_s"] / by_cell[(oracle, "s")], 3)
+        cell = by_name.get(r["name"])
+        if cell is not None and r.get("method") != "oracle":
+            fit = json.loads((out / r["folder"] / "run" / "fit.json").read_text()) if r.get("folder") else {}
+            vals = [h["val_nll"] for h in fit.get("history") or []]
+            row.update(best_val_nll=_r(min(vals), 4) if vals else None,
+                       oracle_val_nll=_r(_oracle_val_nll(table, cell), 4))
         row.update(explained_variance=_r(test.get("explained_variance")),
                    explained_true_mean=_r(truth.get("explained_true_mean")),
                    gap_response_rmse=_r(truth.get("gap_response_rmse")),
@@ -169,6 +215,7 @@ def main() -> None:
         emit(**row)
     for r in res.failed:
         emit(bench="synthetic_truth", cell=r.get("name"), status=r.get("status"), error=r.get("error"))
+    emit(bench="synthetic_truth", truth=args.truth, hours=args.hours, speed_increments=_speed_increments(table))
 
 
 def _r(x, digits=3):
