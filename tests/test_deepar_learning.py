@@ -1,4 +1,5 @@
-"""DeepAR learns the mean the MLP learns: the shipped specs on a smooth synthetic truth.
+"""DeepAR learns the mean the MLP learns: the shipped specs on a smooth synthetic truth; and the shortcut the
+acceleration-only likelihood offers a network.
 
 The truth's mean is the IDM and its residual a smooth SE process (l = 1.5 s, sigma 0.3 m/s^2) with a nugget
 of 0.02 m/s^2, stop-and-go leaders included. Under the paper's one-step likelihood the shipped DeepAR + Gibbs
@@ -6,6 +7,12 @@ and MLP + Gibbs must reach validation NLLs within ``NLL_TOLERANCE`` nats per ste
 explain most of the true mean's variance teacher-forced. With dropout on the LSTM's output
 (``dropout_at = "output"``) DeepAR's mean learns far less on this truth (and stays constant on the bundled
 records): the same test on that variant shows the criterion tells the two apart.
+
+The likelihood test needs no fit: the speeds in a mean's context are the integral of the follower's latent
+acceleration, so their last increment shows the residual of the step before. Under the acceleration-only
+likelihood a mean that adds part of that residual to the true mean scores better than the truth itself (a
+fitted network finds that shortcut with enough data, and rolls out worse for it); under the multi-state
+likelihood, which sees the residual in the speed increments already, the truth scores best.
 """
 
 from __future__ import annotations
@@ -13,9 +20,11 @@ from __future__ import annotations
 from dataclasses import replace
 
 import pytest
+import torch
 
 from bayes_cf.dynamics.synthetic import Residual, simulate_truth
 from bayes_cf.fitting.map import fit_map
+from bayes_cf.means import MeanOutput
 from bayes_cf.specs import load_inference_spec, load_model_spec
 
 #: Nats per step between the two means' best validation NLLs (measured: 0.004-0.021 over three seeds of the
@@ -25,6 +34,8 @@ NLL_TOLERANCE = 0.05
 #: 0.863-0.864, MLP 0.86-0.94; the output-dropout variant 0.36-0.45)
 MOST = 0.75
 EPOCHS = 6
+#: Speed (m/s) and position (m) noise of the likelihood test's truth, which the multi-state likelihood needs
+OBSERVATION_NOISE = 0.01
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +79,6 @@ def test_dropout_on_the_lstm_output_keeps_deepar_from_learning(smooth_truth, map
 
 
 def test_the_shipped_one_layer_lstm_trains_without_dropout_and_output_dropout_is_an_option():
-    import torch
-
     from bayes_cf.means import make_mean
 
     spec = load_model_spec("deepar-gibbs")
@@ -79,3 +88,50 @@ def test_the_shipped_one_layer_lstm_trains_without_dropout_and_output_dropout_is
     output = make_mean(replace(spec, mean_options={**spec.mean_options, "dropout_at": "output"})).train()
     torch.manual_seed(0)
     assert not torch.equal(output(context, 10).a, output(context, 10).a)   # fresh units dropped each call
+
+
+class _SpeedShortcut(torch.nn.Module):
+    """A mean that adds ``rho`` times the residual the context's last speed increment shows to ``base``'s:
+    ``a_t = m(x_t) + rho ((v_t - v_{t-1}) / dt - m(x_{t-1}))``."""
+
+    def __init__(self, base, rho: float, dt: float):
+        super().__init__()
+        self.base, self.rho, self.dt = base, rho, dt
+
+    def forward(self, context, warmup=0):
+        out = self.base(context, warmup)
+        before = self.base(context, warmup - 1).a[:, :-1]
+        v = context[..., 2]
+        shown = (v[:, warmup:] - v[:, warmup - 1:-1]) / self.dt - before
+        return MeanOutput(out.a + self.rho * shown, out.l, out.sigma)
+
+    def __getattr__(self, name):   # everything else (its scaler, its flags) is the base mean's
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self.base, name)
+
+
+def test_only_the_acceleration_only_likelihood_prefers_a_mean_that_copies_the_residual_from_the_speeds():
+    """The truth's own model, with and without the speed shortcut, scored on every segment of a noisy truth
+    (nugget 0.1 m/s^2, as the named synthetic truths; measured: acceleration-only -0.635 for the truth,
+    -0.659 with rho 0.3, -0.650 with 0.6; multi-state -6.883, -6.830, -6.667)."""
+    from bayes_cf.fitting.map import _batches_of, evaluate_nll, segment_for
+    from bayes_cf.fitting.oracle import oracle_spec
+    from bayes_cf.model import CarFollowingModel
+
+    table = simulate_truth(n_pairs=16, duration=300.0, residual=Residual("se", lengthscale=1.5, sigma=0.3),
+                           nugget=0.1, stop_and_go=0.5, seed=11, speed_noise=OBSERVATION_NOISE,
+                           position_noise=OBSERVATION_NOISE)
+    truth = oracle_spec(table.info["truth"])
+    assert truth.likelihood == "multistate"
+    nll = {}
+    for likelihood in ("accel", "multistate"):
+        spec = replace(truth, likelihood=likelihood)
+        batches = _batches_of(segment_for(spec, table), table.dt)
+        for rho in (0.0, 0.3, 0.6):
+            model = CarFollowingModel(spec, table.dt).eval()
+            model.mean = _SpeedShortcut(model.mean, rho, table.dt)
+            nll[likelihood, rho] = evaluate_nll(model, batches)
+    assert nll["accel", 0.3] < nll["accel", 0.0] - 0.01, nll
+    assert nll["multistate", 0.0] < min(nll["multistate", 0.3], nll["multistate", 0.6]) - 0.01, nll
