@@ -64,9 +64,9 @@ from pathlib import Path
 
 from bayes_cf.errors import SpecError
 
-__all__ = ["DEFAULT_PRIORS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec", "MEANS", "MODELS_DIR",
-           "DROPOUT_AT", "GAP_INPUTS", "ModelSpec", "NAME_RULE", "NOISE_FAMILIES", "PRIOR_NAMES", "Prior", "RESIDUALS", "check_name",
-           "load_inference_spec", "load_model_spec", "shipped_specs", "spec_path"]
+__all__ = ["DEFAULT_PRIORS", "DROPOUT_AT", "GAP_INPUTS", "HyperPriors", "IDM_MEANS", "INFERENCE_DIR", "InferenceSpec",
+           "MEANS", "MODELS_DIR", "ModelSpec", "NAME_RULE", "NOISE_FAMILIES", "PRIOR_NAMES", "Prior", "RESIDUALS",
+           "check_name", "load_inference_spec", "load_model_spec", "shipped_specs", "spec_path"]
 
 MEANS = ("deepar", "mlp", "idm", "hybrid")
 #: The means with the IDM's five parameters (``[priors]`` can fix them; the fit reports them).
