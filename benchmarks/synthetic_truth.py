@@ -93,8 +93,8 @@ def _speed_increments(table) -> dict:
         true_gap.append(inc - (g["a_mean"] + g["residual"]).to_numpy()[:-1])
         record_gap.append(inc - g["a"].to_numpy()[:-1])
     rms = lambda parts: float(np.sqrt(np.mean(np.concatenate(parts) ** 2)))  # noqa: E731
-    return {"rms_to_true_acceleration": round(rms(true_gap), 4), "rms_to_recorded_acceleration": round(rms(record_gap), 4),
-            "nugget": table.info["truth"].get("nugget")}
+    return {"rms_to_true_acceleration": round(rms(true_gap), 4),
+            "rms_to_recorded_acceleration": round(rms(record_gap), 4), "nugget": table.info["truth"].get("nugget")}
 
 
 def main() -> None:
