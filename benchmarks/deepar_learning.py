@@ -29,7 +29,11 @@ after each hidden layer) and ``mlp+delay1`` (the MLP on the current context alon
     cd benchmarks && ../.venv/bin/python deepar_learning.py --data smooth
     cd benchmarks && ../.venv/bin/python deepar_learning.py --data fhwa-hv --seeds 0 1 2 --variants shipped output mlp
 
-On the smooth truth each fit runs ``--epochs`` (6); on a bundled set the spec's early stopping decides.
+Every variant is fitted as the shipped specs are (the multi-state likelihood, 16 spans per optimiser step),
+on the smooth truth with speed and position noise of 0.01 (which that likelihood needs) for ``--epochs``
+(30); ``--paper`` fits the paper's acceleration-only likelihood with one span per step instead, on the
+smooth truth without that noise for 6 epochs (the figures of the diagnosis in
+``docs/results/deepar-learning.md``). On a bundled set the spec's early stopping decides.
 """
 
 from __future__ import annotations
@@ -54,15 +58,16 @@ DRAWS = 16
 DROPOUT = 0.1
 
 
-def _table(data: str):
+def _table(data: str, paper: bool):
     from bayes_cf.data import load
     from bayes_cf.demo import SPLIT
 
     if data == "smooth":
         from bayes_cf.dynamics.synthetic import Residual, simulate_truth
 
+        noise = 0.0 if paper else 0.01
         table = simulate_truth(n_pairs=16, duration=300.0, residual=Residual("se", lengthscale=1.5, sigma=0.3),
-                               nugget=0.02, stop_and_go=0.5, seed=11)
+                               nugget=0.02, stop_and_go=0.5, seed=11, speed_noise=noise, position_noise=noise)
         return table, {"n_test": 2, "min_test_duration": 50.0, "val_fraction": 0.3}
     return load(data), SPLIT
 
@@ -74,7 +79,7 @@ def _variant(text: str) -> str:
     return text
 
 
-def _specs(variant: str, residual: str, split: dict, epochs):
+def _specs(variant: str, residual: str, split: dict, epochs, paper: bool):
     from bayes_cf.specs import load_inference_spec, load_model_spec
 
     parts = set(variant.split("+"))
@@ -87,6 +92,8 @@ def _specs(variant: str, residual: str, split: dict, epochs):
     if "delay1" in parts:  # the MLP on the current context alone: no window to difference the speeds in
         opts["delay"] = 1
     spec = replace(spec, mean_options=opts)
+    if paper:
+        spec = replace(spec, likelihood="accel", segments=replace(spec.segments, per_step=1))
     inf = load_inference_spec("map")
     ms = {}
     if "lr1e-2" in parts:
@@ -175,14 +182,14 @@ def _epoch_stats(model, probe) -> dict:
 
 
 def run_one(job) -> dict:
-    data, variant, residual, seed, epochs = job
+    data, variant, residual, seed, epochs, paper = job
     import torch
 
     torch.set_num_threads(1)
     import bayes_cf.fitting.map as fm
 
-    table, split = _table(data)
-    spec, inf, parts = _specs(variant, residual, split, epochs)
+    table, split = _table(data, paper)
+    spec, inf, parts = _specs(variant, residual, split, epochs, paper)
     steps, epochs_seen, probe = [], [], {}
     real_clip = torch.nn.utils.clip_grad_norm_
     build = fm._model_and_optimiser
@@ -237,7 +244,8 @@ def run_one(job) -> dict:
     diag = result.mean_diagnostics.get("validation", result.mean_diagnostics["train"])
     med = {f"grad_{k}_median": float(np.median([s[k] for s in steps]))
            for k in ("body", "head_mean", "head_scales", "physical", "total")}
-    return {"data": data, "variant": variant, "residual": residual, "seed": seed, "epochs": len(result.history),
+    return {"data": data, "variant": variant, "residual": residual, "seed": seed, "likelihood": spec.likelihood,
+            "spans_per_step": result.segments["batch_size"], "epochs": len(result.history),
             "best_epoch": result.best_epoch, "best_val_nll": min(h["val_nll"] for h in result.history),
             "explained_variance": diag["explained_variance"], "spread_ratio": diag["spread_ratio"],
             "degenerate_kind": diag.get("degenerate_kind"),
@@ -256,11 +264,14 @@ def main():
     ap.add_argument("--residuals", nargs="+", default=["gibbs"], choices=RESIDUALS)
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--epochs", type=int, default=None,
-                    help="epochs per fit (default: 6 on the smooth truth, the spec's early stopping otherwise)")
+                    help="epochs per fit (default on the smooth truth: 30, with --paper 6; the spec's early "
+                         "stopping otherwise)")
+    ap.add_argument("--paper", action="store_true",
+                    help="the paper's acceleration-only likelihood and one span per optimiser step for every variant")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
-    epochs = a.epochs if a.epochs is not None else (6 if a.data == "smooth" else None)
-    jobs = [(a.data, v, r, s, epochs) for s in a.seeds for r in a.residuals for v in a.variants]
+    epochs = a.epochs if a.epochs is not None else ((6 if a.paper else 30) if a.data == "smooth" else None)
+    jobs = [(a.data, v, r, s, epochs, a.paper) for s in a.seeds for r in a.residuals for v in a.variants]
     with ProcessPoolExecutor(a.workers) as pool:
         for rec in pool.map(run_one, jobs):
             emit(**rec)

@@ -2,11 +2,12 @@
 acceleration-only likelihood offers a network.
 
 The truth's mean is the IDM and its residual a smooth SE process (l = 1.5 s, sigma 0.3 m/s^2) with a nugget
-of 0.02 m/s^2, stop-and-go leaders included. Under the paper's one-step likelihood the shipped DeepAR + Gibbs
-and MLP + Gibbs must reach validation NLLs within ``NLL_TOLERANCE`` nats per step of each other and both
-explain most of the true mean's variance teacher-forced. With dropout on the LSTM's output
-(``dropout_at = "output"``) DeepAR's mean learns far less on this truth (and stays constant on the bundled
-records): the same test on that variant shows the criterion tells the two apart.
+of 0.02 m/s^2, speed and position noise of 0.01 and stop-and-go leaders. Fitted as shipped (the multi-state
+likelihood, 16 spans per optimiser step, the MAP spec's settings), DeepAR + Gibbs and MLP + Gibbs must reach
+validation NLLs within ``NLL_TOLERANCE`` nats per step of each other and both explain most of the true mean's
+variance teacher-forced. With dropout on the LSTM's output (``dropout_at = "output"``) DeepAR's mean learns
+far less on this truth (and stays constant on the bundled records): the same test on that variant shows the
+criterion tells the two apart.
 
 The likelihood test needs no fit: the speeds in a mean's context are the integral of the follower's latent
 acceleration, so their last increment shows the residual of the step before. Under the acceleration-only
@@ -27,21 +28,23 @@ from bayes_cf.fitting.map import fit_map
 from bayes_cf.means import MeanOutput
 from bayes_cf.specs import load_inference_spec, load_model_spec
 
-#: Nats per step between the two means' best validation NLLs (measured: 0.004-0.021 over three seeds of the
-#: fit; the output-dropout variant is 0.12-0.20 behind the MLP)
+#: Nats per step between the two means' best validation NLLs (measured: 0.001-0.007 over three seeds of the
+#: fit; the output-dropout variant is 0.15-0.24 behind the MLP)
 NLL_TOLERANCE = 0.05
 #: Share of the true mean's variance each mean explains on the validation pairs (measured: DeepAR
-#: 0.863-0.864, MLP 0.86-0.94; the output-dropout variant 0.36-0.45)
+#: 0.81-0.91, MLP 0.84-0.95; the output-dropout variant 0.47-0.53)
 MOST = 0.75
-EPOCHS = 6
-#: Speed (m/s) and position (m) noise of the likelihood test's truth, which the multi-state likelihood needs
+#: Epochs of each fit, each about 7 optimiser steps of 16 spans
+EPOCHS = 30
+#: Speed (m/s) and position (m) noise of the truths, which the multi-state likelihood needs
 OBSERVATION_NOISE = 0.01
 
 
 @pytest.fixture(scope="module")
 def smooth_truth():
     return simulate_truth(n_pairs=16, duration=300.0, residual=Residual("se", lengthscale=1.5, sigma=0.3),
-                          nugget=0.02, stop_and_go=0.5, seed=11)
+                          nugget=0.02, stop_and_go=0.5, seed=11, speed_noise=OBSERVATION_NOISE,
+                          position_noise=OBSERVATION_NOISE)
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +55,8 @@ def map_spec():
 
 def _fit(spec, map_spec, table):
     result = fit_map(spec, map_spec, table, seed=0, max_epochs=EPOCHS, quiet=True)
+    assert (result.segments["batch_size"], result.segments["batch_size_from"]) == (spec.segments.per_step,
+                                                                                 "model spec")
     diag = result.mean_diagnostics["validation"]
     return min(h["val_nll"] for h in result.history), diag["truth"]["explained_true_mean"], diag
 
@@ -64,6 +69,7 @@ def mlp(smooth_truth, map_spec):
 def test_the_shipped_deepar_learns_the_mean_the_mlp_learns(smooth_truth, map_spec, mlp):
     spec = load_model_spec("deepar-gibbs")
     assert spec.mean_options["dropout_at"] == "layers" and spec.mean_options["dropout"] == 0.1
+    assert spec.likelihood == "multistate" and spec.segments.per_step == 16
     nll, explained, diag = _fit(spec, map_spec, smooth_truth)
     mlp_nll, mlp_explained, _ = mlp
     assert abs(nll - mlp_nll) <= NLL_TOLERANCE, (nll, mlp_nll)

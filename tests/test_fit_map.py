@@ -181,7 +181,7 @@ def test_training_unit_min_steps_and_step_counts(fhwa, tmp_path):
                                    "split": {"n_test": 10}})
     r = fit_map(spec, inf, fhwa, out_dir=tmp_path / "run", seed=0, quiet=True)
     n_segments = r.segments["train_segments"]
-    assert r.segments["batch_size"] == 1
+    assert (r.segments["batch_size"], r.segments["batch_size_from"]) == (1, "model spec")
     assert all(h["optimizer_steps"] == n_segments for h in r.history)        # one step per span
     assert r.history[-1]["optimizer_steps_total"] == 6 * n_segments == r.segments["optimizer_steps"]
     assert len(r.history) == 6 and r.stopped == "max epochs"                  # patience 1, but min_steps not met
@@ -190,6 +190,28 @@ def test_training_unit_min_steps_and_step_counts(fhwa, tmp_path):
     early = replace(inf, map=replace(inf.map, min_steps=1))
     r2 = fit_map(spec, early, fhwa, seed=0, quiet=True)
     assert r2.stopped == "early stopping" or len(r2.history) == 6
+
+
+def test_spans_per_step_are_the_model_specs_unless_the_inference_spec_sets_them(fhwa):
+    """``[segments] per_step`` where the inference spec's batch_size is 0; a batch_size of its own wins; the
+    same spans per step from either spec give the same fit to the bit; fit.json-bound records say which."""
+    spec = load_model_spec(MODELS_DIR / "idm-white.toml")
+    spec = replace(spec, segments=replace(spec.segments, per_step=4))
+    inf = InferenceSpec.from_dict({"method": "map", "map": {"max_epochs": 1, "min_steps": 0}, "split": {"n_test": 10}})
+    assert inf.map.batch_size == 0
+    by_model = fit_map(spec, inf, fhwa, seed=0, quiet=True)
+    assert (by_model.segments["batch_size"], by_model.segments["batch_size_from"]) == (4, "model spec")
+    n = by_model.segments["train_segments"]
+    assert n / 4 <= by_model.history[0]["optimizer_steps"] < n / 2
+    same = fit_map(replace(spec, segments=replace(spec.segments, per_step=1)),
+                   replace(inf, map=replace(inf.map, batch_size=4)), fhwa, seed=0, quiet=True)
+    assert same.segments["batch_size_from"] == "inference spec"
+    assert same.history[0]["optimizer_steps"] == by_model.history[0]["optimizer_steps"]
+    assert same.history[0]["val_nll"] == by_model.history[0]["val_nll"]
+    two = fit_map(spec, replace(inf, map=replace(inf.map, batch_size=2)), fhwa, seed=0, quiet=True)
+    assert (two.segments["batch_size"], two.segments["batch_size_from"]) == (2, "inference spec")
+    with pytest.raises(SpecError, match="per_step"):
+        ModelSpec.from_dict({**spec.to_dict(), "segments": {"per_step": 0}})
 
 
 def test_learning_rates_fall_on_plateaus(fhwa):

@@ -130,6 +130,7 @@ def test_markdown_twin_links_the_same_figures_and_marks_the_best(demo_report):
     assert re.search(r"\| speed step misses v \+ a dt by more than speed_tol \| 33 \|", records), records
     assert "idm-se" in records and 'noise_family = "student_t"' in records
     assert "multistate, t4" in md                         # the Student-t cells named as such in the cells table
+    assert "| spans per step |" in md
 
 
 def test_the_cells_table_says_what_chose_the_epoch():
@@ -146,6 +147,20 @@ def test_the_cells_table_says_what_chose_the_epoch():
                            rollout_weight=2.0)) == "0.5 x validation NLL + 2 x rollout term")
     assert _selection(rec(objective="closed_loop")) == "validation NLL + rollout term"  # a fit from before the keys
     assert _selection({"method": "nuts", "inference_spec": {"method": "nuts"}}) == "-"
+
+
+def test_the_cells_table_says_how_many_spans_each_optimiser_step_took():
+    from bayes_cf.reporting.build import _spans_per_step
+
+    def rec(batch_size=None, per_step=None, method="map"):
+        m = {} if batch_size is None else {"batch_size": batch_size}
+        seg = {} if per_step is None else {"per_step": per_step}
+        return {"method": method, "inference_spec": {"method": method, "map": m}, "model_spec": {"segments": seg}}
+
+    assert _spans_per_step(rec(batch_size=0, per_step=16)) == "16"     # the model spec's
+    assert _spans_per_step(rec(batch_size=4, per_step=16)) == "4"      # the inference spec's, for every model
+    assert _spans_per_step(rec()) == "1"                                # a record from before the keys
+    assert _spans_per_step(rec(method="nuts")) == "-"
 
 
 def test_report_of_a_single_map_fit(tmp_path):

@@ -4,7 +4,7 @@ import pytest
 
 from bayes_cf.cli import main
 from bayes_cf.errors import SpecError
-from bayes_cf.specs import INFERENCE_DIR, InferenceSpec, MEANS, MODELS_DIR, ModelSpec, RESIDUALS, load_inference_spec, load_model_spec
+from bayes_cf.specs import INFERENCE_DIR, InferenceSpec, MEANS, MODELS_DIR, ModelSpec, RESIDUALS, load_inference_spec, load_model_spec, shipped_specs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,7 +59,11 @@ def test_an_unknown_spec_name_lists_the_shipped_ones():
 def test_map_spec_has_the_papers_settings():
     s = load_inference_spec(INFERENCE_DIR / "map.toml")
     assert (s.map.lr, s.map.weight_decay, s.map.clip_norm, s.map.max_epochs) == (1e-3, 1e-3, 1.0, 500)
-    assert s.map.batch_size == 1 and s.map.min_steps >= 1000   # one span per optimiser step, as the paper
+    assert s.map.batch_size == 0 and s.map.min_steps >= 1000   # the spans per step are each model spec's
+    per_step = {n: load_model_spec(MODELS_DIR / f"{n}.toml").segments.per_step for n in shipped_specs("model")}
+    assert {n for n, k in per_step.items() if k != 1} == {f"{m}-{r}" for m in ("deepar", "mlp") for r in RESIDUALS}
+    assert {per_step["deepar-gibbs"], per_step["mlp-gibbs"]} == {16}   # the IDM and hybrid: one span, the paper's
+    assert load_inference_spec(INFERENCE_DIR / "map-closed-loop.toml").map.batch_size == 1
     assert s.split.test_selection == "random"
     assert InferenceSpec.from_dict(s.to_dict()) == s
 

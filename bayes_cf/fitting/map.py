@@ -4,10 +4,12 @@ The paper's settings by default (``inference/map.toml``): Adam, learning rate 1e
 the networks' weights (not on the IDM's physical parameters, the kernel's or the noise, which have their
 own learning rate ``physical_lr``, 1e-2 by default, since the paper gives none), gradient-norm
 clipping at 1, up to 500 epochs, early stopping on the validation NLL with the best parameters kept.
-Each optimiser step scores ``batch_size`` segments of one span length: one span of 256 consecutive steps
-by default, the paper's unit (several spans per step divide the number of steps by that many, and on
-small data the networks then never leave their initialisation). Early stopping cannot end a fit before
-``min_steps`` optimiser steps; the log records the steps of every epoch and in total.
+Each optimiser step scores a batch of spans of one length (:func:`spans_per_step`): the inference spec's
+``batch_size`` when it sets one, otherwise the model spec's ``[segments] per_step``, which is 1, the paper's
+unit of one span of 256 consecutive steps, for the IDM and 16 for the shipped networks (whose validation NLL
+under the multi-state likelihood swings by up to a nat per step between epochs with one span per step;
+docs/decisions/multistate-default.md). Early stopping cannot end a fit before ``min_steps`` optimiser steps;
+the log records the steps of every epoch and in total, ``fit.json`` the spans per step and which spec set it.
 
 ``lr_decay < 1`` lowers every learning rate by that factor each time ``lr_patience`` epochs have passed
 without a better criterion (a plateau schedule, as GluonTS's trainer and Keras's ``ReduceLROnPlateau``
@@ -40,7 +42,7 @@ import copy
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import pyro
@@ -59,7 +61,7 @@ from bayes_cf.provenance import atomic_torch_save, atomic_write_json, provenance
 from bayes_cf.runfolder import FIT_FORMAT, RunFolder
 from bayes_cf.specs import IDM_MEANS, InferenceSpec, ModelSpec
 
-__all__ = ["FitResult", "fit_map", "guard_run_folder", "load_fitted", "save_fitted", "segment_for"]
+__all__ = ["FitResult", "fit_map", "guard_run_folder", "load_fitted", "save_fitted", "segment_for", "spans_per_step"]
 FORMAT = 1
 #: Seed of the residual draws of the closed-loop term on the validation pairs (the same draws every epoch)
 VALIDATION_DRAWS_SEED = 0
@@ -347,6 +349,14 @@ def _start_lrs(ms) -> tuple[float, float]:
     return ms.lr, ms.physical_lr
 
 
+def spans_per_step(model_spec: ModelSpec, map_spec) -> tuple[int, str]:
+    """Spans per optimiser step and the spec that set them: the inference spec's ``[map] batch_size`` when
+    it is not 0 (one setting for every model of a grid), otherwise the model spec's ``[segments] per_step``."""
+    if map_spec.batch_size:
+        return map_spec.batch_size, "inference spec"
+    return model_spec.segments.per_step, "model spec"
+
+
 def _settings(inference_spec: InferenceSpec, max_epochs):
     if inference_spec.method != "map":
         raise SpecError("inference spec", f"fit_map needs method = 'map', got {inference_spec.method!r}",
@@ -516,6 +526,8 @@ def _check_glitches(model_spec, train, log, quiet: bool) -> dict | None:
 def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet, resume, callback,
              data_hash) -> FitResult:
     ms, max_epochs = _settings(inference_spec, max_epochs)
+    per_step, per_step_from = spans_per_step(model_spec, ms)
+    ms = replace(ms, batch_size=per_step)
     run = RunFolder(Path(out_dir)) if out_dir is not None else None
     split = split_for(inference_spec, data, seed)
     train_segs, train, val = _training_batches(model_spec, split, data.dt)
@@ -561,6 +573,7 @@ def _fit_map(model_spec, inference_spec, data, out_dir, seed, max_epochs, quiet,
                        data_hash=data_hash, seed=seed, out_dir=run.path if run is not None else None,
                        segments={"train_segments": train_segs.n_segments, "train_steps": train_segs.n_steps,
                                  "dropped": train_segs.dropped, "batch_size": ms.batch_size,
+                                 "batch_size_from": per_step_from,
                                  "optimizer_steps": state.opt_steps},
                        mean_diagnostics=_check_mean(model, split, model_spec.name, run, quiet),
                        data_checks=checks, noise=noise_summary(model, train))

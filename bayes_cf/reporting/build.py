@@ -622,6 +622,16 @@ def _selection(record: dict) -> str:
     return watched if w == 0 else f"{'' if w == 1 else f'{w:g} x '}validation NLL + {watched}"
 
 
+def _spans_per_step(record: dict) -> str:
+    """Spans per MAP optimiser step (:func:`bayes_cf.fitting.map.spans_per_step`: the inference spec's
+    ``batch_size``, or the model spec's ``[segments] per_step`` where that is 0); ``-`` for other methods."""
+    inf = record.get("inference_spec") or {}
+    if inf.get("method", record.get("method")) != "map":
+        return "-"
+    n = int((inf.get("map") or {}).get("batch_size", 1))
+    return str(n or int(((record.get("model_spec") or {}).get("segments") or {}).get("per_step", 1)))
+
+
 def _likelihood(record: dict) -> str:
     """The likelihood a cell's model was fitted under (``multistate`` or the paper's ``accel``, with ``t<nu>``
     after it for Student-t noise; ``-`` for the oracle, which is not fitted)."""
@@ -718,7 +728,7 @@ def _cells_section(rep: Report, records: list, skipped: list):
         w = r.get("wall_seconds", {})
         rows.append({"cell": r.get("name"), "status": r.get("status"), "attempts": r.get("attempts"),
                      "objective": _objective(r), "epoch chosen by": _selection(r), "likelihood": _likelihood(r),
-                     "training data (h)": _fmt(r.get("train_hours")),
+                     "spans per step": _spans_per_step(r), "training data (h)": _fmt(r.get("train_hours")),
                      "fit (s)": _fmt(w.get("fit")), "evaluate (s)": _fmt(w.get("evaluate")),
                      "figures + platoon (s)": _fmt(w.get("figures_and_platoon")), "total (s)": _fmt(w.get("total")),
                      "code": code_label(r), "error": r.get("error", "")})

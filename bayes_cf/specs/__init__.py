@@ -32,7 +32,8 @@ Model spec (``<mean>-<residual>.toml``)::
     [residual_init]              # lengthscale (s), sigma (m/s^2): starting values
     [noise]                      # sigma_0 (m/s^2); for multistate also sigma_v (m/s), sigma_p (m); for
                                  # student_t nu (degrees of freedom, fixed) and weight_iterations
-    [segments]                   # length, warmup, min_span (steps)
+    [segments]                   # length, warmup, min_span (steps); per_step: spans per MAP optimiser step
+                                 # where the inference spec's batch_size is 0 (its default)
     [priors]                     # the Bayesian methods' priors, per parameter (v0, T, s0, a, b, lengthscale,
                                  # sigma, sigma_0, sigma_v, sigma_p): [median, log_sd] (log-normal), a number
                                  # (fixed at it, by every method), or {family = "lognormal" | "fixed", ...}
@@ -113,6 +114,7 @@ class SegmentSpec:
     length: int = 256
     warmup: int = 10
     min_span: int = 10
+    per_step: int = 1   # spans per MAP optimiser step unless the inference spec's batch_size sets it (1: the paper)
 
 
 @dataclass(frozen=True)
@@ -218,7 +220,7 @@ class MapSpec:
     clip_norm: float = 1.0
     max_epochs: int = 500
     patience: int = 20
-    batch_size: int = 1      # spans per optimiser step: 1, the paper's unit (one span of consecutive steps)
+    batch_size: int = 0      # spans per optimiser step for every model; 0: each model spec's [segments] per_step
     min_steps: int = 2000    # optimiser steps before early stopping may end a fit
     objective: str = "likelihood"  # likelihood (the paper: teacher-forced one-step) | closed_loop (plus free-running)
     rollout_weight: float = 1.0    # closed_loop: weight of the free-running term against the NLL per step
@@ -482,6 +484,8 @@ def _model_from_table(t: dict, origin: str) -> ModelSpec:
     seg = _section(SegmentSpec, t.get("segments"), origin, "segments")
     if seg.length < 2 or seg.min_span < 2 or seg.min_span > seg.length:
         raise SpecError(origin, "need 2 <= min_span <= length", key="segments")
+    if not 1 <= seg.per_step <= 100_000:
+        raise SpecError(origin, f"must be between 1 and 100,000, got {seg.per_step}", key="segments.per_step")
     if mean in ("mlp", "hybrid") and seg.warmup < opts["delay"] - 1:
         raise SpecError(origin, f"the MLP's delay embedding of {opts['delay']} steps needs a warm-up of at least "
                         f"{opts['delay'] - 1}", key="segments.warmup")
@@ -628,8 +632,11 @@ def _inference_from_table(t: dict, origin: str) -> InferenceSpec:
     for k in ("rollout_horizon", "rollout_every", "rollout_v_scale", "rollout_s_scale"):
         if not getattr(spec.map, k) > 0:
             raise SpecError(origin, f"must be positive, got {getattr(spec.map, k)}", key=f"map.{k}")
-    if spec.map.batch_size < 1 or spec.map.max_epochs < 1 or spec.map.patience < 1 or spec.map.lr_patience < 1:
-        raise SpecError(origin, "batch_size, max_epochs, patience and lr_patience must be at least 1", key="map")
+    if spec.map.max_epochs < 1 or spec.map.patience < 1 or spec.map.lr_patience < 1:
+        raise SpecError(origin, "max_epochs, patience and lr_patience must be at least 1", key="map")
+    if not 0 <= spec.map.batch_size <= 100_000:
+        raise SpecError(origin, f"must be 0 (each model spec's [segments] per_step) or between 1 and 100,000, got "
+                        f"{spec.map.batch_size}", key="map.batch_size")
     if not 0 < spec.map.lr_decay <= 1:
         raise SpecError(origin, f"must be in (0, 1], got {spec.map.lr_decay}", key="map.lr_decay")
     if not 0 < spec.map.min_lr_factor <= 1:
