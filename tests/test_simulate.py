@@ -122,13 +122,20 @@ def test_same_seed_same_rollouts_and_outcomes_counted(fhwa):
     assert d.starts.equals(a.starts)
 
 
-def test_chunks_and_threads_do_not_change_the_rollouts(fhwa):
+def test_chunks_and_threads_change_the_rollouts_only_by_rounding(fhwa):
+    """The random numbers are drawn up front, so the same settings give the same rollouts to the bit, and the
+    chunk size and the threads change only the batch shapes and the thread counts of the float32 network and
+    kernel operations, which the CPU kernels may round differently (measured: at most 7e-5 in m/s^2, m/s or m
+    after 10 s; a random-number or state mix-up between chunks would move the rollouts by tenths)."""
     r = _fit("deepar-gibbs", fhwa)
     test = fhwa.subset(r.split["test"][:2])
     one = simulate_rollouts(r.model, test, samples=7, seed=3, chunk=10 ** 6, workers=1)
-    many = simulate_rollouts(r.model, test, samples=7, seed=3, chunk=7, workers=2)
+    again = simulate_rollouts(r.model, test, samples=7, seed=3, chunk=10 ** 6, workers=1)
+    others = [simulate_rollouts(r.model, test, samples=7, seed=3, chunk=7, workers=w) for w in (1, 2)]
     for k in ("a", "v", "s"):
-        assert np.array_equal(one.sim[k], many.sim[k])
+        assert np.array_equal(one.sim[k], again.sim[k])
+        for other in others:
+            np.testing.assert_allclose(other.sim[k], one.sim[k], rtol=0, atol=1e-3)
 
 
 def test_posterior_draws_per_rollout(fhwa):

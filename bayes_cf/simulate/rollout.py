@@ -218,13 +218,15 @@ def simulate_rollouts(model, table: PairTable, samples: int = 200, horizon: floa
     keep_scales : bool
         Record the mean model's ``l`` and ``sigma`` along the rollouts.
     chunk : int
-        Rollouts advanced together at most; they are independent, so the result does not depend on it
-        (all random numbers are drawn up front), but chunks that fit the allocator's and the caches' sizes
-        run faster than one huge batch.
+        Rollouts advanced together at most; they are independent and all random numbers are drawn up
+        front, so the result depends on it only through the rounding of float32 operations over batches of
+        another shape (a few 1e-5 after 10 s); chunks that fit the allocator's and the caches' sizes run
+        faster than one huge batch.
     workers : int, optional
         Threads advancing chunks at the same time (the many small tensor operations of a step do not
-        use several cores on their own); default two where torch has two or more threads. The result
-        does not depend on it.
+        use several cores on their own); default two where torch has two or more threads. Like ``chunk``,
+        it changes the result only through the rounding of float32 operations (each chunk then runs on one
+        thread instead of torch's team).
     conditioning : {"exact", "paper"}
         The noise of the window's simulated slots: a jitter (``exact``: every draw is a draw of the fitted
         process given the noisy record) or the nugget (``paper``, Algorithm 1 as printed).
@@ -405,7 +407,8 @@ class _RolloutArrays:
 
 def _run_chunks(work, spans: list, workers: int | None) -> None:
     """``work(span)`` for every chunk, on ``workers`` threads (default two where torch has two or more); chunks
-    are independent and their random numbers drawn up front, so the result does not depend on it. Each chunk
+    are independent and their random numbers drawn up front, so the threads change the result only
+    through the rounding of float32 operations. Each chunk
     runs in a copy of the caller's context, so :mod:`bayes_cf.settings` blocks hold in the pool's threads."""
     if workers is None:
         workers = 2 if torch.get_num_threads() >= 2 else 1
