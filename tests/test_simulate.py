@@ -126,7 +126,8 @@ def test_chunks_and_threads_change_the_rollouts_only_by_rounding(fhwa):
     """The random numbers are drawn up front, so the same settings give the same rollouts to the bit, and the
     chunk size and the threads change only the batch shapes and the thread counts of the float32 network and
     kernel operations, which the CPU kernels may round differently (measured: at most 7e-5 in m/s^2, m/s or m
-    after 10 s; a random-number or state mix-up between chunks would move the rollouts by tenths)."""
+    after 10 s; a random-number or state mix-up between chunks would move them by the size of the residual's
+    draws, whose sigma starts at 0.3 m/s^2)."""
     r = _fit("deepar-gibbs", fhwa)
     test = fhwa.subset(r.split["test"][:2])
     one = simulate_rollouts(r.model, test, samples=7, seed=3, chunk=10 ** 6, workers=1)

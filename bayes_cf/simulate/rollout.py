@@ -408,8 +408,8 @@ class _RolloutArrays:
 def _run_chunks(work, spans: list, workers: int | None) -> None:
     """``work(span)`` for every chunk, on ``workers`` threads (default two where torch has two or more); chunks
     are independent and their random numbers drawn up front, so the threads change the result only
-    through the rounding of float32 operations. Each chunk
-    runs in a copy of the caller's context, so :mod:`bayes_cf.settings` blocks hold in the pool's threads."""
+    through the rounding of float32 operations. Each chunk runs in a copy of the caller's context, so
+    :mod:`bayes_cf.settings` blocks hold in the pool's threads."""
     if workers is None:
         workers = 2 if torch.get_num_threads() >= 2 else 1
     n_workers = max(1, min(int(workers), len(spans)))
