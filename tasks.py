@@ -7,8 +7,9 @@
 
 Each creates (or reuses) a virtual environment in ``.venv`` beside this file, installs ``torch==2.13.0``
 first when torch is absent (any other torch request would pull a multi-GB CUDA build), then installs
-this project with its ``test`` and ``docs`` extras (one environment for all three: the test suite builds
-the documentation too, in ``tests/test_docs.py``). The install is skipped when ``pyproject.toml`` has not
+this project with its ``test``, ``docs`` and ``sumo`` extras (one environment for all three commands: the
+test suite builds the documentation too, in ``tests/test_docs.py``, and drives Eclipse SUMO in
+``tests/test_sumo.py``). The install is skipped when ``pyproject.toml`` has not
 changed since the last one. ``test`` also installs Debian's chromium, when it is missing and this runs as
 root, for the report's browser test. ``docs`` builds offline with warnings as errors. Only the standard
 library is used here.
@@ -26,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 TORCH = "torch==2.13.0"
-EXTRAS = "test,docs"
+EXTRAS = "test,docs,sumo"
 #: ``python3 tasks.py docs``: the same build as ``tests/test_docs.py``, warnings as errors
 DOCS = ["-m", "sphinx", "-W", "--keep-going", "-b", "html", "docs", "docs/_build/html"]
 

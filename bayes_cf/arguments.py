@@ -71,6 +71,7 @@ RULES = {
     "folds": _folds,
     "fraction": lambda v: _float(v, "train fraction", 0.0, strict=True, high=1.0),
     "tolerance": lambda v: _float(v, "tolerance", 0.0, strict=True, high=1e6),
+    "share": lambda v: _float(v, "share", 0.0, strict=False, high=1.0),
 }
 
 

@@ -198,7 +198,8 @@ def _cmd_ablate(args) -> int:
     table = _load_source(args)
     protocol = Protocol(samples=args.samples, horizon=args.horizon, platoon_vehicles=args.platoon_vehicles,
                         platoon_duration=args.platoon_duration, conditioning=args.conditioning,
-                        decompose=args.decompose, observed="latent" if args.latent else "record")
+                        decompose=args.decompose, observed="latent" if args.latent else "record",
+                        sumo=args.sumo or "", sumo_duration=args.sumo_duration)
     result = run_grid(cells, table, args.out, protocol, scheduler=args.scheduler, workers=args.workers,
                       quiet=args.quiet, skipped=skipped, overwrite=args.overwrite, force=args.force)
     if len(result.scores):
@@ -304,6 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     _report_parser(sub)
     _compare_parser(sub)
     _demo_parser(sub)
+    _sumo_parser(sub)
     return parser
 
 
@@ -460,6 +462,11 @@ def _ablate_parser(sub) -> None:
                     help="followers in each cell's platoon (default 20)")
     ab.add_argument("--platoon-duration", type=_rule("duration"), default=300.0, metavar="SECONDS",
                     help="seconds of each cell's platoon (default 300)")
+    ab.add_argument("--sumo", choices=("ring", "platoon", "merge"),
+                    help="also drive this SUMO scenario with each cell's model, beside SUMO's own models (needs the "
+                         "extra bayes_cf[sumo]; see bayes-cf sumo --help)")
+    ab.add_argument("--sumo-duration", type=_rule("duration"), default=300.0, metavar="SECONDS",
+                    help="seconds of each cell's SUMO scenario (default 300)")
     ab.set_defaults(func=_cmd_ablate)
 
 
@@ -498,6 +505,68 @@ def _compare_parser(sub) -> None:
     cp.add_argument("--state", nargs="+", default=["v", "s"], metavar="STATE", help="a, v, s (default v s)")
     cp.add_argument("--json", action="store_true", help="print the table as JSON records")
     cp.set_defaults(func=_cmd_compare)
+
+
+def _cmd_sumo(args) -> int:
+    from bayes_cf.sumo.study import sumo_study
+
+    summary = sumo_study(args.run_dir, args.scenario, args.out, vehicles=args.vehicles, duration=args.duration,
+                         share=args.share, seed=args.seed, engine=args.engine, gui=args.gui, overwrite=args.overwrite,
+                         quiet=getattr(args, "quiet", False), baselines=not args.no_baselines)
+    keys = ("scenario", "vehicles", "model_vehicles", "collisions", "contacts", "sumo_collision_events",
+            "sumo_emergency_braking", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude_kmh",
+            "wave_speed_kmh", "last_vehicle_amplification", "throughput_veh_per_h")
+    print(json.dumps({"out": str(args.out), **{k: summary[k] for k in keys if k in summary},
+                      "baselines": summary.get("baselines", {})}, default=str))
+    return 0
+
+
+def _cmd_sumo_export(args) -> int:
+    from bayes_cf.sumo.study import export_vtypes
+
+    path = export_vtypes(args.run_dir, args.out, n=args.draws, seed=args.seed)
+    print(json.dumps({"out": str(path), "vehicle_types": args.draws}))
+    return 0
+
+
+def _sumo_parser(sub) -> None:
+    """``bayes-cf sumo`` and ``bayes-cf sumo-export`` (the optional extra ``bayes_cf[sumo]``)."""
+    sp = sub.add_parser("sumo", help="drive vehicles in a SUMO scenario with a fitted model",
+                        description="A fitted model drives the vehicles of a SUMO scenario built at run time "
+                                    "(ring: a single-lane ring road, by default 22 vehicles on 230 m; platoon: "
+                                    "the project's platoon behind a trapezoidal leader, by default 100 vehicles "
+                                    "for 1,000 s; merge: a two-lane road with an on-ramp, a share of the vehicles "
+                                    "driven by the model and the rest by SUMO's IDM). Writes SUMO's fcd.xml, "
+                                    "trajectories.parquet, summary.json (collisions, emergency braking, minimum "
+                                    "gap, time-to-collision share, wave speed, oscillation amplitude, "
+                                    "amplification, throughput) with the baselines beside it, and figures. "
+                                    "Needs the extra: pip install 'bayes_cf[sumo]'.")
+    sp.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by bayes-cf fit (or a grid cell's)")
+    sp.add_argument("--scenario", required=True, choices=("ring", "platoon", "merge"))
+    sp.add_argument("--vehicles", type=_rule("vehicles"), metavar="N",
+                    help="vehicles (ring: default 22; platoon: followers, default 100; not for merge)")
+    sp.add_argument("--duration", type=_rule("duration"), metavar="S",
+                    help="seconds simulated (default 600; platoon 1000)")
+    sp.add_argument("--share", type=_rule("share"), metavar="F",
+                    help="merge only: the share of vehicles the model drives, 0 to 1 (default 0.5)")
+    sp.add_argument("--seed", type=_rule("seed"), default=0, help="seed of the residual draws and the scenario")
+    sp.add_argument("--engine", choices=("libsumo", "traci"), default="libsumo",
+                    help="SUMO in this process (libsumo, default) or as a process on a socket (traci)")
+    sp.add_argument("--gui", action="store_true", help="watch in sumo-gui (implies --engine traci)")
+    sp.add_argument("--no-baselines", action="store_true",
+                    help="leave out the baselines (SUMO's IDM, EIDM and Krauss on the ring; the project's platoon)")
+    sp.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    sp.add_argument("--overwrite", action="store_true", help="replace a finished run of other settings in --out")
+    sp.set_defaults(func=_cmd_sumo)
+    ex = sub.add_parser("sumo-export", help="write a Bayesian IDM posterior as a SUMO vTypeDistribution",
+                        description="Draws of a NUTS or SVI fit of the IDM mean (pooled: posterior draws; "
+                                    "hierarchical: new drivers of the population) as a SUMO additional file with "
+                                    "one vTypeDistribution of IDM vehicle types, for SUMO without bayes_cf.")
+    ex.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by bayes-cf fit with NUTS or SVI")
+    ex.add_argument("--out", required=True, metavar="FILE", help="the additional file, e.g. vtypes.add.xml")
+    ex.add_argument("--draws", type=_rule("vehicles"), default=100, metavar="N", help="vehicle types (default 100)")
+    ex.add_argument("--seed", type=_rule("seed"), default=0, help="seed of the choice of draws")
+    ex.set_defaults(func=_cmd_sumo_export)
 
 
 def _demo_parser(sub) -> None:

@@ -602,6 +602,7 @@ class CellFolder(_Folder):
     PLATOON = "platoon.npz"
     STRING_STABILITY = "platoon_string_stability.csv"
     CONTEXT_SCALES = "context_scales.parquet"
+    SUMO = "sumo"
 
     record = _File(RECORD)
     log = _File(LOG)
@@ -614,6 +615,7 @@ class CellFolder(_Folder):
     platoon = _File(PLATOON)
     string_stability = _File(STRING_STABILITY)
     context_scales = _File(CONTEXT_SCALES)
+    sumo = _File(SUMO)
 
     def read_record(self) -> dict:
         """The cell's record, or ``{}`` where there is none yet or it cannot be read (the cell then reruns)."""
@@ -668,5 +670,6 @@ _MARKERS = {
     "evaluation folder": set(EvalFolder.OUTPUTS),
     "grid folder": {GridFolder.CELLS, GridFolder.GRID, GridFolder.LOG, GridFolder.DEMO, GridFolder.SCORES,
                     GridFolder.SUMMARY},
+    "SUMO run folder": {"sumo.json"},   # bayes_cf.sumo.study: the settings of a run, written before SUMO starts
 }
 _ALL_MARKERS = set().union(*_MARKERS.values())

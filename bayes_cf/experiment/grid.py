@@ -65,7 +65,9 @@ class Protocol:
     ``decompose`` also scores each model with the residual unconditioned and off. ``a_min`` and ``a_max``
     bound the applied acceleration of every simulated follower (m/s^2; hits are counted). ``observed`` is what
     the scores and calibration compare with the record: draws of the record (``record``, the default: the
-    simulated states plus the fitted observation noise) or the latent states (``latent``).
+    simulated states plus the fitted observation noise) or the latent states (``latent``). ``sumo`` names a
+    SUMO scenario (``ring``, ``platoon`` or ``merge``; empty: none) each cell's model drives for
+    ``sumo_duration`` seconds (:func:`bayes_cf.sumo.study.sumo_study`, in the cell's ``sumo/`` folder).
     """
 
     samples: int = 200
@@ -79,6 +81,8 @@ class Protocol:
     a_min: float = -9.0
     a_max: float = 5.0
     observed: str = "record"
+    sumo: str = ""
+    sumo_duration: float = 300.0
 
     @property
     def limits(self):
@@ -105,11 +109,24 @@ class Protocol:
                 RULES[rule](getattr(self, key))
             except ValueError as exc:
                 raise SpecError("protocol", str(exc), key=key) from None
+        from bayes_cf.sumo.scenarios import SCENARIOS
+
+        if self.sumo not in ("", *SCENARIOS):
+            raise SpecError("protocol", f"must be one of {', '.join(SCENARIOS)} (or empty), got {self.sumo!r}",
+                            key="sumo")
+        try:
+            RULES["duration"](self.sumo_duration)
+        except ValueError as exc:
+            raise SpecError("protocol", str(exc), key="sumo_duration") from None
         if not (float(self.a_min) < 0 < float(self.a_max)):
             raise SpecError("protocol", f"need a_min < 0 < a_max, got {self.a_min} and {self.a_max}", key="a_min")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not self.sumo:   # a grid without SUMO keeps the cell keys it had before the option existed
+            d.pop("sumo")
+            d.pop("sumo_duration")
+        return d
 
 
 @dataclass(frozen=True)
@@ -320,6 +337,8 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         if not cell.fold:  # one model's figures and platoon once, from its first fold under cross-validation
             _timed(record, "figures_and_platoon", note, lambda: _figures_cell(cell, table, cf, protocol, fitted,
                                                                               record))
+            if protocol.sumo:
+                _timed(record, "sumo", note, lambda: _sumo_cell(cell, cf, protocol, record))
         atomic_write_parquet(cf.calibration, cal)
         atomic_write_parquet(cf.scores, scores)
         record["status"] = "done"
@@ -430,6 +449,23 @@ def _figures_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protoc
     atomic_write_npz(cf.platoon, plat)
     atomic_write_text(cf.string_stability, ss.to_csv(index=False))
     record["platoon"] = info
+
+
+#: What a cell's record keeps of its SUMO run's summary (``summary.json`` in its ``sumo/`` folder has it all).
+SUMO_KEYS = ("scenario", "vehicles", "model_vehicles", "collisions", "contacts", "sumo_collision_events",
+             "sumo_emergency_braking", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude",
+             "oscillation_amplitude_kmh", "wave_speed_kmh", "last_vehicle_amplification", "throughput_veh_per_h",
+             "baselines")
+
+
+def _sumo_cell(cell: Cell, cf: CellFolder, protocol: Protocol, record: dict) -> None:
+    """The cell's model in the protocol's SUMO scenario (defaults of :func:`bayes_cf.sumo.study.sumo_study`
+    for the vehicles and the merge's share), its measures into the cell's record."""
+    from bayes_cf.sumo.study import sumo_study
+
+    summary = sumo_study(cf.run.path, protocol.sumo, cf.sumo, duration=protocol.sumo_duration, seed=cell.seed,
+                         quiet=True, overwrite=True)
+    record["sumo"] = {k: summary[k] for k in SUMO_KEYS if k in summary}
 
 
 @dataclass
@@ -561,6 +597,12 @@ def run_grid(cells: list[Cell], data: PairTable, out, protocol: Protocol = Proto
     if oracle:
         extra, note = oracle_status(cells, data)
         cells = extra + list(cells)
+    if protocol.sumo:
+        from bayes_cf.sumo.engine import SumoMissing, sumo_version
+
+        if sumo_version() is None:
+            raise SumoMissing("the grid's SUMO scenario needs SUMO: install the optional extra: "
+                              "pip install 'bayes_cf[sumo]'")
     with locked(ensure_folder(out), "grid folder"):
         return _run_grid(cells, data, Path(out), protocol, scheduler, workers, quiet, skipped, overwrite, note)
 
@@ -616,7 +658,7 @@ def _run_grid(cells, data, out, protocol, scheduler, workers, quiet, skipped, ov
 #: What a cell writes (removed together when the cell is recomputed); its log is kept and appended to.
 CELL_OUTPUTS = (CellFolder.RECORD, CellFolder.RUN, CellFolder.EVAL, CellFolder.SCORES, CellFolder.CALIBRATION,
                 CellFolder.LOG_SCORES, CellFolder.EXAMPLES, CellFolder.PLATOON, CellFolder.STRING_STABILITY,
-                CellFolder.CONTEXT_SCALES)
+                CellFolder.CONTEXT_SCALES, CellFolder.SUMO)
 
 
 def _check_done_files(cf: CellFolder) -> None:

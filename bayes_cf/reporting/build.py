@@ -422,6 +422,39 @@ def _cell_figures(rep: Report, root: Path, records: list):
         rep.table(pd.DataFrame(rows).set_index("cell"),
                   "every cell's platoon: an amplification above 1 means the leader's speed oscillation grows "
                   "along the platoon (string instability)")
+    _sumo_section(rep, done)
+
+
+def _sumo_section(rep: Report, done: list) -> None:
+    """Every cell's model in the grid's SUMO scenario, beside SUMO's own models on the same scenario."""
+    runs = [r for r in done if r.get("sumo")]
+    if not runs:
+        return
+    scenario = runs[0]["sumo"].get("scenario")
+    cols = {"collisions": "collisions", "contacts": "of them stopped contacts", "sumo_emergency_braking":
+            "SUMO emergency braking", "min_gap": "min gap (m)", "share_ttc_under_1_5s": "time with TTC < 1.5 s",
+            "mean_speed": "mean speed (m/s)"}
+    cols.update({"ring": {"oscillation_amplitude_kmh": "speed oscillation (km/h)",
+                          "wave_speed_kmh": "wave speed (km/h)"},
+                 "platoon": {"last_vehicle_amplification": "last follower's amplification"},
+                 "merge": {"throughput_veh_per_h": "throughput (veh/h)"}}.get(scenario, {}))
+    rows = [{"model": r["name"], **{label: _fmt(r["sumo"].get(k)) for k, label in cols.items()}} for r in runs]
+    for name, b in (runs[0]["sumo"].get("baselines") or {}).items():
+        rows.append({"model": f"{name} (baseline)", **{label: _fmt(b.get(k)) for k, label in cols.items()}})
+    rep.h(f"Inside SUMO: the {scenario}", 3)
+    text = {"ring": "22 vehicles on a 230 m single-lane ring from rest (the experiment of Sugiyama et al., 2008, whose "
+                    "jam travelled upstream at about 20 km/h, the vehicles stopping in it and leaving it at up to "
+                    "40 km/h); the baselines are SUMO's IDM, EIDM and Krauss with their default parameters on the "
+                    "same ring. A negative wave speed runs upstream.",
+            "platoon": "the cell's platoon inside SUMO, with the residual draws of the project's own platoon, which "
+                       "is the baseline: the two agree up to rounding where no vehicle collides.",
+            "merge": "a two-lane road with an on-ramp, half the vehicles the model's and half SUMO's IDM; the "
+                     "baseline is the same flows with SUMO's IDM alone."}.get(scenario, "")
+    rep.p("Each model drives the vehicles of a SUMO scenario (bayes-cf sumo; SUMO's lane changing, junctions and "
+          "collision detection on, its car-following off for them): " + text + " Collisions count the model's "
+          "vehicles stopped at a zero gap behind their leader and SUMO's own collisions. The cell's sumo/ folder "
+          "holds the trajectories, SUMO's FCD output and the figures.")
+    rep.table(pd.DataFrame(rows).set_index("model"), f"every cell's model in SUMO's {scenario}")
 
 
 def _speeds(info: dict) -> str:

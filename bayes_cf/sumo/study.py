@@ -1,0 +1,315 @@
+"""``bayes-cf sumo`` and ``bayes-cf sumo-export``: a fitted run folder in a SUMO scenario, its outputs and
+the baselines beside it.
+
+:func:`sumo_study` writes into its output folder
+
+- ``scenario/``: the network, routes and SUMO's own outputs (``fcd.xml``, the floating-car data of every
+  vehicle and step, and ``statistics.xml``), enough to replay the scenario with SUMO alone;
+- ``trajectories.parquet``: one row per vehicle and step (time, vehicle, type, whether the model drove it,
+  edge, lane, odometer, position, speed, acceleration, leader, gap, leader's speed);
+- ``collisions.csv``: SUMO's collision events; ``contacts.csv``: the model-driven vehicles stopped at a zero
+  gap behind their leader (:func:`~bayes_cf.sumo.run.run_scenario`);
+- ``summary.json``: the measures of the run (:meth:`~bayes_cf.sumo.run.SumoRun.summary`), the same
+  measures for the baselines (the ring driven by SUMO's IDM, EIDM and Krauss with their default parameters;
+  the platoon as :func:`~bayes_cf.simulate.simulate_platoon` simulates it, with the same residual draws;
+  the merge's flows driven by SUMO's IDM alone),
+  the published figures of the ring experiment where the scenario is the ring, and the provenance
+  (specs, fit, seed, SUMO's version, package versions, git commit);
+- ``timespace.png`` and ``speeds.png``.
+
+``sumo.json`` (the settings) is written first, ``summary.json`` last: a folder with it holds a finished run,
+which a rerun with the same settings returns without running again (another setting is refused unless ``overwrite``); an interrupted
+run leaves no ``summary.json`` and is run again whole. The folder is locked while a run writes to it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bayes_cf.errors import BayesCFError
+from bayes_cf.runfolder import check_identity, locked
+
+__all__ = ["PUBLISHED_RING", "driver_draws", "export_vtypes", "sumo_study"]
+
+#: The ring experiment's published figures (Sugiyama et al., 2008, New J. Phys. 10, 033001: 22 vehicles on
+#: a 230 m circuit; the jam travelled upstream at about 20 km/h, vehicles stopped in the jam and left it at
+#: up to about 40 km/h after being asked to cruise at 30 km/h).
+PUBLISHED_RING = {"source": "Sugiyama et al. (2008), New Journal of Physics 10, 033001", "vehicles": 22,
+                  "length_m": 230.0, "wave_speed_upstream_kmh": 20.0, "speed_range_kmh": [0.0, 40.0],
+                  "cruise_speed_asked_kmh": 30.0}
+
+DEFAULTS = {"ring": {"vehicles": 22, "duration": 600.0}, "platoon": {"vehicles": 100, "duration": 1000.0},
+            "merge": {"vehicles": None, "duration": 600.0}}
+
+
+def driver_draws(fit, n: int, seed: int) -> dict:
+    """Parameter draws for ``n`` drivers from a Bayesian fit: pooled draws of the posterior, or, for a
+    hierarchical posterior, a new driver of the population per draw (``z_d = z_pop + diag(tau) L_corr e``,
+    ``e ~ N(0, I)``, each IDM parameter ``median * exp(log_sd * z_d)`` with the spec's priors). ``{}`` for a
+    MAP fit."""
+    from bayes_cf.fitting.inference_data import posterior_draws
+    from bayes_cf.means import IDM_PARAMS
+
+    idata = fit.posterior
+    if idata is None:
+        return {}
+    draws = posterior_draws(idata, n, seed)
+    post = idata.posterior
+    if all(k in post for k in ("z_pop", "tau", "L_corr")):
+        zp = post["z_pop"].values.reshape(-1, 5)
+        tau = post["tau"].values.reshape(-1, 5)
+        L = post["L_corr"].values.reshape(-1, 5, 5)
+        rng = np.random.default_rng([int(seed), 0xD21])
+        idx = rng.choice(len(zp), size=n, replace=len(zp) < n)
+        e = rng.standard_normal((n, 5))
+        zd = zp[idx] + tau[idx] * np.einsum("nij,nj->ni", L[idx], e)
+        table = fit.model.spec.priors
+        for i, k in enumerate(IDM_PARAMS):
+            draws[k] = table[k].median * np.exp(table[k].log_sd * zd[:, i])
+    return draws
+
+
+def _load(run_dir):
+    """The fit in a run folder, or in a grid cell's folder (its ``run/``)."""
+    from bayes_cf.fitting import load_run
+    from bayes_cf.runfolder import CellFolder, RunFolder
+
+    path = Path(run_dir)
+    if not (path / RunFolder.FIT).exists() and (path / CellFolder.RUN / RunFolder.FIT).exists():
+        path = path / CellFolder.RUN
+    return load_run(path)
+
+
+def _build(name: str, folder: Path, model, vehicles, duration, share, seed, dt):
+    from bayes_cf.sumo import scenarios
+
+    if name == "ring":
+        return scenarios.ring(folder, vehicles=vehicles, duration=duration, dt=dt, seed=seed), None
+    if name == "platoon":
+        from bayes_cf.means import priming_steps
+        from bayes_cf.simulate.platoon import _equilibrium_gap, default_leader
+
+        leader = default_leader(model, duration)
+        with torch.no_grad():
+            warm = priming_steps(model.mean, model.spec.segments.warmup)
+            gap = _equilibrium_gap(model, float(leader.speed(0.0)), warm)
+        sc = scenarios.platoon(folder, leader.speed, vehicles=vehicles, duration=duration, dt=dt, gap=gap, seed=seed)
+        sc.info["manoeuvre_start"] = leader.t_start
+        sc.info["leader"] = {"v_high": leader.v_high, "v_low": leader.v_low, "t_start": leader.t_start}
+        return sc, leader
+    if name == "merge":
+        return scenarios.merge(folder, share=share, duration=duration, dt=dt, seed=seed), None
+    raise BayesCFError(f"--scenario must be one of ring, platoon, merge, got {name!r}")
+
+
+def sumo_study(run_dir, scenario: str, out, vehicles: int | None = None, duration: float | None = None,
+               share: float | None = None, seed: int = 0, engine: str = "libsumo", gui: bool = False,
+               overwrite: bool = False, quiet: bool = True, baselines: bool = True) -> dict:
+    """Run ``scenario`` with the model fitted in ``run_dir`` driving its model vehicles; returns the summary."""
+    from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text, provenance
+    from bayes_cf.sumo.engine import sumo_version
+
+    if scenario not in DEFAULTS:
+        raise BayesCFError(f"--scenario must be one of {', '.join(DEFAULTS)}, got {scenario!r}")
+    d = DEFAULTS[scenario]
+    if scenario == "merge" and vehicles is not None:
+        raise BayesCFError("--vehicles does not apply to the merge scenario: its two flows bring the vehicles")
+    if scenario != "merge" and share is not None:
+        raise BayesCFError(f"--share applies to the merge scenario only (every vehicle of the {scenario} is the "
+                           "model's)")
+    vehicles = d["vehicles"] if vehicles is None else int(vehicles)
+    duration = d["duration"] if duration is None else float(duration)
+    share = 0.5 if share is None else float(share)
+    if duration <= 0:
+        raise BayesCFError(f"--duration must be positive, got {duration:g}")
+    if not 0.0 <= share <= 1.0:
+        raise BayesCFError(f"--share must be in [0, 1], got {share:g}")
+    if scenario == "ring":
+        from bayes_cf.sumo.scenarios import check_ring
+
+        check_ring(vehicles, 230.0)
+    if gui:
+        engine = "traci"
+    if sumo_version() is None:
+        from bayes_cf.sumo.engine import SumoMissing
+
+        raise SumoMissing("SUMO is not installed: install the optional extra: pip install 'bayes_cf[sumo]'")
+    fit = _load(run_dir)
+    model = fit.model
+    out = Path(out)
+    settings_ = {"scenario": scenario, "vehicles": vehicles, "duration": duration, "seed": int(seed),
+                 "share": share if scenario == "merge" else None, "run_dir": str(Path(run_dir).resolve()),
+                 "model": model.spec.name, "method": fit.method, "data_hash": fit.record["data"].get("hash")}
+    with locked(out, "SUMO run folder"):
+        if (out / "summary.json").exists():
+            if not check_identity(out, "sumo.json", {"settings": settings_}, overwrite, "SUMO run"):
+                return json.loads((out / "summary.json").read_text())
+            (out / "summary.json").unlink()   # replaced: no stale summary may outlive an interrupted rerun
+        from bayes_cf.sumo.run import run_scenario
+
+        atomic_write_json(out / "sumo.json", {"settings": settings_})   # marks the folder as a SUMO run's
+        sc, leader = _build(scenario, out / "scenario", model, vehicles, duration, share, seed, model.dt)
+        n_model = vehicles if scenario != "merge" else 4096
+        draws = driver_draws(fit, n_model, seed)
+        z = None
+        if scenario == "platoon":  # the draws simulate_platoon makes, so that the two platoons can be compared
+            from bayes_cf import settings as bsettings
+
+            K = int(round(duration / model.dt))
+            z = torch.randn(K, vehicles, generator=torch.Generator().manual_seed(int(seed)),
+                            dtype=bsettings.gp_dtype.value()).numpy()
+        bar = _progress(int(round(duration / model.dt)), quiet, f"SUMO {scenario}")
+        try:
+            run = run_scenario(model, sc, sc.folder, draws=draws, seed=seed, engine=engine, gui=gui,
+                               progress=bar.update if bar else None, z=z)
+        finally:
+            if bar:
+                bar.close()
+        summary = run.summary()
+        summary["settings"] = settings_
+        summary["baselines"] = _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, fit,
+                                          draws) if baselines else {}
+        if scenario == "ring":
+            summary["published"] = PUBLISHED_RING
+        summary["provenance"] = {**provenance(), "sumo": sumo_version(), "model_spec": fit.record.get("model_spec"),
+                                 "inference_spec": fit.record.get("inference_spec"), "fit_seed": fit.record.get("seed"),
+                                 "data": fit.record.get("data"), "fit_provenance": fit.record.get("provenance")}
+        atomic_write_parquet(out / "trajectories.parquet", run.trajectories)
+        atomic_write_text(out / "collisions.csv", run.collisions.to_csv(index=False))
+        atomic_write_text(out / "contacts.csv", run.contacts.to_csv(index=False))
+        _figures(run, out)
+        atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def _progress(total: int, quiet: bool, desc: str):
+    import sys
+
+    if quiet or not sys.stderr.isatty():
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", leave=False)
+
+
+def _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, fit, draws) -> dict:
+    from bayes_cf.sumo import scenarios
+    from bayes_cf.sumo.run import run_scenario
+
+    res = {}
+    if scenario == "ring":
+        for cf in scenarios.SUMO_MODELS:
+            bsc = scenarios.ring(out / "baselines" / cf.lower(), vehicles=vehicles, duration=duration, dt=sc.dt,
+                                 seed=seed, driver=cf)
+            b = run_scenario(None, bsc, bsc.folder, seed=seed, fcd=False).summary()
+            res[f"sumo-{cf.lower()}"] = {k: b[k] for k in ("collisions", "min_gap", "share_ttc_under_1_5s",
+                                                            "mean_speed", "oscillation_amplitude",
+                                                            "oscillation_amplitude_kmh", "wave_speed_kmh")}
+    if scenario == "merge":  # the same flows, every vehicle SUMO's IDM
+        bsc = scenarios.merge(out / "baselines" / "idm", share=0.0, duration=duration, dt=sc.dt, seed=seed)
+        b = run_scenario(None, bsc, bsc.folder, seed=seed, fcd=False).summary()
+        res["sumo-idm"] = {k: b.get(k) for k in ("collisions", "sumo_emergency_braking", "min_gap",
+                                                  "share_ttc_under_1_5s", "mean_speed", "throughput_veh_per_h")}
+    if scenario == "platoon":
+        from bayes_cf.simulate import simulate_platoon
+
+        pl = simulate_platoon(model, n_vehicles=vehicles, duration=duration, leader=leader, seed=seed)
+        tr = run.trajectories
+        V = tr.pivot(index="step", columns="vehicle", values="v")[sc.order].to_numpy().T
+        K = min(V.shape[1], pl.v.shape[1])
+        diff = np.abs(V[:, :K] - pl.v[:, :K])
+        res["bayes_cf-platoon"] = {"collisions": pl.safety()["collisions"], "min_gap": pl.safety()["min_gap"],
+                                   "share_ttc_under_1_5s": pl.safety()["share_ttc_under_1_5s"],
+                                   "last_vehicle_amplification": pl.safety()["last_vehicle_amplification"],
+                                   "max_speed_difference": float(diff.max()),
+                                   "median_speed_difference": float(np.median(diff)),
+                                   "posterior": "posterior mean" if draws else None}
+    return res
+
+
+def _figures(run, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bayes_cf.provenance import atomic_write_bytes
+    from bayes_cf.sumo.run import ring_positions
+
+    tr = run.trajectories
+    every = max(1, int(round(0.5 / run.scenario.dt)))
+    sub = tr[tr["step"] % every == 0]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    if run.scenario.name == "ring":
+        rp = ring_positions(run)
+        rp = rp[tr["step"] % every == 0]
+        pts = ax.scatter(rp["t"], rp["ring_pos"], c=rp["v"] * 3.6, s=1.5, cmap="RdYlGn", vmin=0)
+        ax.set_ylabel("position on the ring (m)")
+    else:
+        pts = ax.scatter(sub["t"], sub["x"], c=sub["v"] * 3.6, s=1.0, cmap="RdYlGn", vmin=0)
+        ax.set_ylabel("x (m)")
+    fig.colorbar(pts, ax=ax, label="speed (km/h)")
+    ax.set_xlabel("time (s)")
+    ax.set_title(f"{run.scenario.name}: time-space diagram")
+    _save(fig, out / "timespace.png", plt, atomic_write_bytes)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ids = list(dict.fromkeys(tr["vehicle"]))
+    pick = ids[:: max(1, len(ids) // 6)][:6]
+    for vid in pick:
+        g = tr[tr["vehicle"] == vid]
+        ax.plot(g["t"], g["v"] * 3.6, lw=0.8, label=vid)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("speed (km/h)")
+    ax.legend(fontsize=7, ncol=3)
+    _save(fig, out / "speeds.png", plt, atomic_write_bytes)
+
+
+def _save(fig, path, plt, write) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    write(path, buf.getvalue())
+
+
+def export_vtypes(run_dir, out, n: int = 100, seed: int = 0, dist_id: str = "bayes_cf") -> Path:
+    """A Bayesian IDM posterior as a SUMO ``vTypeDistribution`` of ``n`` IDM vehicle types, each one draw
+    (pooled: a posterior draw; hierarchical: a new driver of the population), equally likely.
+
+    SUMO's IDM attributes: ``accel = a``, ``decel = b``, ``tau = T``, ``minGap = s0``, ``maxSpeed = v0``
+    (with ``speedFactor = 1``, so that a lane's limit above ``v0`` leaves the desired speed at ``v0``),
+    ``delta`` and ``stepping`` the step the model was fitted at."""
+    from xml.sax.saxutils import quoteattr
+
+    from bayes_cf.provenance import atomic_write_text, git_commit
+
+    fit = _load(run_dir)
+    model = fit.model
+    if model.spec.mean != "idm":
+        raise BayesCFError(f"{run_dir}: sumo-export needs an IDM mean, this fit's mean is {model.spec.name}")
+    if fit.posterior is None:
+        raise BayesCFError(f"{run_dir}: sumo-export needs a Bayesian fit (NUTS or SVI); this one is "
+                           f"{fit.method}, a point estimate")
+    if n < 1:
+        raise BayesCFError(f"--draws must be at least 1, got {n}")
+    draws = driver_draws(fit, n, seed)
+    delta = float(getattr(model.mean, "delta", 4.0))
+    lines = [f"<!-- {n} IDM vehicle types drawn from the posterior of {fit.folder.path} ({model.spec.name}, "
+             f"{fit.method}, seed {seed}); bayes_cf {git_commit()} -->", "<additional>",
+             f"    <vTypeDistribution id={quoteattr(dist_id)}>"]
+    for j in range(n):
+        p = {k: float(draws[k][j]) for k in ("v0", "T", "s0", "a", "b")}
+        lines.append(f'        <vType id="{dist_id}_{j:04d}" carFollowModel="IDM" accel="{p["a"]:.6g}" '
+                     f'decel="{p["b"]:.6g}" tau="{p["T"]:.6g}" minGap="{p["s0"]:.6g}" maxSpeed="{p["v0"]:.6g}" '
+                     f'delta="{delta:g}" stepping="{model.dt:g}" speedFactor="1" speedDev="0" '
+                     f'probability="{1.0 / n:.10g}"/>')
+    lines += ["    </vTypeDistribution>", "</additional>", ""]
+    out = Path(out)
+    atomic_write_text(out, "\n".join(lines))
+    return out
