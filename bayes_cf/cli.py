@@ -514,7 +514,7 @@ def _cmd_sumo(args) -> int:
                          share=args.share, seed=args.seed, engine=args.engine, gui=args.gui, overwrite=args.overwrite,
                          quiet=getattr(args, "quiet", False), baselines=not args.no_baselines)
     keys = ("scenario", "vehicles", "model_vehicles", "collisions", "contacts", "sumo_collision_events",
-            "sumo_emergency_braking", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude_kmh",
+            "sumo_emergency_braking", "sumo_emergency_stops", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude_kmh",
             "wave_speed_kmh", "last_vehicle_amplification", "throughput_veh_per_h")
     print(json.dumps({"out": str(args.out), **{k: summary[k] for k in keys if k in summary},
                       "baselines": summary.get("baselines", {})}, default=str))

@@ -114,26 +114,64 @@ def test_each_vehicle_keeps_its_own_state_whoever_else_is_driven():
 
 
 def test_a_free_road_a_posterior_draw_per_vehicle_and_a_vehicle_that_leaves():
-    m = _idm_model()
-    draws = {"v0": np.array([10.0, 20.0, 30.0])}
-    d = ModelDrivers(m, draws=draws, residual="off", free_gap=150.0)
-    res = d.step(["x", "y", "z"], [np.nan] * 3, [0.0] * 3, [8.0] * 3, 0.0)
+    """No leader, or one beyond the free-road gap, is the free-road context; each vehicle keeps the draw it
+    entered with; a vehicle that left is forgotten and a new one takes the next draw."""
     from bayes_cf.dynamics.idm import idm_acceleration
 
-    want = [idm_acceleration(150.0, 0.0, 8.0, v0, IDM["T"], IDM["s0"], IDM["a"], IDM["b"]) for v0 in draws["v0"]]
-    np.testing.assert_allclose(res["a"], want, rtol=1e-5)
+    def idm(s, v0):
+        return idm_acceleration(s, 0.0, 8.0, v0, IDM["T"], IDM["s0"], IDM["a"], IDM["b"])
+
+    m = _idm_model()
+    draws = {"v0": np.array([10.0, 20.0, 30.0, 40.0])}
+    d = ModelDrivers(m, draws=draws, residual="off", free_gap=150.0)
+    res = d.step(["x", "y", "z"], [np.nan, 240.0, np.nan], [0.0, 3.0, 0.0], [8.0] * 3, 0.0)
+    np.testing.assert_allclose(res["a"], [idm(150.0, v0) for v0 in (10.0, 20.0, 30.0)], rtol=1e-5)
     assert d.counts["free_road_steps"] == 3
     d.remove(["y"])
     assert "y" not in d and len(d) == 2
-    res = d.step(["w", "x"], [30.0, 30.0], [0.0, 0.0], [8.0, 8.0], 0.2)       # w enters: the next draw (10 m/s)
-    np.testing.assert_allclose(res["a"][0], idm_acceleration(30.0, 0.0, 8.0, 10.0, IDM["T"], IDM["s0"], IDM["a"],
-                                                             IDM["b"]), rtol=1e-5)
-    np.testing.assert_allclose(res["a"][0], res["a"][1], rtol=1e-5)           # x kept its own draw (10 m/s)
+    res = d.step(["w", "x", "z"], [30.0] * 3, [0.0] * 3, [8.0] * 3, 0.2)    # w enters: the fourth draw
+    np.testing.assert_allclose(res["a"], [idm(30.0, 40.0), idm(30.0, 10.0), idm(30.0, 30.0)], rtol=1e-5)
+
+
+@pytest.mark.parametrize("mean,residual", [("idm", "matern52"), ("mlp", "gibbs"), ("deepar", "se"),
+                                           ("deepar", "white")])
+def test_the_controller_is_the_projects_own_step(mean, residual):
+    """Fed the states of the project's platoon step by step, with the platoon's own standard normals and
+    residual window, the controller gives the platoon's accelerations: the same mean (with its recurrent
+    state), the same conditioned residual draw, the same limits, for every kind of mean and residual, up to
+    the first contact of these untrained networks' platoons (where the platoon rewrites the acceleration).
+    The platoon updates each window's inverse by rank-two corrections and the controller factorises it
+    afresh: on the ill-conditioned windows of smooth kernels the two differ by rounding of up to about 1e-3
+    m/s^2 (a state or draw mixed up between vehicles moves the acceleration by tenths)."""
+    from bayes_cf.simulate import TrapezoidLeader, simulate_platoon
+
+    torch.manual_seed(0)
+    m = CarFollowingModel(ModelSpec.from_dict({"name": f"{mean}-{residual}-test", "mean": mean,
+                                               "residual": residual}), 0.2)
+    if mean == "idm":
+        for k, v in IDM.items():
+            m.mean.set_param(k, v)
+    m.mean.scaler.fit(torch.tensor([[5.0, -2.0, 2.0], [60.0, 2.0, 20.0]]))
+    m.eval()
+    leader = TrapezoidLeader(v_high=10.0, v_low=6.0, t_start=10.0, ramp_down=5.0, hold=5.0, ramp_up=5.0)
+    n, T = 6, 40.0
+    pl = simulate_platoon(m, n_vehicles=n, duration=T, leader=leader, seed=1)
+    K = int(T / 0.2)
+    first_contact = int(round(pl.events["t"].min() / 0.2)) - 1 if len(pl.events) else K  # a contact rewrites a
+    assert first_contact > 50
+    z = torch.randn(K, n, generator=torch.Generator().manual_seed(1), dtype=torch.float64).numpy()
+    d = ModelDrivers(m, history=pl.info["history"])
+    ids = [f"f{i}" for i in range(n)]
+    gap = pl.gap
+    for k in range(first_contact):
+        res = d.step(ids, gap[:, k], pl.closing_speed[:, k], pl.v[1:, k], k * 0.2, z=z[k])
+        np.testing.assert_allclose(res["a"], pl.a[1:, k], rtol=1e-3, atol=2e-3)
 
 
 def test_the_merge_changes_leaders_and_vehicles_leave_the_network(tmp_path):
     """On the on-ramp merge with half the vehicles the model's: leaders change (lane changes, merges),
-    vehicles drive on a free road and leave the network, and the run keeps going."""
+    vehicles drive on a free road and leave the network, and the run keeps going; the model's vehicles see
+    the acceleration lane's end as a standing leader and leave it without SUMO's emergency stops."""
     m = _idm_model("se", lengthscale=1.0, sigma=0.2)
     m.mean.scaler.fit(torch.tensor([[5.0, -2.0, 5.0], [60.0, 2.0, 30.0]]))
     run = run_scenario(m, scenarios.merge(tmp_path, share=0.5, duration=150.0), tmp_path, fcd=False)
@@ -148,6 +186,7 @@ def test_the_merge_changes_leaders_and_vehicles_leave_the_network(tmp_path):
     assert (last < tr["step"].max()).sum() >= 10                      # vehicles that left
     s = run.summary()
     assert s["throughput_veh_per_h"] > 1000 and 0 <= s["share_ttc_under_1_5s"] < 0.2
+    assert (mine["leader"] == ":lane-end").any() and s["sumo_emergency_stops"] == 0
 
 
 def test_traci_drives_the_same_run_as_libsumo(tmp_path):
@@ -171,12 +210,19 @@ def test_contact_stops_a_model_vehicle_behind_its_leader(tmp_path):
         return MeanOutput(torch.linspace(0.2, 1.5, x.shape[0]), None, None), state
 
     m.mean.step = never_brakes
-    runs = {rule: run_scenario(m, ring(tmp_path / rule, duration=60, seed=0), tmp_path / rule, residual="off",
-                               fcd=False, contact=rule).summary() for rule in ("stop", "sumo")}
-    assert runs["stop"]["contacts"] > 0 and runs["stop"]["collisions"] >= runs["stop"]["contacts"]
-    assert runs["stop"]["min_gap"] > runs["sumo"]["min_gap"] + 1.0   # overlaps only where no speed >= 0 avoids it
-    assert runs["sumo"]["sumo_collision_events"] > 0 and runs["sumo"]["contacts"] == 0
-    assert runs["sumo"]["collisions"] == runs["sumo"]["sumo_collision_events"]
+    done = {rule: run_scenario(m, ring(tmp_path / rule, duration=60, seed=0), tmp_path / rule, residual="off",
+                               fcd=False, contact=rule) for rule in ("stop", "sumo")}
+    runs = {rule: r.summary() for rule, r in done.items()}
+
+    def _after_contact(_):
+        return int(done["stop"].collisions["after_contact"].sum())
+    stop, sumo = runs["stop"], runs["sumo"]
+    assert stop["contacts"] > 0 and stop["collisions"] == stop["contacts"] + (
+        stop["sumo_collision_events"] - _after_contact(tmp_path / "stop"))          # each event counted once
+    assert stop["sumo_collision_events"] < 0.2 * stop["contacts"]   # overlaps only where no speed >= 0 avoids it
+    assert stop["min_gap"] > sumo["min_gap"] + 1.0
+    assert sumo["sumo_collision_events"] > 0 and sumo["contacts"] == 0
+    assert sumo["collisions"] == sumo["sumo_collision_events"]
 
 
 # ---------------------------------------------------------------------- the command and the export
@@ -228,6 +274,8 @@ def test_the_sumo_command_writes_its_outputs_resumes_and_refuses_bad_input(map_r
         assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     rc, err = _main(capsys, "sumo", tmp_path / "nothing", "--scenario", "ring", "--out", tmp_path / "bad2")
     assert rc == 2 and "fit.json" in err
+    rc, err = _main(capsys, "sumo", map_run, "--scenario", "ring", "--out", map_run)
+    assert rc == 2 and "holds a fit" in err                     # never into a fit's folder
     rc, err = _main(capsys, "sumo-export", map_run, "--out", tmp_path / "v.add.xml")
     assert rc == 2 and "Bayesian fit" in err
     assert not (tmp_path / "bad").exists() and not (tmp_path / "v.add.xml").exists()
@@ -248,8 +296,7 @@ def _main(capsys, *args):
 @pytest.mark.parametrize("hierarchical", [False, True])
 def test_a_posterior_becomes_a_vtype_distribution_sumo_runs(tmp_path, hierarchical):
     """``sumo-export``: the posterior's draws as IDM vehicle types (pooled: the draws themselves; hierarchical:
-    new drivers of the population, more spread than the population mean's draws), loaded and driven by SUMO
-    without bayes_cf."""
+    new drivers of the population), loaded and driven by SUMO without bayes_cf."""
     from bayes_cf.dynamics import simulate_truth
     from bayes_cf.fitting import fit_bayes
     from bayes_cf.specs import InferenceSpec

@@ -453,7 +453,7 @@ def _figures_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protoc
 
 #: What a cell's record keeps of its SUMO run's summary (``summary.json`` in its ``sumo/`` folder has it all).
 SUMO_KEYS = ("scenario", "vehicles", "model_vehicles", "collisions", "contacts", "sumo_collision_events",
-             "sumo_emergency_braking", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude",
+             "sumo_emergency_braking", "sumo_emergency_stops", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude",
              "oscillation_amplitude_kmh", "wave_speed_kmh", "last_vehicle_amplification", "throughput_veh_per_h",
              "baselines")
 
@@ -464,7 +464,7 @@ def _sumo_cell(cell: Cell, cf: CellFolder, protocol: Protocol, record: dict) -> 
     from bayes_cf.sumo.study import sumo_study
 
     summary = sumo_study(cf.run.path, protocol.sumo, cf.sumo, duration=protocol.sumo_duration, seed=cell.seed,
-                         quiet=True, overwrite=True)
+                         quiet=True, overwrite=True, conditioning=protocol.conditioning, limits=protocol.limits)
     record["sumo"] = {k: summary[k] for k in SUMO_KEYS if k in summary}
 
 

@@ -432,7 +432,7 @@ def _sumo_section(rep: Report, done: list) -> None:
         return
     scenario = runs[0]["sumo"].get("scenario")
     cols = {"collisions": "collisions", "contacts": "of them stopped contacts", "sumo_emergency_braking":
-            "SUMO emergency braking", "min_gap": "min gap (m)", "share_ttc_under_1_5s": "time with TTC < 1.5 s",
+            "SUMO emergency braking", "sumo_emergency_stops": "SUMO emergency stops", "min_gap": "min gap (m)", "share_ttc_under_1_5s": "time with TTC < 1.5 s",
             "mean_speed": "mean speed (m/s)"}
     cols.update({"ring": {"oscillation_amplitude_kmh": "speed oscillation (km/h)",
                           "wave_speed_kmh": "wave speed (km/h)"},
@@ -447,7 +447,9 @@ def _sumo_section(rep: Report, done: list) -> None:
                     "40 km/h); the baselines are SUMO's IDM, EIDM and Krauss with their default parameters on the "
                     "same ring. A negative wave speed runs upstream.",
             "platoon": "the cell's platoon inside SUMO, with the residual draws of the project's own platoon, which "
-                       "is the baseline: the two agree up to rounding where no vehicle collides.",
+                       "is the baseline: for a point estimate the two agree up to rounding until a vehicle first "
+                       "touches its leader (the two contact rules differ after it); a posterior's vehicles each "
+                       "drive their own draw in SUMO and the posterior mean in the project's platoon.",
             "merge": "a two-lane road with an on-ramp, half the vehicles the model's and half SUMO's IDM; the "
                      "baseline is the same flows with SUMO's IDM alone."}.get(scenario, "")
     rep.p("Each model drives the vehicles of a SUMO scenario (bayes-cf sumo; SUMO's lane changing, junctions and "

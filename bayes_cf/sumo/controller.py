@@ -14,9 +14,9 @@ non-negative, as :func:`~bayes_cf.simulate.rollout.advance` does for the rollout
 A vehicle's first step primes its mean on its first context held for the priming steps and starts its
 residual from a window that carries no information (``conditioning="exact"``: a draw of the stationary
 process) or from zeros observed with the nugget (``"paper"``), as :func:`~bayes_cf.simulate.simulate_platoon`
-starts its followers. A vehicle without a leader within the look-ahead sees the free-road context
-``(free_gap, 0, v)``: the gap at the 99th percentile of the model's training gaps (where the model knows
-them; 200 m otherwise) and no closing speed. A new leader (after a lane change or a merge) is only a new
+starts its followers. A vehicle without a leader, or with one farther than ``free_gap``, sees the free-road
+context ``(free_gap, 0, v)``: the gap at the 99th percentile of the model's training gaps (where the model
+knows them; 200 m otherwise) and no closing speed, so that a leader never looks farther away than no leader. A new leader (after a lane change or a merge) is only a new
 gap and closing speed: the vehicle's state carries on, as a driver's would.
 """
 
@@ -81,8 +81,8 @@ class ModelDrivers:
     residual : {"conditioned", "off"}
         ``"off"``: the mean model alone (deterministic), e.g. for the cross-check against SUMO's IDM.
     history : int, optional
-        Residual window in steps (default: three of the kernel's typical lengthscales at the first vehicles'
-        entry, 5 to 50 steps; 5 for white noise).
+        Residual window in steps (default: three of the kernel's typical lengthscales, 5 to 50 steps, 5 for
+        white noise; fixed before the first vehicle enters, see :meth:`_history`).
     limits : PhysicalLimits, optional
         Bounds on the applied acceleration (default -9 and +5 m/s^2).
     free_gap : float, optional
@@ -103,11 +103,11 @@ class ModelDrivers:
         self.conditioning, self.residual_mode = conditioning, residual
         self.limits = limits or PhysicalLimits()
         self.generator = torch.Generator().manual_seed(int(seed))
-        self.H = None if history is None else int(history)
         q = getattr(model.mean.scaler, "quantiles", None)
         known = q is not None and bool(torch.isfinite(q).all())
         self.free_gap = float(free_gap) if free_gap is not None else (float(q[-1, 0]) if known else FREE_GAP_DEFAULT)
         self.warm = priming_steps(model.mean, model.spec.segments.warmup)
+        self.H = self._history(q if known else None) if history is None else int(history)
         self.jitter = settings.simulation_jitter.value()
         self.slot: dict[str, int] = {}
         self.entered = 0
@@ -116,6 +116,22 @@ class ModelDrivers:
         self.kp: dict[str, torch.Tensor] = {}
         self.X = self.R = self.noise = self.nugget = None
         self.counts = {"steps": 0, "bound_hits": 0, "speed_clipped": 0, "free_road_steps": 0}
+
+    def _history(self, quantiles) -> int:
+        """The residual window, fixed before any vehicle enters (so that no vehicle's path depends on which
+        others came first): as the rollouts size it from the kernel's or the draws' lengthscale, and where a
+        network predicts the lengthscale, from its prediction at the median training context (or, for a
+        model that does not know its training range, ``(30 m, 0, 15 m/s)``) held for the priming steps."""
+        from bayes_cf.simulate.rollout import _own_history
+
+        own = _own_history(self.model, self.draws)
+        if own is not None:
+            return int(own)
+        x = quantiles[len(quantiles) // 2] if quantiles is not None else torch.tensor([30.0, 0.0, 15.0])
+        with torch.no_grad():
+            out, _ = self.model.mean.prime(x.float().reshape(1, 1, 3).expand(1, self.warm, 3).contiguous())
+        ell = self.model.residual.typical_lengthscale(out)
+        return 5 if ell is None else default_history(ell, self.dt)
 
     # ------------------------------------------------------------------ vehicles
     def __contains__(self, vid: str) -> bool:
@@ -147,12 +163,6 @@ class ModelDrivers:
                           else own[k].detach().to(gp).reshape(1, 1).expand(n, 1)) for k in own}
         ctx = x.to(torch.float32)[:, None, :].expand(n, self.warm, 3).contiguous()
         out_h, state = mean.prime(ctx, params=params) if params is not None else mean.prime(ctx)
-        if self.H is None:
-            if residual.diagonal:
-                self.H = 5
-            else:
-                ell = residual.typical_lengthscale(out_h, given={k: given[k] for k in ("lengthscale",) if k in given})
-                self.H = 5 if ell is None else default_history(ell, self.dt)
         H = self.H
         t_hist = ((torch.arange(-H, 0, dtype=gp) + round(t_now / self.dt)) * self.dt)[None].expand(n, H)
         window = None
@@ -202,7 +212,7 @@ class ModelDrivers:
         s = torch.as_tensor(np.asarray(gap, float), dtype=gp)
         dv = torch.as_tensor(np.asarray(closing_speed, float), dtype=gp)
         v = torch.as_tensor(np.asarray(speed, float), dtype=gp)
-        free = ~torch.isfinite(s)
+        free = ~torch.isfinite(s) | (s > self.free_gap)
         if bool(free.any()):
             s = torch.where(free, torch.full_like(s, self.free_gap), s)
             dv = torch.where(free, torch.zeros_like(dv), dv)

@@ -3,7 +3,10 @@
 Each SUMO step (the model's step, 0.2 s by default) :func:`run_scenario` reads every vehicle's state,
 the leader and gap of each model-driven vehicle (``vehicle.getLeader``; SUMO's gap excludes the follower's
 ``minGap``, added back so that the model sees the bumper-to-bumper gap it was fitted on), advances all
-model-driven vehicles at once through :class:`~bayes_cf.sumo.controller.ModelDrivers` and sets their
+model-driven vehicles at once through :class:`~bayes_cf.sumo.controller.ModelDrivers` (where a vehicle's
+lane ends before its route does, an acceleration lane, the lane's end is a standing leader, ``:lane-end``,
+when it is nearer than the vehicle ahead: SUMO's safe speed, which would brake for it, does not drive these
+vehicles; SUMO's lane changing takes them off the lane) and sets their
 speeds for the next step (``vehicle.setSpeed``). SUMO integrates positions with its ballistic update,
 ``x += (v_old + v_new) dt / 2``, the project's own. The model-driven vehicles' speed mode (``speed_mode``,
 default 24) leaves out SUMO's safe speed and its acceleration and deceleration bounds (bits 0-2: SUMO's
@@ -12,13 +15,15 @@ lights (bits 3, 4); lane changing is SUMO's. A model-driven vehicle that would r
 zero gap behind it, the project's rule (:mod:`bayes_cf.simulate.physics`), and the contact is counted;
 SUMO's own collisions (``simulation.getCollisions``) are counted beside them as events (a pair of vehicles
 coming into contact), and SUMO's safety statistics (emergency stops and emergency braking) are read from its
-statistics output. The summary's ``collisions`` is the sum of the two.
+statistics output. The summary's ``collisions`` counts each contact and each SUMO collision once (a stopped
+vehicle that overlapped all the same is one event).
 """
 
 from __future__ import annotations
 
 import math
 import threading
+import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bayes_cf.errors import BayesCFError
 from bayes_cf.simulate.platoon import TTC_CRITICAL
 from bayes_cf.sumo.controller import ModelDrivers
 from bayes_cf.sumo.engine import binary, connection
@@ -38,10 +44,14 @@ __all__ = ["CONTACT_RULES", "DEFAULT_SPEED_MODE", "LOOKAHEAD", "SumoRun", "TRAJE
 DEFAULT_SPEED_MODE = 24
 #: How far ahead (m) a vehicle looks for its leader.
 LOOKAHEAD = 250.0
+#: The leader a model-driven vehicle sees at the end of a lane that ends (a standing obstacle).
+LANE_END = ":lane-end"
 #: What happens when a model-driven vehicle would reach its leader (see :func:`run_scenario`).
 CONTACT_RULES = ("stop", "sumo")
 #: Below this speed oscillation (m/s, max - min) a ring has no wave whose speed could be measured.
 WAVE_AMPLITUDE_MIN = 1.0
+#: Nor with fewer seconds than this after the settling time.
+WAVE_SETTLED_MIN = 60.0
 
 
 @dataclass
@@ -52,19 +62,20 @@ class SumoRun:
     trajectories: pd.DataFrame
     collisions: pd.DataFrame
     info: dict = field(default_factory=dict)
+    #: the model's vehicles stopped at a zero gap behind their leader (the contact rule)
     contacts: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=["t", "vehicle", "leader",
                                                                                    "closing_speed"]))
 
     def summary(self) -> dict:
         tr = self.trajectories
-        led = tr[np.isfinite(tr["gap"])]
+        led = tr[np.isfinite(tr["gap"]) & (tr["leader"] != LANE_END)]
         with np.errstate(divide="ignore", invalid="ignore"):
             closing = led["v"] - led["leader_v"]
             ttc = np.where(closing > 0, led["gap"] / closing, np.inf)
         out = {"scenario": self.scenario.name, "steps": int(tr["step"].max() + 1) if len(tr) else 0,
                "vehicles": int(tr["vehicle"].nunique()),
                "model_vehicles": int(tr.loc[tr["model"], "vehicle"].nunique()),
-               "collisions": int(len(self.collisions) + len(self.contacts)),
+               "collisions": int(len(self.contacts) + (~self.collisions["after_contact"].astype(bool)).sum()),
                "contacts": int(len(self.contacts)), "sumo_collision_events": int(len(self.collisions)),
                "vehicles_collided": len(set(self.collisions["collider"]) | set(self.collisions["victim"])
                                         | set(self.contacts["vehicle"])),
@@ -106,7 +117,7 @@ def run_scenario(model, scenario: Scenario, out, draws: dict | None = None, seed
                  engine: str = "libsumo", gui: bool = False, residual: str = "conditioned",
                  conditioning: str = "exact", limits=None, speed_mode: int = DEFAULT_SPEED_MODE,
                  fcd: bool = True, lookahead: float = LOOKAHEAD, progress=None, z=None,
-                 contact: str = "stop") -> SumoRun:
+                 contact: str = "stop", history: int | None = None) -> SumoRun:
     """Drive ``scenario`` for its duration; the vehicles of type ``model`` by ``model`` (``None``: SUMO drives
     every vehicle, a baseline).
 
@@ -120,14 +131,15 @@ def run_scenario(model, scenario: Scenario, out, draws: dict | None = None, seed
 
     ``z``: optional ``(steps, vehicles)`` standard normals for the residual, indexed by the scenario's
     vehicle order (``scenario.order``, leader excluded), so that a platoon in SUMO can use the draws of
-    :func:`~bayes_cf.simulate.simulate_platoon`. ``progress``: called with the step after each step.
+    :func:`~bayes_cf.simulate.simulate_platoon`. ``history``: the residual window in steps (default
+    :class:`~bayes_cf.sumo.ModelDrivers`'). ``progress``: called with the step after each step.
     """
     if contact not in CONTACT_RULES:
         raise ValueError(f"contact must be one of {', '.join(CONTACT_RULES)}, got {contact!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     drivers = None if model is None else ModelDrivers(model, draws=draws, seed=seed, conditioning=conditioning,
-                                                      residual=residual, limits=limits)
+                                                      residual=residual, limits=limits, history=history)
     loop = _Loop(connection(engine), scenario, drivers, speed_mode, lookahead, contact, z)
     with _ONE_AT_A_TIME:
         _start(loop.conn, scenario, out, gui, fcd)
@@ -136,17 +148,22 @@ def run_scenario(model, scenario: Scenario, out, draws: dict | None = None, seed
         finally:
             loop.conn.close()
     info = {"sumo_safety": _safety(out / "statistics.xml"), "engine": engine, "speed_mode": int(speed_mode),
-            "seed": int(seed), "residual": residual, "conditioning": conditioning, "contact": contact}
+            "seed": int(seed), "residual": residual, "conditioning": conditioning, "contact": contact,
+            "seconds": {k: round(v, 3) for k, v in loop.seconds.items()}}
     if drivers is not None:
         info["controller"] = {**drivers.counts, "history": drivers.H, "free_gap": drivers.free_gap,
                               "limits": drivers.limits.to_dict(),
                               "posterior_draws": len(next(iter(drivers.draws.values()))) if drivers.draws else 0}
     return SumoRun(scenario, pd.DataFrame(loop.rows, columns=TRAJECTORY_COLUMNS),
-                   pd.DataFrame(loop.collisions, columns=["t", "collider", "victim", "closing_speed", "type", "lane"]),
+                   pd.DataFrame(loop.collisions, columns=COLLISION_COLUMNS),
                    info, contacts=pd.DataFrame(loop.contacts, columns=["t", "vehicle", "leader", "closing_speed"]))
 
 
-#: The columns of a run's trajectory table, one row per vehicle and step.
+#: SUMO's collision events (``after_contact``: the collider had just been stopped by the contact rule and
+#: overlapped all the same, one event with its contact).
+COLLISION_COLUMNS = ["t", "collider", "victim", "closing_speed", "type", "lane", "after_contact"]
+#: The columns of a run's trajectory table, one row per vehicle and step; ``a`` is SUMO's acceleration over
+#: the step that led to the row's state.
 TRAJECTORY_COLUMNS = ["step", "t", "vehicle", "vtype", "model", "edge", "lane", "distance", "x", "y", "v", "a",
                       "leader", "gap", "leader_v"]
 
@@ -160,19 +177,32 @@ class _Loop:
         self.z = None if z is None else np.asarray(z)
         self.column = {vid: j for j, vid in enumerate(v for v in scenario.order if v != scenario.leader)}
         self.rows, self.collisions, self.contacts = [], [], []
-        self.types, self.min_gaps = {}, {}
+        self.types, self.min_gaps, self.lanes = {}, {}, {}
         self.touching, self.in_contact = set(), set()
+        #: wall seconds spent in SUMO's steps, in reading the vehicles and in the model's batch steps
+        self.seconds = {"sumo_step": 0.0, "read": 0.0, "model": 0.0}
 
     def run(self, progress) -> None:
         dt = self.scenario.dt
         K = int(round(self.scenario.duration / dt))
+        clock, sec = time.perf_counter, self.seconds
         self.conn.simulationStep()   # inserts the vehicles departing at 0: their state is the run's step 0
+        present = len(self.conn.vehicle.getIDList())
+        if present < self.scenario.at_start:
+            raise BayesCFError(f"{self.scenario.folder}: SUMO inserted {present} of the scenario's "
+                               f"{self.scenario.at_start} vehicles at the start (too dense for its vehicle types)")
         for k in range(K + 1):
+            t0 = clock()
             state, lead_v = self._read(k, k * dt)
+            t1 = clock()
+            sec["read"] += t1 - t0
             if k == K:
                 break
             self._drive(k, k * dt, dt, state, lead_v)
+            t2 = clock()
+            sec["model"] += t2 - t1
             self.conn.simulationStep()
+            sec["sumo_step"] += clock() - t2
             self._collisions((k + 1) * dt)
             if self.drivers is not None:
                 self.drivers.remove(self.conn.simulation.getArrivedIDList())
@@ -181,22 +211,47 @@ class _Loop:
 
     def _read(self, k: int, t: float):
         """Every vehicle's state now (a row each), with its leader and the bumper-to-bumper gap to it."""
-        conn, veh = self.conn, self.conn.vehicle
+        veh = self.conn.vehicle
+        driven = self.drivers is not None
         state = {}
         for vid in veh.getIDList():
             if vid not in self.types:
                 self._new_vehicle(vid)
             got = veh.getLeader(vid, self.lookahead)
             lid, gap = (got[0], float(got[1]) + self.min_gaps[vid]) if got and got[0] else (None, math.nan)
+            if driven and self.types[vid] == MODEL_TYPE:
+                end = self._lane_end(vid)
+                if end is not None and end < self.lookahead and not (gap <= end):
+                    lid, gap = LANE_END, end
             state[vid] = (veh.getSpeed(vid), veh.getAcceleration(vid), lid, gap, veh.getDistance(vid),
                           veh.getRoadID(vid), veh.getLaneIndex(vid), *veh.getPosition(vid))
         lead_v = {}
-        driven = self.drivers is not None
         for vid, (v, a, lid, gap, dist, road, lane, px, py) in state.items():
-            lv = lead_v[vid] = state[lid][0] if lid in state else (conn.vehicle.getSpeed(lid) if lid else math.nan)
+            if lid == LANE_END:
+                lv = lead_v[vid] = 0.0
+            else:
+                lv = lead_v[vid] = state[lid][0] if lid in state else (veh.getSpeed(lid) if lid else math.nan)
             self.rows.append((k, t, vid, self.types[vid], driven and self.types[vid] == MODEL_TYPE, road, lane, dist,
                               px, py, v, a, lid or "", gap, lv))
         return state, lead_v
+
+    def _lane_end(self, vid: str):
+        """The distance (m) to the end of the vehicle's lane where that lane ends before its route does (an
+        acceleration lane: SUMO's ``getBestLanes`` says the lane allows no continuation), else ``None``."""
+        veh = self.conn.vehicle
+        road = veh.getRoadID(vid)
+        if road.startswith(":"):
+            return None
+        lanes = self.lanes.get(road)
+        if lanes is None:
+            lanes = self.lanes[road] = self.conn.edge.getLaneNumber(road)
+        if lanes < 2:
+            return None
+        lane = veh.getLaneID(vid)
+        for best in veh.getBestLanes(vid):
+            if best[0] == lane:
+                return None if best[4] else max(float(best[1]) - veh.getLanePosition(vid), 0.0)
+        return None
 
     def _new_vehicle(self, vid: str) -> None:
         veh = self.conn.vehicle
@@ -236,27 +291,32 @@ class _Loop:
         for c in self.conn.simulation.getCollisions():
             key = (c.collider, c.victim)
             now.add(key)
-            if key not in self.touching:
+            if key not in self.touching:   # after_contact: the collider was just stopped by the contact rule
                 self.collisions.append((round(t, 6), c.collider, c.victim, c.colliderSpeed - c.victimSpeed, c.type,
-                                        c.lane))
+                                        c.lane, c.collider in self.in_contact))
         self.touching = now
 
 
 def _stop_behind(v_next: dict, state: dict, lead_v: dict, dt: float) -> set:
-    """Cap each model-driven vehicle's next speed so that it ends the step at a zero gap behind its leader
-    at the latest, in place; returns the vehicles whose speed was capped. A few sweeps settle a leader
-    capped in the same step."""
+    """The project's contact rule through the next speed alone, in place: a model-driven vehicle whose next
+    speed would take it past its leader's rear within the step (the leader moving at its own next speed
+    where the model drives it too, at its current speed where SUMO does) gets the next speed
+    ``max(0, min(cap, v_leader_next))``, ``cap`` the speed that ends the step at a zero gap: it stops behind
+    its leader, no faster than it, as :func:`~bayes_cf.simulate.physics.stop_behind` has it. Returns the
+    vehicles so stopped. Sweeps until no speed changes (a queue of stopped vehicles settles front to back,
+    at most one sweep per vehicle)."""
     stopped = set()
-    for _ in range(4):
+    for _ in range(len(v_next) + 1):
         changed = False
         for vid in v_next:
             _, _, lid, gap = state[vid][:4]
             if not lid or not math.isfinite(gap):
                 continue
             lv = lead_v[vid]
-            cap = 2.0 * (gap + 0.5 * (lv + v_next.get(lid, lv)) * dt) / dt - state[vid][0]
+            lv_next = v_next.get(lid, lv)
+            cap = 2.0 * (gap + 0.5 * (lv + lv_next) * dt) / dt - state[vid][0]
             if v_next[vid] > cap + 1e-9:
-                v_next[vid] = max(cap, 0.0)
+                v_next[vid] = max(0.0, min(cap, lv_next))
                 stopped.add(vid)
                 changed = True
         if not changed:
@@ -299,7 +359,8 @@ def ring_waves(run: SumoRun, settle: float | None = None) -> dict:
     the mean distance between consecutive vehicles (ring length / vehicles), ``v_mean`` the mean speed and
     ``tau`` the median over consecutive pairs of the lag (0.2 to 20 s) that maximises the correlation of the
     follower's speed with its leader's: the time the disturbance takes to pass one vehicle back. ``None``
-    where the speeds oscillate by less than :data:`WAVE_AMPLITUDE_MIN`.
+    where the speeds oscillate by less than :data:`WAVE_AMPLITUDE_MIN` or fewer than
+    :data:`WAVE_SETTLED_MIN` seconds are measured.
     """
     tr = run.trajectories
     settle = tr["t"].max() / 2 if settle is None else settle
@@ -308,7 +369,7 @@ def ring_waves(run: SumoRun, settle: float | None = None) -> dict:
     amp = (V.max() - V.min())
     res = {"oscillation_amplitude": float(amp.mean()), "oscillation_amplitude_kmh": float(amp.mean() * 3.6),
            "speed_std": float(V.stack().std()), "wave_speed_kmh": None, "wave_lag_s": None}
-    if amp.mean() < WAVE_AMPLITUDE_MIN or V.shape[0] < 20:
+    if amp.mean() < WAVE_AMPLITUDE_MIN or V.index[-1] - V.index[0] < WAVE_SETTLED_MIN:
         return res
     first = tr[tr["step"] == 0].set_index("vehicle")
     leader_of = first["leader"].to_dict()

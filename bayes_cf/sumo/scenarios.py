@@ -7,7 +7,8 @@ Three scenarios (:data:`SCENARIOS`):
 - ``ring``: a single-lane ring road, by default 22 vehicles on 230 m, the experiment on stop-and-go waves
   without a bottleneck (Sugiyama et al., 2008, New J. Phys. 10, 033001). The vehicles start at rest,
   evenly spaced with a seeded jitter of ``jitter`` m, the lane's speed limit 40 km/h (the drivers of the
-  experiment were asked to cruise at 30 km/h and escaped the jam at up to 40 km/h).
+  experiment were asked to cruise at 30 km/h and escaped the jam at up to 40 km/h). The limit is the desired
+  speed of SUMO's own models; it does not bind the model's vehicles, whose desired speed is the model's.
 - ``platoon``: a straight single-lane road with a leader that follows a
   :class:`~bayes_cf.simulate.TrapezoidLeader` speed profile and ``vehicles`` followers behind it at the
   model's equilibrium gap, the project's own platoon (:func:`~bayes_cf.simulate.simulate_platoon`) in SUMO.
@@ -32,7 +33,7 @@ import numpy as np
 from bayes_cf.errors import BayesCFError
 from bayes_cf.sumo.engine import binary
 
-__all__ = ["MODEL_TYPE", "SCENARIOS", "SUMO_MODELS", "Scenario", "merge", "platoon", "ring"]
+__all__ = ["MODEL_TYPE", "SCENARIOS", "SUMO_MODELS", "Scenario", "highway", "merge", "platoon", "ring"]
 
 SCENARIOS = ("ring", "platoon", "merge")
 #: The vehicle type of the vehicles a bayes_cf model drives.
@@ -40,6 +41,12 @@ MODEL_TYPE = "model"
 #: SUMO's own car-following models a scenario can be driven by instead (``carFollowModel`` values).
 SUMO_MODELS = ("IDM", "EIDM", "Krauss")
 VEHICLE_LENGTH = 5.0
+#: SUMO's attributes of the model's vehicle type: no ``minGap`` (the model's gap is the bumper-to-bumper one,
+#: and SUMO's insertion and lane changing then ask for no standstill gap the model did not learn), SUMO's
+#: bounds wide (the project's physical limits apply).
+MODEL_ATTRIBUTES = 'minGap="0" accel="5" decel="9" emergencyDecel="9"'
+#: The standstill gap of SUMO's own models (their default ``minGap``), which an evenly filled ring must leave.
+SUMO_MIN_GAP = 2.5
 
 
 @dataclass
@@ -58,6 +65,8 @@ class Scenario:
     leader_speed: object = None
     #: Vehicle ids in platoon order (front first) where the order is fixed.
     order: list = field(default_factory=list)
+    #: Vehicles that depart at time 0 (checked after SUMO's first step: all of them must be on the road).
+    at_start: int = 0
 
     def options(self) -> list[str]:
         """SUMO's command-line options for this scenario (without the program)."""
@@ -65,7 +74,7 @@ class Scenario:
                 "--step-method.ballistic", "true", "--collision.action", "warn", "--collision.mingap-factor", "0",
                 "--collision.check-junctions", "true", "--time-to-teleport", "-1", "--no-step-log", "true",
                 "--duration-log.disable", "true", "--no-warnings", "true", "--seed", str(self.info.get("seed", 0)),
-                "--end", f"{self.duration + self.dt:g}"]
+                "--end", f"{self.duration + self.dt:.10g}"]
 
 
 def _netconvert(folder: Path, nodes: str, edges: str, extra: tuple = ()) -> Path:
@@ -95,11 +104,15 @@ def idm_vtype_attributes(params: dict, dt: float) -> str:
 
 
 def check_ring(vehicles: int, length: float) -> None:
-    """Refuse a ring that cannot hold its vehicles (one line)."""
+    """Refuse a ring that cannot hold its vehicles (one line): each needs its length and SUMO's standstill gap
+    (so that SUMO's own models, the baselines, can be inserted on the same ring)."""
     if vehicles < 2:
         raise BayesCFError(f"--vehicles must be at least 2, got {vehicles}")
-    if length < vehicles * (VEHICLE_LENGTH + 0.5):
-        raise BayesCFError(f"{vehicles} vehicles of {VEHICLE_LENGTH:g} m do not fit on a ring of {length:g} m")
+    need = VEHICLE_LENGTH + SUMO_MIN_GAP + 0.1
+    if length < vehicles * need:
+        raise BayesCFError(f"{vehicles} vehicles do not fit on a ring of {length:g} m (each needs {need:g} m: "
+                           f"its {VEHICLE_LENGTH:g} m and a standstill gap of {SUMO_MIN_GAP:g} m); at most "
+                           f"{int(length // need)}")
 
 
 def ring(folder, vehicles: int = 22, length: float = 230.0, duration: float = 600.0, dt: float = 0.2,
@@ -131,8 +144,8 @@ def ring(folder, vehicles: int = 22, length: float = 230.0, duration: float = 60
     laps = int(math.ceil(duration * 40.0 / length)) + 2
     rng = np.random.default_rng([int(seed), 0x5A11])
     spacing = length / vehicles
-    offsets = np.clip(rng.normal(0.0, jitter, vehicles), -0.3 * (spacing - VEHICLE_LENGTH),
-                      0.3 * (spacing - VEHICLE_LENGTH)) if jitter > 0 else np.zeros(vehicles)
+    room = 0.5 * (spacing - VEHICLE_LENGTH - SUMO_MIN_GAP - 0.1)   # every gap stays above the standstill gap
+    offsets = np.clip(rng.normal(0.0, jitter, vehicles), -room, room) if jitter > 0 else np.zeros(vehicles)
     ring_pos = (np.arange(vehicles) * spacing + offsets) % length  # of each vehicle's front
     # Turn the ring so that no vehicle straddles an edge's start (SUMO inserts a vehicle whole on its lane).
     for shift in np.arange(0.0, spacing, 0.05):
@@ -141,7 +154,7 @@ def ring(folder, vehicles: int = 22, length: float = 230.0, duration: float = 60
             ring_pos = pos
             break
     if driver == MODEL_TYPE:
-        vtype = _vtype(MODEL_TYPE, "Krauss", 60.0, 'minGap="2.5" accel="5" decel="9" emergencyDecel="9"')
+        vtype = _vtype(MODEL_TYPE, "Krauss", 60.0, MODEL_ATTRIBUTES)
     elif driver in SUMO_MODELS:
         extra = idm_vtype_attributes(idm, dt) if (idm and driver == "IDM") else ""
         vtype = _vtype(driver.lower(), driver, (idm or {}).get("v0", 60.0) if driver == "IDM" and idm else 60.0,
@@ -163,7 +176,7 @@ def ring(folder, vehicles: int = 22, length: float = 230.0, duration: float = 60
                     info={"vehicles": int(vehicles), "length": float(length), "seed": int(seed), "jitter": jitter,
                           "speed_limit": speed_limit, "driver": driver,
                           "start_ring_position": {f"v{i:03d}": float(ring_pos[i]) for i in range(vehicles)}},
-                    order=sorted(order))
+                    order=sorted(order), at_start=int(vehicles))
 
 
 def platoon(folder, leader_speed, vehicles: int = 100, duration: float = 1000.0, dt: float = 0.2,
@@ -184,7 +197,7 @@ def platoon(folder, leader_speed, vehicles: int = 100, duration: float = 1000.0,
     net = _netconvert(folder, nodes, edges)
     v0 = float(v[0])
     rows = [_vtype("leader", "Krauss", 60.0, 'minGap="0" accel="5" decel="9" emergencyDecel="9"'),
-            _vtype(MODEL_TYPE, "Krauss", 60.0, 'minGap="2.5" accel="5" decel="9" emergencyDecel="9"')]
+            _vtype(MODEL_TYPE, "Krauss", 60.0, MODEL_ATTRIBUTES)]
     rows.append(f'<vehicle id="lead" type="leader" depart="0" departPos="{head:.6f}" departSpeed="{v0:.10g}" '
                 f'route="r"/>')
     order = ["lead"]
@@ -197,7 +210,34 @@ def platoon(folder, leader_speed, vehicles: int = 100, duration: float = 1000.0,
     routes.write_text('<routes>\n<route id="r" edges="road"/>\n' + "\n".join(rows) + "\n</routes>\n")
     return Scenario("platoon", folder, net, routes, dt, duration, leader="lead", leader_speed=leader_speed,
                     order=order, info={"vehicles": int(vehicles), "gap": float(gap), "seed": int(seed),
-                                       "road_length": total})
+                                       "road_length": total}, at_start=int(vehicles) + 1)
+
+
+def highway(folder, vehicles: int = 1000, lanes: int = 3, duration: float = 60.0, dt: float = 0.2,
+            share: float = 1.0, spacing: float = 40.0, seed: int = 0) -> Scenario:
+    """A straight road of ``lanes`` lanes holding ``vehicles`` vehicles from the start, ``spacing`` m apart in
+    each lane at 20 m/s, a share ``share`` of them the model's and the rest SUMO's IDM, lane changing on: a
+    load test of the coupling (``benchmarks/sumo_study.py speed``)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    per_lane = int(math.ceil(vehicles / lanes))
+    start = per_lane * spacing + 50.0
+    total = start + duration * 40.0 + 200.0
+    net = _netconvert(folder, f'<node id="a" x="0" y="0"/>\n<node id="b" x="{total:.1f}" y="0"/>',
+                      f'<edge id="road" from="a" to="b" numLanes="{lanes}" speed="33.33"/>')
+    rng = np.random.default_rng([int(seed), 0x4157])
+    rows = ['<routes>', _vtype(MODEL_TYPE, "Krauss", 60.0, MODEL_ATTRIBUTES),
+            _vtype("idm", "IDM", 60.0), '<route id="r" edges="road"/>']
+    mine = rng.random(vehicles) < share
+    entries = sorted(((start - (i // lanes) * spacing, i % lanes, i) for i in range(vehicles)), reverse=True)
+    for pos, lane, i in entries:
+        rows.append(f'<vehicle id="h{i:05d}" type="{MODEL_TYPE if mine[i] else "idm"}" depart="0" route="r" '
+                    f'departPos="{pos:.2f}" departLane="{lane}" departSpeed="20"/>')
+    routes = folder / "routes.rou.xml"
+    routes.write_text("\n".join(rows + ["</routes>"]) + "\n")
+    return Scenario("highway", folder, net, routes, dt, duration,
+                    info={"vehicles": int(vehicles), "lanes": int(lanes), "share": float(share), "seed": int(seed)},
+                    at_start=int(vehicles))
 
 
 def merge(folder, share: float = 0.5, duration: float = 600.0, dt: float = 0.2, main_flow: float = 2400.0,
@@ -225,10 +265,9 @@ def merge(folder, share: float = 0.5, duration: float = 600.0, dt: float = 0.2, 
         '<connection from="accel" to="main_out" fromLane="2" toLane="1"/>\n'
         "</connections>\n")
     net = _netconvert(folder, nodes, edges, ("-x", str(folder / "net.con.xml")))
-    types = [_vtype(MODEL_TYPE, "Krauss", 60.0, f'minGap="2.5" accel="5" decel="9" emergencyDecel="9" '
-                                                f'probability="{share:.6g}"'),
+    types = [_vtype(MODEL_TYPE, "Krauss", 60.0, f'{MODEL_ATTRIBUTES} probability="{share:.6g}"'),
              _vtype("idm", "IDM", 60.0, f'probability="{1.0 - share:.6g}"')]
-    end = f"{duration:g}"
+    end = f"{duration:.10g}"
     rows = ['<routes>', '<vTypeDistribution id="mix">', *types, '</vTypeDistribution>',
             '<route id="main" edges="main_in accel main_out"/>', '<route id="onramp" edges="ramp accel main_out"/>',
             f'<flow id="main" type="mix" route="main" begin="0" end="{end}" vehsPerHour="{main_flow:g}" '

@@ -47,30 +47,48 @@ DEFAULTS = {"ring": {"vehicles": 22, "duration": 600.0}, "platoon": {"vehicles":
 
 
 def driver_draws(fit, n: int, seed: int) -> dict:
-    """Parameter draws for ``n`` drivers from a Bayesian fit: pooled draws of the posterior, or, for a
-    hierarchical posterior, a new driver of the population per draw (``z_d = z_pop + diag(tau) L_corr e``,
-    ``e ~ N(0, I)``, each IDM parameter ``median * exp(log_sd * z_d)`` with the spec's priors). ``{}`` for a
-    MAP fit."""
-    from bayes_cf.fitting.inference_data import posterior_draws
+    """Parameter draws for ``n`` drivers from a Bayesian fit: each driver one posterior draw (the IDM, kernel
+    and nugget parameters of the same draw), and for a hierarchical posterior the IDM parameters of a new
+    driver of that draw's population (``z_d = z_pop + diag(tau) L_corr e``, ``e ~ N(0, I)``, each parameter
+    ``median * exp(log_sd * z_d)`` with the spec's priors). ``{}`` for a MAP fit."""
     from bayes_cf.means import IDM_PARAMS
 
     idata = fit.posterior
     if idata is None:
         return {}
-    draws = posterior_draws(idata, n, seed)
     post = idata.posterior
+    names = [k for k in (*IDM_PARAMS, "lengthscale", "sigma", "sigma_0") if k in post]
+    total = int(post.sizes["chain"] * post.sizes["draw"])
+    idx = np.random.default_rng(seed).choice(total, size=n, replace=total < n)  # one posterior draw per driver
+    draws = {k: post[k].values.reshape(-1)[idx] for k in names}
     if all(k in post for k in ("z_pop", "tau", "L_corr")):
-        zp = post["z_pop"].values.reshape(-1, 5)
-        tau = post["tau"].values.reshape(-1, 5)
-        L = post["L_corr"].values.reshape(-1, 5, 5)
-        rng = np.random.default_rng([int(seed), 0xD21])
-        idx = rng.choice(len(zp), size=n, replace=len(zp) < n)
-        e = rng.standard_normal((n, 5))
-        zd = zp[idx] + tau[idx] * np.einsum("nij,nj->ni", L[idx], e)
+        zp = post["z_pop"].values.reshape(total, 5)[idx]
+        tau = post["tau"].values.reshape(total, 5)[idx]
+        L = post["L_corr"].values.reshape(total, 5, 5)[idx]
+        e = np.random.default_rng([int(seed), 0xD21]).standard_normal((n, 5))
+        zd = zp + tau * np.einsum("nij,nj->ni", L, e)
         table = fit.model.spec.priors
         for i, k in enumerate(IDM_PARAMS):
             draws[k] = table[k].median * np.exp(table[k].log_sd * zd[:, i])
     return draws
+
+
+def _file_hash(path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _refuse_other_kinds(out: Path) -> None:
+    """A SUMO run goes into a new folder or a SUMO run's own, never into a fit's, an evaluation's or a grid's."""
+    from bayes_cf.runfolder import EvalFolder, GridFolder, RunFolder
+
+    if not out.is_dir() or (out / "sumo.json").exists():
+        return
+    theirs = {RunFolder.FIT: "a fit", GridFolder.GRID: "a grid", EvalFolder.SUMMARY: "an evaluation"}
+    for name, what in theirs.items():
+        if (out / name).exists():
+            raise BayesCFError(f"{out}: holds {what} ({name}), not a SUMO run; give --out a new or empty folder")
 
 
 def _load(run_dir):
@@ -88,28 +106,40 @@ def _build(name: str, folder: Path, model, vehicles, duration, share, seed, dt):
     from bayes_cf.sumo import scenarios
 
     if name == "ring":
-        return scenarios.ring(folder, vehicles=vehicles, duration=duration, dt=dt, seed=seed), None
+        return scenarios.ring(folder, vehicles=vehicles, duration=duration, dt=dt, seed=seed), None, None
     if name == "platoon":
         from bayes_cf.means import priming_steps
         from bayes_cf.simulate.platoon import _equilibrium_gap, default_leader
+        from bayes_cf.simulate.rollout import default_history
 
         leader = default_leader(model, duration)
+        v_start = float(leader.speed(0.0))
         with torch.no_grad():
             warm = priming_steps(model.mean, model.spec.segments.warmup)
-            gap = _equilibrium_gap(model, float(leader.speed(0.0)), warm)
+            gap = _equilibrium_gap(model, v_start, warm)
+            # the residual window simulate_platoon gives its followers, from the mean at the start's equilibrium
+            out_h, _ = model.mean.prime(torch.tensor([gap, 0.0, v_start]).reshape(1, 1, 3).expand(1, warm, 3)
+                                        .contiguous())
+            ell = model.residual.typical_lengthscale(out_h)
+        history = 5 if ell is None else default_history(ell, dt)
         sc = scenarios.platoon(folder, leader.speed, vehicles=vehicles, duration=duration, dt=dt, gap=gap, seed=seed)
         sc.info["manoeuvre_start"] = leader.t_start
         sc.info["leader"] = {"v_high": leader.v_high, "v_low": leader.v_low, "t_start": leader.t_start}
-        return sc, leader
+        return sc, leader, history
     if name == "merge":
-        return scenarios.merge(folder, share=share, duration=duration, dt=dt, seed=seed), None
+        return scenarios.merge(folder, share=share, duration=duration, dt=dt, seed=seed), None, None
     raise BayesCFError(f"--scenario must be one of ring, platoon, merge, got {name!r}")
 
 
 def sumo_study(run_dir, scenario: str, out, vehicles: int | None = None, duration: float | None = None,
                share: float | None = None, seed: int = 0, engine: str = "libsumo", gui: bool = False,
-               overwrite: bool = False, quiet: bool = True, baselines: bool = True) -> dict:
-    """Run ``scenario`` with the model fitted in ``run_dir`` driving its model vehicles; returns the summary."""
+               overwrite: bool = False, quiet: bool = True, baselines: bool = True, conditioning: str = "exact",
+               limits=None) -> dict:
+    """Run ``scenario`` with the model fitted in ``run_dir`` driving its model vehicles; returns the summary.
+
+    ``conditioning`` and ``limits`` (:class:`~bayes_cf.simulate.PhysicalLimits`) are those of
+    :class:`~bayes_cf.sumo.ModelDrivers`; ``baselines`` adds the scenario's baselines (see the module's notes).
+    """
     from bayes_cf.provenance import atomic_write_json, atomic_write_parquet, atomic_write_text, provenance
     from bayes_cf.sumo.engine import sumo_version
 
@@ -138,21 +168,30 @@ def sumo_study(run_dir, scenario: str, out, vehicles: int | None = None, duratio
         from bayes_cf.sumo.engine import SumoMissing
 
         raise SumoMissing("SUMO is not installed: install the optional extra: pip install 'bayes_cf[sumo]'")
+    from bayes_cf.simulate.physics import PhysicalLimits
+
+    limits = limits or PhysicalLimits()
     fit = _load(run_dir)
     model = fit.model
     out = Path(out)
+    _refuse_other_kinds(out)
     settings_ = {"scenario": scenario, "vehicles": vehicles, "duration": duration, "seed": int(seed),
                  "share": share if scenario == "merge" else None, "run_dir": str(Path(run_dir).resolve()),
-                 "model": model.spec.name, "method": fit.method, "data_hash": fit.record["data"].get("hash")}
+                 "model": model.spec.name, "method": fit.method, "data_hash": fit.record["data"].get("hash"),
+                 "fit_hash": _file_hash(fit.folder.path / "fit.json"), "baselines": bool(baselines),
+                 "conditioning": conditioning, "limits": limits.to_dict()}
     with locked(out, "SUMO run folder"):
         if (out / "summary.json").exists():
+            if not (out / "sumo.json").exists():
+                raise BayesCFError(f"{out}: holds a summary.json that is not a SUMO run's (no sumo.json); give --out "
+                                   "a new or empty folder")
             if not check_identity(out, "sumo.json", {"settings": settings_}, overwrite, "SUMO run"):
                 return json.loads((out / "summary.json").read_text())
             (out / "summary.json").unlink()   # replaced: no stale summary may outlive an interrupted rerun
         from bayes_cf.sumo.run import run_scenario
 
         atomic_write_json(out / "sumo.json", {"settings": settings_})   # marks the folder as a SUMO run's
-        sc, leader = _build(scenario, out / "scenario", model, vehicles, duration, share, seed, model.dt)
+        sc, leader, history = _build(scenario, out / "scenario", model, vehicles, duration, share, seed, model.dt)
         n_model = vehicles if scenario != "merge" else 4096
         draws = driver_draws(fit, n_model, seed)
         z = None
@@ -165,14 +204,15 @@ def sumo_study(run_dir, scenario: str, out, vehicles: int | None = None, duratio
         bar = _progress(int(round(duration / model.dt)), quiet, f"SUMO {scenario}")
         try:
             run = run_scenario(model, sc, sc.folder, draws=draws, seed=seed, engine=engine, gui=gui,
-                               progress=bar.update if bar else None, z=z)
+                               progress=bar.update if bar else None, z=z, history=history,
+                               conditioning=conditioning, limits=limits)
         finally:
             if bar:
                 bar.close()
         summary = run.summary()
         summary["settings"] = settings_
-        summary["baselines"] = _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, fit,
-                                          draws) if baselines else {}
+        summary["baselines"] = _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, draws,
+                                          conditioning, limits) if baselines else {}
         if scenario == "ring":
             summary["published"] = PUBLISHED_RING
         summary["provenance"] = {**provenance(), "sumo": sumo_version(), "model_spec": fit.record.get("model_spec"),
@@ -196,7 +236,7 @@ def _progress(total: int, quiet: bool, desc: str):
     return tqdm(total=total, desc=desc, unit="step", leave=False)
 
 
-def _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, fit, draws) -> dict:
+def _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, draws, conditioning, limits) -> dict:
     from bayes_cf.sumo import scenarios
     from bayes_cf.sumo.run import run_scenario
 
@@ -217,17 +257,21 @@ def _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, 
     if scenario == "platoon":
         from bayes_cf.simulate import simulate_platoon
 
-        pl = simulate_platoon(model, n_vehicles=vehicles, duration=duration, leader=leader, seed=seed)
-        tr = run.trajectories
-        V = tr.pivot(index="step", columns="vehicle", values="v")[sc.order].to_numpy().T
-        K = min(V.shape[1], pl.v.shape[1])
-        diff = np.abs(V[:, :K] - pl.v[:, :K])
-        res["bayes_cf-platoon"] = {"collisions": pl.safety()["collisions"], "min_gap": pl.safety()["min_gap"],
-                                   "share_ttc_under_1_5s": pl.safety()["share_ttc_under_1_5s"],
-                                   "last_vehicle_amplification": pl.safety()["last_vehicle_amplification"],
-                                   "max_speed_difference": float(diff.max()),
-                                   "median_speed_difference": float(np.median(diff)),
-                                   "posterior": "posterior mean" if draws else None}
+        pl = simulate_platoon(model, n_vehicles=vehicles, duration=duration, leader=leader, seed=seed,
+                              conditioning=conditioning, limits=limits)
+        safety = pl.safety()
+        res["bayes_cf-platoon"] = {k: safety[k] for k in ("collisions", "min_gap", "share_ttc_under_1_5s",
+                                                          "last_vehicle_amplification")}
+        if draws:   # the project's platoon drives at the posterior mean, SUMO's each vehicle at its own draw
+            res["bayes_cf-platoon"].update(max_speed_difference=None, median_speed_difference=None,
+                                           note="not comparable step by step: the project's platoon drives at "
+                                                "the posterior mean, the SUMO platoon each vehicle at its own draw")
+        else:
+            V = run.trajectories.pivot(index="step", columns="vehicle", values="v")[sc.order].to_numpy().T
+            K = min(V.shape[1], pl.v.shape[1])
+            diff = np.abs(V[:, :K] - pl.v[:, :K])
+            res["bayes_cf-platoon"].update(max_speed_difference=float(diff.max()),
+                                           median_speed_difference=float(np.median(diff)))
     return res
 
 
@@ -300,8 +344,9 @@ def export_vtypes(run_dir, out, n: int = 100, seed: int = 0, dist_id: str = "bay
         raise BayesCFError(f"--draws must be at least 1, got {n}")
     draws = driver_draws(fit, n, seed)
     delta = float(getattr(model.mean, "delta", 4.0))
-    lines = [f"<!-- {n} IDM vehicle types drawn from the posterior of {fit.folder.path} ({model.spec.name}, "
-             f"{fit.method}, seed {seed}); bayes_cf {git_commit()} -->", "<additional>",
+    note = (f"{n} IDM vehicle types drawn from the posterior of {fit.folder.path} ({model.spec.name}, {fit.method}, "
+            f"seed {seed}); bayes_cf {git_commit()}").replace("--", "- -")   # "--" may not appear in a comment
+    lines = [f"<!-- {note} -->", "<additional>",
              f"    <vTypeDistribution id={quoteattr(dist_id)}>"]
     for j in range(n):
         p = {k: float(draws[k][j]) for k in ("v0", "T", "s0", "a", "b")}
