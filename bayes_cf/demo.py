@@ -7,7 +7,9 @@ closed-loop objective (the shipped ``map-closed-loop`` spec) beside the IDM with
 NUTS with the SE and the Gibbs residual, IDM + SE by SVI with the mean-field, low-rank and full-rank guides,
 the evaluation protocol on the test pairs (RMSE, CRPS, energy score of a, v, s), and six of the MAP models again
 cross-validated in five folds of every pair longer than 25 s (``map-cv``) beside IDM + Matérn-5/2 with
-Student-t observation noise (``idm-matern52-t``), a platoon per model, and the report
+Student-t observation noise (``idm-matern52-t``), a platoon per model, every model on SUMO's ring road
+(22 vehicles on 230 m for 300 s, beside SUMO's own IDM, EIDM and Krauss; where the ``bayes_cf[sumo]`` extra
+is installed, as ``python3 tasks.py`` installs it), and the report
 (``report.html``, self-contained, and ``report.md``) with every score's interval over test pairs and the
 paired comparisons. It is an ablation grid of fifty-six cells run on a Dask
 ``LocalCluster`` (:func:`~bayes_cf.experiment.run_grid`), so an interrupted demo resumes: finished cells
@@ -92,9 +94,14 @@ def demo_cells(quick: bool = False, seed: int = 0) -> list[Cell]:
 
 
 def demo_protocol(quick: bool = False) -> Protocol:
+    """The demo's protocol; the full demo also drives every model on SUMO's ring for 300 s where the
+    ``bayes_cf[sumo]`` extra is installed (:func:`bayes_cf.sumo.study.sumo_study`)."""
     if quick:
         return Protocol(samples=20, platoon_vehicles=10, platoon_duration=300.0, example_rollouts=20, decompose=True)
-    return Protocol(samples=200, platoon_vehicles=100, platoon_duration=1000.0, example_rollouts=100, decompose=True)
+    from bayes_cf.sumo.engine import sumo_version
+
+    return Protocol(samples=200, platoon_vehicles=100, platoon_duration=1000.0, example_rollouts=100, decompose=True,
+                    sumo="ring" if sumo_version() else "", sumo_duration=300.0)
 
 
 def run_demo(out="reports/demo", quick: bool = False, seed: int = 0, quiet: bool = False,

@@ -337,8 +337,12 @@ def run_cell(cell: Cell, table: PairTable, folder, protocol: Protocol = Protocol
         if not cell.fold:  # one model's figures and platoon once, from its first fold under cross-validation
             _timed(record, "figures_and_platoon", note, lambda: _figures_cell(cell, table, cf, protocol, fitted,
                                                                               record))
-            if protocol.sumo:
-                _timed(record, "sumo", note, lambda: _sumo_cell(cell, cf, protocol, record))
+            if protocol.sumo:   # an addition to the cell: its failure is recorded and loses nothing computed
+                try:
+                    _timed(record, "sumo", note, lambda: _sumo_cell(cell, cf, protocol, record))
+                except Exception as exc:  # noqa: BLE001 - reported in the record and the report
+                    record["sumo"] = {"scenario": protocol.sumo, "error": f"{type(exc).__name__}: {exc}"}
+                    note(f"SUMO scenario failed: {record['sumo']['error']}\n{traceback.format_exc()}")
         atomic_write_parquet(cf.calibration, cal)
         atomic_write_parquet(cf.scores, scores)
         record["status"] = "done"

@@ -427,10 +427,11 @@ def _cell_figures(rep: Report, root: Path, records: list):
 
 def _sumo_section(rep: Report, done: list) -> None:
     """Every cell's model in the grid's SUMO scenario, beside SUMO's own models on the same scenario."""
-    runs = [r for r in done if r.get("sumo")]
-    if not runs:
+    tried = [r for r in done if r.get("sumo")]
+    runs = [r for r in tried if "error" not in r["sumo"]]
+    if not tried:
         return
-    scenario = runs[0]["sumo"].get("scenario")
+    scenario = tried[0]["sumo"].get("scenario")
     cols = {"collisions": "collisions", "contacts": "of them stopped contacts", "sumo_emergency_braking":
             "SUMO emergency braking", "sumo_emergency_stops": "SUMO emergency stops", "min_gap": "min gap (m)", "share_ttc_under_1_5s": "time with TTC < 1.5 s",
             "mean_speed": "mean speed (m/s)"}
@@ -439,8 +440,14 @@ def _sumo_section(rep: Report, done: list) -> None:
                  "platoon": {"last_vehicle_amplification": "last follower's amplification"},
                  "merge": {"throughput_veh_per_h": "throughput (veh/h)"}}.get(scenario, {}))
     rows = [{"model": r["name"], **{label: _fmt(r["sumo"].get(k)) for k, label in cols.items()}} for r in runs]
-    for name, b in (runs[0]["sumo"].get("baselines") or {}).items():
+    for name, b in ((runs[0]["sumo"].get("baselines") or {}) if runs else {}).items():
         rows.append({"model": f"{name} (baseline)", **{label: _fmt(b.get(k)) for k, label in cols.items()}})
+    if scenario == "ring" and runs:
+        from bayes_cf.sumo.study import PUBLISHED_RING as pub
+
+        rows.append({"model": "published experiment", "speed oscillation (km/h)": _fmt(
+            pub["speed_range_kmh"][1] - pub["speed_range_kmh"][0]), "wave speed (km/h)": _fmt(
+            -pub["wave_speed_upstream_kmh"])})
     rep.h(f"Inside SUMO: the {scenario}", 3)
     text = {"ring": "22 vehicles on a 230 m single-lane ring from rest (the experiment of Sugiyama et al., 2008, whose "
                     "jam travelled upstream at about 20 km/h, the vehicles stopping in it and leaving it at up to "
@@ -456,7 +463,19 @@ def _sumo_section(rep: Report, done: list) -> None:
           "collision detection on, its car-following off for them): " + text + " Collisions count the model's "
           "vehicles stopped at a zero gap behind their leader and SUMO's own collisions. The cell's sumo/ folder "
           "holds the trajectories, SUMO's FCD output and the figures.")
-    rep.table(pd.DataFrame(rows).set_index("model"), f"every cell's model in SUMO's {scenario}")
+    if scenario == "ring" and runs:
+        waves = [r["name"] for r in runs if r["sumo"].get("wave_speed_kmh") is not None]
+        calm = [r["name"] for r in runs if r["sumo"].get("wave_speed_kmh") is None]
+        hit = [r["name"] for r in runs if (r["sumo"].get("collisions") or 0) > 0]
+        rep.p(f"Stop-and-go waves (a speed oscillation of at least 1 m/s whose upstream wave was measured): "
+              f"{', '.join(waves) or 'none'}; no wave: {', '.join(calm) or 'none'}. Collide on the ring: "
+              f"{', '.join(hit) or 'none'}.")
+    failed = [r for r in tried if "error" in r["sumo"]]
+    if failed:
+        rep.p("The SUMO scenario failed for " + "; ".join(f"{r['name']} ({r['sumo']['error']})" for r in failed)
+              + " (the cells' fits and scores are kept).")
+    if rows:
+        rep.table(pd.DataFrame(rows).set_index("model"), f"every cell's model in SUMO's {scenario}")
 
 
 def _speeds(info: dict) -> str:

@@ -15,8 +15,10 @@ A vehicle's first step primes its mean on its first context held for the priming
 residual from a window that carries no information (``conditioning="exact"``: a draw of the stationary
 process) or from zeros observed with the nugget (``"paper"``), as :func:`~bayes_cf.simulate.simulate_platoon`
 starts its followers. A vehicle without a leader, or with one farther than ``free_gap``, sees the free-road
-context ``(free_gap, 0, v)``: the gap at the 99th percentile of the model's training gaps (where the model
-knows them; 200 m otherwise) and no closing speed, so that a leader never looks farther away than no leader. A new leader (after a lane change or a merge) is only a new
+context ``(free_gap, 0, v)``: by default the 1,000 m within which a run looks for a leader, and no closing
+speed, so that a leader never looks farther away than no leader, and a leader within that distance is seen
+at its real gap, as in the project's own platoon. (A network meets gaps beyond its training range there, as
+it would behind a leader that far ahead; the run counts its free-road steps.) A new leader (after a lane change or a merge) is only a new
 gap and closing speed: the vehicle's state carries on, as a driver's would.
 """
 
@@ -33,8 +35,9 @@ from bayes_cf.simulate.rollout import GAP_FLOOR, RESIDUAL_MODES, default_history
 
 __all__ = ["FREE_GAP_DEFAULT", "ModelDrivers"]
 
-#: The free-road gap (m) of a model that does not know its training gaps.
-FREE_GAP_DEFAULT = 200.0
+#: The free-road gap (m): the look-ahead within which a vehicle sees its leader
+#: (:data:`bayes_cf.sumo.run.LOOKAHEAD`), so that a leader never looks farther away than no leader.
+FREE_GAP_DEFAULT = 1000.0
 _IDM_KEYS = ("v0", "T", "s0", "a", "b")
 
 
@@ -86,7 +89,7 @@ class ModelDrivers:
     limits : PhysicalLimits, optional
         Bounds on the applied acceleration (default -9 and +5 m/s^2).
     free_gap : float, optional
-        The gap a vehicle without a leader sees (default: see the module docstring).
+        The gap a vehicle without a leader sees (default :data:`FREE_GAP_DEFAULT`, 1,000 m).
     """
 
     def __init__(self, model, draws: dict | None = None, seed: int = 0, conditioning: str = "exact",
@@ -105,7 +108,7 @@ class ModelDrivers:
         self.generator = torch.Generator().manual_seed(int(seed))
         q = getattr(model.mean.scaler, "quantiles", None)
         known = q is not None and bool(torch.isfinite(q).all())
-        self.free_gap = float(free_gap) if free_gap is not None else (float(q[-1, 0]) if known else FREE_GAP_DEFAULT)
+        self.free_gap = float(FREE_GAP_DEFAULT if free_gap is None else free_gap)
         self.warm = priming_steps(model.mean, model.spec.segments.warmup)
         self.H = self._history(q if known else None) if history is None else int(history)
         self.jitter = settings.simulation_jitter.value()

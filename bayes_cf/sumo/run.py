@@ -33,7 +33,7 @@ import pandas as pd
 
 from bayes_cf.errors import BayesCFError
 from bayes_cf.simulate.platoon import TTC_CRITICAL
-from bayes_cf.sumo.controller import ModelDrivers
+from bayes_cf.sumo.controller import FREE_GAP_DEFAULT, ModelDrivers
 from bayes_cf.sumo.engine import binary, connection
 from bayes_cf.sumo.scenarios import MODEL_TYPE, Scenario
 
@@ -42,8 +42,8 @@ __all__ = ["CONTACT_RULES", "DEFAULT_SPEED_MODE", "LOOKAHEAD", "SumoRun", "TRAJE
 
 #: SUMO's speed mode for model-driven vehicles: right of way (bit 3) and red lights (bit 4) only.
 DEFAULT_SPEED_MODE = 24
-#: How far ahead (m) a vehicle looks for its leader.
-LOOKAHEAD = 250.0
+#: How far ahead (m) a vehicle looks for its leader (the controller's free-road gap).
+LOOKAHEAD = FREE_GAP_DEFAULT
 #: The leader a model-driven vehicle sees at the end of a lane that ends (a standing obstacle).
 LANE_END = ":lane-end"
 #: What happens when a model-driven vehicle would reach its leader (see :func:`run_scenario`).
@@ -139,7 +139,8 @@ def run_scenario(model, scenario: Scenario, out, draws: dict | None = None, seed
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     drivers = None if model is None else ModelDrivers(model, draws=draws, seed=seed, conditioning=conditioning,
-                                                      residual=residual, limits=limits, history=history)
+                                                      residual=residual, limits=limits, history=history,
+                                                      free_gap=lookahead)
     loop = _Loop(connection(engine), scenario, drivers, speed_mode, lookahead, contact, z)
     with _ONE_AT_A_TIME:
         _start(loop.conn, scenario, out, gui, fcd)

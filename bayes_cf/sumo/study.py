@@ -73,6 +73,13 @@ def driver_draws(fit, n: int, seed: int) -> dict:
     return draws
 
 
+def _code() -> str:
+    """The hash of the package's sources (as a grid's cells record it): a run of other code is not reused."""
+    from bayes_cf.experiment.identity import source_hash   # a leaf module: imports nothing of the layers
+
+    return source_hash()
+
+
 def _file_hash(path) -> str:
     import hashlib
 
@@ -179,7 +186,7 @@ def sumo_study(run_dir, scenario: str, out, vehicles: int | None = None, duratio
                  "share": share if scenario == "merge" else None, "run_dir": str(Path(run_dir).resolve()),
                  "model": model.spec.name, "method": fit.method, "data_hash": fit.record["data"].get("hash"),
                  "fit_hash": _file_hash(fit.folder.path / "fit.json"), "baselines": bool(baselines),
-                 "conditioning": conditioning, "limits": limits.to_dict()}
+                 "conditioning": conditioning, "limits": limits.to_dict(), "code": _code()}
     with locked(out, "SUMO run folder"):
         if (out / "summary.json").exists():
             if not (out / "sumo.json").exists():
