@@ -43,7 +43,8 @@ def _interval(x):
     if len(x) == 1:
         return {"mean": float(x[0]), "ci95": None, "n": 1}
     half = float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
-    return {"mean": float(x.mean()), "ci95": [float(x.mean() - half), float(x.mean() + half)], "n": len(x)}
+    return {"mean": float(x.mean()), "ci95": [float(x.mean() - half), float(x.mean() + half)], "n": len(x),
+            "values": [round(float(v), 4) for v in x]}
 
 
 def cross_check(duration: float) -> None:
@@ -89,7 +90,8 @@ def platoon(run_dir: str, vehicles: int, duration: float) -> None:
     b = s["baselines"]["bayes_cf-platoon"]
     emit(check="platoon in SUMO vs the project's platoon", model=s["settings"]["model"], vehicles=vehicles,
          duration_s=duration, max_speed_difference=b["max_speed_difference"],
-         median_speed_difference=b["median_speed_difference"], collisions=[s["collisions"], b["collisions"]],
+         median_speed_difference=b["median_speed_difference"], compared_until_s=b.get("compared_until_s"),
+         collisions=[s["collisions"], b["collisions"]],
          amplification=[s["last_vehicle_amplification"], b["last_vehicle_amplification"]],
          min_gap=[s["min_gap"], b["min_gap"]], seconds_both=round(t, 1))
 

@@ -95,6 +95,12 @@ def _vtype(vid: str, cf: str, max_speed: float, extra: str = "") -> str:
             f'speedFactor="1" speedDev="0" {extra}/>')
 
 
+def _placed(vtype: str) -> str:
+    """The model's vehicles are placed where the scenario puts them, at the model's own gaps and speeds:
+    SUMO's insertion checks, which judge a gap by SUMO's car-following model, do not apply to them."""
+    return ' insertionChecks="none"' if vtype == MODEL_TYPE else ""
+
+
 def idm_vtype_attributes(params: dict, dt: float) -> str:
     """SUMO's IDM attributes for the project's IDM parameters: ``accel = a``, ``decel = b``, ``tau = T``,
     ``minGap = s0``, ``delta``, and ``stepping = dt`` (one IDM update per SUMO step, as the project's)."""
@@ -168,7 +174,7 @@ def ring(folder, vehicles: int = 22, length: float = 230.0, duration: float = 60
         edge, lane_pos = ("top", pos) if pos < half else ("bottom", pos - half)
         seq = ["top", "bottom"] if edge == "top" else ["bottom", "top"]
         rows.append(f'<vehicle id="v{i:03d}" type="{tid}" depart="0" departPos="{lane_pos:.6f}" departSpeed="0" '
-                    f'departLane="0"><route edges="{" ".join(seq * laps)}"/></vehicle>')
+                    f'departLane="0"{_placed(tid)}><route edges="{" ".join(seq * laps)}"/></vehicle>')
         order.append(f"v{i:03d}")
     routes = folder / "routes.rou.xml"
     routes.write_text(f"<routes>\n{vtype}\n" + "\n".join(rows) + "\n</routes>\n")
@@ -199,12 +205,13 @@ def platoon(folder, leader_speed, vehicles: int = 100, duration: float = 1000.0,
     rows = [_vtype("leader", "Krauss", 60.0, 'minGap="0" accel="5" decel="9" emergencyDecel="9"'),
             _vtype(MODEL_TYPE, "Krauss", 60.0, MODEL_ATTRIBUTES)]
     rows.append(f'<vehicle id="lead" type="leader" depart="0" departPos="{head:.6f}" departSpeed="{v0:.10g}" '
-                f'route="r"/>')
+                f'route="r"{_placed(MODEL_TYPE)}/>')
     order = ["lead"]
     for i in range(1, vehicles + 1):
         vid = f"f{i:03d}"
         rows.append(f'<vehicle id="{vid}" type="{MODEL_TYPE}" depart="0" '
-                    f'departPos="{head - i * (gap + VEHICLE_LENGTH):.6f}" departSpeed="{v0:.10g}" route="r"/>')
+                    f'departPos="{head - i * (gap + VEHICLE_LENGTH):.6f}" departSpeed="{v0:.10g}" route="r"'
+                    f'{_placed(MODEL_TYPE)}/>')
         order.append(vid)
     routes = folder / "routes.rou.xml"
     routes.write_text('<routes>\n<route id="r" edges="road"/>\n' + "\n".join(rows) + "\n</routes>\n")
@@ -232,7 +239,7 @@ def highway(folder, vehicles: int = 1000, lanes: int = 3, duration: float = 60.0
     entries = sorted(((start - (i // lanes) * spacing, i % lanes, i) for i in range(vehicles)), reverse=True)
     for pos, lane, i in entries:
         rows.append(f'<vehicle id="h{i:05d}" type="{MODEL_TYPE if mine[i] else "idm"}" depart="0" route="r" '
-                    f'departPos="{pos:.2f}" departLane="{lane}" departSpeed="20"/>')
+                    f'departPos="{pos:.2f}" departLane="{lane}" departSpeed="20"{_placed(MODEL_TYPE if mine[i] else "")}/>')
     routes = folder / "routes.rou.xml"
     routes.write_text("\n".join(rows + ["</routes>"]) + "\n")
     return Scenario("highway", folder, net, routes, dt, duration,

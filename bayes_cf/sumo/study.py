@@ -273,12 +273,14 @@ def _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, 
             res["bayes_cf-platoon"].update(max_speed_difference=None, median_speed_difference=None,
                                            note="not comparable step by step: the project's platoon drives at "
                                                 "the posterior mean, the SUMO platoon each vehicle at its own draw")
-        else:
+        else:   # step by step until the first contact of either (their contact rules differ after it)
             V = run.trajectories.pivot(index="step", columns="vehicle", values="v")[sc.order].to_numpy().T
-            K = min(V.shape[1], pl.v.shape[1])
+            firsts = [float(f["t"].min()) for f in (run.contacts, run.collisions, pl.events) if len(f)]
+            K = min(V.shape[1], pl.v.shape[1], int(round(min(firsts) / sc.dt)) if firsts else V.shape[1])
             diff = np.abs(V[:, :K] - pl.v[:, :K])
-            res["bayes_cf-platoon"].update(max_speed_difference=float(diff.max()),
-                                           median_speed_difference=float(np.median(diff)))
+            res["bayes_cf-platoon"].update(max_speed_difference=float(diff.max()) if K else None,
+                                           median_speed_difference=float(np.median(diff)) if K else None,
+                                           compared_until_s=round(K * sc.dt, 3))
     return res
 
 
