@@ -304,24 +304,29 @@ def _stop_behind(v_next: dict, state: dict, lead_v: dict, dt: float) -> set:
     where the model drives it too, at its current speed where SUMO does) gets the next speed
     ``max(0, min(cap, v_leader_next))``, ``cap`` the speed that ends the step at a zero gap: it stops behind
     its leader, no faster than it, as :func:`~bayes_cf.simulate.physics.stop_behind` has it. Returns the
-    vehicles so stopped. Sweeps until no speed changes (a queue of stopped vehicles settles front to back,
-    at most one sweep per vehicle)."""
+    vehicles so stopped. A vehicle stopped this way may stop its own follower: a work list re-checks the
+    followers of every vehicle whose speed was lowered (speeds only fall, so it ends)."""
+    followers: dict = {}
+    for vid in v_next:
+        lid = state[vid][2]
+        if lid in v_next:
+            followers.setdefault(lid, []).append(vid)
     stopped = set()
-    for _ in range(len(v_next) + 1):
-        changed = False
-        for vid in v_next:
-            _, _, lid, gap = state[vid][:4]
-            if not lid or not math.isfinite(gap):
-                continue
-            lv = lead_v[vid]
-            lv_next = v_next.get(lid, lv)
-            cap = 2.0 * (gap + 0.5 * (lv + lv_next) * dt) / dt - state[vid][0]
-            if v_next[vid] > cap + 1e-9:
-                v_next[vid] = max(0.0, min(cap, lv_next))
-                stopped.add(vid)
-                changed = True
-        if not changed:
-            break
+    todo = list(v_next)
+    while todo:
+        vid = todo.pop()
+        _, _, lid, gap = state[vid][:4]
+        if not lid or not math.isfinite(gap):
+            continue
+        lv = lead_v[vid]
+        lv_next = v_next.get(lid, lv)
+        cap = 2.0 * (gap + 0.5 * (lv + lv_next) * dt) / dt - state[vid][0]
+        if v_next[vid] > cap + 1e-9:
+            new = max(0.0, min(cap, lv_next))
+            if new < v_next[vid]:
+                v_next[vid] = new
+                todo.extend(followers.get(vid, ()))
+            stopped.add(vid)
     return stopped
 
 
