@@ -514,7 +514,8 @@ def _cmd_sumo(args) -> int:
                          share=args.share, seed=args.seed, engine=args.engine, gui=args.gui, overwrite=args.overwrite,
                          quiet=getattr(args, "quiet", False), baselines=not args.no_baselines)
     keys = ("scenario", "vehicles", "model_vehicles", "collisions", "contacts", "sumo_collision_events",
-            "sumo_emergency_braking", "sumo_emergency_stops", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude_kmh",
+            "sumo_emergency_braking", "sumo_emergency_stops", "min_gap", "share_ttc_under_1_5s", "mean_speed",
+            "oscillation_amplitude_kmh",
             "wave_speed_kmh", "last_vehicle_amplification", "throughput_veh_per_h")
     print(json.dumps({"out": str(args.out), **{k: summary[k] for k in keys if k in summary},
                       "baselines": summary.get("baselines", {})}, default=str))
@@ -576,7 +577,9 @@ def _demo_parser(sub) -> None:
                                       "closed-loop MAP fits, the pooled Bayesian IDM by NUTS with the SE and Gibbs "
                                       "residuals and by SVI with three guides on one split, six MAP models "
                                       "cross-validated in five folds, the evaluation protocol with intervals over "
-                                      "test pairs and paired comparisons, a platoon per model, and the report "
+                                      "test pairs and paired comparisons, a platoon per model, every model on "
+                                      "SUMO's ring road (where the bayes_cf[sumo] extra is installed), and the "
+                                      "report "
                                       "(report.html, report.md), as a grid of fifty-six cells on a Dask LocalCluster. Reruns resume. Exit status 1 when a cell failed (its "
                                       "error is in the report and in cells/<cell>/cell.log).")
     demo.add_argument("--seed", type=_rule("seed"), default=0,

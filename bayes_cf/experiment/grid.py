@@ -457,9 +457,9 @@ def _figures_cell(cell: Cell, table: PairTable, cf: CellFolder, protocol: Protoc
 
 #: What a cell's record keeps of its SUMO run's summary (``summary.json`` in its ``sumo/`` folder has it all).
 SUMO_KEYS = ("scenario", "vehicles", "model_vehicles", "collisions", "contacts", "sumo_collision_events",
-             "sumo_emergency_braking", "sumo_emergency_stops", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude",
-             "oscillation_amplitude_kmh", "wave_speed_kmh", "last_vehicle_amplification", "throughput_veh_per_h",
-             "baselines")
+             "sumo_emergency_braking", "sumo_emergency_stops", "min_gap", "share_ttc_under_1_5s", "mean_speed",
+             "oscillation_amplitude", "oscillation_amplitude_kmh", "wave_speed_kmh", "last_vehicle_amplification",
+             "throughput_veh_per_h", "baselines")
 
 
 def _sumo_cell(cell: Cell, cf: CellFolder, protocol: Protocol, record: dict) -> None:

@@ -432,8 +432,9 @@ def _sumo_section(rep: Report, done: list) -> None:
     if not tried:
         return
     scenario = tried[0]["sumo"].get("scenario")
-    cols = {"collisions": "collisions", "contacts": "of them stopped contacts", "sumo_emergency_braking":
-            "SUMO emergency braking", "sumo_emergency_stops": "SUMO emergency stops", "min_gap": "min gap (m)", "share_ttc_under_1_5s": "time with TTC < 1.5 s",
+    cols = {"collisions": "collisions", "contacts": "of them stopped contacts",
+            "sumo_emergency_braking": "SUMO emergency braking", "sumo_emergency_stops": "SUMO emergency stops",
+            "min_gap": "min gap (m)", "share_ttc_under_1_5s": "time with TTC < 1.5 s",
             "mean_speed": "mean speed (m/s)"}
     cols.update({"ring": {"oscillation_amplitude_kmh": "speed oscillation (km/h)",
                           "wave_speed_kmh": "wave speed (km/h)"},
@@ -445,7 +446,8 @@ def _sumo_section(rep: Report, done: list) -> None:
     if scenario == "ring" and runs:
         from bayes_cf.sumo.study import PUBLISHED_RING as pub
 
-        rows.append({"model": "published experiment", "speed oscillation (km/h)": _fmt(
+        rows.append({"model": "published experiment", **{label: "" for label in cols.values()},
+                     "speed oscillation (km/h)": _fmt(
             pub["speed_range_kmh"][1] - pub["speed_range_kmh"][0]), "wave speed (km/h)": _fmt(
             -pub["wave_speed_upstream_kmh"])})
     rep.h(f"Inside SUMO: the {scenario}", 3)
