@@ -13,7 +13,10 @@ import pandas as pd
 import pytest
 import torch
 
-pytest.importorskip("libsumo", reason="SUMO's wheels (the bayes_cf[sumo] extra) are not installed")
+from bayes_cf.sumo.engine import sumo_version  # noqa: E402 - imports no SUMO module (libsumo prints at import)
+
+if sumo_version() is None:
+    pytest.skip("SUMO's wheels (the bayes_cf[sumo] extra) are not installed", allow_module_level=True)
 
 from bayes_cf.model import CarFollowingModel  # noqa: E402
 from bayes_cf.specs import ModelSpec  # noqa: E402
@@ -244,7 +247,7 @@ def test_the_sumo_command_writes_its_outputs_resumes_and_refuses_bad_input(map_r
     out = tmp_path / "ring"
     done = _cli("sumo", map_run, "--scenario", "ring", "--duration", "60", "--out", out, "--quiet")
     assert done.returncode == 0, done.stderr
-    assert done.stderr == ""
+    assert done.stderr == "" and len(done.stdout.strip().splitlines()) == 1   # no third-party notices
     line = json.loads(done.stdout.strip().splitlines()[-1])
     assert line["scenario"] == "ring" and line["model_vehicles"] == 22
     for name in ("summary.json", "sumo.json", "trajectories.parquet", "collisions.csv", "contacts.csv",

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 from pathlib import Path
 
 from bayes_cf.errors import BayesCFError
@@ -62,8 +63,14 @@ def connection(engine: str = "libsumo"):
             raise SumoMissing(f"SUMO's traci is not installed: {_INSTALL}") from None
         return traci
     # libsumo prints a notice about the pyarrow it was built against at import unless this variable says
-    # "quiet"; SUMO writes XML here, never Arrow, so the notice is not the user's business. Restored after,
-    # since traci reads the same variable to redirect itself to libsumo.
+    # "quiet"; SUMO writes XML here, never Arrow, so the notice is not the user's business. traci reads the
+    # same variable to turn itself into libsumo, and libsumo imports traci: traci is imported first, without
+    # the variable, so that it stays TraCI for a later ``engine="traci"``; the variable is restored after.
+    if "traci" not in sys.modules and "LIBSUMO_AS_TRACI" not in os.environ:
+        try:
+            import traci  # noqa: F401
+        except ImportError:
+            pass
     before = os.environ.get("LIBSUMO_AS_TRACI")
     os.environ["LIBSUMO_AS_TRACI"] = "quiet"
     try:
