@@ -254,7 +254,7 @@ def test_the_sumo_command_writes_its_outputs_resumes_and_refuses_bad_input(map_r
                  "timespace.png", "speeds.png", "scenario/fcd.xml", "scenario/net.net.xml", "scenario/routes.rou.xml"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["baselines"]) == {"sumo-idm", "sumo-eidm", "sumo-krauss"}
+    assert set(summary["baselines"]) == {"sumo-idm", "sumo-eidm", "sumo-krauss", "sumo-idm-fitted-parameters"}
     assert summary["published"]["wave_speed_upstream_kmh"] == 20.0
     assert summary["provenance"]["sumo"].startswith("1.28")
     tr = pd.read_parquet(out / "trajectories.parquet")
@@ -350,7 +350,7 @@ def test_a_grid_drives_each_cells_model_in_sumo_and_the_report_shows_it(tmp_path
     rec = res.records[0]
     assert rec["status"] == "done", rec.get("error")
     assert rec["sumo"]["scenario"] == "ring" and rec["sumo"]["model_vehicles"] == 22
-    assert set(rec["sumo"]["baselines"]) == {"sumo-idm", "sumo-eidm", "sumo-krauss"}
+    assert set(rec["sumo"]["baselines"]) == {"sumo-idm", "sumo-eidm", "sumo-krauss", "sumo-idm-fitted-parameters"}
     assert len(list((out / "cells").glob("*/sumo/summary.json"))) == 1
     rep = build_report(out)
     assert "Inside SUMO: the ring" in rep["sections"]

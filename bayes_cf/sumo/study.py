@@ -10,7 +10,9 @@ the baselines beside it.
 - ``collisions.csv``: SUMO's collision events; ``contacts.csv``: the model-driven vehicles stopped at a zero
   gap behind their leader (:func:`~bayes_cf.sumo.run.run_scenario`);
 - ``summary.json``: the measures of the run (:meth:`~bayes_cf.sumo.run.SumoRun.summary`), the same
-  measures for the baselines (the ring driven by SUMO's IDM, EIDM and Krauss with their default parameters;
+  measures for the baselines (the ring driven by SUMO's IDM, EIDM and Krauss with their default parameters,
+  and for a point estimate of the IDM mean SUMO's IDM at the fit's own parameters, its ring without the
+  residual;
   the platoon as :func:`~bayes_cf.simulate.simulate_platoon` simulates it, with the same residual draws;
   the merge's flows driven by SUMO's IDM alone),
   the published figures of the ring experiment where the scenario is the ring, and the provenance
@@ -249,13 +251,22 @@ def _baselines(scenario, out, model, sc, run, leader, vehicles, duration, seed, 
 
     res = {}
     if scenario == "ring":
+        keys = ("collisions", "min_gap", "share_ttc_under_1_5s", "mean_speed", "oscillation_amplitude",
+                "oscillation_amplitude_kmh", "wave_speed_kmh")
         for cf in scenarios.SUMO_MODELS:
             bsc = scenarios.ring(out / "baselines" / cf.lower(), vehicles=vehicles, duration=duration, dt=sc.dt,
                                  seed=seed, driver=cf)
             b = run_scenario(None, bsc, bsc.folder, seed=seed, fcd=False).summary()
-            res[f"sumo-{cf.lower()}"] = {k: b[k] for k in ("collisions", "min_gap", "share_ttc_under_1_5s",
-                                                            "mean_speed", "oscillation_amplitude",
-                                                            "oscillation_amplitude_kmh", "wave_speed_kmh")}
+            res[f"sumo-{cf.lower()}"] = {k: b[k] for k in keys}
+        if model.spec.mean == "idm" and not draws:
+            # SUMO's IDM at the fit's own IDM parameters (one update per step, the lane's limit no lower than
+            # v0): the fit's ring without its residual, so the residual's share of the waves shows
+            prm = {k: float(v.detach()) for k, v in model.mean.params().items()}
+            prm["delta"] = float(getattr(model.mean, "delta", 4.0))
+            bsc = scenarios.ring(out / "baselines" / "idm-fitted", vehicles=vehicles, duration=duration, dt=sc.dt,
+                                 seed=seed, driver="IDM", idm=prm, speed_limit=max(prm["v0"], 40.0 / 3.6))
+            b = run_scenario(None, bsc, bsc.folder, seed=seed, fcd=False).summary()
+            res["sumo-idm-fitted-parameters"] = {k: b[k] for k in keys}
     if scenario == "merge":  # the same flows, every vehicle SUMO's IDM
         bsc = scenarios.merge(out / "baselines" / "idm", share=0.0, duration=duration, dt=sc.dt, seed=seed)
         b = run_scenario(None, bsc, bsc.folder, seed=seed, fcd=False).summary()
