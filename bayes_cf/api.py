@@ -355,12 +355,9 @@ def load_run(path, data: PairTable | None = None) -> Fit:
     Fit
         Read now: a missing or damaged folder raises :class:`~bayes_cf.errors.DataError` here, not on first use.
     """
-    from bayes_cf.runfolder import CellFolder, RunFolder
+    from bayes_cf.runfolder import run_folder_path
 
-    path = Path(path)
-    if not (path / RunFolder.FIT).exists() and (path / CellFolder.RUN / RunFolder.FIT).exists():
-        path = path / CellFolder.RUN
-    f = Fit(path, data=data)
+    f = Fit(run_folder_path(path), data=data)
     f._loaded()
     return f
 

@@ -46,7 +46,7 @@ from bayes_cf.errors import BayesCFError, DataError
 __all__ = ["CellFolder", "EvalFolder", "FIT_FORMAT", "FIT_SCHEMA", "FolderBusyError", "ForeignFolderError",
            "GridFolder", "LOCK", "OverwriteError", "ReportFolder", "RunFolder", "SUMMARY_SCHEMA", "TEMP_PREFIX",
            "atomic_file", "atomic_path", "check_identity", "check_schema", "clear", "ensure_folder", "is_temporary",
-           "locked", "read_json", "read_record", "remove_partial_writes", "torch_load"]
+           "locked", "read_json", "read_record", "remove_partial_writes", "run_folder_path", "torch_load"]
 
 LOCK = ".bayes_cf.lock"
 #: The start of every temporary file's name (see :func:`atomic_path`).
@@ -586,6 +586,15 @@ class RunFolder(_Folder):
         rec = read_record(self.fit, "fit record")
         check_schema(rec, {key: Key(dict) for key in tables}, self.fit, "fit record")
         return rec
+
+
+def run_folder_path(path) -> Path:
+    """The run folder ``path`` names: itself, or, for a grid cell's folder (no ``fit.json`` of its own), the
+    cell's ``run/``."""
+    path = Path(path)
+    if not (path / RunFolder.FIT).exists() and (path / CellFolder.RUN / RunFolder.FIT).exists():
+        return path / CellFolder.RUN
+    return path
 
 
 class CellFolder(_Folder):

@@ -23,7 +23,7 @@ from bayes_cf import settings
 from bayes_cf.likelihoods import SlidingConditioner, unobserved_variance
 from bayes_cf.means import MeanOutput, priming_steps
 from bayes_cf.simulate.physics import PhysicalLimits, outside_training, stop_behind_chain
-from bayes_cf.simulate.rollout import GAP_FLOOR, advance, default_history
+from bayes_cf.simulate.rollout import GAP_FLOOR, advance, history_from_output
 
 __all__ = ["Platoon", "TrapezoidLeader", "default_leader", "simulate_platoon"]
 
@@ -189,8 +189,7 @@ def simulate_platoon(model, n_vehicles: int = 100, duration: float = 1000.0, lea
         ctx = torch.tensor([s_eq, 0.0, v_start], dtype=torch.float32).expand(N, warm, 3).contiguous()
         out_h, state = model.mean.prime(ctx)
         if history is None:
-            ell = model.residual.typical_lengthscale(out_h)
-            history = 5 if ell is None else default_history(ell, dt)
+            history = history_from_output(model, out_h)
         H = int(history)
         cond = _start_conditioner(model, out_h, N, H, conditioning)
         z = torch.randn(K, N, generator=torch.Generator().manual_seed(int(seed)), dtype=gp)

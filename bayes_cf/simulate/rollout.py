@@ -356,6 +356,13 @@ def _check_options(model, table: PairTable, conditioning: str, residual: str) ->
         raise DataError(table.name, f"the table's step {table.dt} s is not the model's {model.dt} s", column="t")
 
 
+def history_from_output(model, out) -> int:
+    """The residual history in steps from the mean's output ``out`` over a window (its ``l`` where a network
+    predicts it, else the kernel's own lengthscale): :func:`default_history`, 5 for a residual without one."""
+    ell = model.residual.typical_lengthscale(out)
+    return 5 if ell is None else default_history(ell, model.dt)
+
+
 def _own_history(model, draws: dict) -> int | None:
     """The residual history in steps when the model alone decides it: a short window for white noise, the
     kernel's (or the draws') lengthscale; ``None`` where a network predicts the lengthscale."""

@@ -31,7 +31,7 @@ from bayes_cf import settings
 from bayes_cf.likelihoods import predict_next, unobserved_variance
 from bayes_cf.means import MeanOutput, priming_steps
 from bayes_cf.simulate.physics import PhysicalLimits, bound_acceleration
-from bayes_cf.simulate.rollout import GAP_FLOOR, RESIDUAL_MODES, default_history
+from bayes_cf.simulate.rollout import GAP_FLOOR, RESIDUAL_MODES, history_from_output
 
 __all__ = ["FREE_GAP_DEFAULT", "ModelDrivers"]
 
@@ -133,8 +133,7 @@ class ModelDrivers:
         x = quantiles[len(quantiles) // 2] if quantiles is not None else torch.tensor([30.0, 0.0, 15.0])
         with torch.no_grad():
             out, _ = self.model.mean.prime(x.float().reshape(1, 1, 3).expand(1, self.warm, 3).contiguous())
-        ell = self.model.residual.typical_lengthscale(out)
-        return 5 if ell is None else default_history(ell, self.dt)
+        return history_from_output(self.model, out)
 
     # ------------------------------------------------------------------ vehicles
     def __contains__(self, vid: str) -> bool:

@@ -220,12 +220,13 @@ class _Loop:
                 self._new_vehicle(vid)
             got = veh.getLeader(vid, self.lookahead)
             lid, gap = (got[0], float(got[1]) + self.min_gaps[vid]) if got and got[0] else (None, math.nan)
+            road = veh.getRoadID(vid)
             if driven and self.types[vid] == MODEL_TYPE:
-                end = self._lane_end(vid)
+                end = self._lane_end(vid, road)
                 if end is not None and end < self.lookahead and not (gap <= end):
                     lid, gap = LANE_END, end
-            state[vid] = (veh.getSpeed(vid), veh.getAcceleration(vid), lid, gap, veh.getDistance(vid),
-                          veh.getRoadID(vid), veh.getLaneIndex(vid), *veh.getPosition(vid))
+            state[vid] = (veh.getSpeed(vid), veh.getAcceleration(vid), lid, gap, veh.getDistance(vid), road,
+                          veh.getLaneIndex(vid), *veh.getPosition(vid))
         lead_v = {}
         for vid, (v, a, lid, gap, dist, road, lane, px, py) in state.items():
             if lid == LANE_END:
@@ -236,11 +237,10 @@ class _Loop:
                               px, py, v, a, lid or "", gap, lv))
         return state, lead_v
 
-    def _lane_end(self, vid: str):
+    def _lane_end(self, vid: str, road: str):
         """The distance (m) to the end of the vehicle's lane where that lane ends before its route does (an
         acceleration lane: SUMO's ``getBestLanes`` says the lane allows no continuation), else ``None``."""
         veh = self.conn.vehicle
-        road = veh.getRoadID(vid)
         if road.startswith(":"):
             return None
         lanes = self.lanes.get(road)
@@ -273,10 +273,10 @@ class _Loop:
             closing = np.array([state[v][0] - lead_v[v] if math.isfinite(state[v][3]) else 0.0 for v in ctrl])
             zk = None if self.z is None else self.z[k, [self.column[v] for v in ctrl]]
             res = self.drivers.step(ctrl, gaps, closing, speeds, t, z=zk)
-            v_next = dict(zip(ctrl, res["v"].tolist()))
+            wanted = dict(zip(ctrl, res["v"].tolist()))
+            v_next = dict(wanted)
             if self.contact == "stop":
                 stopped = _stop_behind(v_next, state, lead_v, dt)
-                wanted = dict(zip(ctrl, res["v"].tolist()))
                 for vid in sorted(stopped - self.in_contact):
                     self.contacts.append((round((k + 1) * dt, 6), vid, state[vid][2], wanted[vid] - lead_v[vid]))
                 self.in_contact = stopped

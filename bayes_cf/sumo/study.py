@@ -103,12 +103,9 @@ def _refuse_other_kinds(out: Path) -> None:
 def _load(run_dir):
     """The fit in a run folder, or in a grid cell's folder (its ``run/``)."""
     from bayes_cf.fitting import load_run
-    from bayes_cf.runfolder import CellFolder, RunFolder
+    from bayes_cf.runfolder import run_folder_path
 
-    path = Path(run_dir)
-    if not (path / RunFolder.FIT).exists() and (path / CellFolder.RUN / RunFolder.FIT).exists():
-        path = path / CellFolder.RUN
-    return load_run(path)
+    return load_run(run_folder_path(run_dir))
 
 
 def _build(name: str, folder: Path, model, vehicles, duration, share, seed, dt):
@@ -119,7 +116,7 @@ def _build(name: str, folder: Path, model, vehicles, duration, share, seed, dt):
     if name == "platoon":
         from bayes_cf.means import priming_steps
         from bayes_cf.simulate.platoon import _equilibrium_gap, default_leader
-        from bayes_cf.simulate.rollout import default_history
+        from bayes_cf.simulate.rollout import history_from_output
 
         leader = default_leader(model, duration)
         v_start = float(leader.speed(0.0))
@@ -129,8 +126,7 @@ def _build(name: str, folder: Path, model, vehicles, duration, share, seed, dt):
             # the residual window simulate_platoon gives its followers, from the mean at the start's equilibrium
             out_h, _ = model.mean.prime(torch.tensor([gap, 0.0, v_start]).reshape(1, 1, 3).expand(1, warm, 3)
                                         .contiguous())
-            ell = model.residual.typical_lengthscale(out_h)
-        history = 5 if ell is None else default_history(ell, dt)
+            history = history_from_output(model, out_h)
         sc = scenarios.platoon(folder, leader.speed, vehicles=vehicles, duration=duration, dt=dt, gap=gap, seed=seed)
         sc.info["manoeuvre_start"] = leader.t_start
         sc.info["leader"] = {"v_high": leader.v_high, "v_low": leader.v_low, "t_start": leader.t_start}
