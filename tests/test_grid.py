@@ -48,11 +48,11 @@ def test_grid_cells_pair_bayesian_specs_with_the_idm_only():
                                 seeds=[0, 1])
     maps = [c for c in cells if c.label == "map"]
     nuts = [c for c in cells if c.label == "nuts"]
-    assert len(maps) == 34 and len(nuts) == 8  # 17 specs x 2 seeds; 4 Gaussian IDM specs x 2 seeds
+    assert len(maps) == 34 and len(nuts) == 10  # 17 specs x 2 seeds; 5 IDM specs (one Student-t) x 2 seeds
     assert {c.model.mean for c in nuts} == {"idm"}   # the hybrid mean has the IDM's parameters, but MAP only
-    # for NUTS: the 12 non-IDM specs, and the IDM with Student-t noise
-    assert len(skipped) == 13 and sum("IDM" in s["reason"] for s in skipped) == 12
-    assert [s["model"] for s in skipped if "Student-t" in s["reason"]] == ["idm-matern52-t"]
+    assert "idm-matern52-t" in {c.model.name for c in nuts}   # the lean sampler draws its noise weights
+    # for NUTS: the 12 non-IDM specs
+    assert len(skipped) == 12 and sum("IDM" in s["reason"] for s in skipped) == 12
     assert len({c.name for c in cells}) == len(cells)
 
 

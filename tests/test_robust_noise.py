@@ -48,14 +48,17 @@ def test_the_model_scores_its_spans_by_the_student_t_bound():
     assert not torch.allclose(d.log_prob(obs), gauss.log_prob(obs))
 
 
-def test_nuts_refuses_student_t_noise_and_the_grid_skips_the_pair():
+def test_nuts_under_student_t_noise_needs_the_lean_sampler_and_the_grid_skips_the_pyro_one():
     data = simulate_truth(n_pairs=4, duration=30, idm=TRUTH, seed=0, speed_noise=0.02, position_noise=0.02)
-    inf = InferenceSpec.from_dict({"method": "nuts", "split": {"n_test": 0}})
-    with pytest.raises(SpecError, match="noise_family"):
+    inf = InferenceSpec.from_dict({"method": "nuts", "nuts": {"sampler": "pyro"}, "split": {"n_test": 0}})
+    with pytest.raises(SpecError, match="sampler"):
         fit_bayes(_spec(), inf, data, seed=0, quiet=True)
-    cells, skipped = grid_cells([_spec(), load_model_spec("idm-se")], [load_inference_spec("nuts")])
+    pyro_nuts = replace(load_inference_spec("nuts"), nuts=replace(load_inference_spec("nuts").nuts, sampler="pyro"))
+    cells, skipped = grid_cells([_spec(), load_model_spec("idm-se")], [pyro_nuts])
     assert [c.model.name for c in cells] == ["idm-se"]
     assert skipped and "Student-t" in skipped[0]["reason"]
+    cells, skipped = grid_cells([_spec(), load_model_spec("idm-se")], [load_inference_spec("nuts")])
+    assert len(cells) == 2 and not skipped                       # the shipped (lean) sampler takes it
 
 
 def test_svi_fits_the_student_t_bound():

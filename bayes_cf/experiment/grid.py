@@ -196,7 +196,8 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
 
     ``models`` and ``inferences`` are spec files, shipped specs' names, folders of spec files, ``"all"`` (every
     shipped spec of the kind), or spec objects. A Bayesian inference spec (NUTS, SVI) is paired only with IDM
-    models, and NUTS not with Student-t noise; the other pairs are listed in ``skipped`` with the reason.
+    models, and NUTS with Student-t noise only on the lean sampler; the other pairs are listed in ``skipped``
+    with the reason.
     ``max_epochs`` caps every MAP fit (and the MAP pre-fit of a Bayesian Gibbs model).
     ``train_fractions`` (values in (0, 1]) is a learning curve's axis: each inference spec runs once per share
     of the training pairs' driving time (``[split] train_fraction``), labelled ``<label>-f<fraction>``;
@@ -240,7 +241,7 @@ def grid_cells(models, inferences, seeds=(0,), max_epochs: int | None = None,
                 skipped.append({"model": ms.name, "inference": label,
                                 "reason": f"{inf.method} fits the Bayesian IDM only (mean = idm)"})
                 continue
-            if inf.method == "nuts" and ms.noise_family == "student_t":
+            if inf.method == "nuts" and ms.noise_family == "student_t" and inf.nuts.sampler != "lean":
                 from bayes_cf.fitting.bayes import STUDENT_T_NUTS
 
                 skipped.append({"model": ms.name, "inference": label, "reason": STUDENT_T_NUTS})

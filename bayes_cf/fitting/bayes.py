@@ -152,6 +152,14 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_che
     diag["chain_errors"] = errors
     if inference_spec.method == "nuts":
         diag["sampler"] = "lean" if lean(model, inference_spec.nuts) else "pyro"
+        if model_spec.noise_family == "student_t":
+            from bayes_cf.fitting.student_t_gibbs import MARGINAL_SAMPLES
+
+            diag["noise_weights"] = "gibbs"
+            diag["pointwise_log_likelihood"] = (
+                "the variational bound of the marginal over the noise weights (hierarchical)" if priors.hierarchical
+                else "the marginal over the noise weights and the residual, by importance sampling "
+                     f"({MARGINAL_SAMPLES} draws per segment and posterior draw)")
     if bs.prior_predictive:
         diag["prior_predictive_check"] = (prior_check(model, split.train, priors, seed=seed)
                                           if prior_check is not None else
@@ -166,9 +174,10 @@ def _fit_bayes(model_spec, inference_spec, data, out_dir, seed, quiet, prior_che
     return BayesResult(idata, diag, model, errors, out_dir)
 
 
-#: Why NUTS does not take ``noise_family = "student_t"``.
-STUDENT_T_NUTS = ("NUTS needs the exact likelihood, and the Student-t noise's marginal over its weights has no closed "
-                  "form (MAP and SVI fit its variational bound)")
+#: Why NUTS takes ``noise_family = "student_t"`` only on the lean sampler.
+STUDENT_T_NUTS = ("NUTS under Student-t noise samples the noise weights by Gibbs steps on the closed-form potential: "
+                  "it needs sampler = \"lean\" (the traced Pyro model scores the weights' variational bound, not the "
+                  "exact likelihood)")
 
 
 def _check_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec) -> None:
@@ -177,8 +186,9 @@ def _check_bayes(model_spec: ModelSpec, inference_spec: InferenceSpec) -> None:
                         key="method")
     if model_spec.mean != "idm":
         raise SpecError(model_spec.name, "the Bayesian methods take the IDM mean (models/idm-*.toml)", key="mean")
-    if inference_spec.method == "nuts" and model_spec.noise_family == "student_t":
-        raise SpecError(model_spec.name, STUDENT_T_NUTS, key="noise_family")
+    if (inference_spec.method == "nuts" and model_spec.noise_family == "student_t"
+            and inference_spec.nuts.sampler != "lean"):
+        raise SpecError("inference spec", STUDENT_T_NUTS, key="nuts.sampler")
 
 
 def _split(inference_spec, data, seed):

@@ -201,12 +201,12 @@ class _Potential(torch.autograd.Function):
 
 
 def nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, target_accept: float = 0.8,
-               max_tree_depth: int = 10, dense_mass: bool = False, progress: bool = False):
+               max_tree_depth: int = 10, dense_mass: bool = False, progress: bool = False, between=None):
     """One chain of the lean sampler on ``potential(q) -> (U, dU/dq)`` from ``q0``: multinomial NUTS with Stan's
     adaptation in NumPy (:func:`bayes_cf.fitting.tree.nuts`, which documents the arguments and the result).
     :func:`pyro_nuts_chain` runs Pyro's kernel on the same potential (its reference)."""
     return nuts(potential, q0, warmup, draws, seed, target_accept=target_accept, max_tree_depth=max_tree_depth,
-                dense_mass=dense_mass, progress=progress)
+                dense_mass=dense_mass, progress=progress, between=between)
 
 
 def pyro_nuts_chain(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, target_accept: float = 0.8,

@@ -48,12 +48,18 @@ def supports(model) -> bool:
 
 def potential_for(model, priors, batch):
     """The closed-form potential of ``model.model(batch, obs=True, priors=priors)``: pooled or hierarchical,
-    acceleration-only or multi-state (:mod:`bayes_cf.fitting.multistate_potential`)."""
+    acceleration-only or multi-state (:mod:`bayes_cf.fitting.multistate_potential`); under Student-t noise the
+    Gaussian given the precision weights (:mod:`bayes_cf.fitting.student_t_gibbs`)."""
+    cls = HierarchicalIDMPotential if priors.hierarchical else PooledIDMPotential
+    if model.spec.noise_family == "student_t":  # the Gaussian given per-step weights, which Gibbs steps draw
+        from bayes_cf.fitting.student_t_gibbs import WeightedClosedForm
+
+        return cls(model, priors, batch, lik=WeightedClosedForm(model, priors, batch))
     if model.spec.likelihood == "multistate":
         from bayes_cf.fitting.multistate_potential import multistate_potential
 
         return multistate_potential(model, priors, batch)
-    return (HierarchicalIDMPotential if priors.hierarchical else PooledIDMPotential)(model, priors, batch)
+    return cls(model, priors, batch)
 
 
 class _Likelihood:

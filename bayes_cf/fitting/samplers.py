@@ -64,8 +64,13 @@ def run_nuts(model: CarFollowingModel, priors: Priors, batch: ModelBatch, ns, se
 
         # BLAS on one thread: the matrices are one segment long (T x T), where a second thread only adds
         # synchronisation, and on a busy machine several times the work
-        with threadpool_limits(limits=1, user_api="blas"):
-            return _lean_chains(model, priors, batch, ns, seed, quiet)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)      # the same for torch's batched factorisations (Student-t noise)
+        try:
+            with threadpool_limits(limits=1, user_api="blas"):
+                return _lean_chains(model, priors, batch, ns, seed, quiet)
+        finally:
+            torch.set_num_threads(threads)
     return _traced_chains(model, priors, batch, ns, seed, quiet)
 
 
@@ -80,12 +85,22 @@ def _start(pot, rng) -> np.ndarray:
 
 
 def _lean_chain(pot, ns, seed: int, chain: int, progress: bool):
-    """One chain on the closed-form potential: ``(sites, stats)``, or ``None`` and the error."""
+    """One chain on the closed-form potential: ``(sites, stats)``, or ``None`` and the error. Under Student-t
+    noise the chain has its own precision weights, drawn by Gibbs steps after every transition
+    (:mod:`bayes_cf.fitting.student_t_gibbs`)."""
+    from functools import partial
+
+    from bayes_cf.fitting.student_t_gibbs import augmented, chain_copy, gibbs_update
+
+    between = None
+    if augmented(pot):
+        pot = chain_copy(pot)
+        between = partial(gibbs_update, pot)
     q0 = _start(pot, np.random.default_rng(seed * 1009 + chain))
     try:
         draws, st, _ = nuts_chain(pot, q0, ns.warmup, ns.draws, seed=seed * 1009 + chain,
                                   target_accept=ns.target_accept, max_tree_depth=ns.max_tree_depth,
-                                  dense_mass=ns.dense_mass, progress=progress)
+                                  dense_mass=ns.dense_mass, progress=progress, between=between)
     except Exception as exc:  # one failing chain does not lose the others' draws
         return None, {"chain": chain, "error": f"{type(exc).__name__}: {exc}"}
     return (pot.draws_to_sites(draws), st), None

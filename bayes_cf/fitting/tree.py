@@ -262,14 +262,16 @@ def _regularised(draws: np.ndarray, dense: bool):
 
 
 def nuts(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, target_accept: float = 0.8,
-         max_tree_depth: int = 10, dense_mass: bool = False, progress: bool = False):
+         max_tree_depth: int = 10, dense_mass: bool = False, progress: bool = False, between=None):
     """One chain of multinomial NUTS on ``potential(q) -> (U, dU/dq)`` from ``q0``: ``warmup`` adaptation
     iterations, then ``draws`` kept.
 
     Returns ``(draws (draws, dim), stats {name: (draws,)}, info)``: per draw ``n_steps``, ``tree_depth``,
     ``acceptance_rate``, ``diverging``, ``step_size``, ``energy`` (the Hamiltonian after the momentum refresh)
     and ``lp`` (``-U`` at the draw); ``info`` has the potential's calls (``gradients``), the final step size, the
-    inverse metric and ``dense_mass``. ``progress`` shows a progress bar.
+    inverse metric and ``dense_mass``. ``progress`` shows a progress bar. ``between(q, rng)``, where given, runs
+    after every transition (Gibbs steps of variables the potential conditions on, which change the potential,
+    and possibly of ``q`` itself: it returns the new ``q`` or ``None``; the potential is evaluated again after).
     """
     rng = np.random.default_rng(int(seed))
     q = np.asarray(q0, float).copy()
@@ -289,6 +291,10 @@ def nuts(potential, q0: np.ndarray, warmup: int, draws: int, seed: int, target_a
     bar = _bar(warmup + draws, progress)
     for it in range(int(warmup) + int(draws)):
         q, U, g, st = _transition(step, q, U, g, eps, int(max_tree_depth), rng)
+        if between is not None:
+            moved = between(q, rng)
+            q = q if moved is None else np.asarray(moved, float)
+            U, g = step.evaluate(q)
         if it < warmup:
             eps = adapt.update(st["acceptance_rate"])
             if slow[0] <= it < slow[1]:

@@ -28,8 +28,8 @@ evaluation costs ``iterations + 1`` Choleskys of ``T x T`` matrices and ``iterat
 variances of the residual's posterior), against one Cholesky for Gaussian noise: an epoch of a MAP fit of the
 IDM takes four to seven times as long (measured: 4.4 times on two hours of synthetic truth, about 7 on
 ``fhwa-hv``; the bound changes by about 1e-9 between 10 and 30 iterations). SVI takes the bound as its
-likelihood term, which keeps its ELBO a lower bound of the evidence. NUTS would need the exact marginal and
-does not run this family.
+likelihood term, which keeps its ELBO a lower bound of the evidence. NUTS samples the weights
+themselves by Gibbs steps between its transitions, exactly (:mod:`bayes_cf.fitting.student_t_gibbs`).
 
 :func:`student_t_bound` is the computation; :class:`MultiStateStudentT` and :class:`BatchStudentT` are the two
 likelihoods' distributions, whose ``log_prob`` is the bound and whose samples draw the weights.
