@@ -11,11 +11,13 @@ marginal over the weights has no closed form, so the chain runs on the joint pos
 2. ``f | theta, lambda, y``: a draw of the residual from its Gaussian posterior (Matheron's rule: a prior draw
    corrected by ``K M^-1``);
 3. ``lambda_it | f, theta, y ~ Gamma((nu + 1)/2, rate nu/2 + e_it^2 / (2 s_i^2))`` with the noise
-   ``e_it = r_it - c_i f_t``.
+   ``e_it = r_it - c_i f_t``;
+4. each sampled noise scale moved with its row of weights, ``s_i -> s_i e^k``, ``lambda_i -> lambda_i e^(2k)``
+   (:func:`rescale_noise`: the likelihood depends on them only through ``lambda / s^2``).
 
 Step 1 leaves ``p(theta | lambda, y)`` invariant and step 2 draws ``f`` afresh from ``p(f | theta, lambda, y)``,
-so the pair leaves ``p(theta, f | lambda, y)`` invariant; step 3 is exact: the chain's ``theta`` are draws of
-the exact Student-t posterior (no bound enters). The weights start at 1 (Gaussian noise) and are updated
+so the pair leaves ``p(theta, f | lambda, y)`` invariant; steps 3 and 4 leave the joint posterior invariant:
+the chain's ``theta`` are draws of the exact Student-t posterior (no bound enters). The weights start at 1 (Gaussian noise) and are updated
 after every transition of the warm-up as well, so the step size and metric adapt to the joint chain.
 
 The pointwise log-likelihood of a segment for PSIS-LOO is the marginal ``log p(y_seg | theta)`` over its
