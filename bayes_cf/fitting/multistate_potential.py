@@ -32,7 +32,7 @@ import numpy as np
 from bayes_cf.fitting.potentials import _Likelihood
 from bayes_cf.likelihoods.multi_state_gaussian import NOISE_TERMS, state_coefficients
 
-__all__ = ["MultiStateClosedForm", "multistate_potential"]
+__all__ = ["MultiStateClosedForm", "multistate_potential", "multistate_rows"]
 
 
 def multistate_potential(model, priors, batch):
@@ -43,6 +43,15 @@ def multistate_potential(model, priors, batch):
 
     cls = HierarchicalIDMPotential if priors.hierarchical else PooledIDMPotential
     return cls(model, priors, batch, lik=MultiStateClosedForm(model, priors, batch))
+
+
+def multistate_rows(model, batch):
+    """``(d, c)``: the observed rows (a, v, p) less their kinematic base, ``(n, 3, T)``, and ``c = [1, dt, dt^2/2]``,
+    how the residual acceleration enters each row."""
+    y = model.observations(batch, "multistate").double().numpy()                      # (n, 3, T)
+    v, p, dt = batch.v.double().numpy(), batch.p.double().numpy(), batch.dt
+    base = np.stack([np.zeros_like(v[:, :-1]), v[:, :-1], p[:, :-1] + v[:, :-1] * dt], -2)
+    return y - base, state_coefficients(dt).numpy()
 
 
 class MultiStateClosedForm:
@@ -61,11 +70,7 @@ class MultiStateClosedForm:
         self.noise = list(priors.noise)
         self.kernel_sites = list(priors.kernel) + self.noise
         self.white_nugget = priors.white_nugget
-        y = model.observations(batch, "multistate").double().numpy()                  # (n, 3, T)
-        v, p, dt = batch.v.double().numpy(), batch.p.double().numpy(), batch.dt
-        base = np.stack([np.zeros_like(v[:, :-1]), v[:, :-1], p[:, :-1] + v[:, :-1] * dt], -2)
-        self.d = y - base                                                               # rows less the base
-        self.c = state_coefficients(dt).numpy()
+        self.d, self.c = multistate_rows(model, batch)
         self.S = np.einsum("nit,njt->ij", self.d, self.d)                               # sum_nt d_i d_j
         self.n, self.T = self.d.shape[0], T
 

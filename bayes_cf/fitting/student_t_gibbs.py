@@ -37,7 +37,8 @@ import torch
 from scipy.special import gammaln, logsumexp
 
 from bayes_cf.fitting.potentials import _Likelihood
-from bayes_cf.likelihoods.multi_state_gaussian import NOISE_TERMS, state_coefficients
+from bayes_cf.fitting.multistate_potential import multistate_rows
+from bayes_cf.likelihoods.multi_state_gaussian import NOISE_TERMS
 
 __all__ = ["WeightedClosedForm", "augmented", "chain_copy", "gibbs_update"]
 
@@ -83,19 +84,13 @@ class WeightedClosedForm:
         self.nu = float(spec.noise.nu)
         self.iterations = int(spec.noise.weight_iterations)
         if self.multistate:
-            y = model.observations(batch, "multistate").double().numpy()                  # (n, 3, T)
-            v, p, dt = batch.v.double().numpy(), batch.p.double().numpy(), batch.dt
-            base = np.stack([np.zeros_like(v[:, :-1]), v[:, :-1], p[:, :-1] + v[:, :-1] * dt], -2)
-            self.d = y - base
-            self.c = state_coefficients(dt).numpy()
+            self.d, self.c = multistate_rows(model, batch)                                 # (n, 3, T), (3,)
             self.rows = list(NOISE_TERMS)
-            fixed = priors.white_nugget
         else:
             self.d = model.observations(batch, "accel").double().numpy()[:, None, :]       # (n, 1, T)
             self.c = np.ones(1)
             self.rows = ["sigma_0"]
-            fixed = priors.white_nugget
-        self.fixed_scale = fixed
+        self.fixed_scale = priors.white_nugget      # a row's scale where no site samples it
         self.n, self.R, self.T = self.d.shape
         self.weights = np.ones_like(self.d)
         if self.residual == "gibbs":                                 # K_n = Q diag(lam) Q^T, fixed under NUTS
