@@ -18,6 +18,7 @@ import pandas as pd
 import pytest
 import torch
 
+import cli_runner
 from conftest import canonical_frame
 
 from bayes_cf.specs import INFERENCE_DIR, MODELS_DIR
@@ -27,8 +28,8 @@ IDM = str(MODELS_DIR / "idm-se.toml")
 
 
 def cli(*args, cwd=ROOT, timeout=600):
-    return subprocess.run([sys.executable, "-m", "bayes_cf", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True, timeout=timeout)
+    """``python -m bayes_cf ARGS`` in a process of its own, forked warm (tests/cli_runner.py)."""
+    return cli_runner.run(*args, cwd=cwd, timeout=timeout)
 
 
 def refused(proc, *words):

@@ -16,13 +16,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
+import cli_runner
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--samples", "8", "--platoon-vehicles", "3", "--platoon-duration", "200", "--max-epochs", "1"]
 
 
 def cli(*args, cwd=ROOT, timeout=600):
-    return subprocess.run([sys.executable, "-m", "bayes_cf", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True, timeout=timeout)
+    """``python -m bayes_cf ARGS`` in a process of its own, forked warm (tests/cli_runner.py)."""
+    return cli_runner.run(*args, cwd=cwd, timeout=timeout)
 
 
 def refused(proc, *words):

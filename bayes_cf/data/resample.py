@@ -67,5 +67,6 @@ def downsample(table: PairTable, dt: float = 0.2, method: str = "take") -> PairT
         dropped["shorter than one step after downsampling"] = dropped.get(
             "shorter than one step after downsampling", 0) + len(short)
         out = out[n_rows >= 2].reset_index(drop=True)
-    keep = [p for p in table.meta.index if p in set(out["pair_id"])]
+    present = set(out["pair_id"].unique())
+    keep = [p for p in table.meta.index if p in present]
     return PairTable(out, table.meta.loc[keep], dt, table.name, dropped, info)
