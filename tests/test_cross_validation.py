@@ -2,12 +2,12 @@
 refused in one line, and a cross-validated grid pools its folds' scores with intervals and comparisons."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
+
+import cli_runner
 
 from bayes_cf.cli import main
 from bayes_cf.data import load
@@ -87,8 +87,8 @@ def test_a_grid_runs_one_cell_per_fold_under_the_specs_label():
 def test_the_cli_refuses_bad_folds_in_one_line(tmp_path):
     for args, words in ((["--folds", "1"], "folds must be 0"), (["--folds", "40"], "40 folds need at least 40"),
                         (["--folds", "3", "--group", "driver"], "invalid choice")):
-        res = subprocess.run([sys.executable, "-m", "bayes_cf", "ablate", "--data", "fhwa-hv", "--models", "idm-se", "--inference", "map",
-                              "--out", str(tmp_path / "g"), *args], cwd=ROOT, capture_output=True, text=True)
+        res = cli_runner.run("ablate", "--data", "fhwa-hv", "--models", "idm-se", "--inference", "map",
+                             "--out", tmp_path / "g", *args, cwd=ROOT)
         assert res.returncode == 2, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1 and words in res.stderr and "Traceback" not in res.stderr
         assert not (tmp_path / "g" / "cells").exists()

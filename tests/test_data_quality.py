@@ -1,13 +1,13 @@
 """`bayes-cf data check`: each check flags the defect planted for it, and a clean synthetic record none."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+
+import cli_runner
 
 from bayes_cf.data.quality import CHECKS, check_records
 from bayes_cf.data.table import PairTable
@@ -60,20 +60,17 @@ def test_each_check_flags_its_planted_defect(clean):
 
 def test_the_command_prints_the_summary_and_writes_the_table(tmp_path):
     out = tmp_path / "per-pair.csv"
-    res = subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", "fhwa-hv", "--per-pair", str(out)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = cli_runner.run("data", "check", "fhwa-hv", "--per-pair", out, cwd=ROOT, timeout=300)
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["pairs"] == 139 and set(summary["checks"]) == set(CHECKS)
     assert summary["checks"]["speed_step"]["pairs_flagged"] >= 1   # the record's glitches (largest 0.21 m/s)
     per = pd.read_csv(out)
     assert len(per) == 139 and np.isclose(per["speed_step_max"].max(), 0.212, atol=0.005)
-    again = subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", "fhwa-hv", "--per-pair", str(out)],
-                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    again = cli_runner.run("data", "check", "fhwa-hv", "--per-pair", out, cwd=ROOT, timeout=300)
     assert again.returncode == 2 and "already exists" in again.stderr and len(again.stderr.strip().splitlines()) == 1
     assert pd.read_csv(out).equals(per)  # the file is left as it was
-    bad = subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", "fhwa-hv", "--jerk-max", "0"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    bad = cli_runner.run("data", "check", "fhwa-hv", "--jerk-max", "0", cwd=ROOT, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--jerk-max" in bad.stderr
 
 
@@ -130,8 +127,7 @@ def test_clean_writes_a_new_parquet_source_and_says_what_changed(clean, tmp_path
     clean.frame.to_csv(src, index=False)
 
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "bayes_cf", "data", "check", str(src), *map(str, args)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+        return cli_runner.run("data", "check", src, *args, cwd=ROOT, timeout=300)
 
     proc = run("--clean", out)
     assert proc.returncode == 0, proc.stderr

@@ -3,11 +3,11 @@ that parses back to the same spec, for every shipped spec and for a user's spec 
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+import cli_runner
 
 from bayes_cf.specs import load_inference_spec, load_model_spec, shipped_specs
 from bayes_cf.specs.catalog import composed_toml, dump_toml, spec_catalogue
@@ -17,8 +17,7 @@ LOADERS = {"model": load_model_spec, "inference": load_inference_spec}
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "bayes_cf", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, timeout=120)
+    return cli_runner.run(*args, cwd=ROOT, timeout=120)
 
 
 @pytest.mark.parametrize("kind", ["model", "inference"])

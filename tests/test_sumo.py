@@ -5,12 +5,13 @@ Every test here runs real SUMO (the ``bayes_cf[sumo]`` extra, which the README's
 import json
 from pathlib import Path
 import subprocess
-import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pandas as pd
 import pytest
+
+import cli_runner
 import torch
 
 from bayes_cf.sumo.engine import sumo_version  # noqa: E402 - imports no SUMO module (libsumo prints at import)
@@ -230,8 +231,7 @@ def test_contact_stops_a_model_vehicle_behind_its_leader(tmp_path):
 
 # ---------------------------------------------------------------------- the command and the export
 def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "bayes_cf", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd)
+    return cli_runner.run(*args, cwd=cwd)
 
 
 @pytest.fixture(scope="module")
