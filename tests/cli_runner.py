@@ -26,7 +26,7 @@ from pathlib import Path
 
 #: imported once by the server, in this order (bayes_cf first: its warning filters before the libraries)
 PRELOAD = ["bayes_cf", "bayes_cf.cli", "numpy", "pandas", "pyarrow.parquet", "scipy.stats", "torch", "pyro",
-           "gpytorch", "arviz", "bayes_cf.api"]
+           "gpytorch", "arviz", "bayes_cf.api", "torch._dynamo"]
 
 _context = None
 

@@ -237,3 +237,26 @@ def test_the_multi_state_potential_is_the_autograd_one(residual, hierarchical):
             if not hierarchical:
                 np.testing.assert_allclose(pot.segment_ll(q), ref.segment_ll(q), rtol=1e-10, atol=1e-8)
         assert pot(np.full(pot.dim, 60.0))[0] == math.inf
+
+
+@pytest.mark.parametrize("likelihood", ["accel", "multistate"])
+def test_the_hierarchys_hand_gradient_is_torchs_autograd_far_into_the_tails(likelihood):
+    """The hierarchical potential's prior and its map to the segments' IDM parameters, in NumPy with the
+    gradient by hand, against the same through torch's graph and autograd: at draws near the prior and into the
+    tails of the correlation factor's unconstrained numbers (|x| up to 5: correlations to 0.9999), to rounding.
+    (Further out torch's clamped tanh and ``1 - cumsum(y^2)`` lose digits; the NumPy path uses ``sech`` and a
+    stable ``log(1 - tanh^2)``.)"""
+    data = simulate_truth(n_pairs=6, duration=40, idm=IDMParams(v0=25.0, T=1.3, s0=2.5, a=1.2, b=1.8),
+                          residual=Residual("se", 1.0, 0.2), nugget=0.05, seed=2, speed_noise=0.02,
+                          position_noise=0.02)
+    batch = select_segments(data, 9, 30, seed=0)
+    model = CarFollowingModel(ModelSpec.from_dict(dict(name="idm", mean="idm", residual="se",
+                                                       likelihood=likelihood)), data.dt).eval()
+    pot = potential_for(model, Priors(model.spec, hierarchical=True), batch)
+    rng = np.random.default_rng(3)
+    for scale in (0.3, 1.0, 2.0):
+        q = rng.normal(0.0, 0.3, pot.dim)
+        q[10:20] = np.clip(rng.normal(0.0, scale, 10), -5.0, 5.0)   # L_corr's unconstrained numbers
+        (u, g), (u_ref, g_ref) = pot(q), pot.torch_call(q)
+        assert u == pytest.approx(u_ref, rel=1e-12, abs=1e-9)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(g_ref).max()))

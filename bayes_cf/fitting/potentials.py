@@ -267,11 +267,14 @@ class _Hierarchy:
         self.D = int(self.driver.max()) + 1
         self.corr = biject_to(constraints.corr_cholesky)
         hyper = priors.hyper
-        self.lkj = dist.LKJCholesky(5, torch.tensor(hyper.lkj_concentration, dtype=torch.float64))
-        self.half = dist.HalfNormal(torch.full((5,), hyper.tau_scale, dtype=torch.float64))
+        # no argument validation: the values are the bijections' images, in the support by construction, and the
+        # checks cost a sixth of a call of the potential
+        self.lkj = dist.LKJCholesky(5, torch.tensor(hyper.lkj_concentration, dtype=torch.float64), validate_args=False)
+        self.half = dist.HalfNormal(torch.full((5,), hyper.tau_scale, dtype=torch.float64), validate_args=False)
         self.median = torch.tensor([priors.median(k) for k in IDM], dtype=torch.float64)
         self.log_sd = torch.tensor([priors.table[k].log_sd for k in IDM], dtype=torch.float64)
         self.layout = [("z_pop", (5,)), ("tau", (5,)), ("L_corr", (10,)), ("z_driver", (self.D, 5))]
+        self._numpy_setup()
 
     def __call__(self, p: dict):
         """``(log prior, (n, 5) IDM parameters per segment)`` from the split sites ``p`` (torch)."""
@@ -282,6 +285,68 @@ class _Hierarchy:
               + self.lkj.log_prob(L) + self.corr.log_abs_det_jacobian(p["L_corr"], L))
         zd = p["z_pop"] + (tau.unsqueeze(-1) * L @ p["z_driver"].unsqueeze(-1)).squeeze(-1)   # (D, 5)
         return lp, self.median * torch.exp(self.log_sd * zd[self.driver])                    # (n, 5)
+
+    def numpy_prior(self, q: np.ndarray):
+        """The same map in NumPy with its gradient by hand (a call of the torch graph above costs several times
+        more at these sizes): ``(log prior, (n, 5) IDM parameters, backward)`` from the flat hierarchy part of
+        ``q`` (the first ``20 + 5 D`` numbers); ``backward(G)`` takes ``d f / d theta`` ``(n, 5)`` of a function
+        ``f`` of the segments' parameters and returns ``d (log prior + f) / d q`` over those numbers.
+
+        ``L_corr``: ``r = tanh(x)`` row by row into the strictly lower triangle, ``L_ij = r_ij prod_{k<j}
+        sqrt(1 - r_ik^2)`` and ``L_ii = prod_{k<i} sqrt(1 - r_ik^2)`` (torch's ``corr_cholesky``). The LKJ density,
+        the stick-breaking and the tanh log-Jacobians are each a sum of ``c_ik log(1 - r_ik^2)``, so their sum
+        is ``sum c_ik log(1 - r_ik^2)`` with the coefficients ``c`` precomputed."""
+        D, med, lsd = self.D, self._np["median"], self._np["log_sd"]
+        z_pop, u, x, z_drv = q[:5], q[5:10], q[10:20], q[20:20 + 5 * D].reshape(D, 5)
+        tau = np.exp(u)
+        R, S1 = np.zeros((5, 5)), np.ones((5, 5))
+        R[self._tril] = np.tanh(x)
+        S1[self._tril] = 1.0 / np.cosh(x)                                      # sqrt(1 - r^2), without cancellation
+        P = np.ones((5, 5))
+        P[:, 1:] = np.cumprod(S1, axis=1)[:, :-1]
+        L = (R + np.eye(5)) * P
+        ax = np.abs(x)
+        log1m_r2 = 2.0 * (math.log(2.0) - ax - np.log1p(np.exp(-2.0 * ax)))    # log(1 - tanh(x)^2), stably
+        s2 = self._np["tau_scale"] ** 2
+        lp = (-0.5 * z_pop @ z_pop - 0.5 * np.sum(z_drv * z_drv) + self._np["half_const"] - 0.5 * np.sum(tau * tau / s2)
+              + np.sum(u) + self._np["lkj_const"] + self._np["c"] @ log1m_r2)
+        W = z_drv @ L.T                                                         # (D, 5): rows L z_d
+        zd = z_pop + tau * W
+        theta = med * np.exp(lsd * zd[self._driver])                            # (n, 5)
+
+        def backward(G):
+            H = np.zeros((D, 5))
+            np.add.at(H, self._driver, G * theta * lsd)                         # d f / d zd
+            TH = tau * H
+            GL = TH.T @ z_drv                                                    # d f / d L (5 x 5, lower part)
+            GLL = GL * L
+            T = np.zeros((5, 5))                                                 # T_ik = sum_{j > k} GL_ij L_ij
+            T[:, :-1] = np.cumsum(GLL[:, ::-1], axis=1)[:, ::-1][:, 1:]
+            dx = (GL * P * S1 * S1 - R * T)[self._tril] - 2.0 * R[self._tril] * self._np["c"]
+            g = np.empty(20 + 5 * D)
+            g[:5] = -z_pop + H.sum(0)
+            g[5:10] = -tau * tau / s2 + 1.0 + np.sum(H * W, 0) * tau
+            g[10:20] = dx
+            g[20:] = (-z_drv + TH @ L).ravel()
+            return g
+
+        return lp, theta, backward
+
+    def _numpy_setup(self):
+        eta = float(self.lkj.concentration)
+        rows = torch.tril_indices(5, 5, -1)
+        i, k = rows[0].numpy(), rows[1].numpy()
+        order = 2.0 * (eta - 1.0) + 5 - (i + 1)                                   # torch's LKJCholesky exponents
+        c = 0.5 * order + 0.5 * np.where(k <= i - 2, i - 1 - k, 0) + 1.0
+        scale = float(self.half.scale[0])
+        self._tril = (i.copy(), k.copy())
+        # copies, not views of the tensors' memory: the potential is pickled into worker processes
+        driver = self.driver.numpy() if isinstance(self.driver, torch.Tensor) else self.driver
+        self._driver = np.array(driver, dtype=np.int64)
+        self._np = {"median": self.median.numpy().copy(), "log_sd": self.log_sd.numpy().copy(), "c": c,
+                    "tau_scale": scale,
+                    "half_const": 5 * (0.5 * math.log(2.0 / math.pi) - math.log(scale)),
+                    "lkj_const": float(self.lkj.log_prob(torch.eye(5, dtype=torch.float64)))}
 
     def to_sites(self, p: dict) -> dict:
         """The split sites as the model's (numpy; ``tau > 0``, ``L_corr`` 5 x 5)."""
@@ -299,7 +364,8 @@ class HierarchicalIDMPotential:
     ``corr_cholesky`` bijection, 10 numbers), ``z_driver`` (drivers x 5) and the free pooled kernel sites. The likelihood and its
     gradient with respect to every segment's IDM parameters are closed-form (``lik``: :class:`_Likelihood`, or
     the multi-state :class:`~bayes_cf.fitting.multistate_potential.MultiStateClosedForm`); the small map from
-    the sites to those parameters is differentiated by torch.
+    the sites to those parameters and the prior are differentiated by hand (:meth:`_Hierarchy.numpy_prior`),
+    tested against the same map through torch's autograd (:meth:`torch_call`).
     """
 
     def __init__(self, model, priors, batch, lik=None):
@@ -313,6 +379,29 @@ class HierarchicalIDMPotential:
         self.names = [n for n, _ in self.layout]
 
     def __call__(self, q: np.ndarray):
+        q = np.asarray(q, dtype=float)
+        h = self.dim - self.k
+        with np.errstate(over="ignore", invalid="ignore"):  # a wild warm-up proposal: zero density, not a warning
+            lp, theta_seg, backward = self.hierarchy.numpy_prior(q[:h])
+            lay = self.kernel_layout
+            zk = q[h:]
+            zfull = np.zeros(len(lay.names))
+            zfull[lay.free] = zk
+            kern = lay.median * np.exp(lay.log_sd * zfull)
+        lp = lp - 0.5 * float(zk @ zk)
+        if not (_in_support(theta_seg) and _in_support(kern) and math.isfinite(lp)):
+            return math.inf, np.zeros_like(q)
+        ll, g_idm, g_k = self.lik(theta_seg.T[:, :, None], kern, per_segment=True)
+        if not math.isfinite(ll):
+            return math.inf, np.zeros_like(q)
+        grad = np.empty_like(q)
+        grad[:h] = backward(np.asarray(g_idm).T)
+        grad[h:] = -zk + (np.asarray(g_k) * kern * lay.log_sd)[lay.free]
+        return -(lp + ll), -grad
+
+    def torch_call(self, q: np.ndarray):
+        """The same ``(U, dU/dq)`` with the hierarchy through torch's graph and autograd (the reference the
+        NumPy path is tested against)."""
         q = np.asarray(q, dtype=float)
         qt = torch.tensor(q, dtype=torch.float64, requires_grad=True)
         p = split_flat(qt, self.layout)
