@@ -267,8 +267,7 @@ class _Hierarchy:
         self.D = int(self.driver.max()) + 1
         self.corr = biject_to(constraints.corr_cholesky)
         hyper = priors.hyper
-        # no argument validation: the values are the bijections' images, in the support by construction, and the
-        # checks cost a sixth of a call of the potential
+        # no argument validation: the values are the bijections' images, in the support by construction
         self.lkj = dist.LKJCholesky(5, torch.tensor(hyper.lkj_concentration, dtype=torch.float64), validate_args=False)
         self.half = dist.HalfNormal(torch.full((5,), hyper.tau_scale, dtype=torch.float64), validate_args=False)
         self.median = torch.tensor([priors.median(k) for k in IDM], dtype=torch.float64)
