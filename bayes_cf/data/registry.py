@@ -43,7 +43,8 @@ def filter_duration(table: PairTable, min_duration: float) -> PairTable:
     short = dur[dur < min_duration - 1e-9].index
     if len(short) == 0:
         return table
-    out = table.subset([p for p in dur.index if p not in set(short)])
+    drop = set(short)
+    out = table.subset([p for p in dur.index if p not in drop])
     out.dropped = dict(table.dropped)
     key = f"shorter than {min_duration:g} s"
     out.dropped[key] = out.dropped.get(key, 0) + len(short)
