@@ -10,9 +10,9 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 import cli_runner
-import torch
 
 from bayes_cf.sumo.engine import sumo_version  # noqa: E402 - imports no SUMO module (libsumo prints at import)
 

@@ -382,11 +382,8 @@ class HierarchicalIDMPotential:
         h = self.dim - self.k
         with np.errstate(over="ignore", invalid="ignore"):  # a wild warm-up proposal: zero density, not a warning
             lp, theta_seg, backward = self.hierarchy.numpy_prior(q[:h])
-            lay = self.kernel_layout
-            zk = q[h:]
-            zfull = np.zeros(len(lay.names))
-            zfull[lay.free] = zk
-            kern = lay.median * np.exp(lay.log_sd * zfull)
+        lay, zk = self.kernel_layout, q[h:]
+        kern = lay.theta(zk)
         lp = lp - 0.5 * float(zk @ zk)
         if not (_in_support(theta_seg) and _in_support(kern) and math.isfinite(lp)):
             return math.inf, np.zeros_like(q)
